@@ -1,0 +1,230 @@
+"""The simulated world: MuJoCo physics and EGL rendering of one object on a table beside a 7-DoF arm.
+
+This is one implementation of the world protocol of :mod:`jaxreorient.world`; the library
+itself never imports ``sim``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import sys
+
+if sys.platform.startswith("linux"):
+    os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; must precede the mujoco import
+
+import mujoco
+import numpy as np
+
+from jaxreorient.world import Frame
+from sim import arm as arm_mod
+from sim.camera import T_world_cvcam_from_mujoco, intrinsics_from_fovy
+from sim.objects import DEFAULT_OBJECT, NOMINAL_XY, SimObject, make_object
+from sim.scene import CAMERA_NAME, OBJECT_BODY, TABLE_CENTRE_XY, TABLE_HALF_EXTENT, CameraConfig, build_scene_xml
+
+__all__ = ["SimWorld", "CameraConfig"]
+
+BELOW_TABLE_TOL = 1e-3  # metres a pose may reach below the table top (contact penetration)
+
+
+def _check_pose(T: np.ndarray, name: str = "T_world_obj") -> np.ndarray:
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4):
+        raise ValueError(f"{name} must have shape (4, 4), got {T.shape}")
+    if not np.all(np.isfinite(T)):
+        raise ValueError(f"{name} contains NaN or inf: {np.array2string(T, precision=4)}")
+    R = T[:3, :3]
+    err = np.abs(R.T @ R - np.eye(3)).max()
+    if err > 1e-6 or np.linalg.det(R) <= 0:
+        raise ValueError(f"{name} rotation is not orthonormal with det +1 (error {err:.2e}): {R.tolist()}")
+    if np.abs(T[3] - [0, 0, 0, 1]).max() > 0:
+        raise ValueError(f"{name} last row must be [0, 0, 0, 1], got {T[3].tolist()}")
+    return T
+
+
+def _quat_wxyz_from_matrix(R: np.ndarray) -> np.ndarray:
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, np.ascontiguousarray(R, dtype=np.float64).reshape(9))
+    return q
+
+
+class SimWorld:
+    """One object on the table, the arm, and the head camera.
+
+    Args:
+      object_name: one of :data:`sim.objects.OBJECT_NAMES`.
+      camera: the head camera (resolution, field of view, placement).
+      timestep: physics step in seconds.
+    """
+
+    def __init__(self, object_name: str = DEFAULT_OBJECT, camera: CameraConfig | None = None, timestep: float = 0.002):
+        if not (0.0 < float(timestep) <= 0.01):
+            raise ValueError(f"timestep must lie in (0, 0.01] seconds, got {timestep!r}")
+        self.obj: SimObject = make_object(object_name)
+        self.spec = self.obj.spec
+        self.camera = camera if camera is not None else CameraConfig()
+        xml, assets = build_scene_xml(self.obj, self.camera, timestep)
+        self.model = mujoco.MjModel.from_xml_string(xml, assets)
+        self.data = mujoco.MjData(self.model)
+        self._obj_body = self.model.body(OBJECT_BODY).id
+        self._obj_qadr = self.model.jnt_qposadr[self.model.body_jntadr[self._obj_body]]
+        self._obj_dadr = self.model.jnt_dofadr[self.model.body_jntadr[self._obj_body]]
+        self._cam = self.model.camera(CAMERA_NAME).id
+        self.object_geom_ids = np.flatnonzero(self.model.geom_bodyid == self._obj_body)
+        self.table_geom_id = self.model.geom("table").id
+        self._arm_qadr = np.array([self.model.jnt_qposadr[self.model.joint(n).id] for n in arm_mod.joint_names()])
+        self._renderer: mujoco.Renderer | None = None
+        self.K = intrinsics_from_fovy(self.camera.fovy_deg, self.camera.width, self.camera.height)
+        self.reset(self.spec.T_world_obj_nominal)
+
+    # ---- state -----------------------------------------------------------------------------------
+    @property
+    def time(self) -> float:
+        return float(self.data.time)
+
+    @property
+    def T_world_cam(self) -> np.ndarray:
+        """(4, 4) the head camera in the OpenCV convention (fixed camera: constant)."""
+        return T_world_cvcam_from_mujoco(self.data.cam_xpos[self._cam], self.data.cam_xmat[self._cam])
+
+    def object_pose(self) -> np.ndarray:
+        """(4, 4) the true ``T_world_obj`` (ground truth, for tests and metrics)."""
+        T = np.eye(4)
+        T[:3, :3] = self.data.xmat[self._obj_body].reshape(3, 3)
+        T[:3, 3] = self.data.xpos[self._obj_body]
+        return T
+
+    def object_speed(self) -> tuple[float, float]:
+        """(linear m/s, angular rad/s) of the object."""
+        v = self.data.qvel[self._obj_dadr:self._obj_dadr + 6]
+        return float(np.linalg.norm(v[:3])), float(np.linalg.norm(v[3:]))
+
+    def arm_q(self) -> np.ndarray:
+        return self.data.qpos[self._arm_qadr].copy()
+
+    def set_arm(self, q: np.ndarray) -> None:
+        """Put the arm at joint angles ``q`` (7,) radians and hold it there."""
+        q = np.asarray(q, dtype=np.float64)
+        if q.shape != (7,) or not np.all(np.isfinite(q)):
+            raise ValueError(f"arm configuration must be 7 finite angles, got {q!r}")
+        lo, hi = arm_mod.PANDA_LIMITS.T
+        if np.any(q < lo - 1e-9) or np.any(q > hi + 1e-9):
+            raise ValueError(f"arm configuration {np.round(q, 4).tolist()} is outside the joint limits")
+        self.data.qpos[self._arm_qadr] = q
+        self.data.qvel[:] = 0.0
+        self.data.ctrl[:7] = q
+        mujoco.mj_forward(self.model, self.data)
+
+    def validate_object_pose(self, T_world_obj: np.ndarray) -> np.ndarray:
+        """Check a requested object pose: rigid, finite, on the table, not below its top."""
+        T = _check_pose(T_world_obj)
+        corners_world = self.spec.bbox_corners_obj() @ T[:3, :3].T + T[:3, 3]
+        lowest = corners_world[:, 2].min()
+        if lowest < -BELOW_TABLE_TOL:
+            raise ValueError(
+                f"object pose puts the bounding box {1000 * -lowest:.1f} mm below the table top "
+                f"(lowest corner z = {lowest:.4f} m); translation {T[:3, 3].round(4).tolist()}"
+            )
+        centre = 0.5 * (corners_world.max(0) + corners_world.min(0))
+        if np.any(np.abs(centre[:2] - TABLE_CENTRE_XY) > TABLE_HALF_EXTENT):
+            raise ValueError(f"object centre {centre[:2].round(3).tolist()} m is off the table")
+        return T
+
+    def set_object_pose(self, T_world_obj: np.ndarray) -> None:
+        """Teleport the object to ``T_world_obj`` (4, 4) at rest."""
+        T = self.validate_object_pose(T_world_obj)
+        a = self._obj_qadr
+        self.data.qpos[a:a + 3] = T[:3, 3]
+        self.data.qpos[a + 3:a + 7] = _quat_wxyz_from_matrix(T[:3, :3])
+        self.data.qvel[self._obj_dadr:self._obj_dadr + 6] = 0.0
+        mujoco.mj_forward(self.model, self.data)
+
+    def reset(self, T_world_obj: np.ndarray | None = None, *, seed: int | None = None, settle: bool = True) -> np.ndarray:
+        """Start over: arm at home, object at ``T_world_obj`` or, given ``seed`` instead, dropped from a
+        random orientation near the workspace centre and left to settle into a random resting pose.
+
+        Returns the object's pose (4, 4) after the reset.
+        """
+        if (T_world_obj is None) == (seed is None):
+            raise ValueError("reset needs exactly one of T_world_obj or seed")
+        mujoco.mj_resetData(self.model, self.data)
+        self.data.eq_active[:] = 0
+        self.set_arm(arm_mod.PANDA_HOME)
+        if T_world_obj is not None:
+            self.set_object_pose(T_world_obj)
+            return self.object_pose()
+        rng = np.random.default_rng(seed)
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        R = np.zeros(9)
+        mujoco.mju_quat2Mat(R, q)
+        R = R.reshape(3, 3)
+        T = np.eye(4)
+        T[:3, :3] = R
+        centre_obj = 0.5 * self.spec.bbox_size
+        xy = NOMINAL_XY + rng.uniform(-0.05, 0.05, size=2)
+        corners = self.spec.bbox_corners_obj() @ R.T
+        T[:2, 3] = xy - (R @ centre_obj)[:2]
+        T[2, 3] = 0.01 - corners[:, 2].min()
+        self.set_object_pose(T)
+        if settle:
+            self.settle()
+        return self.object_pose()
+
+    # ---- physics ---------------------------------------------------------------------------------
+    def step(self, n: int = 1) -> None:
+        """Advance physics by ``n`` steps."""
+        mujoco.mj_step(self.model, self.data, nstep=int(n))
+
+    def settle(self, max_time: float = 4.0, lin_tol: float = 2e-3, ang_tol: float = 2e-2, hold_time: float = 0.2) -> float:
+        """Step until the object has been still (below both speed tolerances) for ``hold_time``
+        seconds, or ``max_time`` seconds pass. Returns the simulated seconds taken."""
+        t0 = self.data.time
+        dt = self.model.opt.timestep
+        still, chunk = 0.0, max(1, int(round(0.02 / dt)))
+        while self.data.time - t0 < max_time:
+            self.step(chunk)
+            lin, ang = self.object_speed()
+            still = still + chunk * dt if (lin < lin_tol and ang < ang_tol) else 0.0
+            if still >= hold_time:
+                break
+        return float(self.data.time - t0)
+
+    # ---- rendering -------------------------------------------------------------------------------
+    def _get_renderer(self) -> mujoco.Renderer:
+        if self._renderer is None:
+            self._renderer = mujoco.Renderer(self.model, self.camera.height, self.camera.width)
+        return self._renderer
+
+    def render(self, depth: bool = True, segmentation: bool = True) -> Frame:
+        """Render the head camera: RGB, and optionally metric depth and the object mask."""
+        r = self._get_renderer()
+        r.update_scene(self.data, camera=self._cam)
+        rgb = r.render().copy()
+        depth_m = seg = None
+        if depth:
+            r.enable_depth_rendering()
+            r.update_scene(self.data, camera=self._cam)
+            depth_m = r.render().astype(np.float32).copy()
+            r.disable_depth_rendering()
+        if segmentation:
+            r.enable_segmentation_rendering()
+            r.update_scene(self.data, camera=self._cam)
+            ids = r.render()
+            r.disable_segmentation_rendering()
+            is_geom = ids[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM)
+            seg = np.where(is_geom, ids[..., 0], -1).astype(np.int32)
+        mask = None if seg is None else np.isin(seg, self.object_geom_ids)
+        return Frame(rgb=rgb, K=self.K.copy(), T_world_cam=self.T_world_cam, depth=depth_m, object_mask=mask,
+                     geom_ids=seg, time=self.time)
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    def __enter__(self) -> "SimWorld":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
