@@ -27,7 +27,7 @@ class CameraConfig:
     """Image width in pixels (the paper's stereo head gives 1024 x 1024)."""
     height: int = 1024
     """Image height in pixels."""
-    fovy_deg: float = 35.0
+    fovy_deg: float = 42.0
     """Vertical field of view, degrees."""
     pos: tuple[float, float, float] = (1.02, 0.0, 0.62)
     """Camera centre in the world frame, metres (across the table from the arm, looking down)."""
@@ -64,7 +64,7 @@ def build_scene_xml(obj: SimObject, camera: CameraConfig, timestep: float = 0.00
     <global offwidth="{offw}" offheight="{offh}"/>
     <headlight ambient="0.35 0.35 0.35" diffuse="0.45 0.45 0.45" specular="0.05 0.05 0.05"/>
     <map znear="0.01" zfar="20"/>
-    <quality shadowsize="0"/>
+    <quality shadowsize="0" numslices="96" numstacks="32"/>
   </visual>
   <asset>
     <texture name="sky" type="skybox" builtin="gradient" rgb1="0.55 0.6 0.65" rgb2="0.2 0.22 0.25" width="64" height="64"/>

@@ -1,0 +1,47 @@
+"""The minimal MJCF that :mod:`jaxreorient.stability` rolls out: one object on the table plane.
+
+Only the object (a free body whose frame is the object frame) and the table top as a plane at
+z = 0: MJX collides primitives with a plane but not cylinders with boxes, and a batch of
+thousands of rollouts should carry no arm, camera or textures. Solver settings (iterations,
+timestep, eulerdamp) are applied by ``jaxreorient.stability`` from its config, so the XML keeps
+MuJoCo's defaults apart from the contact model, which matches :mod:`sim.scene`.
+"""
+
+from __future__ import annotations
+
+from sim.objects import make_object
+
+__all__ = ["STABILITY_BODY", "stability_mjcf"]
+
+STABILITY_BODY = "object"
+"""Name of the object's free body in :func:`stability_mjcf` (pass it to ``stability.score``)."""
+
+
+def stability_mjcf(name: str, timestep: float = 0.004) -> str:
+    """MJCF text (str) of object ``name`` (one of :data:`sim.objects.OBJECT_NAMES`) as a free body
+    named :data:`STABILITY_BODY`, above an infinite plane at z = 0 with the table's friction.
+
+    ``timestep`` (seconds) is only the XML's default; ``stability.score`` overrides it from its config.
+    """
+    if not timestep > 0:
+        raise ValueError(f"timestep must be positive seconds, got {timestep!r}")
+    obj = make_object(name)  # raises ValueError on an unknown name
+    geoms = "\n".join("      " + g.xml("object", obj.friction) for g in obj.geoms)
+    # Same integrator and friction cone as the scene (sim/scene.py), so a placement settles the
+    # same way here as in the full world; the plane has the scene table's friction.
+    return f"""<mujoco model="stability_{obj.name}">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="{timestep}" integrator="implicitfast" cone="elliptic" impratio="10"/>
+  <asset>
+    <material name="object" rgba="{' '.join(f'{c:.3g}' for c in obj.rgba_hint)} 1"/>
+    <material name="table" rgba="0.72 0.66 0.58 1"/>
+  </asset>
+  <worldbody>
+    <geom name="table" type="plane" size="0 0 0.05" material="table" friction="0.9 0.02 0.002"/>
+    <body name="{STABILITY_BODY}">
+      <freejoint name="object_free"/>
+{geoms}
+    </body>
+  </worldbody>
+</mujoco>
+"""
