@@ -1,0 +1,624 @@
+"""Serial-arm kinematics read from MJCF, and batched, differentiable inverse kinematics.
+
+An :class:`Arm` is the kinematic chain from a named base body to a named site of any MJCF model
+(hinge and slide joints). It is read off MuJoCo's *compiled* model, so every way MJCF can state a
+frame (``pos``, ``quat``, ``euler``, ``axisangle``, ``xyaxes``, ``zaxis``, ``<frame>``, defaults,
+``angle="degree"``) and a joint's ``pos`` and ``ref`` mean here exactly what they mean to MuJoCo.
+
+Frames and units: ``T_base_ee`` (..., 4, 4) maps points in the end-effector (site) frame to the base
+body's frame; joint values ``q`` (..., n) are radians (hinge) or metres (slide), ordered from the
+base outwards. All arrays broadcast over leading batch dimensions.
+
+Inverse kinematics is Levenberg-Marquardt on the 6-D pose error, written for one seed and one target
+and batched with ``jax.vmap`` over seeds and targets. Failure is data (``IKResult.ok``), never NaN
+and never an exception inside ``jit``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from jaxreorient.geometry import log_so3, skew
+
+__all__ = ["Arm", "IKConfig", "IKResult"]
+
+_HINGE, _SLIDE = int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)
+# Seed range (per side) for joints without limits: a full turn for hinges, metres for slides.
+_UNLIMITED_SLIDE_SEED = 1.0
+# A seed counts as converged once it has stayed inside the tolerances for this many iterations:
+# Levenberg-Marquardt converges quadratically there, so the returned q sits on the target to
+# rounding rather than just inside the tolerance (what the implicit gradient assumes).
+_POLISH_ITERS = 3
+
+
+# --------------------------------------------------------------------------------------------
+# Small dense algebra written with elementwise ops only (no dot/solve ops): inside the IK loop
+# XLA then fuses a whole iteration into a few kernels, which is what makes it fast on a GPU.
+# --------------------------------------------------------------------------------------------
+
+
+def _mm(A: jax.Array, B: jax.Array) -> jax.Array:
+    """(..., 3, 3) @ (..., 3, 3)."""
+    return A[..., :, 0:1] * B[..., 0:1, :] + A[..., :, 1:2] * B[..., 1:2, :] + A[..., :, 2:3] * B[..., 2:3, :]
+
+
+def _mv(A: jax.Array, v: jax.Array) -> jax.Array:
+    """(..., 3, 3) @ (..., 3)."""
+    return A[..., :, 0] * v[..., 0:1] + A[..., :, 1] * v[..., 1:2] + A[..., :, 2] * v[..., 2:3]
+
+
+def _cross(a: jax.Array, b: jax.Array) -> jax.Array:
+    """(..., 3) x (..., 3)."""
+    return jnp.stack(
+        [a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
+         a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+         a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]],
+        axis=-1,
+    )
+
+
+def _axis_angle_matrix(axis: jax.Array, angle: jax.Array) -> jax.Array:
+    """Rodrigues for a unit ``axis`` (3,) and ``angle`` () radians -> (3, 3)."""
+    c, s = jnp.cos(angle), jnp.sin(angle)
+    return c * jnp.eye(3, dtype=axis.dtype) + s * skew(axis) + (1.0 - c) * (axis[:, None] * axis[None, :])
+
+
+def _spd_solve(A: jax.Array, b: jax.Array) -> jax.Array:
+    """Solve ``A x = b`` for one symmetric positive-definite (n, n) ``A`` and (n,) ``b``.
+
+    Cholesky unrolled over the static size n, so it is plain elementwise arithmetic.
+    """
+    n = b.shape[-1]
+    L = [[None] * n for _ in range(n)]
+    for j in range(n):
+        d = A[j, j] - sum((L[j][k] * L[j][k] for k in range(j)), jnp.zeros_like(b[0]))
+        L[j][j] = jnp.sqrt(jnp.maximum(d, jnp.finfo(b.dtype).tiny))
+        for i in range(j + 1, n):
+            L[i][j] = (A[i, j] - sum((L[i][k] * L[j][k] for k in range(j)), jnp.zeros_like(b[0]))) / L[j][j]
+    y = [None] * n
+    for i in range(n):
+        y[i] = (b[i] - sum((L[i][k] * y[k] for k in range(i)), jnp.zeros_like(b[0]))) / L[i][i]
+    x = [None] * n
+    for i in reversed(range(n)):
+        x[i] = (y[i] - sum((L[k][i] * x[k] for k in range(i + 1, n)), jnp.zeros_like(b[0]))) / L[i][i]
+    return jnp.stack(x)
+
+
+# --------------------------------------------------------------------------------------------
+# The arm
+# --------------------------------------------------------------------------------------------
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Arm:
+    """A serial chain of n hinge/slide joints from a base body to an end-effector site.
+
+    The pose of the end effector is
+    ``T_base_ee = T_prev_joint[0] M_0(q_0) T_prev_joint[1] M_1(q_1) ... M_{n-1}(q_{n-1}) T_joint_ee``
+    where ``M_i`` turns about (hinge) or slides along (slide) ``axis_joint[i]`` through the origin
+    of joint i's frame. Build it with :meth:`from_mjcf`.
+
+    Attributes:
+      T_prev_joint: (n, 4, 4) fixed transform from joint i-1's moving frame (the base for i = 0)
+        to joint i's frame (origin at the joint anchor, before the joint moves). MuJoCo's joint
+        ``ref`` is folded in, so ``q`` here equals MuJoCo's ``qpos``.
+      T_joint_ee: (4, 4) fixed transform from the last joint's moving frame to the site.
+      axis_joint: (n, 3) unit joint axes in their joint frames.
+      is_slide: (n,) True for slide (prismatic) joints, False for hinges.
+      q_limits: (n, 2) lower and upper joint limits, radians or metres; +-inf where unlimited.
+      joint_names: the n MJCF joint names, base outwards (static).
+      base_body: name of the base body (static).
+      ee_site: name of the end-effector site (static).
+    """
+
+    T_prev_joint: jax.Array
+    T_joint_ee: jax.Array
+    axis_joint: jax.Array
+    is_slide: jax.Array
+    q_limits: jax.Array
+    joint_names: tuple[str, ...] = dataclasses.field(metadata=dict(static=True))
+    base_body: str = dataclasses.field(metadata=dict(static=True))
+    ee_site: str = dataclasses.field(metadata=dict(static=True))
+
+    @property
+    def num_joints(self) -> int:
+        return len(self.joint_names)
+
+    # ---------------------------------------------------------------- construction
+
+    @classmethod
+    def from_mjcf(cls, xml_or_path: str | os.PathLike | mujoco.MjModel, base_body: str, ee_site: str) -> Arm:
+        """Read the chain from ``base_body`` to the site ``ee_site`` of an MJCF model.
+
+        Args:
+          xml_or_path: MJCF text (a string starting with ``<``), a path to an MJCF file, or a
+            compiled ``mujoco.MjModel``.
+          base_body: name of the body whose frame is the base frame (``"world"`` allowed).
+          ee_site: name of the end-effector site; the base body must be one of its ancestors.
+
+        Raises:
+          ValueError: the model does not compile, the body or site is missing, the base is not an
+            ancestor of the site, a joint on the path is not a hinge or slide, or there is none.
+        """
+        model = _load_model(xml_or_path)
+        site_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, ee_site)
+        if site_id < 0:
+            names = [model.site(i).name for i in range(model.nsite)]
+            raise ValueError(f"ee_site {ee_site!r} is not a site of the model (sites: {names})")
+        base_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, base_body)
+        if base_id < 0:
+            names = [model.body(i).name for i in range(model.nbody)]
+            raise ValueError(f"base_body {base_body!r} is not a body of the model (bodies: {names})")
+
+        # Bodies strictly below the base down to the site's body, base outwards.
+        path = []
+        b = int(model.site_bodyid[site_id])
+        while b != base_id:
+            if b == 0:
+                chain = [model.body(i).name for i in reversed(path)]
+                raise ValueError(f"base_body {base_body!r} is not an ancestor of site {ee_site!r} "
+                                 f"(the site's body chain from the world: {chain})")
+            path.append(b)
+            b = int(model.body_parentid[b])
+        path.reverse()
+
+        T_acc = np.eye(4)  # fixed transform accumulated since the last joint's moving frame
+        T_prev_joint, axes, slides, limits, names = [], [], [], [], []
+        for b in path:
+            T_acc = T_acc @ _T_from_pos_quat(model.body_pos[b], model.body_quat[b])
+            for j in range(model.body_jntadr[b], model.body_jntadr[b] + model.body_jntnum[b]):
+                jtype, jname = int(model.jnt_type[j]), model.joint(j).name
+                if jtype not in (_HINGE, _SLIDE):
+                    kind = mujoco.mjtJoint(jtype).name.removeprefix("mjJNT_").lower()
+                    raise ValueError(f"joint {jname!r} (body {model.body(b).name!r}) between {base_body!r} and "
+                                     f"{ee_site!r} is a {kind} joint; only hinge and slide joints are supported")
+                axis = np.asarray(model.jnt_axis[j], dtype=np.float64)
+                axis = axis / np.linalg.norm(axis)
+                ref = float(model.qpos0[model.jnt_qposadr[j]])
+                # MuJoCo moves the body by M(qpos - ref) about the anchor jnt_pos:
+                # T <- T Trans(p) M(q - ref) Trans(-p), and M(q - ref) = M(-ref) M(q).
+                T_anchor = np.eye(4)
+                T_anchor[:3, 3] = model.jnt_pos[j]
+                T_ref = np.eye(4)
+                if jtype == _HINGE:
+                    T_ref[:3, :3] = _np_axis_angle(axis, -ref)
+                else:
+                    T_ref[:3, 3] = -ref * axis
+                T_prev_joint.append(T_acc @ T_anchor @ T_ref)
+                T_acc = np.linalg.inv(T_anchor)
+                axes.append(axis)
+                slides.append(jtype == _SLIDE)
+                lo, hi = model.jnt_range[j] if model.jnt_limited[j] else (-np.inf, np.inf)
+                limits.append((lo, hi))
+                names.append(jname)
+        if not names:
+            raise ValueError(f"no joints between base_body {base_body!r} and site {ee_site!r}")
+        T_joint_ee = T_acc @ _T_from_pos_quat(model.site_pos[site_id], model.site_quat[site_id])
+
+        dtype = jnp.zeros(()).dtype  # float64 under jax_enable_x64, else float32
+        return cls(
+            T_prev_joint=jnp.asarray(np.stack(T_prev_joint), dtype),
+            T_joint_ee=jnp.asarray(T_joint_ee, dtype),
+            axis_joint=jnp.asarray(np.stack(axes), dtype),
+            is_slide=jnp.asarray(slides, bool),
+            q_limits=jnp.asarray(np.array(limits, dtype=np.float64), dtype),
+            joint_names=tuple(names),
+            base_body=base_body,
+            ee_site=ee_site,
+        )
+
+    # ---------------------------------------------------------------- public API
+
+    def fk(self, q: jax.Array) -> jax.Array:
+        """Forward kinematics.
+
+        Args:
+          q: (..., n) joint values, radians (hinge) / metres (slide).
+
+        Returns:
+          T_base_ee (..., 4, 4): the site frame in the base body's frame.
+        """
+        q = self._check_q(q, "q")
+        return _batched(_fk_flat, self, q, q.shape[:-1])
+
+    def jacobian(self, q: jax.Array) -> jax.Array:
+        """Geometric Jacobian of the site, in the base frame.
+
+        Rows 0-2 map joint velocities to the linear velocity of the site's origin, rows 3-5 to the
+        angular velocity of the site frame, both expressed in the base body's frame (MuJoCo's
+        ``mj_jacSite`` rotated into the base frame). Column i is joint i.
+
+        Args:
+          q: (..., n) joint values.
+
+        Returns:
+          J (..., 6, n), m/rad (or unitless for a slide's linear rows) and rad/rad (0 for slides).
+        """
+        q = self._check_q(q, "q")
+        return _batched(_jacobian_flat, self, q, q.shape[:-1])
+
+    def ik(
+        self,
+        T_base_target: jax.Array,
+        key: jax.Array,
+        config: IKConfig | None = None,
+        q_init: jax.Array | None = None,
+    ) -> IKResult:
+        """Inverse kinematics for any batch of target poses, joint limits respected.
+
+        Every target is solved from ``config.num_seeds`` seeds drawn uniformly inside the joint
+        limits (hinges without limits: [-pi, pi]; slides without limits: +-1 m), plus ``q_init``
+        first when given (warm start), all in parallel. The result is the first seed (``q_init``
+        first) that meets both tolerances, or, where none does, the one with the smallest error.
+
+        Differentiable with respect to ``T_base_target`` (``jax.grad``, ``jax.jvp``, ``jacfwd``)
+        by the implicit function theorem at the solution: ``dq = J^+ (dp, dw)`` with ``J`` the
+        Jacobian at ``q`` (joints at a limit held fixed), ``dp`` the target's translation change
+        and ``dw`` its rotation change as a base-frame rotation vector. For a redundant arm this is
+        the minimum-norm joint motion that follows the target, i.e. the derivative of the solver
+        warm-started at the returned ``q``. The derivative is zero where ``ok`` is False.
+
+        Args:
+          T_base_target: (..., 4, 4) target poses of the site in the base frame.
+          key: a ``jax.random`` key for the seeds.
+          config: solver settings; ``IKConfig()`` when None.
+          q_init: (..., n) (broadcastable to the targets' batch) warm-start joint values, or None.
+
+        Returns:
+          IKResult with fields of shape (..., n) / (...,).
+
+        Raises:
+          ValueError: wrong shapes, or a config value out of range.
+        """
+        config = IKConfig() if config is None else config
+        if not isinstance(config, IKConfig):
+            raise ValueError(f"config must be an IKConfig, got {type(config).__name__}")
+        config.validate()
+        T = jnp.asarray(T_base_target)
+        if T.ndim < 2 or T.shape[-2:] != (4, 4):
+            raise ValueError(f"T_base_target must have shape (..., 4, 4), got {T.shape}")
+        batch = T.shape[:-2]
+        if q_init is not None:
+            q_init = self._check_q(q_init, "q_init")
+            try:
+                q_init = jnp.broadcast_to(q_init, (*batch, self.num_joints))
+            except ValueError:
+                raise ValueError(f"q_init of shape {q_init.shape} does not broadcast to the targets' batch "
+                                 f"{batch} + ({self.num_joints},)") from None
+            q_init = q_init.reshape(-1, self.num_joints)
+        key = jnp.asarray(key) if not isinstance(key, jax.Array) else key
+        B = int(np.prod(batch, dtype=np.int64))
+        T_flat = T.astype(self.T_joint_ee.dtype).reshape(B, 4, 4)
+        out = _ik_flat(self, T_flat, key, q_init, config)
+        return jax.tree.map(lambda x: x.reshape(*batch, *x.shape[1:]), out)
+
+    def _check_q(self, q, what: str) -> jax.Array:
+        q = jnp.asarray(q, dtype=self.T_joint_ee.dtype)
+        if q.ndim < 1 or q.shape[-1] != self.num_joints:
+            raise ValueError(f"{what} must have shape (..., {self.num_joints}) for joints {self.joint_names}, "
+                             f"got {q.shape}")
+        return q
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class IKConfig:
+    """Settings of :meth:`Arm.ik`. Sizes are static (changing them recompiles); the rest are traced."""
+
+    num_seeds: int = dataclasses.field(default=8, metadata=dict(static=True))
+    """Random seeds per target (``q_init``, when given, is one more)."""
+    max_iters: int = dataclasses.field(default=40, metadata=dict(static=True))
+    """Most Levenberg-Marquardt iterations per seed; a target stops early once a seed has converged."""
+    damping: float = 1e-3
+    """Initial Levenberg-Marquardt damping (added to the diagonal of J^T W J)."""
+    damping_factor: float = 4.0
+    """The damping is divided by this after an accepted step and multiplied by it after a rejected one."""
+    max_step: float = 0.5
+    """Largest change of any one joint per iteration, radians (hinge) or metres (slide)."""
+    pos_tol: float = 1e-3
+    """Success threshold on the position error, metres."""
+    rot_tol: float = float(np.deg2rad(0.5))
+    """Success threshold on the rotation error (geodesic angle), radians."""
+    rot_weight: float = 0.2
+    """Weight of the rotation error against the position error, metres per radian."""
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first out-of-range field (checked only where concrete)."""
+        for name in ("num_seeds", "max_iters"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
+                raise ValueError(f"IKConfig.{name} must be an int >= 1, got {v!r}")
+        for name, lo_ok in (("damping", 0.0), ("damping_factor", 1.0), ("max_step", 0.0), ("pos_tol", 0.0),
+                            ("rot_tol", 0.0), ("rot_weight", 0.0)):
+            v = getattr(self, name)
+            if isinstance(v, jax.core.Tracer):
+                continue
+            v = np.asarray(v)
+            if v.shape != () or not np.isfinite(v) or not v > lo_ok:
+                raise ValueError(f"IKConfig.{name} must be a finite scalar > {lo_ok}, got {v!r}")
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class IKResult:
+    """Output of :meth:`Arm.ik`; every field is finite.
+
+    Attributes:
+      q: (..., n) joint values inside the limits.
+      ok: (...,) True where both errors are within the tolerances and the target was finite.
+      pos_err: (...,) distance between the site and the target position, metres.
+      rot_err: (...,) angle between the site and the target orientation, radians.
+    """
+
+    q: jax.Array
+    ok: jax.Array
+    pos_err: jax.Array
+    rot_err: jax.Array
+
+
+# --------------------------------------------------------------------------------------------
+# MJCF helpers (numpy, host side)
+# --------------------------------------------------------------------------------------------
+
+
+def _load_model(xml_or_path: Any) -> mujoco.MjModel:
+    if isinstance(xml_or_path, mujoco.MjModel):
+        return xml_or_path
+    try:
+        if isinstance(xml_or_path, str) and xml_or_path.lstrip().startswith("<"):
+            return mujoco.MjModel.from_xml_string(xml_or_path)
+        path = os.fspath(xml_or_path)
+    except TypeError:
+        raise ValueError(f"xml_or_path must be MJCF text, a path or an MjModel, got {type(xml_or_path).__name__}") from None
+    if not os.path.isfile(path):
+        raise ValueError(f"MJCF file {path!r} does not exist")
+    try:
+        return mujoco.MjModel.from_xml_path(path)
+    except Exception as e:  # MuJoCo raises ValueError or its own error types for XML errors
+        raise ValueError(f"MJCF file {path!r} does not compile: {e}") from e
+
+
+def _np_axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
+    K = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    return np.eye(3) + np.sin(angle) * K + (1.0 - np.cos(angle)) * (K @ K)
+
+
+def _T_from_pos_quat(pos, quat_wxyz) -> np.ndarray:
+    R = np.zeros(9)
+    mujoco.mju_quat2Mat(R, np.asarray(quat_wxyz, dtype=np.float64))
+    T = np.eye(4)
+    T[:3, :3] = R.reshape(3, 3)
+    T[:3, 3] = pos
+    return T
+
+
+# --------------------------------------------------------------------------------------------
+# Kernels for one configuration / one target
+# --------------------------------------------------------------------------------------------
+
+
+def _joint_unroll() -> int | bool:
+    """How far to unroll the loop over joints: fully on accelerators, where the unrolled chain fuses
+    into a few kernels per IK iteration; not at all on CPU, where XLA compiles the unrolled chain
+    about 8 times slower and runs it no faster."""
+    return jax.default_backend() != "cpu"
+
+
+def _fk_one(arm: Arm, q: jax.Array):
+    """Site pose and joint frames for one q (n,).
+
+    Returns:
+      R_base_ee (3, 3), p_base_ee (3,), z_base_joint (n, 3) joint axes and p_base_joint (n, 3)
+      joint anchors in the base frame.
+    """
+
+    def joint(carry, x):
+        R, p = carry  # pose of joint i-1's moving frame in the base frame
+        T_prev_joint, axis, slide, q_i = x
+        p = p + _mv(R, T_prev_joint[:3, 3])
+        R = _mm(R, T_prev_joint[:3, :3])
+        z = _mv(R, axis)
+        # Hinge: turn about the axis; slide: move along it. Both branches are cheap elementwise math.
+        R_moved = jnp.where(slide, R, _mm(R, _axis_angle_matrix(axis, q_i)))
+        p_moved = jnp.where(slide, p + z * q_i, p)
+        return (R_moved, p_moved), (z, p)
+
+    init = (jnp.eye(3, dtype=q.dtype), jnp.zeros(3, q.dtype))
+    xs = (arm.T_prev_joint.astype(q.dtype), arm.axis_joint.astype(q.dtype), arm.is_slide, q)
+    (R, p), (z_joint, p_joint) = jax.lax.scan(joint, init, xs, unroll=_joint_unroll())
+    T = arm.T_joint_ee.astype(q.dtype)
+    return _mm(R, T[:3, :3]), p + _mv(R, T[:3, 3]), z_joint, p_joint
+
+
+def _jacobian_from_frames(arm: Arm, p_ee, z_joint, p_joint) -> jax.Array:
+    """(6, n) geometric Jacobian from the frames of :func:`_fk_one`."""
+    lin_hinge = _cross(z_joint, p_ee - p_joint)
+    slide = arm.is_slide[:, None]
+    lin = jnp.where(slide, z_joint, lin_hinge)
+    ang = jnp.where(slide, 0.0, z_joint)
+    return jnp.concatenate([lin, ang], axis=-1).T
+
+
+def _make_T(R, p):
+    bottom = jnp.array([[0.0, 0.0, 0.0, 1.0]], R.dtype)
+    return jnp.concatenate([jnp.concatenate([R, p[:, None]], axis=1), bottom], axis=0)
+
+
+def _fk_kernel(arm: Arm, q):
+    R, p, _, _ = _fk_one(arm, q)
+    return _make_T(R, p)
+
+
+def _jacobian_kernel(arm: Arm, q):
+    _, p, z, pj = _fk_one(arm, q)
+    return _jacobian_from_frames(arm, p, z, pj)
+
+
+@jax.jit
+def _fk_flat(arm: Arm, q):
+    return jax.vmap(_fk_kernel, in_axes=(None, 0))(arm, q)
+
+
+@jax.jit
+def _jacobian_flat(arm: Arm, q):
+    return jax.vmap(_jacobian_kernel, in_axes=(None, 0))(arm, q)
+
+
+def _batched(fn, arm: Arm, q, batch):
+    """Run a jitted (B, n) function on q (..., n): one compile per flat batch size."""
+    out = fn(arm, q.reshape(-1, q.shape[-1]))
+    return out.reshape(*batch, *out.shape[1:])
+
+
+def _residual(arm: Arm, q, R_target, p_target):
+    """Pose error of one q: e (6,) = (p_target - p_ee, log(R_target R_ee^T)) in the base frame,
+    and the Jacobian (6, n)."""
+    R, p, z, pj = _fk_one(arm, q)
+    e_pos = p_target - p
+    e_rot = log_so3(_mm(R_target, R.T))
+    return jnp.concatenate([e_pos, e_rot]), _jacobian_from_frames(arm, p, z, pj)
+
+
+def _lm_step(J, e, w, lam, max_step):
+    """Damped least-squares step minimising |W^1/2 (J dq - e)|^2 + lam |dq|^2, W = diag(w) (6,),
+    scaled so that every |dq_i| <= max_step."""
+    n = J.shape[-1]
+    if n > 6:
+        # Redundant arm: J^T W J is singular, so solve the well-conditioned 6x6 dual instead,
+        # dq = Js^T (Js Js^T + lam I)^-1 es with Js = W^1/2 J, es = W^1/2 e (same minimiser).
+        sw = jnp.sqrt(w)
+        Js, es = J * sw[:, None], e * sw
+        A = sum(Js[:, k][:, None] * Js[:, k][None, :] for k in range(n)) + lam * jnp.eye(6, dtype=J.dtype)
+        y = _spd_solve(A, es)
+        dq = sum(Js[k] * y[k] for k in range(6))
+    else:
+        Jw = J * w[:, None]
+        A = sum(Jw[k][:, None] * J[k][None, :] for k in range(6)) + lam * jnp.eye(n, dtype=J.dtype)
+        dq = _spd_solve(A, sum(Jw[k] * e[k] for k in range(6)))
+    # Scale the whole step (rather than clipping joints separately) to keep its direction.
+    scale = jnp.minimum(1.0, max_step / jnp.maximum(jnp.max(jnp.abs(dq)), jnp.finfo(dq.dtype).tiny))
+    return dq * scale
+
+
+def _solve_target(arm: Arm, T_target, seeds, config: IKConfig):
+    """Levenberg-Marquardt from each of the seeds (S, n) for one finite target (4, 4), in lock step.
+
+    Returns, per seed, the best point found: q (S, n), its pose error e (S, 6) (see
+    :func:`_residual`), its Jacobian J (S, 6, n) and its weighted squared error (S,).
+    """
+    R_t, p_t = T_target[:3, :3], T_target[:3, 3]
+    lo, hi = arm.q_limits[:, 0], arm.q_limits[:, 1]
+    dtype = T_target.dtype
+    w = jnp.concatenate([jnp.ones(3, dtype), jnp.full(3, config.rot_weight, dtype) ** 2])
+
+    def within_tol(e):
+        return (jnp.sum(e[:3] ** 2) <= config.pos_tol**2) & (jnp.sum(e[3:] ** 2) <= config.rot_tol**2)
+
+    def seed_step(state):
+        # One FK per iteration: evaluate the point proposed last time, keep it if it lowers the
+        # cost (else raise the damping), then propose the next point from the best one.
+        q, e, J, cost, q_try, lam, n_in = state
+        e_try, J_try = _residual(arm, q_try, R_t, p_t)
+        cost_try = jnp.sum(w * e_try * e_try)
+        accept = cost_try < cost  # never NaN: the target and q_try are finite
+        pick = lambda a, b: jnp.where(accept, a, b)  # noqa: E731
+        q, e, J, cost = pick(q_try, q), pick(e_try, e), pick(J_try, J), pick(cost_try, cost)
+        lam = jnp.clip(jnp.where(accept, lam / config.damping_factor, lam * config.damping_factor), 1e-9, 1e6)
+        n_in = jnp.where(within_tol(e), n_in + 1, 0)
+        # Active set: a joint at a limit that the cost's descent direction pushes outwards is held
+        # there, so the arm slides along the limit instead of stalling on it; the rest is clipped.
+        g = jnp.einsum("k,kn->n", w * e, J)
+        held = ((q <= lo) & (g < 0)) | ((q >= hi) & (g > 0))
+        q_try = jnp.clip(q + _lm_step(J * ~held, e, w, lam, config.max_step), lo, hi)
+        return q, e, J, cost, q_try, lam, n_in
+
+    step_all = jax.vmap(seed_step)
+
+    def cond(carry):
+        it, state = carry
+        return (it <= config.max_iters) & ~jnp.any(state[-1] >= _POLISH_ITERS)
+
+    def body(carry):
+        it, state = carry
+        return it + 1, step_all(state)
+
+    S, n = seeds.shape
+    # Iteration 0 only evaluates the seeds (infinite cost: always accepted).
+    state0 = (seeds, jnp.zeros((S, 6), dtype), jnp.zeros((S, 6, n), dtype), jnp.full(S, jnp.inf, dtype), seeds,
+              jnp.full(S, config.damping * config.damping_factor, dtype), jnp.zeros(S, jnp.int32))
+    _, (q, e, J, cost, _, _, _) = jax.lax.while_loop(cond, body, (jnp.int32(0), state0))
+    return q, e, J, cost
+
+
+def _ik_one_primal(arm: Arm, T_target, seeds, config: IKConfig):
+    """One target (4, 4) with seeds (S, n) -> (q (n,), ok (), pos_err (), rot_err (), J (6, n))."""
+    finite = jnp.all(jnp.isfinite(T_target))
+    T_safe = jnp.where(finite, T_target, jnp.eye(4, dtype=T_target.dtype))  # flagged below
+    q_all, e_all, J_all, cost = _solve_target(arm, T_safe, seeds, config)
+    pos_err = _norm(e_all[:, :3])
+    rot_err = _norm(e_all[:, 3:])  # |log(R_target R_ee^T)| is the geodesic angle
+    ok_all = (pos_err <= config.pos_tol) & (rot_err <= config.rot_tol)
+    # First successful seed (q_init is seed 0), else the lowest cost.
+    best = jnp.where(jnp.any(ok_all), jnp.argmax(ok_all), jnp.argmin(cost))
+    ok = ok_all[best] & finite
+    return q_all[best], ok, pos_err[best], rot_err[best], J_all[best]
+
+
+def _norm(v):
+    """Norm over the last axis with a zero (not NaN) gradient at zero."""
+    sq = jnp.sum(v * v, axis=-1)
+    return jnp.where(sq > 0, jnp.sqrt(jnp.where(sq > 0, sq, 1.0)), 0.0)
+
+
+@jax.custom_jvp
+def _ik_one(arm: Arm, T_target, seeds, config: IKConfig):
+    return _ik_one_primal(arm, T_target, seeds, config)[:4]
+
+
+@_ik_one.defjvp
+def _ik_one_jvp(primals, tangents):
+    arm, T_target, seeds, config = primals
+    dT = tangents[1]
+    q, ok, pos_err, rot_err, J = _ik_one_primal(arm, T_target, seeds, config)
+    # Implicit function theorem at the solution: J dq = (dp, dw), dw = vee(dR R^T).
+    finite = jnp.all(jnp.isfinite(T_target))
+    R_t = jnp.where(finite, T_target[:3, :3], jnp.eye(3, dtype=T_target.dtype))
+    dT = jnp.where(finite, dT, 0.0)
+    W = dT[:3, :3] @ R_t.T
+    dw = 0.5 * jnp.stack([W[2, 1] - W[1, 2], W[0, 2] - W[2, 0], W[1, 0] - W[0, 1]])
+    dx = jnp.concatenate([dT[:3, 3], dw])
+    lo, hi = arm.q_limits[:, 0], arm.q_limits[:, 1]
+    eps = 1e-6 * (1.0 + jnp.abs(q))
+    free = (q > lo + eps) & (q < hi - eps)  # joints at a limit stay there
+    wr = jnp.concatenate([jnp.ones(3, q.dtype), jnp.full(3, config.rot_weight, q.dtype)])
+    Jw = wr[:, None] * J * free[None, :]
+    dq = jnp.linalg.pinv(Jw) @ (wr * dx)
+    dq = jnp.where(ok, dq * free, 0.0)
+    zeros = jnp.zeros_like(pos_err)
+    return (q, ok, pos_err, rot_err), (dq, np.zeros(ok.shape, jax.dtypes.float0), zeros, zeros)
+
+
+@jax.jit
+def _ik_flat(arm: Arm, T_target, key, q_init, config: IKConfig):
+    """(B, 4, 4) targets, optional (B, n) q_init -> IKResult with leading axis B."""
+    B, n = T_target.shape[0], arm.num_joints
+    lo, hi = arm.q_limits[:, 0], arm.q_limits[:, 1]
+    default = jnp.where(arm.is_slide, _UNLIMITED_SLIDE_SEED, jnp.pi).astype(lo.dtype)
+    seed_lo = jnp.where(jnp.isfinite(lo), lo, -default)
+    seed_hi = jnp.where(jnp.isfinite(hi), hi, default)
+    u = jax.random.uniform(key, (B, config.num_seeds, n), dtype=lo.dtype)
+    seeds = seed_lo + u * (seed_hi - seed_lo)
+    if q_init is not None:
+        mid = 0.5 * (seed_lo + seed_hi)
+        q0 = jnp.clip(jnp.where(jnp.isfinite(q_init), q_init, mid), lo, hi)
+        seeds = jnp.concatenate([q0[:, None, :], seeds], axis=1)
+    q, ok, pos_err, rot_err = jax.vmap(_ik_one, in_axes=(None, 0, 0, None))(arm, T_target, seeds, config)
+    return IKResult(q=q, ok=ok, pos_err=pos_err, rot_err=rot_err)

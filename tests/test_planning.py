@@ -1,0 +1,134 @@
+"""Generate + Evaluate + Algorithm 1 on the real arm: plans against the sequential reference,
+feasibility against physical intuition (yaw-only offsets, unreachable objects), bad input."""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+import pytest
+
+from jaxreorient.algorithm1 import SearchConfig
+from jaxreorient.geometry import rpy_to_matrix
+from jaxreorient.kinematics import Arm
+from jaxreorient.planning import (
+    PlanFailure,
+    PlannerConfig,
+    plan_reorientation,
+    plan_reorientation_batch,
+    plan_reorientation_reference,
+)
+from jaxreorient.spec import ObjectSpec
+from sim.arm import PANDA_HOME, arm_mjcf
+from sim.objects import make_object
+
+
+@pytest.fixture(scope="module")
+def arm():
+    return Arm.from_mjcf(arm_mjcf(), "link0", "ee")
+
+
+def _pose_from_nominal(spec: ObjectSpec, rpy_deg, xy=(0.52, 0.0)):
+    """Object turned by rpy (object axes) from the nominal, lowest bbox corner on the table; and R_EN."""
+    R_nom = spec.T_world_obj_nominal[:3, :3]
+    R = R_nom @ np.asarray(rpy_to_matrix(np.deg2rad(np.asarray(rpy_deg, float))))
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:2, 3] = np.asarray(xy) - (R @ (0.5 * spec.bbox_size))[:2]
+    T[2, 3] = -(spec.bbox_corners_obj() @ R.T)[:, 2].min()
+    return T, R.T @ R_nom
+
+
+def test_upright_object_off_by_yaw_gets_a_yaw_only_plan(arm):
+    spec = make_object("drill").spec
+    T, R_EN = _pose_from_nominal(spec, (0, 0, 60))
+    res = plan_reorientation(arm, spec, T, R_EN, jax.random.key(0), q_start=PANDA_HOME)
+    assert res.plan is not None, res.reason
+    assert res.plan.axis_name == "yaw"
+    np.testing.assert_allclose(np.degrees(res.plan.angle), -60.0, atol=1e-6)
+    # The predicted outcome is the nominal orientation, resting on the table.
+    T_final = res.plan.T_world_obj_final
+    ang = np.degrees(np.arccos(np.clip((np.trace(T_final[:3, :3].T @ spec.T_world_obj_nominal[:3, :3]) - 1) / 2, -1, 1)))
+    assert ang < 1e-6
+    z_low = (spec.bbox_corners_obj() @ T_final[:3, :3].T + T_final[:3, 3])[:, 2].min()
+    np.testing.assert_allclose(z_low, PlannerConfig().place_clearance_m, atol=1e-9)
+    # Every waypoint inside the joint limits; the arm's FK reaches the planned hand poses.
+    lo, hi = np.asarray(arm.q_limits).T
+    assert np.all(res.plan.q_waypoints >= lo - 1e-9) and np.all(res.plan.q_waypoints <= hi + 1e-9)
+    T_ee = np.asarray(arm.fk(res.plan.q_waypoints))
+    T_grasp = res.plan.T_world_obj_waypoints[1] @ spec.T_obj_grasp
+    np.testing.assert_allclose(T_ee[1][:3, 3], T_grasp[:3, 3], atol=1.5e-3)
+    d = res.to_dict()
+    assert d["chosen"]["axis"] == "yaw" and d["reason"] is None
+    assert all({"axis", "angle_deg", "feasible", "reason"} <= set(c) for c in d["candidates"])
+
+
+def test_object_out_of_reach_has_no_plan_and_says_why(arm):
+    spec = make_object("drill").spec
+    T, R_EN = _pose_from_nominal(spec, (0, 0, 60), xy=(1.35, 0.0))
+    res = plan_reorientation(arm, spec, T, R_EN, jax.random.key(0), q_start=PANDA_HOME)
+    assert res.plan is None
+    assert "new grasp frame" in res.reason and "ik_failed" in res.reason
+    tried = res.table.failure != int(PlanFailure.SKIPPED)
+    assert tried.any() and np.all(res.table.failure[tried] & int(PlanFailure.IK_FAILED))
+    assert res.to_dict()["chosen"] is None
+
+
+def test_nothing_to_do_within_eps(arm):
+    spec = make_object("hammer").spec
+    T, R_EN = _pose_from_nominal(spec, (0, 0, 2))
+    res = plan_reorientation(arm, spec, T, R_EN, jax.random.key(0), q_start=PANDA_HOME)
+    assert res.plan is None and "within eps" in res.reason
+
+
+def test_vectorised_plans_equal_the_sequential_reference(arm):
+    spec = make_object("drill").spec
+    rng = np.random.default_rng(0)
+    rpys = [(0, 0, 170), (0, 90, 30), (90, 0, -40), (0, 0, -100)] + [
+        tuple(rng.uniform([-180, -90, -180], [180, 90, 180])) for _ in range(4)
+    ]
+    poses = [_pose_from_nominal(spec, rpy) for rpy in rpys]
+    T = np.stack([p[0] for p in poses])
+    R_EN = np.stack([p[1] for p in poses])
+    key = jax.random.key(3)
+    batch = plan_reorientation_batch(arm, spec, T, R_EN, key, q_start=PANDA_HOME)
+    keys = jax.random.split(key, len(poses))
+    for i in range(len(poses)):
+        expected = plan_reorientation_reference(arm, spec, T[i], R_EN[i], keys[i], q_start=PANDA_HOME)
+        got = (int(batch["axis"][i]), float(batch["angle"][i])) if batch["found"][i] else None
+        assert got == expected, f"pose {rpys[i]}: vectorised {got} vs sequential {expected}"
+        single = plan_reorientation(arm, spec, T[i], R_EN[i], keys[i], q_start=PANDA_HOME)
+        assert (single.plan is None) == (expected is None)
+        if expected is not None:
+            assert (single.plan.axis, single.plan.angle) == expected
+    assert batch["found"].any()
+
+
+@pytest.mark.parametrize(
+    "bad, match",
+    [
+        ("rotation", "not a rotation matrix"),
+        ("nan", "NaN"),
+        ("eps", "eps must be positive"),
+        ("halving", r"halving factor must lie in \(0, 1\)"),
+        ("empty_S", "S may not be empty"),
+        ("batch", "use plan_reorientation_batch"),
+    ],
+)
+def test_bad_input_is_refused_before_compiling(arm, bad, match):
+    spec = make_object("drill").spec
+    T, R_EN = _pose_from_nominal(spec, (0, 0, 30))
+    with pytest.raises(ValueError, match=match):
+        if bad == "rotation":
+            plan_reorientation(arm, spec, T, 1.1 * R_EN, jax.random.key(0))
+        elif bad == "nan":
+            T[0, 3] = np.nan
+            plan_reorientation(arm, spec, T, R_EN, jax.random.key(0))
+        elif bad == "eps":
+            PlannerConfig(search=SearchConfig(eps_rad=0.0))
+        elif bad == "halving":
+            PlannerConfig(search=SearchConfig(halving=1.5))
+        elif bad == "empty_S":
+            ObjectSpec(name="x", bbox_size=spec.bbox_size, T_obj_grasp=spec.T_obj_grasp, standing_axes_obj=np.zeros((0, 3)),
+                       standing_names=(), T_world_obj_nominal=spec.T_world_obj_nominal)
+        elif bad == "batch":
+            plan_reorientation(arm, spec, T[None], R_EN[None], jax.random.key(0))
