@@ -317,11 +317,11 @@ class IKConfig:
     """Random seeds per target (``q_init``, when given, is one more)."""
     max_iters: int = dataclasses.field(default=40, metadata=dict(static=True))
     """Most Levenberg-Marquardt iterations per seed; a target stops early once a seed has converged."""
-    damping: float = 1e-3
+    damping: float = 0.1
     """Initial Levenberg-Marquardt damping (added to the diagonal of J^T W J)."""
     damping_factor: float = 4.0
     """The damping is divided by this after an accepted step and multiplied by it after a rejected one."""
-    max_step: float = 0.5
+    max_step: float = 1.0
     """Largest change of any one joint per iteration, radians (hinge) or metres (slide)."""
     pos_tol: float = 1e-3
     """Success threshold on the position error, metres."""
@@ -508,6 +508,25 @@ def _lm_step(J, e, w, lam, max_step):
     return dq * scale
 
 
+def _project_limits(q, lo, hi, is_slide):
+    """Nearest point of q (n,) inside the limits, for hinges measured round the circle.
+
+    Returns the projected q and a mask of the joints clamped to the limit they crossed (a hinge
+    that wraps round to an equivalent angle, or onto its other limit, is not clamped).
+    """
+    inside = (q >= lo) & (q <= hi)
+    two_pi = 2.0 * jnp.pi
+    # Hinge: r is q's equivalent angle in [lo, lo + 2 pi); past hi, the nearer of hi and lo + 2 pi.
+    r = lo + jnp.mod(q - lo, two_pi)
+    near_hi = (r - hi) <= (lo + two_pi - r)
+    circ = jnp.where(r <= hi, r, jnp.where(near_hi, hi, lo))
+    clip = jnp.clip(q, lo, hi)
+    hinge_ok = ~is_slide & jnp.isfinite(lo) & jnp.isfinite(hi)
+    q_proj = jnp.where(inside, q, jnp.where(hinge_ok, circ, clip))
+    clamped = ~inside & (q_proj == clip)
+    return q_proj, clamped
+
+
 def _solve_target(arm: Arm, T_target, seeds, config: IKConfig):
     """Levenberg-Marquardt from each of the seeds (S, n) for one finite target (4, 4), in lock step.
 
@@ -533,11 +552,12 @@ def _solve_target(arm: Arm, T_target, seeds, config: IKConfig):
         q, e, J, cost = pick(q_try, q), pick(e_try, e), pick(J_try, J), pick(cost_try, cost)
         lam = jnp.clip(jnp.where(accept, lam / config.damping_factor, lam * config.damping_factor), 1e-9, 1e6)
         n_in = jnp.where(within_tol(e), n_in + 1, 0)
-        # Active set: a joint at a limit that the cost's descent direction pushes outwards is held
-        # there, so the arm slides along the limit instead of stalling on it; the rest is clipped.
-        g = jnp.einsum("k,kn->n", w * e, J)
-        held = ((q <= lo) & (g < 0)) | ((q >= hi) & (g > 0))
-        q_try = jnp.clip(q + _lm_step(J * ~held, e, w, lam, config.max_step), lo, hi)
+        # Joint limits: a step past a limit is projected back onto the allowed arc (for a hinge
+        # possibly onto the far limit, the short way round the circle); joints that end up
+        # clamped are held and the step is re-solved over the others, so the arm slides along
+        # the limit instead of stalling on it.
+        _, held = _project_limits(q + _lm_step(J, e, w, lam, config.max_step), lo, hi, arm.is_slide)
+        q_try, _ = _project_limits(q + _lm_step(J * ~held, e, w, lam, config.max_step), lo, hi, arm.is_slide)
         return q, e, J, cost, q_try, lam, n_in
 
     step_all = jax.vmap(seed_step)

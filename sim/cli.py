@@ -9,41 +9,78 @@ import sys
 import time
 from pathlib import Path
 
-__all__ = ["main"]
+__all__ = ["main", "build_parser"]
 
 
+def _floats(text: str, n: int, flag: str) -> list[float]:
+    try:
+        vals = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise SystemExit(f"jaxreorient: {flag} expects {n} comma-separated numbers, got {text!r}") from None
+    if len(vals) != n or not all(abs(v) < float("inf") for v in vals):
+        raise SystemExit(f"jaxreorient: {flag} expects {n} comma-separated finite numbers, got {text!r}")
+    return vals
+
+
+# ---- demo -----------------------------------------------------------------------------------------
 def _cmd_demo(args: argparse.Namespace) -> int:
-    import cv2
+    from sim.demo import run_demo
+
+    rpy = _floats(args.rpy_deg, 3, "--rpy-deg") if args.rpy_deg else None
+    return run_demo(object_name=args.object, out=Path(args.out), size=args.size, seed=args.seed, rpy_deg=rpy,
+                    condition=args.condition, yaw_deg=args.yaw_deg, yaw_step_deg=args.yaw_step_deg,
+                    max_steps=args.max_steps)
+
+
+def _cmd_build_db(args: argparse.Namespace) -> int:
+    from sim.experiments import get_database
+    from sim.scene import CameraConfig
+
+    t0 = time.perf_counter()
+    db = get_database(args.object, CameraConfig(width=args.size, height=args.size), yaw_step_deg=args.yaw_step_deg,
+                      backproject=args.backproject, num_features=args.features, path=args.out, rebuild=True)
+    views = len(db.T_cam_obj_views)
+    print(f"{args.object}: {views} views, {len(db)} features back-projected ({args.backproject}) "
+          f"in {time.perf_counter() - t0:.1f} s -> {args.out}")
+    return 0
+
+
+def _cmd_plan(args: argparse.Namespace) -> int:
+    import jax
     import numpy as np
 
-    from jaxreorient.viz import draw_box_and_axes
-    from sim import CameraConfig, SimWorld
+    from jaxreorient.algorithm1 import SearchConfig
+    from jaxreorient.planning import PlannerConfig, plan_reorientation
+    from sim.arm import PANDA_HOME
+    from sim.experiments import default_arm, pose_from_nominal
+    from sim.objects import make_object
 
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-    with SimWorld(args.object, camera=CameraConfig(width=args.size, height=args.size)) as world:
-        if args.seed is not None:
-            world.reset(seed=args.seed)
-        frame = world.render()
-        T_cam_obj = np.linalg.inv(frame.T_world_cam) @ world.object_pose()
-        annotated = draw_box_and_axes(frame.rgb, frame.K, T_cam_obj, world.spec.bbox_size)
-        scene_png = out / "scene.png"
-        cv2.imwrite(str(scene_png), cv2.cvtColor(np.hstack([frame.rgb, annotated]), cv2.COLOR_RGB2BGR))
-        summary = {
-            "object": world.spec.name,
-            "image": str(scene_png),
-            "size_px": [args.size, args.size],
-            "K": frame.K.tolist(),
-            "T_world_cam": frame.T_world_cam.tolist(),
-            "T_world_obj": world.object_pose().tolist(),
-            "object_pixels": int(frame.object_mask.sum()),
-            "seconds": round(time.perf_counter() - t0, 3),
-        }
-    (out / "scene.json").write_text(json.dumps(summary, indent=2))
-    print(f"rendered the default scene with the {summary['object']} ({args.size}x{args.size}) in {summary['seconds']} s")
-    print(f"  wrote {scene_png} (left: camera image; right: true bounding box and object frame)")
-    print(f"  wrote {out / 'scene.json'} (camera intrinsics and poses)")
+    spec = make_object(args.object).spec
+    rpy = _floats(args.rpy_deg, 3, "--rpy-deg")
+    T_world_obj = pose_from_nominal(spec, rpy)
+    R_EN = T_world_obj[:3, :3].T @ spec.T_world_obj_nominal[:3, :3]
+    if not args.eps_deg > 0:
+        raise SystemExit(f"jaxreorient: --eps-deg must be positive, got {args.eps_deg}")
+    if not 0 < args.halving < 1:
+        raise SystemExit(f"jaxreorient: --halving must lie in (0, 1), got {args.halving}")
+    cfg = PlannerConfig(search=SearchConfig(eps_rad=float(np.deg2rad(args.eps_deg)), halving=args.halving))
+    res = plan_reorientation(default_arm(), spec, T_world_obj, R_EN, jax.random.key(args.seed), cfg, q_start=PANDA_HOME)
+    d = {"object": args.object, "rpy_deg": rpy, **res.to_dict()}
+    if d["chosen"] is not None:
+        d["chosen"].pop("q_waypoints")
+    print(f"{args.object} at (roll, pitch, yaw) = {tuple(rpy)} deg from nominal; "
+          f"R_EN gives A = ({', '.join(f'{a:.1f}' for a in d['A_deg'])}) deg")
+    print(f"{'level':>5} {'axis':>6} {'angle_deg':>10}  feasible  reason")
+    for c in d["candidates"]:
+        print(f"{c['level']:>5} {c['axis']:>6} {c['angle_deg']:>10.2f}  {str(c['feasible']):>8}  {c['reason'] or ''}")
+    if d["chosen"]:
+        print(f"chosen: rotate {d['chosen']['angle_deg']:.2f} deg about {d['chosen']['axis']} (level {d['chosen']['level']})")
+    else:
+        print(f"no plan: {d['reason']}")
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(d, indent=2))
+        print(f"wrote {args.json}")
     return 0
 
 
@@ -52,12 +89,37 @@ def build_parser() -> argparse.ArgumentParser:
 
     parser = argparse.ArgumentParser(prog="jaxreorient", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
-    demo = sub.add_parser("demo", help="run the main job on the default object and write its pictures")
+
+    demo = sub.add_parser("demo", help="a full vision-in-the-loop reorientation of one object, with log and pictures")
     demo.add_argument("--object", default=DEFAULT_OBJECT, choices=OBJECT_NAMES)
     demo.add_argument("--out", default="out/demo", help="output folder")
-    demo.add_argument("--size", type=int, default=1024, help="image size in pixels (square)")
-    demo.add_argument("--seed", type=int, default=None, help="start from a random resting pose drawn from this seed")
+    demo.add_argument("--size", type=int, default=640, help="camera image size in pixels (square)")
+    demo.add_argument("--condition", type=int, default=None, help="start resting in this condition of S")
+    demo.add_argument("--yaw-deg", type=float, default=None, help="start yaw about the table normal, degrees")
+    demo.add_argument("--rpy-deg", default=None, help="start at roll,pitch,yaw (degrees) from nominal instead")
+    demo.add_argument("--seed", type=int, default=0, help="seed of the start pose (when not given), slip and planner")
+    demo.add_argument("--yaw-step-deg", type=float, default=10.0, help="database yaw step, degrees")
+    demo.add_argument("--max-steps", type=int, default=6, help="re-grasps before giving up")
     demo.set_defaults(func=_cmd_demo)
+
+    db = sub.add_parser("build-db", help="render the object's training views and build its feature database")
+    db.add_argument("object", choices=OBJECT_NAMES)
+    db.add_argument("--out", required=True, help="database file (.npz)")
+    db.add_argument("--size", type=int, default=1024, help="image size in pixels (square)")
+    db.add_argument("--yaw-step-deg", type=float, default=5.0, help="yaw step between views, degrees (paper: 5)")
+    db.add_argument("--backproject", choices=("bbox", "depth"), default="bbox",
+                    help="bbox: Moller-Trumbore onto the bounding box (paper); depth: from the rendered depth")
+    db.add_argument("--features", type=int, default=1000, help="ORB features per image")
+    db.set_defaults(func=_cmd_build_db)
+
+    plan = sub.add_parser("plan", help="what the robot would do for the object lying at a rotation from nominal")
+    plan.add_argument("object", choices=OBJECT_NAMES)
+    plan.add_argument("--rpy-deg", required=True, help="roll,pitch,yaw from nominal, degrees (object axes)")
+    plan.add_argument("--eps-deg", type=float, default=5.0, help="Algorithm 1's epsilon, degrees")
+    plan.add_argument("--halving", type=float, default=0.5, help="halving factor")
+    plan.add_argument("--seed", type=int, default=0)
+    plan.add_argument("--json", default=None, help="write the result as JSON here")
+    plan.set_defaults(func=_cmd_plan)
     return parser
 
 
@@ -66,10 +128,10 @@ def main(argv: list[str] | None = None) -> int:
         os.environ.setdefault("MUJOCO_GL", "egl")
     from jaxreorient._jax_setup import enable_compilation_cache
 
-    enable_compilation_cache()
     args = build_parser().parse_args(argv)
     if getattr(args, "size", 1) <= 0:
         raise SystemExit(f"jaxreorient: --size must be positive, got {args.size}")
+    enable_compilation_cache()
     return int(args.func(args) or 0)
 
 

@@ -10,7 +10,6 @@ import mujoco
 import numpy as np
 
 from sim import arm as arm_mod
-from sim.world import SimWorld
 
 __all__ = ["SlipModel", "ExecutionResult", "execute_plan", "GRASP_PHASE", "RELEASE_PHASE"]
 
@@ -66,7 +65,7 @@ def _interp(q0: np.ndarray, q1: np.ndarray, s: float) -> np.ndarray:
     return q0 + s * (q1 - q0)
 
 
-def _move(world: SimWorld, q_from: np.ndarray, q_to: np.ndarray, speed: float, hold: float) -> float:
+def _move(world, q_from: np.ndarray, q_to: np.ndarray, speed: float, hold: float) -> float:
     """Track a joint-space segment with the position actuators; returns the tracking error at its end."""
     dt = world.model.opt.timestep
     duration = max(0.2, float(np.abs(q_to - q_from).max()) / speed)
@@ -79,7 +78,7 @@ def _move(world: SimWorld, q_from: np.ndarray, q_to: np.ndarray, speed: float, h
     return float(np.abs(world.arm_q() - q_to).max())
 
 
-def _body_pose(world: SimWorld, body: int) -> np.ndarray:
+def _body_pose(world, body: int) -> np.ndarray:
     T = np.eye(4)
     T[:3, :3] = world.data.xmat[body].reshape(3, 3)
     T[:3, 3] = world.data.xpos[body]
@@ -87,7 +86,7 @@ def _body_pose(world: SimWorld, body: int) -> np.ndarray:
 
 
 def execute_plan(
-    world: SimWorld,
+    world,
     q_waypoints: np.ndarray,
     phases: list[str] | tuple[str, ...],
     T_obj_grasp: np.ndarray,
@@ -95,6 +94,7 @@ def execute_plan(
     slip: SlipModel = SlipModel(),
     speed_rad_s: float = 1.5,
     settle_time: float = 3.0,
+    on_phase=None,
 ) -> ExecutionResult:
     """Run a joint-space plan: home -> waypoints -> home, grasping at ``"grasp"`` and letting go at
     ``"place"``.
@@ -104,6 +104,7 @@ def execute_plan(
       phases: (W,) the phase of each waypoint; must contain ``"grasp"`` before ``"place"``.
       T_obj_grasp: (4, 4) the grasp frame G_f in the object frame (the slip acts in it).
       rng: randomness for the slip.
+      on_phase: optional ``on_phase(phase_name)`` called when each waypoint's phase is complete.
     """
     q_waypoints = np.asarray(q_waypoints, np.float64)
     phases = list(phases)
@@ -145,6 +146,8 @@ def execute_plan(
             d.ctrl[7:9] = 0.04
             mujoco.mj_step(m, d, nstep=int(0.1 / m.opt.timestep))
         snapshots[phase] = _body_pose(world, obj)
+        if on_phase is not None:
+            on_phase(phase)
     d.eq_active[eq] = 0
     _move(world, q_prev, arm_mod.PANDA_HOME, speed_rad_s, hold=0.05)
     world.settle(max_time=settle_time)

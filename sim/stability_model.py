@@ -27,11 +27,13 @@ def stability_mjcf(name: str, timestep: float = 0.004) -> str:
         raise ValueError(f"timestep must be positive seconds, got {timestep!r}")
     obj = make_object(name)  # raises ValueError on an unknown name
     geoms = "\n".join("      " + g.xml("object", obj.friction) for g in obj.geoms)
-    # Same integrator and friction cone as the scene (sim/scene.py), so a placement settles the
-    # same way here as in the full world; the plane has the scene table's friction.
+    # The scene's friction cone (sim/scene.py) and the table's friction, but the Euler integrator:
+    # with implicitfast, an elliptic cone and the 4 solver iterations a batch of rollouts uses,
+    # MuJoCo C 4.0 diverged on a juice box settling on its base (Euler did not; a free body has no
+    # velocity-dependent forces for implicitfast to treat anyway).
     return f"""<mujoco model="stability_{obj.name}">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="{timestep}" integrator="implicitfast" cone="elliptic" impratio="10"/>
+  <option timestep="{timestep}" integrator="Euler" cone="elliptic" impratio="10"/>
   <asset>
     <material name="object" rgba="{' '.join(f'{c:.3g}' for c in obj.rgba_hint)} 1"/>
     <material name="table" rgba="0.72 0.66 0.58 1"/>

@@ -6,9 +6,9 @@ itself never imports ``sim``.
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import sys
+import weakref
 
 if sys.platform.startswith("linux"):
     os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; must precede the mujoco import
@@ -57,7 +57,13 @@ class SimWorld:
       timestep: physics step in seconds.
     """
 
-    def __init__(self, object_name: str = DEFAULT_OBJECT, camera: CameraConfig | None = None, timestep: float = 0.002):
+    def __init__(self, object_name: str = DEFAULT_OBJECT, camera: CameraConfig | None = None, timestep: float = 0.002,
+                 slip=None, seed: int = 0):
+        from sim.execution import SlipModel
+
+        self.slip = slip if slip is not None else SlipModel()
+        self.record_phases: tuple[str, ...] = ()  # phases whose camera image execute() keeps
+        self.rng = np.random.default_rng(seed)
         if not (0.0 < float(timestep) <= 0.01):
             raise ValueError(f"timestep must lie in (0, 0.01] seconds, got {timestep!r}")
         self.obj: SimObject = make_object(object_name)
@@ -190,10 +196,42 @@ class SimWorld:
                 break
         return float(self.data.time - t0)
 
+    # ---- acting ----------------------------------------------------------------------------------
+    def execute(self, plan, spec=None, record_phases: tuple[str, ...] | None = None) -> dict:
+        """Run a :class:`jaxreorient.planning.Plan` with the arm (grasp slip from ``self.slip``) and
+        report what happened: ``ok`` is False when the object ends off the table or far (over 30
+        degrees) from the plan's predicted orientation, i.e. it slipped and fell."""
+        from sim.execution import execute_plan
+
+        spec = self.spec if spec is None else spec
+        record_phases = self.record_phases if record_phases is None else record_phases
+        pictures: dict[str, np.ndarray] = {}
+
+        def on_phase(phase: str) -> None:
+            if phase in record_phases:
+                pictures[phase] = self.render(depth=False, segmentation=False).rgb
+
+        res = execute_plan(self, plan.q_waypoints, plan.phases, spec.T_obj_grasp, self.rng, self.slip, on_phase=on_phase)
+        if "settled" in record_phases:
+            pictures["settled"] = self.render(depth=False, segmentation=False).rgb
+        T_pred = plan.T_world_obj_final
+        T_act = res.T_world_obj_final
+        dev = float(np.degrees(np.arccos(np.clip((np.trace(T_pred[:3, :3].T @ T_act[:3, :3]) - 1) / 2, -1, 1))))
+        on_table = bool(T_act[2, 3] > -0.05)
+        ok = on_table and dev < 30.0
+        reason = None if ok else ("the object left the table" if not on_table else
+                                  f"the object fell: it ended {dev:.0f} degrees from the predicted orientation")
+        slip_deg = float(np.degrees(np.arctan2(res.T_grasp_slip[2, 1], res.T_grasp_slip[1, 1])))
+        return {"ok": ok, "reason": reason, "deviation_from_prediction_deg": dev, "slip_deg": slip_deg,
+                "slip_mm": float(1000 * res.T_grasp_slip[0, 3]), "max_tracking_err_rad": res.max_tracking_err_rad,
+                "sim_seconds": res.sim_seconds, "snapshots": res.snapshots, "pictures": pictures}
+
     # ---- rendering -------------------------------------------------------------------------------
     def _get_renderer(self) -> mujoco.Renderer:
         if self._renderer is None:
             self._renderer = mujoco.Renderer(self.model, self.camera.height, self.camera.width)
+            # Free the GL context while the interpreter is still whole (not in a late __del__).
+            self._finalizer = weakref.finalize(self, self._renderer.close)
         return self._renderer
 
     def render(self, depth: bool = True, segmentation: bool = True) -> Frame:
@@ -220,7 +258,7 @@ class SimWorld:
 
     def close(self) -> None:
         if self._renderer is not None:
-            self._renderer.close()
+            self._finalizer()
             self._renderer = None
 
     def __enter__(self) -> "SimWorld":

@@ -1,0 +1,31 @@
+"""Pose estimation kernels (paper Sec. IV): ray/box back-projection, EPnP and RANSAC in JAX.
+
+Host-side parts (ORB features, matching, databases) build on these; everything here is jit-compiled
+JAX with Python-side validation, NaN-free, batched over leading dimensions where documented.
+"""
+
+from jaxreorient.perception.epnp import epnp, project_points, refine_pose, reprojection_errors
+from jaxreorient.perception.ransac import PoseEstimate, PoseStatus, RansacConfig, ransac_epnp
+from jaxreorient.perception.raycast import (
+    backproject_depth,
+    backproject_to_box,
+    pixel_rays_cam,
+    ray_mesh,
+    ray_triangle,
+)
+
+__all__ = [
+    "epnp",
+    "project_points",
+    "refine_pose",
+    "reprojection_errors",
+    "PoseEstimate",
+    "PoseStatus",
+    "RansacConfig",
+    "ransac_epnp",
+    "backproject_depth",
+    "backproject_to_box",
+    "pixel_rays_cam",
+    "ray_mesh",
+    "ray_triangle",
+]

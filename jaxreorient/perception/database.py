@@ -1,0 +1,262 @@
+"""The multi-view feature database (paper IV-B, training): ORB features of the object rendered from
+known poses, each keypoint back-projected to a 3-D point in the object frame.
+
+Files are ``.npz`` archives loaded with ``allow_pickle=False``: arrays plus one JSON metadata
+string (format version, object spec, camera, parameters). Loading someone else's file never
+runs code, and a truncated, corrupted or foreign file raises a ``ValueError`` naming the file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import zipfile
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+import jax.numpy as jnp
+import numpy as np
+
+from jaxreorient.perception.features import OrbConfig, detect_orb
+from jaxreorient.perception.raycast import backproject_depth, backproject_to_box
+from jaxreorient.spec import ObjectSpec
+
+__all__ = ["DatabaseView", "Database", "build_database", "DATABASE_FORMAT", "DATABASE_VERSION"]
+
+DATABASE_FORMAT = "jaxreorient.database"
+DATABASE_VERSION = 1
+BACKPROJECT_METHODS = ("bbox", "depth")
+
+_ARRAYS = {
+    # name: (dtype, trailing shape)
+    "descriptors": (np.uint8, (32,)),
+    "points_px": (np.float32, (2,)),
+    "points_obj": (np.float32, (3,)),
+    "view_index": (np.int32, ()),
+}
+_VIEW_ARRAYS = {"T_cam_obj_views": (np.float64, (4, 4)), "view_condition": (np.int32, ()), "view_yaw": (np.float64, ())}
+
+
+@dataclasses.dataclass(frozen=True)
+class DatabaseView:
+    """One training image of the object with its known pose."""
+
+    rgb: np.ndarray
+    """(H, W, 3) uint8 image."""
+    T_cam_obj: np.ndarray
+    """(4, 4) the object's pose in the camera frame."""
+    condition: int = 0
+    """Index of the standing condition of S the object rests in."""
+    yaw: float = 0.0
+    """Yaw about the table normal (radians) relative to the condition's canonical heading."""
+    mask: np.ndarray | None = None
+    """(H, W) bool, where the object is (features are taken only there; the paper's 'features
+    extracted from the object')."""
+    depth: np.ndarray | None = None
+    """(H, W) float32 metric depth, needed for depth back-projection."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Database:
+    """Descriptors and 2-D/3-D points of every view, and what they were made with."""
+
+    descriptors: np.ndarray
+    """(D, 32) uint8 ORB descriptors."""
+    points_px: np.ndarray
+    """(D, 2) float32 keypoint pixels in their view."""
+    points_obj: np.ndarray
+    """(D, 3) float32 back-projected 3-D points in the object frame (metres)."""
+    view_index: np.ndarray
+    """(D,) int32 the view each entry comes from."""
+    T_cam_obj_views: np.ndarray
+    """(V, 4, 4) pose of the object in the camera frame for each view."""
+    view_condition: np.ndarray
+    """(V,) int32 standing condition of each view."""
+    view_yaw: np.ndarray
+    """(V,) float64 yaw of each view (radians)."""
+    nominal_view: int
+    """Index of the view that shows the nominal pose (its rotation is the paper's R_CN)."""
+    spec: ObjectSpec
+    """The object the database describes."""
+    K: np.ndarray
+    """(3, 3) intrinsics of the training camera."""
+    image_size: tuple[int, int]
+    """(width, height) of the training images, pixels."""
+    backproject: str
+    """``"bbox"`` (paper: Möller–Trumbore onto the bounding box) or ``"depth"``."""
+    params: dict[str, Any]
+    """Build parameters (ORB settings, yaw step, ...), JSON-serialisable."""
+
+    def __post_init__(self) -> None:
+        D = len(self.descriptors)
+        for name, (dtype, trail) in _ARRAYS.items():
+            a = getattr(self, name)
+            if not isinstance(a, np.ndarray) or a.dtype != dtype or a.shape != (D, *trail):
+                raise ValueError(f"Database.{name} must be {dtype.__name__} of shape {(D, *trail)}, got "
+                                 f"{getattr(a, 'dtype', type(a))} {getattr(a, 'shape', '')}")
+        V = len(self.T_cam_obj_views)
+        for name, (dtype, trail) in _VIEW_ARRAYS.items():
+            a = getattr(self, name)
+            if not isinstance(a, np.ndarray) or a.shape != (V, *trail):
+                raise ValueError(f"Database.{name} must have shape {(V, *trail)}, got {getattr(a, 'shape', '')}")
+        if V == 0:
+            raise ValueError("Database has no views")
+        if D and (self.view_index.min() < 0 or self.view_index.max() >= V):
+            raise ValueError(f"Database.view_index out of range 0..{V - 1}")
+        if not 0 <= int(self.nominal_view) < V:
+            raise ValueError(f"nominal_view {self.nominal_view} out of range 0..{V - 1}")
+        if self.backproject not in BACKPROJECT_METHODS:
+            raise ValueError(f"backproject must be one of {BACKPROJECT_METHODS}, got {self.backproject!r}")
+        if not (np.all(np.isfinite(self.points_obj)) and np.all(np.isfinite(self.points_px))):
+            raise ValueError("Database points contain NaN or inf")
+
+    @property
+    def R_cam_nominal(self) -> np.ndarray:
+        """(3, 3) the paper's R_CN: the nominal pose's rotation in the training camera frame."""
+        return self.T_cam_obj_views[self.nominal_view][:3, :3]
+
+    def __len__(self) -> int:
+        return len(self.descriptors)
+
+    # ---- files -------------------------------------------------------------------------------
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write the database to ``path`` (``.npz``); returns the path written."""
+        path = Path(path)
+        if path.suffix != ".npz":
+            path = path.with_suffix(path.suffix + ".npz") if path.suffix else path.with_suffix(".npz")
+        meta = {
+            "format": DATABASE_FORMAT,
+            "format_version": DATABASE_VERSION,
+            "object": self.spec.name,
+            "spec": self.spec.to_dict(),
+            "K": np.asarray(self.K).tolist(),
+            "image_size": list(self.image_size),
+            "backproject": self.backproject,
+            "nominal_view": int(self.nominal_view),
+            "params": self.params,
+        }
+        arrays = {name: getattr(self, name) for name in (*_ARRAYS, *_VIEW_ARRAYS)}
+        tmp = path.with_name(path.name + ".partial")
+        with open(tmp, "wb") as fh:
+            np.savez_compressed(fh, meta=np.array(json.dumps(meta)), **arrays)
+        os.replace(tmp, path)  # never leave a half-written database under the final name
+        return path
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, expected_object: str | None = None) -> "Database":
+        """Read a database written by :meth:`save`, checking format, version, shapes and object."""
+        path = Path(path)
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                files = set(z.files)
+                missing = sorted({"meta", *_ARRAYS, *_VIEW_ARRAYS} - files)
+                if missing:
+                    raise ValueError(f"{path}: not a jaxreorient database (missing {', '.join(missing)})")
+                meta = json.loads(str(z["meta"][()]))
+                arrays = {name: z[name] for name in (*_ARRAYS, *_VIEW_ARRAYS)}
+        except FileNotFoundError:
+            raise
+        except (zipfile.BadZipFile, EOFError, OSError, KeyError, json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise ValueError(f"{path}: truncated or corrupted database file ({type(e).__name__}: {e})") from e
+        except ValueError as e:
+            if str(e).startswith(str(path)):
+                raise
+            raise ValueError(f"{path}: unreadable database file ({e})") from e
+        if not isinstance(meta, dict) or meta.get("format") != DATABASE_FORMAT:
+            raise ValueError(f"{path}: not a jaxreorient database (format {meta.get('format') if isinstance(meta, dict) else meta!r})")
+        if meta.get("format_version") != DATABASE_VERSION:
+            raise ValueError(f"{path}: database format version {meta.get('format_version')!r} is not supported "
+                             f"(this jaxreorient reads version {DATABASE_VERSION})")
+        if expected_object is not None and meta.get("object") != expected_object:
+            raise ValueError(f"{path}: database is for object {meta.get('object')!r}, not {expected_object!r}")
+        try:
+            return cls(
+                descriptors=arrays["descriptors"], points_px=arrays["points_px"], points_obj=arrays["points_obj"],
+                view_index=arrays["view_index"], T_cam_obj_views=arrays["T_cam_obj_views"],
+                view_condition=arrays["view_condition"], view_yaw=arrays["view_yaw"],
+                nominal_view=int(meta["nominal_view"]), spec=ObjectSpec.from_dict(meta["spec"]),
+                K=np.asarray(meta["K"], np.float64), image_size=tuple(int(v) for v in meta["image_size"]),
+                backproject=meta["backproject"], params=dict(meta.get("params", {})),
+            )
+        except (KeyError, TypeError, ValueError) as e:
+            raise ValueError(f"{path}: inconsistent database contents ({e})") from e
+
+
+def build_database(
+    views: Iterable[DatabaseView],
+    spec: ObjectSpec,
+    K: np.ndarray,
+    *,
+    nominal_view: int = 0,
+    backproject: str = "bbox",
+    orb: OrbConfig = OrbConfig(),
+    params: dict[str, Any] | None = None,
+    progress: Any = None,
+) -> Database:
+    """Extract ORB features from every view and back-project them into the object frame.
+
+    Args:
+      views: the training views (any iterable; consumed once, so a generator that renders on
+        demand keeps memory flat).
+      spec: the object.
+      K: (3, 3) intrinsics of the views' camera.
+      nominal_view: index of the view showing the nominal pose.
+      backproject: ``"bbox"`` (Möller–Trumbore onto the 12 triangles of the bounding box, as in the
+        paper) or ``"depth"`` (the 3-D surface point from the view's depth image).
+      orb: ORB settings.
+      params: extra build parameters to record in the file.
+      progress: an optional callable ``progress(n)`` called after each view (e.g. ``tqdm.update``).
+
+    Returns:
+      The :class:`Database`; keypoints whose ray misses the box (or whose depth is invalid) are dropped.
+    """
+    if backproject not in BACKPROJECT_METHODS:
+        raise ValueError(f"backproject must be one of {BACKPROJECT_METHODS}, got {backproject!r}")
+    K = np.asarray(K, np.float64)
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)):
+        raise ValueError(f"K must be a finite (3, 3) matrix, got {K.shape}")
+    triangles = jnp.asarray(spec.bbox_triangles_obj())
+    desc, px, pobj, vidx, poses, conds, yaws = [], [], [], [], [], [], []
+    size = None
+    for v, view in enumerate(views):
+        rgb = np.asarray(view.rgb)
+        if size is None:
+            size = (rgb.shape[1], rgb.shape[0])
+        elif (rgb.shape[1], rgb.shape[0]) != size:
+            raise ValueError(f"view {v} is {rgb.shape[1]}x{rgb.shape[0]}, earlier views are {size[0]}x{size[1]}")
+        T = np.asarray(view.T_cam_obj, np.float64)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise ValueError(f"view {v}: T_cam_obj must be a finite (4, 4) matrix")
+        points_px, descriptors = detect_orb(rgb, orb, view.mask)
+        if len(points_px):
+            if backproject == "bbox":
+                p, ok = backproject_to_box(jnp.asarray(points_px), jnp.asarray(K), jnp.asarray(T), triangles)
+            else:
+                if view.depth is None:
+                    raise ValueError(f"view {v} has no depth image, needed for backproject='depth'")
+                p, ok = backproject_depth(jnp.asarray(points_px), jnp.asarray(view.depth), jnp.asarray(K), jnp.asarray(T))
+            p, ok = np.asarray(p), np.asarray(ok, bool)
+            desc.append(descriptors[ok])
+            px.append(points_px[ok])
+            pobj.append(p[ok].astype(np.float32))
+            vidx.append(np.full(int(ok.sum()), v, np.int32))
+        poses.append(T)
+        conds.append(int(view.condition))
+        yaws.append(float(view.yaw))
+        if progress is not None:
+            progress(1)
+    if not poses:
+        raise ValueError("build_database got no views")
+
+    def cat(parts, shape, dtype):
+        return np.concatenate(parts).astype(dtype) if parts else np.zeros(shape, dtype)
+
+    return Database(
+        descriptors=cat(desc, (0, 32), np.uint8), points_px=cat(px, (0, 2), np.float32),
+        points_obj=cat(pobj, (0, 3), np.float32), view_index=cat(vidx, (0,), np.int32),
+        T_cam_obj_views=np.stack(poses), view_condition=np.asarray(conds, np.int32), view_yaw=np.asarray(yaws),
+        nominal_view=int(nominal_view), spec=spec, K=K, image_size=size, backproject=backproject,
+        params={**dataclasses.asdict(orb), **(params or {})},
+    )

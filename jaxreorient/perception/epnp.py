@@ -1,0 +1,492 @@
+"""EPnP (Lepetit, Moreno-Noguer, Fua, IJCV 2009) in JAX, and a Levenberg–Marquardt pose refinement.
+
+The algorithm follows OpenCV's ``modules/calib3d/src/epnp.cpp`` step for step (control points
+from the centroid and PCA, barycentric coordinates, the 2N x 12 matrix ``M``, the null space of
+``M^T M``, the linearised beta approximations, five Gauss–Newton steps on the betas, the lowest
+mean reprojection error wins), with three additions:
+
+* the paper's planar case: three control points, a 2N x 9 ``M`` and three distance constraints.
+  Both the general and the planar solutions are computed for every problem and the lowest
+  reprojection error chooses, so no planarity threshold decides the branch;
+* the paper's N = 1 closed-form beta (OpenCV keeps only its three linearisations);
+* per-correspondence weights (a 0/1 mask pads a problem to a fixed N).
+
+Everything is NaN-free: degenerate input (too few or coincident points, zero weights) yields a
+finite, meaningless pose, which the caller's status reports.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxreorient.geometry import exp_so3, project_orthonormal
+
+__all__ = ["epnp", "project_points", "reprojection_errors", "refine_pose"]
+
+# Control-point pairs whose distances constrain the betas, and the products beta_a beta_b in
+# OpenCV's column order [B11 B12 B22 B13 B23 B33 B14 B24 B34 B44] of L.
+_PAIRS_A = np.array([0, 0, 0, 1, 1, 2])
+_PAIRS_B = np.array([1, 2, 3, 2, 3, 3])
+_MONOMIALS = [(a, b) for b in range(4) for a in range(b + 1)]
+# The planar layout drops control point 3: only pairs (0,1), (0,2), (1,2) and three betas remain.
+_PLANAR_PAIRS = np.array([1.0, 1.0, 0.0, 1.0, 0.0, 0.0])
+_PLANAR_BETAS = np.array([1.0, 1.0, 1.0, 0.0])
+_GAUSS_NEWTON_STEPS = 5  # as OpenCV's epnp::gauss_newton
+
+
+def _tiny(dtype) -> float:
+    return float(np.finfo(dtype).tiny) ** 0.5  # ~1e-154 (f64), ~1e-19 (f32): safe to divide by
+
+
+def _spd_solve(A: jax.Array, b: jax.Array) -> jax.Array:
+    """Solve ``A x = b`` for a small symmetric positive-definite (n, n) ``A`` (Gauss–Jordan, no
+    pivoting, which SPD matrices do not need). A ``fori_loop`` over pivots keeps the compiled
+    program tiny, unlike LAPACK's ``solve`` or an unrolled factorisation; non-positive pivots are
+    clamped so the result stays finite."""
+    n = A.shape[-1]
+    tiny = _tiny(A.dtype)
+    Ab = jnp.concatenate([A, b[:, None]], axis=1)  # (n, n + 1)
+    rows = jnp.arange(n)
+
+    def eliminate(k, Ab):
+        row = jax.lax.dynamic_index_in_dim(Ab, k, axis=0, keepdims=False)
+        pivot = jax.lax.dynamic_index_in_dim(row, k, keepdims=False)
+        row = row / jnp.where(pivot > tiny, pivot, tiny)
+        col = jax.lax.dynamic_index_in_dim(Ab, k, axis=1, keepdims=False)
+        return jnp.where((rows == k)[:, None], row[None, :], Ab - col[:, None] * row[None, :])
+
+    return jax.lax.fori_loop(0, n, eliminate, Ab)[:, n]
+
+
+def _solve_ls(A: jax.Array, b: jax.Array) -> jax.Array:
+    """Least squares ``min |A x - b|`` for a small (m, n) ``A`` through ridge-damped normal
+    equations; the damping (relative to the trace) keeps a rank-deficient ``A`` finite and gives
+    all-zero columns a zero solution."""
+    AtA = A.T @ A
+    eps = jnp.finfo(A.dtype).eps
+    ridge = eps * jnp.trace(AtA) + _tiny(A.dtype)
+    x = _spd_solve(AtA + ridge * jnp.eye(A.shape[1], dtype=A.dtype), A.T @ b)
+    return jnp.where(jnp.isfinite(x), x, 0.0)
+
+
+def _intrinsics(K: jax.Array):
+    fx, fy = K[0, 0], K[1, 1]
+    fx = jnp.where(jnp.abs(fx) > 0, fx, 1.0)
+    fy = jnp.where(jnp.abs(fy) > 0, fy, 1.0)
+    return fx, fy, K[0, 1], K[0, 2], K[1, 2]
+
+
+def _normalise(points_px: jax.Array, K: jax.Array) -> jax.Array:
+    """(N, 2) pixels -> (N, 2) normalised image coordinates ``K^-1 [u, v, 1]`` (skew allowed)."""
+    fx, fy, skew, cx, cy = _intrinsics(K)
+    y = (points_px[:, 1] - cy) / fy
+    x = (points_px[:, 0] - cx - skew * y) / fx
+    return jnp.stack([x, y], axis=-1)
+
+
+def _project(points_obj: jax.Array, R: jax.Array, t: jax.Array, K: jax.Array):
+    """Pinhole projection of (N, 3) points; returns (N, 2) pixels and (N,) camera depths. Depths
+    below a tiny positive floor are clamped for the division, so points behind the camera land
+    far away (large error) instead of producing inf."""
+    X_cam = points_obj @ R.T + t
+    z = X_cam[:, 2]
+    z_safe = jnp.maximum(z, _tiny(z.dtype))
+    x, y = X_cam[:, 0] / z_safe, X_cam[:, 1] / z_safe
+    u = K[0, 0] * x + K[0, 1] * y + K[0, 2]
+    v = K[1, 1] * y + K[1, 2]
+    return jnp.stack([u, v], axis=-1), z
+
+
+def project_points(points_obj: jax.Array, R_cam_obj: jax.Array, t_cam_obj: jax.Array, K: jax.Array) -> jax.Array:
+    """Project object points into the image (OpenCV pinhole, no distortion).
+
+    Args:
+      points_obj: (N, 3) metres, object frame.
+      R_cam_obj: (3, 3), t_cam_obj: (3,) metres: the object's pose in the camera.
+      K: (3, 3) intrinsics.
+
+    Returns:
+      (N, 2) pixels. Points at or behind the camera centre get a finite, far-away position.
+    """
+    return _project(points_obj, R_cam_obj, t_cam_obj, K)[0]
+
+
+def _pixel_errors(points_obj, points_px, R, t, K):
+    """(N,) Euclidean reprojection errors in pixels (zero-safe norm) and (N,) depths."""
+    proj, z = _project(points_obj, R, t, K)
+    d = proj - points_px
+    sq = jnp.sum(d * d, axis=-1)
+    return jnp.sqrt(jnp.where(jnp.isfinite(sq), sq, jnp.finfo(sq.dtype).max)), z
+
+
+def reprojection_errors(points_obj, points_px, R_cam_obj, t_cam_obj, K) -> jax.Array:
+    """(N,) pixel distance between ``points_px`` (N, 2) and the projections of ``points_obj``
+    (N, 3) under ``R_cam_obj`` (3, 3), ``t_cam_obj`` (3,) with intrinsics ``K`` (3, 3)."""
+    return _pixel_errors(points_obj, points_px, R_cam_obj, t_cam_obj, K)[0]
+
+
+# ----------------------------------------------------------------------------------------------
+# The kernel: one EPnP problem.
+
+
+def _betas_linearised_sqrt(b: jax.Array) -> jax.Array:
+    """OpenCV's find_betas_approx_1: ``b = [B11, B1k...]`` -> ``beta1 = sqrt|B11|``,
+    ``beta_k = B1k / beta1`` with the sign of B11 absorbed."""
+    sgn = jnp.where(b[0] < 0, -1.0, 1.0)
+    beta0 = jnp.sqrt(jnp.abs(b[0]))
+    beta0_safe = jnp.where(beta0 > 0, beta0, 1.0)
+    rest = jnp.where(beta0 > 0, sgn * b[1:] / beta0_safe, 0.0)
+    return jnp.concatenate([beta0[None], rest])
+
+
+def _betas_two(b: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """OpenCV's find_betas_approx_2 on ``b = [B11, B12, B22, ...]`` -> (beta1, beta2)."""
+    sgn = jnp.where(b[0] < 0, -1.0, 1.0)
+    beta0 = jnp.sqrt(jnp.abs(b[0]))
+    beta1 = jnp.sqrt(jnp.maximum(sgn * b[2], 0.0))
+    beta0 = jnp.where(b[1] < 0, -beta0, beta0)
+    return beta0, beta1
+
+
+def _initial_betas(L: jax.Array, rho: jax.Array, dv0: jax.Array, pair_w: jax.Array, beta_w: jax.Array) -> jax.Array:
+    """(4, 4) starting betas, one row per approximation: N = 1 (the paper's closed form) and
+    OpenCV's three linearisations (approx_1: [B11 B12 B13 B14], approx_2: [B11 B12 B22],
+    approx_3: [B11 B12 B22 B13 B23]). ``L`` (6, 10) and ``rho`` (6,) have their unused pairs
+    zeroed by ``pair_w``; ``beta_w`` zeroes beta 4 in the planar layout, which turns approx_1 into
+    the planar N = 3 linearisation [B11 B12 B13] and makes approx_2 the exact planar N = 2."""
+    zero = jnp.zeros((), L.dtype)
+    # N = 1: beta = sum |v_i - v_j| |c_i - c_j| / sum |v_i - v_j|^2 (paper, Sec. 3.3).
+    norm_dv0 = jnp.sqrt(jnp.sum(dv0 * dv0, axis=-1)) * pair_w
+    den = jnp.sum(norm_dv0 * norm_dv0)
+    beta_1 = jnp.sum(norm_dv0 * jnp.sqrt(jnp.maximum(rho, 0.0))) / jnp.where(den > 0, den, 1.0)
+    n1 = jnp.stack([beta_1, zero, zero, zero])
+    # One batched least-squares solve for the three linearisations, unused columns zeroed (the
+    # ridge gives them a zero solution): [B11 B12 B13 B14], [B11 B12 B22], [B11 B12 B22 B13 B23].
+    z6 = jnp.zeros_like(rho)
+    systems = jnp.stack(
+        [
+            jnp.stack([L[:, 0], L[:, 1], L[:, 3], L[:, 6] * beta_w[3], z6], axis=-1),
+            jnp.stack([L[:, 0], L[:, 1], L[:, 2], z6, z6], axis=-1),
+            L[:, :5],
+        ]
+    )
+    b4, b3, b5 = jax.vmap(_solve_ls, in_axes=(0, None))(systems, rho)
+    n4 = _betas_linearised_sqrt(b4[:4]) * beta_w
+    b0, b1 = _betas_two(b3)
+    n2 = jnp.stack([b0, b1, zero, zero])
+    b0, b1 = _betas_two(b5)
+    b2 = jnp.where(jnp.abs(b0) > 0, b5[3] / jnp.where(jnp.abs(b0) > 0, b0, 1.0), 0.0)
+    n3 = jnp.stack([b0, b1, b2, zero])
+    return jnp.stack([n1, n4, n2, n3])
+
+
+def _gauss_newton_betas(betas, dv, rho, pair_w, beta_w):
+    """OpenCV's epnp::gauss_newton: minimise sum_p (|sum_k beta_k dv_kp|^2 - rho_p)^2 over the
+    betas, five steps. ``dv`` (4, 6, 3) null-vector control-point differences, ``rho`` (6,)."""
+
+    def step(_, b):
+        diff = jnp.einsum("k,kpd->pd", b, dv)  # (6, 3) camera-frame control-point differences
+        r = (rho - jnp.sum(diff * diff, axis=-1)) * pair_w
+        J = 2.0 * jnp.einsum("kpd,pd->pk", dv, diff) * pair_w[:, None] * beta_w
+        return b + _solve_ls(J, r) * beta_w
+
+    return jax.lax.fori_loop(0, _GAUSS_NEWTON_STEPS, step, betas)
+
+
+def _layout(planar, P, xy, w, W, c0, axes, scales, points_px, K):
+    """Candidate poses of one control-point layout: four control points (general) or, when
+    ``planar`` (a traced bool), the paper's three in the plane of the two main axes.
+
+    Both layouts share one 12-column ``M``: in the planar one the fourth control point has zero
+    barycentric weight everywhere, and a penalty on its three columns keeps it out of the four
+    smallest eigenvectors, which are then exactly those of the planar 2N x 9 problem.
+
+    Returns (4, 3, 3) rotations, (4, 3) translations and (4,) weighted mean pixel errors.
+    """
+    dtype = P.dtype
+    pair_w = jnp.where(planar, jnp.asarray(_PLANAR_PAIRS, dtype), 1.0)
+    beta_w = jnp.where(planar, jnp.asarray(_PLANAR_BETAS, dtype), 1.0)
+    c_obj = jnp.concatenate([c0[None], c0[None] + (axes * scales).T], axis=0)  # (4, 3)
+    a_rest = ((P - c0) @ axes) / scales  # (N, 3): CC^-1 in closed form, the axes are orthonormal
+    a_rest = a_rest * beta_w[1:]
+    alphas = jnp.concatenate([1.0 - jnp.sum(a_rest, axis=-1, keepdims=True), a_rest], axis=-1)
+    alphas = jnp.where(w[:, None] > 0, alphas, 0.0)
+
+    # Each correspondence gives two rows of M: alpha_j * [1, 0, -x] and alpha_j * [0, 1, -y].
+    one, zero = jnp.ones_like(xy[:, 0]), jnp.zeros_like(xy[:, 0])
+    B = jnp.stack([jnp.stack([one, zero, -xy[:, 0]], -1), jnp.stack([zero, one, -xy[:, 1]], -1)], 1)
+    M = jnp.einsum("nj,nrk->nrjk", alphas, B).reshape(P.shape[0], 2, 12)
+    MtM = jnp.einsum("n,nri,nrj->ij", w, M, M)
+    penalty = jnp.where(planar, 2.0 * jnp.trace(MtM) + 1.0, 0.0)
+    MtM = MtM + penalty * jnp.diag(jnp.repeat(1.0 - beta_w, 3))
+    _, evecs = jnp.linalg.eigh(MtM)  # ascending: the first columns span the null space
+    V = evecs[:, :4].T.reshape(4, 4, 3)
+
+    dv = V[:, _PAIRS_A] - V[:, _PAIRS_B]  # (4, 6, 3)
+    d_obj = c_obj[_PAIRS_A] - c_obj[_PAIRS_B]
+    rho = jnp.sum(d_obj * d_obj, axis=-1) * pair_w
+    L = jnp.stack(
+        [(1.0 if a == b else 2.0) * jnp.sum(dv[a] * dv[b], axis=-1) for a, b in _MONOMIALS], axis=-1
+    ) * pair_w[:, None]  # (6, 10)
+
+    betas0 = _initial_betas(L, rho, dv[0], pair_w, beta_w)
+    betas = jax.vmap(_gauss_newton_betas, in_axes=(0, None, None, None, None))(betas0, dv, rho, pair_w, beta_w)
+    W_safe = jnp.where(W > 0, W, 1.0)
+
+    def pose(b):
+        c_cam = jnp.einsum("k,kcd->cd", b, V)  # (4, 3) control points in the camera
+        p_cam = alphas @ c_cam  # (N, 3)
+        # The null space fixes c_cam up to sign: take the one that puts the points in front.
+        p_cam = jnp.where(jnp.sum(w * p_cam[:, 2]) < 0, -p_cam, p_cam)
+        pc0 = jnp.sum(w[:, None] * p_cam, axis=0) / W_safe
+        H = jnp.einsum("n,ni,nj->ij", w, p_cam - pc0, P - c0)
+        R = project_orthonormal(H)  # Kabsch: argmax_R tr(R^T H) over SO(3)
+        t = pc0 - R @ c0
+        err, _ = _pixel_errors(P, points_px, R, t, K)
+        return R, t, jnp.sum(w * err) / W_safe
+
+    return jax.vmap(pose)(betas)
+
+
+# Minimal samples flatter than this (smallest over largest principal spread) use the planar layout.
+_SAMPLE_PLANAR_RATIO = 1e-2
+
+
+def _epnp_single(points_obj: jax.Array, points_px: jax.Array, K: jax.Array, weights: jax.Array, both_layouts: bool = True):
+    """One EPnP problem. (N, 3), (N, 2), (3, 3), (N,) -> R (3, 3), t (3,), mean pixel error ().
+
+    ``both_layouts`` (static): solve the general and the planar layout and keep the lower error;
+    otherwise (RANSAC's minimal samples, half the cost) pick the layout by the points' flatness."""
+    dtype = points_obj.dtype
+    finite = (
+        jnp.all(jnp.isfinite(points_obj), -1) & jnp.all(jnp.isfinite(points_px), -1) & jnp.isfinite(weights)
+    )
+    w = jnp.where(finite, jnp.maximum(weights, 0.0), 0.0).astype(dtype)
+    P = jnp.where(finite[:, None], points_obj, 0.0)
+    uv = jnp.where(finite[:, None], points_px, 0.0)
+    K = jnp.where(jnp.isfinite(K), K, jnp.eye(3, dtype=dtype))
+    xy = _normalise(uv, K)
+
+    W = jnp.sum(w)
+    W_safe = jnp.where(W > 0, W, 1.0)
+    c0 = jnp.sum(w[:, None] * P, axis=0) / W_safe  # weighted centroid: control point 0
+    D = jnp.where(w[:, None] > 0, P - c0, 0.0)
+    cov = jnp.einsum("n,ni,nj->ij", w, D, D) / W_safe
+    evals, evecs = jnp.linalg.eigh(cov)
+    evals, axes = evals[::-1], evecs[:, ::-1]  # principal axes, largest spread first
+    scales = jnp.sqrt(jnp.maximum(evals, 0.0))
+    # A flat direction (planar, collinear or coincident points) still needs a distinct control
+    # point so the barycentric coordinates stay finite; the planar branch does not use it.
+    floor = jnp.maximum(1e-4 * scales[0], _tiny(dtype))
+    scales = jnp.maximum(scales, floor)
+
+    if both_layouts:
+        # Both layouts; the reprojection error, not a planarity threshold, chooses.
+        layouts = jax.vmap(_layout, in_axes=(0,) + (None,) * 9)
+        Rs, ts, errs = layouts(jnp.array([False, True]), P, xy, w, W, c0, axes, scales, uv, K)
+        Rs, ts, errs = Rs.reshape(-1, 3, 3), ts.reshape(-1, 3), errs.reshape(-1)
+    else:
+        planar = jnp.sqrt(jnp.maximum(evals[2], 0.0)) <= _SAMPLE_PLANAR_RATIO * scales[0]
+        Rs, ts, errs = _layout(planar, P, xy, w, W, c0, axes, scales, uv, K)
+    ok = jnp.isfinite(errs) & jnp.all(jnp.isfinite(Rs), (-2, -1)) & jnp.all(jnp.isfinite(ts), -1)
+    errs = jnp.where(ok, errs, jnp.inf)
+    best = jnp.argmin(errs)
+    R, t, err = Rs[best], ts[best], errs[best]
+    good = ok[best]
+    R = jnp.where(good, R, jnp.eye(3, dtype=dtype))
+    t = jnp.where(good, t, jnp.zeros(3, dtype))
+    return R, t, jnp.where(good, err, jnp.finfo(dtype).max)
+
+
+@jax.jit
+def _epnp_batch(points_obj, points_px, K, weights):
+    return jax.vmap(_epnp_single, in_axes=(0, 0, None, 0))(points_obj, points_px, K, weights)
+
+
+# ----------------------------------------------------------------------------------------------
+# Levenberg–Marquardt on the reprojection error.
+
+
+def _refine_single(R, t, points_obj, points_px, K, weights, iters: int):
+    """LM over (rotation increment omega, translation) with R <- exp(omega) R. Steps that do not
+    lower the weighted squared pixel error are rejected (damping x10), accepted ones relax it."""
+    dtype = points_obj.dtype
+    finite = (
+        jnp.all(jnp.isfinite(points_obj), -1) & jnp.all(jnp.isfinite(points_px), -1) & jnp.isfinite(weights)
+    )
+    sw = jnp.sqrt(jnp.where(finite, jnp.maximum(weights, 0.0), 0.0)).astype(dtype)
+    P = jnp.where(finite[:, None], points_obj, 0.0)
+    uv = jnp.where(finite[:, None], points_px, 0.0)
+
+    def residuals(x, R0, t0):
+        proj, _ = _project(P, exp_so3(x[:3]) @ R0, t0 + x[3:], K)
+        return (sw[:, None] * (proj - uv)).reshape(-1)
+
+    def cost(x, R0, t0):
+        r = residuals(x, R0, t0)
+        c = jnp.sum(r * r)
+        return jnp.where(jnp.isfinite(c), c, jnp.inf)
+
+    zero = jnp.zeros(6, dtype)
+
+    def step(_, state):
+        R0, t0, lam, c0 = state
+        r = residuals(zero, R0, t0)
+        J = jax.jacfwd(residuals)(zero, R0, t0)  # (2N, 6)
+        JtJ = J.T @ J
+        g = J.T @ r
+        A = JtJ + lam * jnp.diag(jnp.diag(JtJ)) + _tiny(dtype) * jnp.eye(6, dtype=dtype)
+        dx = -_spd_solve(A, g)
+        dx = jnp.where(jnp.all(jnp.isfinite(dx)), dx, zero)
+        c1 = cost(dx, R0, t0)
+        accept = c1 < c0
+        R1 = jnp.where(accept, exp_so3(dx[:3]) @ R0, R0)
+        t1 = jnp.where(accept, t0 + dx[3:], t0)
+        lam = jnp.clip(jnp.where(accept, lam * 0.1, lam * 10.0), 1e-12, 1e12)
+        return R1, t1, lam, jnp.where(accept, c1, c0)
+
+    state = (R, t, jnp.asarray(1e-3, dtype), cost(zero, R, t))
+    R, t, _, _ = jax.lax.fori_loop(0, iters, step, state)
+    return project_orthonormal(R), t
+
+
+@functools.partial(jax.jit, static_argnames=("iters",))
+def _refine_batch(R, t, points_obj, points_px, K, weights, iters):
+    return jax.vmap(_refine_single, in_axes=(0, 0, 0, 0, None, 0, None))(
+        R, t, points_obj, points_px, K, weights, iters
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# Public entry points: validate in Python, then call the jitted batch core.
+
+
+def _concrete(x) -> np.ndarray | None:
+    """``x`` as a float64 numpy array, or None while it is being traced."""
+    try:
+        return np.asarray(x, dtype=np.float64)
+    except jax.errors.TracerArrayConversionError:
+        return None
+
+
+def check_intrinsics(K) -> jax.Array:
+    """Validate a (3, 3) pinhole ``K`` (shape always; values when concrete) and return it as an array."""
+    K = jnp.asarray(K)
+    if K.shape != (3, 3):
+        raise ValueError(f"K must have shape (3, 3), got {K.shape}")
+    if not jnp.issubdtype(K.dtype, jnp.number) or jnp.issubdtype(K.dtype, jnp.complexfloating):
+        raise ValueError(f"K must be real-valued, got dtype {K.dtype}")
+    Kn = _concrete(K)
+    if Kn is not None:
+        if not np.all(np.isfinite(Kn)):
+            raise ValueError(f"K contains NaN or inf: {Kn.tolist()}")
+        if Kn[0, 0] <= 0 or Kn[1, 1] <= 0 or np.any(Kn[1, 0] != 0) or np.any(Kn[2] != [0, 0, 1]):
+            raise ValueError(
+                f"K must be upper-triangular with positive focal lengths and last row [0, 0, 1], got {Kn.tolist()}"
+            )
+    return K
+
+
+def check_correspondences(points_obj, points_px, weights=None, weights_name: str = "weights"):
+    """Validate (..., N, 3) object points, (..., N, 2) pixels and optional (..., N) weights.
+
+    Returns the three as arrays (weights defaulting to ones) and the batch shape.
+    """
+    points_obj = jnp.asarray(points_obj)
+    points_px = jnp.asarray(points_px)
+    for name, a in (("points_obj", points_obj), ("points_px", points_px)):
+        if not jnp.issubdtype(a.dtype, jnp.number) or jnp.issubdtype(a.dtype, jnp.complexfloating):
+            raise ValueError(f"{name} must be real-valued, got dtype {a.dtype}")
+    if points_obj.ndim < 2 or points_obj.shape[-1] != 3:
+        raise ValueError(f"points_obj must have shape (..., N, 3), got {points_obj.shape}")
+    if points_px.shape != points_obj.shape[:-1] + (2,):
+        raise ValueError(
+            f"points_px must have shape {points_obj.shape[:-1] + (2,)} to match points_obj "
+            f"{points_obj.shape}, got {points_px.shape}"
+        )
+    if points_obj.shape[-2] < 1:
+        raise ValueError(f"need at least one correspondence slot, got points_obj {points_obj.shape}")
+    if weights is None:
+        weights = jnp.ones(points_obj.shape[:-1], dtype=bool)
+    weights = jnp.asarray(weights)
+    if weights.shape != points_obj.shape[:-1]:
+        raise ValueError(
+            f"{weights_name} must have shape {points_obj.shape[:-1]} to match points_obj, got {weights.shape}"
+        )
+    if not (jnp.issubdtype(weights.dtype, jnp.number) or weights.dtype == jnp.bool_):
+        raise ValueError(f"{weights_name} must be bool or numeric, got dtype {weights.dtype}")
+    return points_obj, points_px, weights, points_obj.shape[:-2]
+
+
+def _float_dtype(*arrays):
+    return jnp.result_type(float, *[a.dtype for a in arrays])
+
+
+def epnp(points_obj, points_px, K, weights=None) -> tuple[jax.Array, jax.Array]:
+    """EPnP pose from 2-D/3-D correspondences (jit-compiled; one compile per shape).
+
+    Args:
+      points_obj: (..., N, 3) metres, points in the object frame. N >= 4 valid (>= 3 if coplanar)
+        for a meaningful pose; non-planar minimal samples work best with N >= 6.
+      points_px: (..., N, 2) pixels, OpenCV convention (pixel centres at integer coordinates).
+      K: (3, 3) intrinsics (shared by the batch).
+      weights: (..., N) non-negative weights, or a bool/0-1 mask for padded slots; ``None`` means
+        all ones. Rows with weight 0, or with any NaN/inf, are ignored.
+
+    Returns:
+      ``R_cam_obj`` (..., 3, 3), a proper rotation, and ``t_cam_obj`` (..., 3) metres, mapping
+      object points into the camera (``x_cam = R x_obj + t``). Always finite; for degenerate input
+      the pose is arbitrary (use :func:`jaxreorient.perception.ransac_epnp` for a status).
+    """
+    points_obj, points_px, weights, batch = check_correspondences(points_obj, points_px, weights)
+    K = check_intrinsics(K)
+    dtype = _float_dtype(points_obj, points_px, K)
+    n = points_obj.shape[-2]
+    R, t, _ = _epnp_batch(
+        points_obj.astype(dtype).reshape(-1, n, 3),
+        points_px.astype(dtype).reshape(-1, n, 2),
+        K.astype(dtype),
+        weights.astype(dtype).reshape(-1, n),
+    )
+    return R.reshape(*batch, 3, 3), t.reshape(*batch, 3)
+
+
+def refine_pose(R_cam_obj, t_cam_obj, points_obj, points_px, K, weights=None, iters: int = 10):
+    """Levenberg–Marquardt refinement of a pose on the squared reprojection error (jit-compiled).
+
+    Args:
+      R_cam_obj: (..., 3, 3) initial rotation; t_cam_obj: (..., 3) initial translation (metres).
+      points_obj: (..., N, 3) metres; points_px: (..., N, 2) pixels; K: (3, 3).
+      weights: (..., N) per-correspondence weights or 0/1 inlier mask (``None``: all ones).
+      iters: number of LM iterations (static).
+
+    Returns:
+      Refined ``(R_cam_obj (..., 3, 3), t_cam_obj (..., 3))``; never worse in weighted squared
+      error than the initial pose (rejected steps leave it unchanged), always finite.
+    """
+    points_obj, points_px, weights, batch = check_correspondences(points_obj, points_px, weights)
+    K = check_intrinsics(K)
+    R_cam_obj, t_cam_obj = jnp.asarray(R_cam_obj), jnp.asarray(t_cam_obj)
+    if R_cam_obj.shape != (*batch, 3, 3) or t_cam_obj.shape != (*batch, 3):
+        raise ValueError(
+            f"R_cam_obj and t_cam_obj must have shapes {(*batch, 3, 3)} and {(*batch, 3)}, "
+            f"got {R_cam_obj.shape} and {t_cam_obj.shape}"
+        )
+    if not isinstance(iters, int) or iters < 0:
+        raise ValueError(f"iters must be a non-negative int, got {iters!r}")
+    dtype = _float_dtype(points_obj, points_px, K, R_cam_obj, t_cam_obj)
+    n = points_obj.shape[-2]
+    R, t = _refine_batch(
+        R_cam_obj.astype(dtype).reshape(-1, 3, 3),
+        t_cam_obj.astype(dtype).reshape(-1, 3),
+        points_obj.astype(dtype).reshape(-1, n, 3),
+        points_px.astype(dtype).reshape(-1, n, 2),
+        K.astype(dtype),
+        weights.astype(dtype).reshape(-1, n),
+        iters,
+    )
+    return R.reshape(*batch, 3, 3), t.reshape(*batch, 3)

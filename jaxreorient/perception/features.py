@@ -1,0 +1,180 @@
+"""Host-side image features (OpenCV): ORB keypoints and descriptors, FLANN LSH and brute-force
+Hamming k-nearest-neighbour matching, and a ratio test that knows the database is multi-view.
+
+A keypoint of the object shows up in many database views taken 5 degrees apart, with nearly
+the same descriptor each time. The classic ratio test (best vs second-best neighbour) would then
+reject exactly the good matches, because the runner-up is the *same* surface point seen from the
+next view. :func:`match_descriptors` therefore compares the best neighbour with the best one whose
+3-D point lies farther than ``same_point_m`` from it (a different surface point).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import cv2
+import numpy as np
+
+__all__ = ["OrbConfig", "MatchConfig", "detect_orb", "DescriptorIndex", "match_descriptors"]
+
+
+@dataclasses.dataclass(frozen=True)
+class OrbConfig:
+    """ORB detector settings (OpenCV ``ORB_create``)."""
+
+    num_features: int = 1000
+    """Keypoints kept per image (the strongest by Harris score)."""
+    scale_factor: float = 1.2
+    """Pyramid decimation ratio."""
+    num_levels: int = 8
+    """Pyramid levels."""
+    fast_threshold: int = 12
+    """FAST corner threshold (intensity units)."""
+
+    def __post_init__(self) -> None:
+        if int(self.num_features) < 1:
+            raise ValueError(f"num_features must be >= 1, got {self.num_features!r}")
+        if not self.scale_factor > 1.0:
+            raise ValueError(f"scale_factor must be > 1, got {self.scale_factor!r}")
+        if int(self.num_levels) < 1:
+            raise ValueError(f"num_levels must be >= 1, got {self.num_levels!r}")
+
+    def create(self) -> cv2.ORB:
+        return cv2.ORB_create(
+            nfeatures=int(self.num_features), scaleFactor=float(self.scale_factor), nlevels=int(self.num_levels),
+            fastThreshold=int(self.fast_threshold),
+        )
+
+
+@dataclasses.dataclass(frozen=True)
+class MatchConfig:
+    """Descriptor matching settings."""
+
+    method: str = "flann"
+    """``"flann"`` (FLANN LSH, the paper's choice) or ``"bruteforce"`` (exact Hamming)."""
+    ratio: float = 0.8
+    """Lowe's ratio test: keep a match when best distance < ratio x runner-up distance."""
+    k: int = 8
+    """Neighbours retrieved per query (the runner-up is searched among them)."""
+    same_point_m: float = 0.01
+    """Neighbours whose 3-D points lie closer than this to the best one's count as the same
+    surface point seen from another view, and are skipped when finding the runner-up (metres)."""
+    max_distance: int = 80
+    """Matches with a Hamming distance above this are dropped (bits out of 256)."""
+    lsh_tables: int = 6
+    """FLANN LSH: number of hash tables."""
+    lsh_key_bits: int = 12
+    """FLANN LSH: key size in bits."""
+    lsh_multi_probe: int = 1
+    """FLANN LSH: multi-probe level."""
+    flann_checks: int = 50
+    """FLANN search: leaves to check."""
+
+    def __post_init__(self) -> None:
+        if self.method not in ("flann", "bruteforce"):
+            raise ValueError(f"method must be 'flann' or 'bruteforce', got {self.method!r}")
+        if not (0.0 < self.ratio <= 1.0):
+            raise ValueError(f"ratio must lie in (0, 1], got {self.ratio!r}")
+        if int(self.k) < 2:
+            raise ValueError(f"k must be >= 2 for the ratio test, got {self.k!r}")
+        if not self.same_point_m >= 0.0:
+            raise ValueError(f"same_point_m must be >= 0, got {self.same_point_m!r}")
+
+
+def detect_orb(gray_or_rgb: np.ndarray, config: OrbConfig = OrbConfig(), mask: np.ndarray | None = None):
+    """ORB on one image.
+
+    Args:
+      gray_or_rgb: (H, W) or (H, W, 3) uint8 image.
+      mask: optional (H, W) bool; keypoints only where True.
+
+    Returns:
+      ``points_px`` (N, 2) float32 keypoint centres (pixels, OpenCV convention) and
+      ``descriptors`` (N, 32) uint8; N may be 0.
+    """
+    img = np.asarray(gray_or_rgb)
+    if img.dtype != np.uint8 or img.ndim not in (2, 3) or (img.ndim == 3 and img.shape[2] != 3):
+        raise ValueError(f"image must be (H, W) or (H, W, 3) uint8, got {img.shape} {img.dtype}")
+    gray = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+    m = None
+    if mask is not None:
+        mask = np.asarray(mask)
+        if mask.shape != gray.shape:
+            raise ValueError(f"mask shape {mask.shape} differs from the image's {gray.shape}")
+        m = mask.astype(np.uint8) * 255
+    kps, desc = config.create().detectAndCompute(gray, m)
+    if desc is None or len(kps) == 0:
+        return np.zeros((0, 2), np.float32), np.zeros((0, 32), np.uint8)
+    return np.array([k.pt for k in kps], np.float32), desc
+
+
+class DescriptorIndex:
+    """A k-NN index over database descriptors (D, 32) uint8, FLANN LSH or exact Hamming."""
+
+    def __init__(self, descriptors: np.ndarray, config: MatchConfig = MatchConfig()):
+        d = np.ascontiguousarray(descriptors)
+        if d.dtype != np.uint8 or d.ndim != 2 or d.shape[1] != 32:
+            raise ValueError(f"descriptors must be (D, 32) uint8 ORB descriptors, got {d.shape} {d.dtype}")
+        self.descriptors = d
+        self.config = config
+        if config.method == "flann":
+            index_params = dict(algorithm=6, table_number=config.lsh_tables, key_size=config.lsh_key_bits,
+                                multi_probe_level=config.lsh_multi_probe)  # 6 = FLANN_INDEX_LSH
+            self._matcher = cv2.FlannBasedMatcher(index_params, dict(checks=config.flann_checks))
+            self._matcher.add([d])
+            self._matcher.train()
+        else:
+            self._matcher = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=False)
+            self._matcher.add([d])
+
+    def __len__(self) -> int:
+        return len(self.descriptors)
+
+    def knn(self, query: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """(Q, 32) uint8 queries -> (Q, k) database indices and Hamming distances (-1 / 1e9 where
+        fewer than k neighbours were found)."""
+        q = np.ascontiguousarray(query)
+        Q = len(q)
+        idx = np.full((Q, k), -1, np.int64)
+        dist = np.full((Q, k), 1e9, np.float64)
+        if Q == 0 or len(self.descriptors) == 0:
+            return idx, dist
+        for i, row in enumerate(self._matcher.knnMatch(q, k=min(k, len(self.descriptors)))):
+            for j, m in enumerate(row[:k]):
+                idx[i, j] = m.trainIdx
+                dist[i, j] = m.distance
+        return idx, dist
+
+
+def match_descriptors(
+    index: DescriptorIndex,
+    query: np.ndarray,
+    points_obj_db: np.ndarray,
+    config: MatchConfig | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Match query descriptors to the database with the multi-view-aware ratio test.
+
+    Args:
+      index: the database's descriptor index.
+      query: (Q, 32) uint8 descriptors of the test image.
+      points_obj_db: (D, 3) the database entries' 3-D points (object frame, metres).
+
+    Returns:
+      ``query_idx`` (M,) and ``db_idx`` (M,) int64 of the accepted matches.
+    """
+    cfg = config if config is not None else index.config
+    nn, dist = index.knn(query, cfg.k)
+    if len(nn) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    best = nn[:, 0]
+    valid = best >= 0
+    p_best = points_obj_db[np.where(valid, best, 0)]
+    p_all = points_obj_db[np.where(nn >= 0, nn, 0)]
+    different = (np.linalg.norm(p_all - p_best[:, None], axis=-1) > cfg.same_point_m) & (nn >= 0)
+    different[:, 0] = False
+    has_runner = different.any(axis=1)
+    runner = np.where(has_runner, dist[np.arange(len(nn)), np.argmax(different, axis=1)], np.inf)
+    # No different surface point among the k neighbours: all k agree, so the match is unambiguous.
+    keep = valid & (dist[:, 0] <= cfg.max_distance) & (dist[:, 0] < cfg.ratio * runner)
+    q_idx = np.flatnonzero(keep)
+    return q_idx, best[q_idx]

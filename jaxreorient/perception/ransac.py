@@ -1,0 +1,431 @@
+"""RANSAC around EPnP (paper Sec. IV-B), with hypotheses generated and scored in parallel.
+
+Each round draws ``batch`` minimal samples, solves EPnP for all of them at once (vmap) and scores
+every hypothesis against all correspondences; rounds run in a ``lax.while_loop`` that stops by
+the standard confidence rule or at ``max_iters`` hypotheses. EPnP on the consensus set (weights =
+inlier mask) and an optional Levenberg–Marquardt refinement follow. Failure is data: a
+:class:`PoseStatus` code and ``ok`` mask, finite outputs always.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import functools
+import math
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+# ``jaxreorient.perception.epnp`` is also the name of a function the package exports.
+import jaxreorient.perception.epnp  # noqa: F401
+
+_epnp_mod = sys.modules["jaxreorient.perception.epnp"]
+
+__all__ = ["PoseStatus", "PoseEstimate", "RansacConfig", "ransac_epnp"]
+
+
+class PoseStatus(enum.IntEnum):
+    """Outcome of a pose estimate (``PoseEstimate.status``). When several apply, the one reported
+    is, first to last: NON_FINITE_INPUT, TOO_FEW_CORRESPONDENCES, DEGENERATE, NO_CONSENSUS."""
+
+    OK = 0
+    """A pose supported by at least ``min_correspondences`` inliers."""
+    TOO_FEW_CORRESPONDENCES = 1
+    """Fewer valid correspondences than ``min_correspondences`` (or than ``sample_size``)."""
+    DEGENERATE = 2
+    """The valid object points (or their pixels) are coincident or collinear: pose not determined."""
+    NO_CONSENSUS = 3
+    """The final pose has fewer than ``min_correspondences`` inliers."""
+    NON_FINITE_INPUT = 4
+    """A correspondence not masked out, or ``K``, holds NaN or inf (the pose uses the finite rows)."""
+
+
+def _is_number(x) -> bool:
+    return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, bool)
+
+
+@dataclasses.dataclass(frozen=True)
+class RansacConfig:
+    """RANSAC settings; the defaults are the paper's (Sec. VI). Sizes are static (changing them
+    recompiles), thresholds are traced (sweeping them does not)."""
+
+    max_iters: int = 1000
+    """Static. Most hypotheses drawn (the paper's 1000 RANSAC iterations)."""
+    inlier_px: float = 2.5
+    """Traced. Reprojection distance (pixels) within which a correspondence is an inlier."""
+    confidence: float = 0.95
+    """Traced. Probability, in (0, 1), of drawing one all-inlier sample before stopping:
+    stop after ``log(1 - confidence) / log(1 - w^sample_size)`` hypotheses, ``w`` the best
+    inlier ratio so far."""
+    min_correspondences: int = 12
+    """Traced. Fewest valid correspondences accepted, and fewest inliers for ``ok``."""
+    sample_size: int = 6
+    """Static. Correspondences per hypothesis. 6, not OpenCV's 5: 6 points give M 12 rows, so
+    its null space is generically one-dimensional and each EPnP hypothesis is well posed
+    (5 points leave a 2-D null space and rely on the beta linearisation); the price, about twice
+    the hypotheses at 50% outliers (190 vs 94 for 95% confidence), is small when hypotheses are
+    scored ``batch`` at a time."""
+    batch: int = 64
+    """Static. Hypotheses drawn and scored in parallel per round; the stopping rule is checked
+    between rounds, so up to ``batch - 1`` more hypotheses than needed may be drawn."""
+    refine: bool = False
+    """Static. Levenberg–Marquardt on the reprojection error over the final inliers after EPnP
+    (the paper uses EPnP alone)."""
+    refine_iters: int = 10
+    """Static. Levenberg–Marquardt iterations when ``refine``."""
+
+    def __post_init__(self) -> None:
+        for name in ("max_iters", "sample_size", "batch", "refine_iters"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, np.integer)) or isinstance(v, bool):
+                raise ValueError(f"RansacConfig.{name} is static and must be an int, got {v!r}")
+        if self.max_iters < 1:
+            raise ValueError(f"RansacConfig.max_iters must be >= 1, got {self.max_iters}")
+        if self.sample_size < 4:
+            raise ValueError(f"RansacConfig.sample_size must be >= 4 (EPnP), got {self.sample_size}")
+        if self.batch < 1:
+            raise ValueError(f"RansacConfig.batch must be >= 1, got {self.batch}")
+        if self.refine_iters < 0:
+            raise ValueError(f"RansacConfig.refine_iters must be >= 0, got {self.refine_iters}")
+        if not isinstance(self.refine, bool):
+            raise ValueError(f"RansacConfig.refine is static and must be a bool, got {self.refine!r}")
+        # Traced fields are checked only when they are plain numbers (not while jax rebuilds the
+        # config from tracers or placeholders inside a transformation).
+        if _is_number(self.inlier_px) and not (math.isfinite(self.inlier_px) and self.inlier_px > 0):
+            raise ValueError(f"RansacConfig.inlier_px must be a positive number of pixels, got {self.inlier_px}")
+        if _is_number(self.confidence) and not (0.0 < self.confidence < 1.0):
+            raise ValueError(f"RansacConfig.confidence must lie in (0, 1), got {self.confidence}")
+        if _is_number(self.min_correspondences) and not (
+            float(self.min_correspondences).is_integer() and self.min_correspondences >= 4
+        ):
+            raise ValueError(
+                f"RansacConfig.min_correspondences must be an integer >= 4, got {self.min_correspondences}"
+            )
+
+
+jax.tree_util.register_dataclass(
+    RansacConfig,
+    data_fields=["inlier_px", "confidence", "min_correspondences"],
+    meta_fields=["max_iters", "sample_size", "batch", "refine", "refine_iters"],
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class PoseEstimate:
+    """A RANSAC-EPnP result (a pytree; every field has the problem's batch shape ``...`` first)."""
+
+    R: jax.Array
+    """(..., 3, 3) ``R_cam_obj``: object-to-camera rotation (det +1), always finite."""
+    t: jax.Array
+    """(..., 3) ``t_cam_obj`` metres: the object origin in the camera frame, always finite."""
+    inliers: jax.Array
+    """(..., N) bool: valid correspondences within ``inlier_px`` of the returned pose (in front
+    of the camera)."""
+    num_inliers: jax.Array
+    """(...,) int32: ``inliers.sum(-1)``."""
+    ok: jax.Array
+    """(...,) bool: ``status == PoseStatus.OK``."""
+    status: jax.Array
+    """(...,) int32 :class:`PoseStatus` code."""
+    num_hypotheses: jax.Array
+    """(...,) int32: hypotheses drawn before the stopping rule (or ``max_iters``) ended RANSAC."""
+    rms_px: jax.Array
+    """(...,) root-mean-square reprojection error (pixels) over the inliers; 0 if none."""
+
+
+jax.tree_util.register_dataclass(
+    PoseEstimate,
+    data_fields=["R", "t", "inliers", "num_inliers", "ok", "status", "num_hypotheses", "rms_px"],
+    meta_fields=[],
+)
+
+
+# ----------------------------------------------------------------------------------------------
+# Kernels for one problem.
+
+
+def _sample_distinct(u: jax.Array, n: jax.Array) -> jax.Array:
+    """Distinct integers uniform in [0, n) by Floyd's algorithm, one per entry of ``u`` (s,)
+    uniform [0, 1) draws (one random call for the whole batch keeps the program small).
+    ``n`` is traced and must be >= s for the result to be meaningful (it is in range anyway)."""
+    size = u.shape[0]
+    n = jnp.asarray(n, jnp.int32)
+    chosen: list[jax.Array] = []
+    for i in range(size):
+        j = n - (size - i)  # Floyd: draw from [0, j], take j itself if the draw is already taken
+        r = jnp.minimum(jnp.floor(u[i] * (j + 1).astype(u.dtype)).astype(jnp.int32), j)
+        r = jnp.maximum(r, 0)
+        taken = jnp.any(jnp.stack([c == r for c in chosen])) if chosen else jnp.bool_(False)
+        chosen.append(jnp.where(taken, jnp.maximum(j, 0), r))
+    return jnp.stack(chosen)
+
+
+def _needed_hypotheses(confidence, inlier_ratio, sample_size: int, max_iters: int):
+    """The standard RANSAC bound ``log(1 - confidence) / log(1 - w^s)``, capped at ``max_iters``."""
+    dtype = jnp.result_type(inlier_ratio, float)
+    num = jnp.log(jnp.clip(1.0 - confidence, jnp.finfo(dtype).tiny, 1.0))
+    p_good = jnp.clip(inlier_ratio, 0.0, 1.0) ** sample_size
+    denom = jnp.log1p(-p_good)  # -inf when every point is an inlier: no more hypotheses
+    k = jnp.where(denom < 0, num / jnp.where(denom < 0, denom, -1.0), jnp.inf)
+    return jnp.minimum(jnp.ceil(k), float(max_iters))
+
+
+def _spread_ratio(points: jax.Array, w: jax.Array) -> jax.Array:
+    """Second over first principal standard deviation of the weighted (N, d) points: ~0 when
+    they are collinear or coincident (then 0)."""
+    W = jnp.maximum(jnp.sum(w), 1.0)
+    c = jnp.sum(w[:, None] * points, axis=0) / W
+    D = jnp.where(w[:, None] > 0, points - c, 0.0)
+    evals = jnp.linalg.eigvalsh(jnp.einsum("n,ni,nj->ij", w, D, D) / W)[::-1]
+    s = jnp.sqrt(jnp.maximum(evals, 0.0))
+    return jnp.where(s[0] > 0, s[1] / jnp.where(s[0] > 0, s[0], 1.0), 0.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Consensus:
+    """What the RANSAC loop hands to the final fit, per problem (internal pytree)."""
+
+    P: jax.Array  # (N, 3) object points, invalid rows zeroed
+    uv: jax.Array  # (N, 2) pixels, invalid rows zeroed
+    K: jax.Array  # (3, 3), identity if non-finite
+    valid: jax.Array  # (N,) bool
+    best_inliers: jax.Array  # (N,) bool, consensus set of the best hypothesis
+    best_count: jax.Array  # () int32
+    best_R: jax.Array  # (3, 3)
+    best_t: jax.Array  # (3,)
+    num_hypotheses: jax.Array  # () int32
+    flags: jax.Array  # () int32 status from the input alone (OK, TOO_FEW, DEGENERATE, NON_FINITE)
+
+
+jax.tree_util.register_dataclass(
+    _Consensus,
+    data_fields=[f.name for f in dataclasses.fields(_Consensus)],
+    meta_fields=[],
+)
+
+
+def _inliers(P, uv, K, valid, R, t, inlier_px):
+    """(N,) bool: valid, in front of the camera and within ``inlier_px`` after reprojection."""
+    err, z = _epnp_mod._pixel_errors(P, uv, R, t, K)
+    return valid & (err <= inlier_px) & (z > 0)
+
+
+def _consensus_single(points_obj, points_px, K, key, mask, cfg: RansacConfig) -> _Consensus:
+    """Input checks and the RANSAC loop for one problem."""
+    dtype = points_obj.dtype
+    n_slots = points_obj.shape[0]
+    s = cfg.sample_size
+    finite_rows = jnp.all(jnp.isfinite(points_obj), -1) & jnp.all(jnp.isfinite(points_px), -1)
+    K_finite = jnp.all(jnp.isfinite(K))
+    non_finite = jnp.any(mask & ~finite_rows) | ~K_finite
+    valid = mask & finite_rows
+    P = jnp.where(valid[:, None], points_obj, 0.0)
+    uv = jnp.where(valid[:, None], points_px, 0.0)
+    K = jnp.where(K_finite, K, jnp.eye(3, dtype=dtype))
+    wv = valid.astype(dtype)
+    n_valid = jnp.sum(valid, dtype=jnp.int32)
+    too_few = (n_valid < jnp.asarray(cfg.min_correspondences)) | (n_valid < s)
+    degenerate = (_spread_ratio(P, wv) < 1e-4) | (_spread_ratio(_epnp_mod._normalise(uv, K), wv) < 1e-4)
+    flags = jnp.int32(PoseStatus.OK)
+    flags = jnp.where(degenerate, jnp.int32(PoseStatus.DEGENERATE), flags)
+    flags = jnp.where(too_few, jnp.int32(PoseStatus.TOO_FEW_CORRESPONDENCES), flags)
+    flags = jnp.where(non_finite, jnp.int32(PoseStatus.NON_FINITE_INPUT), flags)
+
+    inlier_px = jnp.asarray(cfg.inlier_px, dtype)
+    confidence = jnp.asarray(cfg.confidence, dtype)
+    order = jnp.argsort(~valid, stable=True).astype(jnp.int32)  # valid slots first
+    max_rounds = -(-cfg.max_iters // cfg.batch)
+    ones = jnp.ones((s,), dtype)
+    solve = jax.vmap(functools.partial(_epnp_mod._epnp_single, both_layouts=False), in_axes=(0, 0, None, 0))
+    score = jax.vmap(_inliers, in_axes=(None, None, None, None, 0, 0, None))
+    # All draws up front: one PRNG call outside the loop compiles far faster than one per round.
+    u_all = jax.random.uniform(key, (max_rounds, cfg.batch, s), dtype)
+
+    def cond(state):
+        rnd, _, _, _, _, needed = state
+        return (rnd < max_rounds) & (rnd * cfg.batch < needed)
+
+    def body(state):
+        rnd, best_count, best_inl, best_R, best_t, _ = state
+        u = jax.lax.dynamic_index_in_dim(u_all, rnd, keepdims=False)
+        rows = order[jnp.clip(jax.vmap(_sample_distinct, in_axes=(0, None))(u, n_valid), 0, n_slots - 1)]
+        Rs, ts, _ = solve(P[rows], uv[rows], K, jnp.broadcast_to(ones, rows.shape))  # (batch, ...)
+        inl = score(P, uv, K, valid, Rs, ts, inlier_px)  # (batch, N)
+        counts = jnp.sum(inl, axis=-1, dtype=jnp.int32)
+        drawn = rnd * cfg.batch + jnp.arange(cfg.batch)
+        counts = jnp.where(drawn < cfg.max_iters, counts, -1)  # hypotheses past max_iters don't count
+        b = jnp.argmax(counts)  # ties: the earliest, as a sequential RANSAC would keep
+        better = counts[b] > best_count
+        best_count = jnp.where(better, counts[b], best_count)
+        best_inl = jnp.where(better, inl[b], best_inl)
+        best_R = jnp.where(better, Rs[b], best_R)
+        best_t = jnp.where(better, ts[b], best_t)
+        ratio = best_count.astype(dtype) / jnp.maximum(n_valid, 1).astype(dtype)
+        needed = _needed_hypotheses(confidence, ratio, s, cfg.max_iters)
+        return rnd + 1, best_count, best_inl, best_R, best_t, needed
+
+    init = (
+        jnp.int32(0),
+        jnp.int32(0),
+        jnp.zeros((n_slots,), bool),
+        jnp.eye(3, dtype=dtype),
+        jnp.zeros((3,), dtype),
+        # No rounds at all when sampling is impossible: the status says why.
+        jnp.where(too_few, 0.0, float(cfg.max_iters)).astype(dtype),
+    )
+    rnd, best_count, best_inl, best_R, best_t, _ = jax.lax.while_loop(cond, body, init)
+    return _Consensus(
+        P=P,
+        uv=uv,
+        K=K,
+        valid=valid,
+        best_inliers=best_inl,
+        best_count=best_count,
+        best_R=best_R,
+        best_t=best_t,
+        num_hypotheses=jnp.minimum(rnd * cfg.batch, cfg.max_iters).astype(jnp.int32),
+        flags=flags,
+    )
+
+
+def _finalize_single(c: _Consensus, R1, t1, inlier_px, min_correspondences) -> PoseEstimate:
+    """Keep the consensus-set fit unless it explains fewer points than the best minimal-sample
+    hypothesis did; count inliers of the returned pose; set the status."""
+    dtype = c.P.dtype
+    inlier_px = jnp.asarray(inlier_px, dtype)
+    inl1 = _inliers(c.P, c.uv, c.K, c.valid, R1, t1, inlier_px)
+    n1 = jnp.sum(inl1, dtype=jnp.int32)
+    use_final = (n1 >= c.best_count) & jnp.all(jnp.isfinite(R1)) & jnp.all(jnp.isfinite(t1))
+    R = jnp.where(use_final, R1, c.best_R)
+    t = jnp.where(use_final, t1, c.best_t)
+    inliers = jnp.where(use_final, inl1, c.best_inliers)
+    num_inliers = jnp.sum(inliers, dtype=jnp.int32)
+    err, _ = _epnp_mod._pixel_errors(c.P, c.uv, R, t, c.K)
+    rms = jnp.sqrt(jnp.sum(jnp.where(inliers, err * err, 0.0)) / jnp.maximum(num_inliers, 1))
+    status = jnp.where(
+        (c.flags == PoseStatus.OK) & (num_inliers < jnp.asarray(min_correspondences)),
+        jnp.int32(PoseStatus.NO_CONSENSUS),
+        c.flags,
+    )
+    return PoseEstimate(
+        R=R,
+        t=t,
+        inliers=inliers,
+        num_inliers=num_inliers,
+        ok=status == PoseStatus.OK,
+        status=status,
+        num_hypotheses=c.num_hypotheses,
+        rms_px=rms,
+    )
+
+
+# Four jitted stages rather than one program: the consensus loop does not depend on the
+# refinement settings, and the final fit and refinement are exactly the public ``epnp`` and
+# ``refine_pose`` cores, so each compiles once per shape and is shared (compiles dominate on CPU).
+
+
+@functools.partial(jax.jit, static_argnames=("max_iters", "sample_size", "batch"))
+def _consensus_batch(points_obj, points_px, K, keys, mask, inlier_px, confidence, min_correspondences, *, max_iters, sample_size, batch):
+    cfg = RansacConfig(
+        max_iters=max_iters,
+        inlier_px=inlier_px,
+        confidence=confidence,
+        min_correspondences=min_correspondences,
+        sample_size=sample_size,
+        batch=batch,
+    )
+    return jax.vmap(_consensus_single, in_axes=(0, 0, None, 0, 0, None))(points_obj, points_px, K, keys, mask, cfg)
+
+
+@jax.jit
+def _finalize_batch(consensus, R1, t1, inlier_px, min_correspondences):
+    return jax.vmap(_finalize_single, in_axes=(0, 0, 0, None, None))(consensus, R1, t1, inlier_px, min_correspondences)
+
+
+def _ransac_flat(points_obj, points_px, K, keys, mask, cfg: RansacConfig) -> PoseEstimate:
+    """(B, N, ...) problems -> PoseEstimate with leading B."""
+    c = _consensus_batch(
+        points_obj,
+        points_px,
+        K,
+        keys,
+        mask,
+        cfg.inlier_px,
+        cfg.confidence,
+        cfg.min_correspondences,
+        max_iters=cfg.max_iters,
+        sample_size=cfg.sample_size,
+        batch=cfg.batch,
+    )
+    K_used = c.K[0]  # shared K; sanitised (identity if non-finite, then the status says so)
+    w = c.best_inliers.astype(c.P.dtype)
+    R1, t1, _ = _epnp_mod._epnp_batch(c.P, c.uv, K_used, w)
+    if cfg.refine:
+        R1, t1 = _epnp_mod._refine_batch(R1, t1, c.P, c.uv, K_used, w, cfg.refine_iters)
+    return _finalize_batch(c, R1, t1, cfg.inlier_px, cfg.min_correspondences)
+
+
+# ----------------------------------------------------------------------------------------------
+# Public entry point.
+
+
+def _as_keys(key, batch: tuple[int, ...]) -> jax.Array:
+    """One typed key per problem: a key array of shape ``batch`` is used as given, a single key is
+    split into ``prod(batch)`` keys (used directly when there is no batch)."""
+    key = jnp.asarray(key) if not isinstance(key, jax.Array) else key
+    if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+        typed = key
+    elif key.dtype == jnp.uint32 and key.ndim >= 1 and key.shape[-1] == 2:
+        typed = jax.random.wrap_key_data(key)
+    else:
+        raise ValueError(
+            f"key must be a jax.random.key(...) or jax.random.PRNGKey(...) array, got dtype {key.dtype} shape {key.shape}"
+        )
+    if typed.shape == batch:
+        return typed.reshape(-1)
+    if typed.shape == ():
+        n = math.prod(batch)
+        return typed.reshape(1) if batch == () else jax.random.split(typed, n)
+    raise ValueError(f"key must be a single key or have the batch shape {batch}, got key shape {typed.shape}")
+
+
+def ransac_epnp(points_obj, points_px, K, key, config: RansacConfig | None = None, mask=None) -> PoseEstimate:
+    """Robust pose from 2-D/3-D correspondences: RANSAC over EPnP samples, EPnP on the inliers.
+
+    Args:
+      points_obj: (..., N, 3) metres, object frame. Leading dimensions are independent problems
+        solved in one call (vmap); pad sets of different sizes to one N with ``mask``.
+      points_px: (..., N, 2) pixels (OpenCV convention, pixel centres at integers).
+      K: (3, 3) intrinsics shared by all problems.
+      key: a ``jax.random.key`` (split across the batch) or keys of the batch shape.
+      config: :class:`RansacConfig`; ``None`` for the paper's settings.
+      mask: (..., N) bool, false for padding; ``None``: all true.
+
+    Returns:
+      :class:`PoseEstimate` with batch shape ``...``. Never raises inside the computation: too few
+      or degenerate or non-finite correspondences come back as ``status``/``ok``, with finite
+      outputs. Raises ValueError here for wrong shapes, dtypes or a bad ``K``/config.
+    """
+    if config is None:
+        config = RansacConfig()
+    if not isinstance(config, RansacConfig):
+        raise ValueError(f"config must be a RansacConfig, got {type(config).__name__}")
+    points_obj, points_px, mask, batch = _epnp_mod.check_correspondences(points_obj, points_px, mask, "mask")
+    if mask.dtype != jnp.bool_:
+        raise ValueError(f"mask must be a bool array, got dtype {mask.dtype}")
+    K = _epnp_mod.check_intrinsics(K)
+    keys = _as_keys(key, batch)
+    dtype = _epnp_mod._float_dtype(points_obj, points_px, K)
+    n = points_obj.shape[-2]
+    est = _ransac_flat(
+        points_obj.astype(dtype).reshape(-1, n, 3),
+        points_px.astype(dtype).reshape(-1, n, 2),
+        K.astype(dtype),
+        keys,
+        mask.reshape(-1, n),
+        config,
+    )
+    return jax.tree_util.tree_map(lambda x: x.reshape(*batch, *x.shape[1:]), est)

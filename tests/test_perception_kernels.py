@@ -1,0 +1,551 @@
+"""Pose-estimation kernels against independent references: EPnP and RANSAC against OpenCV's
+``solvePnP``/``solvePnPRansac``, Möller–Trumbore back-projection against ``mujoco.mj_ray``,
+bilinear depth sampling against scipy.
+
+Compiles dominate on CPU, so every call uses one of a few fixed shapes: correspondences padded
+to ``NPAD`` slots, problem batches of 1 or ``B_SEEDS``; rays in sets of ``N_RAYS``.
+Print the accuracy table with ``python -m pytest tests/test_perception_kernels.py -k hundred -s``.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import cv2
+import jax
+import mujoco
+import numpy as np
+import pytest
+import scipy.ndimage
+from hypothesis import given
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+from jaxreorient.perception import (
+    PoseEstimate,
+    PoseStatus,
+    RansacConfig,
+    backproject_depth,
+    backproject_to_box,
+    epnp,
+    ransac_epnp,
+    ray_triangle,
+    refine_pose,
+)
+from jaxreorient.spec import ObjectSpec
+
+K = np.array([[1600.0, 0.0, 511.5], [0.0, 1600.0, 511.5], [0.0, 0.0, 1.0]])  # 1024 x 1024 camera
+IMAGE = 1024
+NPAD = 128  # correspondence slots in every EPnP / RANSAC call
+B_SEEDS = 100  # problems in the batched RANSAC call (and in the batched EPnP test)
+N_RAYS = 1024
+ROT_TOL_DEG = 0.01
+T_TOL_M = 1e-4
+
+
+# ---------------------------------------------------------------------------------------------
+# Synthetic scenes.
+
+
+def rot_err_deg(R_a, R_b) -> np.ndarray:
+    """Angle (degrees) of R_a^T R_b for (..., 3, 3) stacks, accurate near zero."""
+    R_rel = np.swapaxes(np.asarray(R_a, np.float64), -1, -2) @ np.asarray(R_b, np.float64)
+    return np.degrees(Rotation.from_matrix(R_rel.reshape(-1, 3, 3)).magnitude()).reshape(R_rel.shape[:-2])
+
+
+def project(P, R, t):
+    X = P @ R.T + t
+    return X[:, :2] / X[:, 2:] * K[0, 0] + K[0, 2]
+
+
+def make_scene(rng, n, *, planar=False, noise_px=0.0, outlier_frac=0.0, R=None, t_centre=None):
+    """``n`` correspondences of points in a box ``[0, size]^3`` (object frame) seen by ``K``,
+    scattered over ``NPAD`` slots (the rest masked out and filled with junk)."""
+    size = rng.uniform(0.1, 0.3, 3)
+    while R is None:
+        R = Rotation.random(random_state=rng).as_matrix()
+        if planar and abs(R[2, 2]) < 0.4:  # keep the z = 0 face from being seen edge-on
+            R = None
+    if t_centre is None:
+        t_centre = np.array([rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1), rng.uniform(0.7, 1.3)])
+    t = t_centre - R @ (size / 2)
+    P = rng.uniform(0, 1, (n, 3)) * size
+    if planar:
+        P[:, 2] = 0.0
+    uv = project(P, R, t) + rng.normal(0.0, noise_px, (n, 2))
+    n_out = int(round(outlier_frac * n))
+    outlier = np.zeros(n, bool)
+    outlier[rng.permutation(n)[:n_out]] = True
+    uv[outlier] = rng.uniform(0, IMAGE - 1, (n_out, 2))
+    slots = np.sort(rng.permutation(NPAD)[:n])
+    P_pad = rng.normal(0, 5, (NPAD, 3))  # junk in the padding: it must be ignored
+    uv_pad = rng.normal(0, 5000, (NPAD, 2))
+    P_pad[slots], uv_pad[slots] = P, uv
+    mask = np.zeros(NPAD, bool)
+    mask[slots] = True
+    inlier_pad = np.zeros(NPAD, bool)
+    inlier_pad[slots] = ~outlier
+    return dict(R=R, t=t, P=P, uv=uv, P_pad=P_pad, uv_pad=uv_pad, mask=mask, inlier_pad=inlier_pad)
+
+
+def cv_pose(rvec, tvec):
+    return cv2.Rodrigues(rvec)[0], np.asarray(tvec, np.float64).ravel()
+
+
+def cv_epnp(s):
+    ok, rvec, tvec = cv2.solvePnP(s["P"], s["uv"], K, None, flags=cv2.SOLVEPNP_EPNP)
+    assert ok
+    return cv_pose(rvec, tvec)
+
+
+def cv_ransac(s):
+    ok, rvec, tvec, _ = cv2.solvePnPRansac(
+        s["P"], s["uv"], K, None, iterationsCount=1000, reprojectionError=2.5, confidence=0.95, flags=cv2.SOLVEPNP_EPNP
+    )
+    assert ok
+    return cv_pose(rvec, tvec)
+
+
+def assert_pose_close(R, t, R_ref, t_ref, what):
+    e_R, e_t = float(rot_err_deg(R, R_ref)), float(np.abs(np.asarray(t) - t_ref).max())
+    assert e_R <= ROT_TOL_DEG and e_t <= T_TOL_M, f"{what}: {e_R:.2e} deg, {e_t:.2e} m"
+
+
+def epnp_weights(s):
+    return s["mask"].astype(np.float64)
+
+
+# ---------------------------------------------------------------------------------------------
+# EPnP.
+
+
+@pytest.mark.parametrize("batch_shape", [(), (4, 25)])
+def test_epnp_noise_free_matches_opencv_and_truth(batch_shape):
+    rng = np.random.default_rng(len(batch_shape))
+    n_problems = int(np.prod(batch_shape))
+    scenes = [make_scene(rng, int(rng.integers(8, NPAD + 1))) for _ in range(n_problems)]
+    stack = lambda k: np.stack([s[k] for s in scenes]).reshape(*batch_shape, *scenes[0][k].shape)
+    R, t = epnp(stack("P_pad"), stack("uv_pad"), K, stack("mask").astype(np.float64))
+    assert R.shape == (*batch_shape, 3, 3) and t.shape == (*batch_shape, 3)
+    R, t = np.asarray(R).reshape(-1, 3, 3), np.asarray(t).reshape(-1, 3)
+    for i, s in enumerate(scenes):
+        R_cv, t_cv = cv_epnp(s)
+        assert_pose_close(R[i], t[i], s["R"], s["t"], f"ours vs truth, problem {i}")
+        assert_pose_close(R[i], t[i], R_cv, t_cv, f"ours vs OpenCV, problem {i}")
+        assert abs(np.linalg.det(R[i]) - 1.0) < 1e-9
+
+
+@given(
+    rotvec=st.tuples(*[st.floats(-np.pi, np.pi)] * 3),
+    centre=st.tuples(st.floats(-0.15, 0.15), st.floats(-0.15, 0.15), st.floats(0.5, 2.0)),
+    n=st.integers(8, NPAD),
+    seed=st.integers(0, 2**31 - 1),
+)
+def test_epnp_random_poses_hypothesis(rotvec, centre, n, seed):
+    s = make_scene(
+        np.random.default_rng(seed), n, R=Rotation.from_rotvec(rotvec).as_matrix(), t_centre=np.array(centre)
+    )
+    R, t = epnp(s["P_pad"], s["uv_pad"], K, epnp_weights(s))
+    assert_pose_close(R, t, s["R"], s["t"], "ours vs truth")
+    R_cv, t_cv = cv_epnp(s)
+    assert_pose_close(R, t, R_cv, t_cv, "ours vs OpenCV")
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_epnp_planar_box_face(seed):
+    """Coplanar points (one face of the box): the planar layout must solve them exactly. OpenCV's
+    EPnP has no planar case (it often fails here), so its IPPE solver is the reference."""
+    s = make_scene(np.random.default_rng(100 + seed), int(np.random.default_rng(seed).integers(8, NPAD)), planar=True)
+    R, t = epnp(s["P_pad"], s["uv_pad"], K, epnp_weights(s))
+    assert_pose_close(R, t, s["R"], s["t"], "ours vs truth")
+    ok, rvec, tvec = cv2.solvePnP(s["P"], s["uv"], K, None, flags=cv2.SOLVEPNP_IPPE)
+    assert ok
+    assert_pose_close(R, t, *cv_pose(rvec, tvec), "ours vs OpenCV IPPE")
+
+
+def test_epnp_weights_ignore_padding_and_non_finite_rows():
+    s = make_scene(np.random.default_rng(7), 40, noise_px=1.0)
+    R_a, t_a = epnp(s["P_pad"], s["uv_pad"], K, epnp_weights(s))
+    P, uv = s["P_pad"].copy(), s["uv_pad"].copy()
+    P[~s["mask"]] = np.nan  # NaN in masked-out rows and inf in their pixels change nothing
+    uv[~s["mask"]] = np.inf
+    R_b, t_b = epnp(P, uv, K, s["mask"])
+    np.testing.assert_allclose(R_a, R_b, atol=1e-12)
+    np.testing.assert_allclose(t_a, t_b, atol=1e-12)
+
+
+# ---------------------------------------------------------------------------------------------
+# RANSAC.
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_ransac_noise_free_with_outliers_matches_opencv(seed):
+    s = make_scene(np.random.default_rng(200 + seed), 100, outlier_frac=0.3)
+    est = ransac_epnp(s["P_pad"], s["uv_pad"], K, jax.random.key(seed), mask=s["mask"])
+    assert bool(est.ok) and int(est.status) == PoseStatus.OK
+    assert_pose_close(est.R, est.t, s["R"], s["t"], "ours vs truth")
+    R_cv, t_cv = cv_ransac(s)
+    assert_pose_close(R_cv, t_cv, s["R"], s["t"], "OpenCV vs truth")
+    assert_pose_close(est.R, est.t, R_cv, t_cv, "ours vs OpenCV")
+    np.testing.assert_array_equal(np.asarray(est.inliers), s["inlier_pad"])
+    assert int(est.num_inliers) == int(s["inlier_pad"].sum())
+    assert float(est.rms_px) < 1e-6
+
+
+def test_ransac_planar_box_face_with_outliers():
+    s = make_scene(np.random.default_rng(300), 80, planar=True, outlier_frac=0.4)
+    est = ransac_epnp(s["P_pad"], s["uv_pad"], K, jax.random.key(3), mask=s["mask"])
+    assert bool(est.ok)
+    assert_pose_close(est.R, est.t, s["R"], s["t"], "ours vs truth")
+    np.testing.assert_array_equal(np.asarray(est.inliers), s["inlier_pad"])
+
+
+def _hundred_seeds():
+    rng = np.random.default_rng(12345)
+    return [
+        make_scene(rng, int(rng.integers(60, NPAD + 1)), noise_px=1.0, outlier_frac=float(rng.uniform(0.3, 0.5)))
+        for _ in range(B_SEEDS)
+    ]
+
+
+def test_ransac_hundred_seeds_noisy_no_worse_than_opencv():
+    """1 px noise, 30-50% outliers, 100 seeds in one batched call (mask pads each set to NPAD)."""
+    scenes = _hundred_seeds()
+    stack = lambda k: np.stack([s[k] for s in scenes])
+    R_true = stack("R")
+    err_cv = np.array([float(rot_err_deg(cv_ransac(s)[0], s["R"])) for s in scenes])
+    rows = [("OpenCV solvePnPRansac (EPnP)", err_cv)]
+    for refine in (False, True):
+        est = ransac_epnp(
+            stack("P_pad"), stack("uv_pad"), K, jax.random.key(0), RansacConfig(refine=refine), mask=stack("mask")
+        )
+        assert est.R.shape == (B_SEEDS, 3, 3) and est.inliers.shape == (B_SEEDS, NPAD)
+        assert np.all(np.asarray(est.ok))
+        err = rot_err_deg(est.R, R_true)
+        true_inl, got = stack("inlier_pad"), np.asarray(est.inliers)
+        recall = (got & true_inl).sum() / true_inl.sum()
+        assert recall > 0.95, recall
+        assert not np.any(got & ~stack("mask"))
+        rows.append((f"ours, refine={refine}", err))
+        assert np.median(err) <= np.median(err_cv), (np.median(err), np.median(err_cv))
+    print("\nrotation error over 100 seeds (deg): median / 90th percentile / max")
+    for name, e in rows:
+        print(f"  {name:32s} {np.median(e):.4f} / {np.percentile(e, 90):.4f} / {e.max():.4f}")
+
+
+def _bad_case(name):
+    rng = np.random.default_rng(9)
+    s = make_scene(rng, 60, noise_px=0.5)
+    P, uv, mask = s["P_pad"].copy(), s["uv_pad"].copy(), s["mask"].copy()
+    valid = np.flatnonzero(mask)
+    if name == "too_few":
+        mask[valid[11:]] = False  # 11 < min_correspondences = 12
+        expected = PoseStatus.TOO_FEW_CORRESPONDENCES
+    elif name == "none":
+        mask[:] = False
+        expected = PoseStatus.TOO_FEW_CORRESPONDENCES
+    elif name == "collinear":
+        a = rng.uniform(0, 1, (len(valid), 1))
+        P[valid] = np.array([0.1, 0.0, 0.05]) + a * np.array([0.0, 0.2, 0.1])
+        uv[valid] = project(P[valid], s["R"], s["t"])
+        expected = PoseStatus.DEGENERATE
+    elif name == "coincident":
+        P[valid] = np.array([0.1, 0.1, 0.1])
+        uv[valid] = project(P[valid], s["R"], s["t"])
+        expected = PoseStatus.DEGENERATE
+    elif name == "nan_point":
+        P[valid[3], 1] = np.nan
+        expected = PoseStatus.NON_FINITE_INPUT
+    elif name == "inf_pixel":
+        uv[valid[5], 0] = np.inf
+        expected = PoseStatus.NON_FINITE_INPUT
+    elif name == "all_outliers":
+        uv[valid] = rng.uniform(0, IMAGE - 1, (len(valid), 2))
+        expected = PoseStatus.NO_CONSENSUS
+    else:
+        raise AssertionError(name)
+    return P, uv, mask, expected
+
+
+@pytest.mark.parametrize(
+    "name", ["too_few", "none", "collinear", "coincident", "nan_point", "inf_pixel", "all_outliers"]
+)
+def test_ransac_bad_input_is_a_status_with_finite_outputs(name):
+    P, uv, mask, expected = _bad_case(name)
+    est = ransac_epnp(P, uv, K, jax.random.key(1), mask=mask)
+    assert int(est.status) == expected, (PoseStatus(int(est.status)).name, expected.name)
+    assert not bool(est.ok)
+    for leaf in jax.tree_util.tree_leaves(est):
+        assert np.all(np.isfinite(np.asarray(leaf, np.float64)))
+    assert abs(np.linalg.det(np.asarray(est.R)) - 1.0) < 1e-9
+
+
+def test_ransac_stops_by_confidence_and_caps_at_max_iters():
+    cfg = RansacConfig()
+    clean = make_scene(np.random.default_rng(11), 100)
+    est = ransac_epnp(clean["P_pad"], clean["uv_pad"], K, jax.random.key(0), cfg, mask=clean["mask"])
+    assert int(est.num_hypotheses) == cfg.batch  # all inliers: w = 1 stops after the first round
+    dirty = make_scene(np.random.default_rng(12), 100, outlier_frac=0.6)
+    greedy = RansacConfig(confidence=1.0 - 1e-9)  # needs ~5000 hypotheses at w = 0.4: capped
+    est = ransac_epnp(dirty["P_pad"], dirty["uv_pad"], K, jax.random.key(0), greedy, mask=dirty["mask"])
+    assert int(est.num_hypotheses) == cfg.max_iters
+    assert bool(est.ok)
+    # The same compiled program served both confidences (thresholds are traced, not static).
+    consensus = sys.modules["jaxreorient.perception.ransac"]._consensus_batch
+    before = consensus._cache_size()
+    ransac_epnp(dirty["P_pad"], dirty["uv_pad"], K, jax.random.key(0), RansacConfig(inlier_px=1.5), mask=dirty["mask"])
+    assert consensus._cache_size() == before
+
+
+def test_ransac_batch_equals_single_problems_and_keys_are_reproducible():
+    scenes = [make_scene(np.random.default_rng(400 + i), 70, noise_px=1.0, outlier_frac=0.3) for i in range(B_SEEDS)]
+    stack = lambda k: np.stack([s[k] for s in scenes])
+    keys = jax.random.split(jax.random.key(5), B_SEEDS)
+    est = ransac_epnp(stack("P_pad"), stack("uv_pad"), K, keys, mask=stack("mask"))
+    for i in (0, 57):
+        one = ransac_epnp(scenes[i]["P_pad"], scenes[i]["uv_pad"], K, keys[i], mask=scenes[i]["mask"])
+        np.testing.assert_allclose(np.asarray(est.R[i]), np.asarray(one.R), atol=1e-10)
+        np.testing.assert_array_equal(np.asarray(est.inliers[i]), np.asarray(one.inliers))
+    again = ransac_epnp(stack("P_pad"), stack("uv_pad"), K, keys, mask=stack("mask"))
+    np.testing.assert_array_equal(np.asarray(again.R), np.asarray(est.R))
+
+
+def test_refine_pose_matches_opencv_refine_lm():
+    """Batched LM from perturbed starts against OpenCV's solvePnPRefineLM from the same starts."""
+    rng = np.random.default_rng(13)
+    scenes = [make_scene(rng, int(rng.integers(20, NPAD + 1)), noise_px=1.0) for _ in range(B_SEEDS)]
+    R0 = np.stack([s["R"] @ Rotation.from_rotvec(rng.normal(0, 0.01, 3)).as_matrix() for s in scenes])
+    t0 = np.stack([s["t"] + rng.normal(0, 0.005, 3) for s in scenes])
+    stack = lambda k: np.stack([s[k] for s in scenes])
+    R, t = refine_pose(R0, t0, stack("P_pad"), stack("uv_pad"), K, stack("mask"), iters=10)
+    for i in range(0, B_SEEDS, 10):
+        s = scenes[i]
+        rvec, tvec = cv2.solvePnPRefineLM(s["P"], s["uv"], K, None, cv2.Rodrigues(R0[i])[0], t0[i].reshape(3, 1).copy())
+        R_cv, t_cv = cv_pose(rvec, tvec)
+        assert float(rot_err_deg(R[i], R_cv)) < 1e-5 and np.abs(np.asarray(t[i]) - t_cv).max() < 1e-7
+
+
+def test_pose_estimate_is_a_pytree_and_config_validates():
+    s = make_scene(np.random.default_rng(14), 50)
+    est = ransac_epnp(s["P_pad"], s["uv_pad"], K, jax.random.key(0), mask=s["mask"])
+    leaves, treedef = jax.tree_util.tree_flatten(est)
+    assert isinstance(jax.tree_util.tree_unflatten(treedef, leaves), PoseEstimate) and len(leaves) == 8
+    with pytest.raises(Exception):
+        est.ok = False  # frozen
+    for bad in (dict(inlier_px=-1.0), dict(confidence=1.0), dict(max_iters=0), dict(sample_size=3), dict(batch=2.5)):
+        with pytest.raises(ValueError):
+            RansacConfig(**bad)
+
+
+@pytest.mark.parametrize(
+    "call",
+    [
+        lambda P, uv, m: ransac_epnp(P[:, :2], uv, K, jax.random.key(0), mask=m),
+        lambda P, uv, m: ransac_epnp(P, uv[:-1], K, jax.random.key(0), mask=m),
+        lambda P, uv, m: ransac_epnp(P, uv, K[:2], jax.random.key(0), mask=m),
+        lambda P, uv, m: ransac_epnp(P, uv, K, jax.random.key(0), mask=m[:-1]),
+        lambda P, uv, m: ransac_epnp(P, uv, K, jax.random.key(0), mask=m.astype(float)),
+        lambda P, uv, m: ransac_epnp(P, uv, K, 0, mask=m),
+        lambda P, uv, m: ransac_epnp(P, uv, K, jax.random.key(0), config={"max_iters": 10}),
+        lambda P, uv, m: ransac_epnp(P, uv, -K, jax.random.key(0), mask=m),
+        lambda P, uv, m: epnp(P[0], uv, K),
+        lambda P, uv, m: epnp(P, uv, K, weights=m[None]),
+        lambda P, uv, m: backproject_to_box(uv, K, np.eye(4), np.zeros((12, 3))),
+        lambda P, uv, m: backproject_to_box(uv, K[None], np.eye(4), np.zeros((12, 3, 3))),
+        lambda P, uv, m: backproject_depth(uv, np.ones(5), K, np.eye(4)),
+        lambda P, uv, m: backproject_depth(uv, np.ones((5, 5)), K, np.eye(4), interpolation="cubic"),
+    ],
+)
+def test_wrong_shapes_raise_value_error(call):
+    s = make_scene(np.random.default_rng(0), 20)
+    with pytest.raises(ValueError):
+        call(s["P_pad"], s["uv_pad"], s["mask"])
+
+
+# ---------------------------------------------------------------------------------------------
+# Back-projection against mujoco.mj_ray.
+
+
+def _box_scene(rng):
+    """A box ``[0, size]^3`` (object frame) in front of an OpenCV camera at the MuJoCo world
+    origin (the world frame is the camera frame here); returns sizes, T_cam_obj and a model."""
+    size = rng.uniform(0.05, 0.3, 3)
+    R = Rotation.random(random_state=rng).as_matrix()
+    centre = np.array([rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1), rng.uniform(0.4, 1.0)])
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, centre - R @ (size / 2)
+    quat_wxyz = Rotation.from_matrix(R).as_quat()[[3, 0, 1, 2]]
+    xml = f"""<mujoco><worldbody><geom type="box" size="{' '.join(map(str, size / 2))}"
+      pos="{' '.join(map(str, centre))}" quat="{' '.join(map(str, quat_wxyz))}"/></worldbody></mujoco>"""
+    model = mujoco.MjModel.from_xml_string(xml)
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    return size, T, model, data
+
+
+def _mj_ray(model, data, direction):
+    geomid = np.zeros(1, np.int32)
+    d = np.asarray(direction, np.float64)
+    return mujoco.mj_ray(model, data, np.zeros(3), d / np.linalg.norm(d), None, 1, -1, geomid)
+
+
+def _spec(size):
+    return ObjectSpec(
+        name="box",
+        bbox_size=size,
+        T_obj_grasp=np.eye(4),
+        standing_axes_obj=np.array([[0.0, 0.0, 1.0]]),
+        standing_names=("upright",),
+        T_world_obj_nominal=np.eye(4),
+    )
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_backproject_to_box_matches_mj_ray(seed):
+    rng = np.random.default_rng(500 + seed)
+    size, T_cam_obj, model, data = _box_scene(rng)
+    corners = _spec(size).bbox_corners_obj()
+    px = project(corners, T_cam_obj[:3, :3], T_cam_obj[:3, 3])
+    lo, hi = px.min(0), px.max(0)
+    margin = 0.25 * (hi - lo)
+    g = int(np.sqrt(N_RAYS))
+    uu, vv = np.meshgrid(
+        np.linspace(lo[0] - margin[0], hi[0] + margin[0], g), np.linspace(lo[1] - margin[1], hi[1] + margin[1], g)
+    )
+    points_px = np.stack([uu.ravel(), vv.ravel()], -1) + rng.uniform(-0.5, 0.5, (N_RAYS, 2))
+    points_obj, hit = backproject_to_box(points_px, K, T_cam_obj, _spec(size).bbox_triangles_obj())
+    points_obj, hit = np.asarray(points_obj), np.asarray(hit)
+    dirs = np.concatenate([(points_px - K[:2, 2]) / K[0, 0], np.ones((N_RAYS, 1))], -1)
+    dist_mj = np.array([_mj_ray(model, data, d) for d in dirs])
+    hit_mj = dist_mj >= 0
+    assert 0.2 < hit_mj.mean() < 0.9  # both hits and misses are exercised
+    np.testing.assert_array_equal(hit, hit_mj)
+    p_cam = points_obj[hit] @ T_cam_obj[:3, :3].T + T_cam_obj[:3, 3]
+    np.testing.assert_allclose(np.linalg.norm(p_cam, axis=-1), dist_mj[hit], atol=1e-6)
+    unit = dirs[hit] / np.linalg.norm(dirs[hit], axis=-1, keepdims=True)
+    np.testing.assert_allclose(p_cam, unit * dist_mj[hit][:, None], atol=1e-6)
+    assert np.all(points_obj[~hit] == 0.0) and np.all(np.isfinite(points_obj))
+    # Hits lie on the box surface: inside [0, size] and on one of its faces.
+    p = points_obj[hit]
+    assert np.all(p >= -1e-9) and np.all(p <= size + 1e-9)
+    assert np.all(np.min(np.minimum(np.abs(p), np.abs(p - size)), axis=-1) < 1e-9)
+
+
+def test_ray_triangle_kernel_edge_cases():
+    tri = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 1.0], [0.0, 1.0, 1.0]])
+    o = np.zeros(3)
+    cases = [
+        (o, np.array([0.2, 0.2, 1.0]), True, 1.0),  # inside
+        (o, np.array([0.0, 0.0, 2.0]), True, 0.5),  # on a vertex; t in units of |direction|
+        (o, np.array([0.5, 0.5, 1.0]), True, 1.0),  # on the hypotenuse edge
+        (o, np.array([0.6, 0.6, 1.0]), False, 0.0),  # outside
+        (o, np.array([0.2, 0.2, -1.0]), False, 0.0),  # triangle behind the ray
+        (o, np.array([1.0, 0.0, 0.0]), False, 0.0),  # parallel to the plane
+        (o, np.array([np.nan, 0.0, 1.0]), False, 0.0),  # non-finite
+    ]
+    for origin, direction, hit_ref, t_ref in cases:
+        hit, t = ray_triangle(origin, direction, tri)
+        assert bool(hit) == hit_ref and abs(float(t) - t_ref) < 1e-12, (direction, hit, t)
+
+
+def _depth_image(model, data, K_small, T_cam_obj, shape):
+    H, W = shape
+    depth = np.zeros(shape)
+    for r in range(H):
+        for c in range(W):
+            d = np.array([(c - K_small[0, 2]) / K_small[0, 0], (r - K_small[1, 2]) / K_small[1, 1], 1.0])
+            dist = _mj_ray(model, data, d)
+            depth[r, c] = dist / np.linalg.norm(d) if dist >= 0 else 0.0  # z-depth; 0 = background
+    return depth
+
+
+def test_backproject_depth_nearest_and_bilinear():
+    rng = np.random.default_rng(600)
+    size, T_cam_obj, model, data = _box_scene(rng)
+    K_small = np.array([[90.0, 0.0, 31.5], [0.0, 90.0, 23.5], [0.0, 0.0, 1.0]])  # 64 x 48
+    depth = _depth_image(model, data, K_small, T_cam_obj, (48, 64))
+    assert 0.05 < (depth > 0).mean() < 0.95
+    # Nearest at pixel centres: exactly mj_ray's hits (via backproject_to_box, checked above).
+    rc = np.stack(np.meshgrid(np.arange(48), np.arange(64), indexing="ij"), -1).reshape(-1, 2)
+    rc = rc[rng.choice(len(rc), N_RAYS, replace=False)]
+    centres = rc[:, ::-1].astype(np.float64)
+    pts, valid = backproject_depth(centres, depth, K_small, T_cam_obj)
+    pts, valid = np.asarray(pts), np.asarray(valid)
+    np.testing.assert_array_equal(valid, depth[rc[:, 0], rc[:, 1]] > 0)
+    ref_obj, ref_hit = backproject_to_box(centres, K_small, T_cam_obj, _spec(size).bbox_triangles_obj())
+    np.testing.assert_array_equal(np.asarray(ref_hit), valid)
+    np.testing.assert_allclose(pts[valid], np.asarray(ref_obj)[valid], atol=1e-6)
+    # Off-centre (< 0.5 px): the depth of the nearest pixel along the ray through the point itself.
+    jittered = centres + rng.uniform(-0.49, 0.49, (N_RAYS, 2))
+    pts, valid = backproject_depth(jittered, depth, K_small, T_cam_obj)
+    z = depth[rc[:, 0], rc[:, 1]]
+    ray = np.concatenate([(jittered - K_small[:2, 2]) / K_small[0, 0], np.ones((N_RAYS, 1))], -1)
+    ref = (ray * z[:, None] - T_cam_obj[:3, 3]) @ T_cam_obj[:3, :3]
+    np.testing.assert_array_equal(np.asarray(valid), z > 0)
+    np.testing.assert_allclose(np.asarray(pts)[z > 0], ref[z > 0], atol=1e-12)
+    # Bilinear against scipy's order-1 interpolation, where all four neighbours are valid.
+    points_px = rng.uniform([0, 0], [63, 47], (N_RAYS, 2))
+    pts, valid = backproject_depth(points_px, depth, K_small, T_cam_obj, interpolation="bilinear")
+    pts, valid = np.asarray(pts), np.asarray(valid)
+    c0, r0 = np.floor(points_px[:, 0]).astype(int), np.floor(points_px[:, 1]).astype(int)
+    c1, r1 = np.minimum(c0 + 1, 63), np.minimum(r0 + 1, 47)
+    all4 = (depth[r0, c0] > 0) & (depth[r0, c1] > 0) & (depth[r1, c0] > 0) & (depth[r1, c1] > 0)
+    np.testing.assert_array_equal(valid, all4)
+    z = scipy.ndimage.map_coordinates(depth, [points_px[:, 1], points_px[:, 0]], order=1)
+    ray = np.concatenate([(points_px - K_small[:2, 2]) / K_small[0, 0], np.ones((N_RAYS, 1))], -1)
+    ref = (ray * z[:, None] - T_cam_obj[:3, 3]) @ T_cam_obj[:3, :3]
+    np.testing.assert_allclose(pts[valid], ref[valid], atol=1e-9)
+    # Outside the image, holes, NaN pixels and the depth cap: invalid, finite zeros.
+    odd = np.array([[-1.0, 5.0], [64.2, 3.0], [np.nan, 2.0], [10.0, 1e9]])
+    for interpolation in ("nearest", "bilinear"):
+        p, v = backproject_depth(odd, depth, K_small, T_cam_obj, interpolation=interpolation)
+        assert not np.any(np.asarray(v)) and np.all(np.asarray(p) == 0.0)
+    far = float(np.median(depth[depth > 0]))
+    p, v = backproject_depth(points_px, depth, K_small, T_cam_obj, max_depth=far)
+    d_nearest = depth[np.floor(points_px[:, 1] + 0.5).astype(int), np.floor(points_px[:, 0] + 0.5).astype(int)]
+    np.testing.assert_array_equal(np.asarray(v), (d_nearest > 0) & (d_nearest <= far))
+
+
+# ---------------------------------------------------------------------------------------------
+# float32.
+
+
+def test_float32_runs_without_nan():
+    """With x64 off (the default outside tests), EPnP, RANSAC and back-projection stay finite and
+    accurate enough; run in a subprocess because x64 is process-wide."""
+    script = textwrap.dedent(
+        """
+        import numpy as np, jax
+        from jaxreorient._jax_setup import enable_compilation_cache
+        enable_compilation_cache()
+        assert not jax.config.jax_enable_x64
+        import sys
+        sys.path.insert(0, %r)
+        import test_perception_kernels as T
+        from jaxreorient.perception import epnp, ransac_epnp, backproject_to_box, PoseStatus
+        s = T.make_scene(np.random.default_rng(0), 100, noise_px=1.0, outlier_frac=0.3)
+        R, t = epnp(s["P_pad"], s["uv_pad"], T.K, s["mask"].astype(np.float32))
+        assert R.dtype == np.float32 and np.all(np.isfinite(R)) and np.all(np.isfinite(t))
+        est = ransac_epnp(s["P_pad"], s["uv_pad"], T.K, jax.random.key(0), mask=s["mask"])
+        assert bool(est.ok), PoseStatus(int(est.status))
+        e = float(T.rot_err_deg(est.R, s["R"]))
+        assert e < 0.5, e
+        P, uv, mask, expected = T._bad_case("nan_point")
+        bad = ransac_epnp(P, uv, T.K, jax.random.key(0), mask=mask)
+        assert int(bad.status) == expected
+        assert all(np.all(np.isfinite(np.asarray(x, np.float64))) for x in jax.tree_util.tree_leaves(bad))
+        tri = T._spec(np.array([0.1, 0.2, 0.3])).bbox_triangles_obj()
+        Tco = np.eye(4); Tco[:3, 3] = [-0.05, -0.1, 0.8]
+        p, hit = backproject_to_box(np.array([[511.5, 511.5], [0.0, 0.0]]), T.K, Tco, tri)
+        assert bool(hit[0]) and not bool(hit[1]) and np.all(np.isfinite(p))
+        print("float32 ok", e)
+        """
+        % os.path.dirname(__file__)
+    )
+    env = {k: v for k, v in os.environ.items() if k != "JAX_ENABLE_X64"}
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "float32 ok" in out.stdout

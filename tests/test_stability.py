@@ -1,0 +1,332 @@
+"""Stability by physics (issue 5): placements released onto the table, scored by MuJoCo C and MJX.
+
+MJX on this CPU is slow to compile (seconds per model), so the MJX tests share one compiled
+shape per object: same placements count, same K, same config sizes; only traced values change.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from jaxreorient import stability as st
+from sim.objects import make_object
+from sim.stability_model import STABILITY_BODY, stability_mjcf
+
+SEEDS = [0, 1, 2]
+# Small but long enough for a 45 degree tilt to fall and settle (1.6 s at 4 ms).
+CFG = st.StabilityConfig(samples=4, steps=400)
+
+
+def _seated(spec, R_world_obj: np.ndarray, xy=(0.5, 0.0)) -> np.ndarray:
+    """(4, 4) pose with rotation ``R_world_obj`` whose lowest bounding-box corner touches z = 0."""
+    T = np.eye(4)
+    T[:3, :3] = R_world_obj
+    corners = spec.bbox_corners_obj() @ R_world_obj.T
+    T[:2, 3] = np.asarray(xy) - (R_world_obj @ (0.5 * spec.bbox_size))[:2]
+    T[2, 3] = -corners[:, 2].min()
+    return T
+
+
+def _rot(axis: str, deg: float) -> np.ndarray:
+    return Rotation.from_euler(axis, deg, degrees=True).as_matrix()
+
+
+def _score(name, T, cond, seed, config=CFG, backend="mujoco"):
+    spec = make_object(name).spec
+    placements = st.Placements.from_spec(spec, np.asarray(T), np.asarray(cond))
+    return st.score(stability_mjcf(name), placements, seed, config, backend, body=STABILITY_BODY)
+
+
+def _check_finite(res: st.StabilityResult, B: int, K: int) -> None:
+    assert res.fraction.shape == (B,) and res.stable.shape == (B, K) and res.status.shape == (B, K)
+    assert res.T_world_obj_final.shape == (B, K, 4, 4) and res.T_world_obj_release.shape == (B, K, 4, 4)
+    for a in (res.fraction, res.T_world_obj_final, res.T_world_obj_release):
+        assert np.all(np.isfinite(a))
+    np.testing.assert_allclose(res.fraction, res.stable.mean(axis=1))
+
+
+# ---- physics outcomes (MuJoCo C) ----------------------------------------------------------------
+@pytest.mark.parametrize("seed", SEEDS)
+def test_resting_faces_are_stable(seed):
+    rng = np.random.default_rng(seed)
+    spec = make_object("juice_box").spec
+    M = len(spec.standing_names)
+    T = [spec.resting_pose(m, yaw=rng.uniform(-np.pi, np.pi), xy=rng.uniform(-0.3, 0.3, 2)) for m in range(M)]
+    res = _score("juice_box", T, np.arange(M), seed)
+    _check_finite(res, M, CFG.samples)
+    np.testing.assert_array_equal(res.fraction, 1.0)
+    np.testing.assert_array_equal(res.final_condition, np.repeat(np.arange(M)[:, None], CFG.samples, axis=1))
+    assert np.all(res.status == st.STATUS_SETTLED)
+    # Early termination: resting placements settle long before T.
+    assert 0 < res.steps_run < CFG.steps
+    assert np.all((res.settle_step > 0) & (res.settle_step <= res.steps_run))
+    # They come to rest where they were released (small slip/tilt noise, a few mm of drop).
+    assert np.abs(res.T_world_obj_final[..., :2, 3] - res.T_world_obj_release[..., :2, 3]).max() < 0.02
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_edge_and_corner_balanced_fall(seed):
+    spec = make_object("juice_box").spec
+    R0 = spec.resting_rotation(0, yaw=0.7 * seed)
+    on_edge = _seated(spec, _rot("x", 45.0) @ R0)
+    on_corner = _seated(spec, _rot("y", 35.0) @ _rot("x", 45.0) @ R0)
+    res = _score("juice_box", [on_edge, on_corner], [0, 0], seed)
+    _check_finite(res, 2, CFG.samples)
+    np.testing.assert_array_equal(res.fraction, 0.0)
+    assert np.all(res.final_condition != 0)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_hammer_face_up_is_stable(seed):
+    spec = make_object("hammer").spec
+    T = [spec.resting_pose(0, yaw=0.5 * seed), spec.resting_pose(1, yaw=-0.5 * seed)]
+    res = _score("hammer", T, [0, 1], seed)
+    np.testing.assert_array_equal(res.fraction, 1.0)
+    np.testing.assert_array_equal(res.final_condition, [[0] * CFG.samples, [1] * CFG.samples])
+    # Predicted face up while lying face down: it stays face down, so it is not standing as predicted.
+    res = _score("hammer", T[1:], [0], seed)
+    np.testing.assert_array_equal(res.fraction, 0.0)
+    np.testing.assert_array_equal(res.final_condition, [[1] * CFG.samples])
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_prefilter_is_conservative_and_only_a_shortcut(seed):
+    rng = np.random.default_rng(100 + seed)
+    for name in ("juice_box", "drill"):
+        spec = make_object(name).spec
+        M = len(spec.standing_names)
+        R = Rotation.random(24, random_state=rng).as_matrix()
+        T = [_seated(spec, r, rng.uniform(-0.2, 0.2, 2)) for r in R]
+        T += [spec.resting_pose(m) for m in range(M)]
+        cond = np.concatenate([rng.integers(0, M, 24), (np.arange(M) + 1) % M])
+        fast = _score(name, T, cond, seed)
+        full = _score(name, T, cond, seed, dataclasses.replace(CFG, prefilter=False))
+        decided = fast.status == st.STATUS_PREFILTERED
+        assert decided.any() and not decided.all()
+        assert not full.stable[decided].any()  # physics agrees with every analytic decision
+        # Same release states, same deterministic physics for the rest.
+        np.testing.assert_array_equal(fast.T_world_obj_release, full.T_world_obj_release)
+        np.testing.assert_array_equal(fast.stable, full.stable)
+        assert fast.n_samples_simulated == (~decided).sum()
+        assert fast.n_decided_analytically == decided.all(axis=1).sum()
+        assert full.n_decided_analytically == 0 and np.all(full.status != st.STATUS_PREFILTERED)
+
+
+def test_same_key_same_result():
+    spec = make_object("drill").spec
+    T = [spec.resting_pose(0), _seated(spec, _rot("x", 40.0) @ spec.resting_rotation(0))]
+    a = _score("drill", T, [0, 0], 7)
+    b = _score("drill", T, [0, 0], jax.random.key(7))
+    c = _score("drill", T, [0, 0], 8)
+    np.testing.assert_array_equal(a.T_world_obj_final, b.T_world_obj_final)
+    np.testing.assert_array_equal(a.stable, b.stable)
+    assert not np.array_equal(a.T_world_obj_release, c.T_world_obj_release)
+
+
+def test_noise_model_is_used():
+    spec = make_object("hammer").spec
+    quiet = dataclasses.replace(CFG, noise=st.ReleaseNoise(0.0, 0.0, 0.0, 0.0, 0.0))
+    res = _score("hammer", [spec.resting_pose(0)], [0], 3, quiet)
+    # No noise: every release is the placement itself, re-seated on the table.
+    for k in range(CFG.samples):
+        np.testing.assert_allclose(res.T_world_obj_release[0, k], spec.resting_pose(0), atol=1e-9)
+    loud = dataclasses.replace(CFG, noise=st.ReleaseNoise(slip_std_rad=0.2, height_max_m=0.01))
+    res = _score("hammer", [spec.resting_pose(0)], [0], 3, loud)
+    R = res.T_world_obj_release[0, :, :3, :3]
+    assert np.all(np.abs(R[:, 2, 2]) < np.cos(0.01))  # slip about the handle axis tilts the face
+    # Each release is re-seated: its lowest point (by MuJoCo's kinematics) lies in [0, height_max].
+    lowest = [_lowest_point_mujoco("hammer", T) for T in res.T_world_obj_release[0]]
+    assert np.all((np.array(lowest) > -1e-6) & (np.array(lowest) < 0.01 + 1e-6)), lowest
+    assert np.ptp(lowest) > 1e-3
+
+
+def _lowest_point_mujoco(name: str, T_world_obj: np.ndarray) -> float:
+    """Lowest world z (metres) of the object's boxes (corners) and cylinders (dense rim points)."""
+    import mujoco
+
+    m = mujoco.MjModel.from_xml_string(stability_mjcf(name))
+    d = mujoco.MjData(m)
+    d.qpos[:3] = T_world_obj[:3, 3]
+    d.qpos[3:] = Rotation.from_matrix(T_world_obj[:3, :3]).as_quat(scalar_first=True)
+    mujoco.mj_kinematics(m, d)
+    zs = []
+    for g in range(1, m.ngeom):
+        R, p, s = d.geom_xmat[g].reshape(3, 3), d.geom_xpos[g], m.geom_size[g]
+        if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX:
+            signs = np.array([[i & 1, (i >> 1) & 1, (i >> 2) & 1] for i in range(8)]) * 2 - 1
+            local = signs * s
+        else:
+            a = np.linspace(0, 2 * np.pi, 1441)
+            rim = np.stack([s[0] * np.cos(a), s[0] * np.sin(a), np.zeros_like(a)], axis=1)
+            local = np.concatenate([rim + [0, 0, s[1]], rim - [0, 0, s[1]]])
+        zs.append((local @ R.T + p)[:, 2].min())
+    return float(min(zs))
+
+
+def test_divergence_is_labelled_unstable_never_nan():
+    spec = make_object("juice_box").spec
+    wild = dataclasses.replace(CFG, noise=st.ReleaseNoise(lin_vel_std_mps=1e12, ang_vel_std_radps=1e12))
+    res = _score("juice_box", [spec.resting_pose(0)], [0], 0, wild)
+    _check_finite(res, 1, CFG.samples)
+    assert np.all(res.status == st.STATUS_DIVERGED) and not res.stable.any()
+    assert np.all(res.final_condition == -1)
+
+
+# ---- MJX against MuJoCo C -----------------------------------------------------------------------
+def _mixed_set(name: str, rng: np.random.Generator, n: int = 16):
+    """n placements: resting faces (clearly stable), resting in another condition than predicted
+    (clearly not), and random tilts of up to 60 degrees (either)."""
+    spec = make_object(name).spec
+    M = len(spec.standing_names)
+    T, cond = [], []
+    for i in range(n):
+        kind = i % 4
+        m = int(rng.integers(M))
+        yaw = rng.uniform(-np.pi, np.pi)
+        if kind == 0:
+            T.append(spec.resting_pose(m, yaw=yaw))
+        elif kind == 1:
+            T.append(spec.resting_pose((m + 1) % M, yaw=yaw))
+        else:
+            axis = np.r_[rng.normal(size=2), 0.0]
+            tilt = Rotation.from_rotvec(axis / np.linalg.norm(axis) * np.deg2rad(rng.uniform(0, 60))).as_matrix()
+            T.append(_seated(spec, tilt @ spec.resting_rotation(m, yaw=yaw)))
+        cond.append(m)
+    return T, cond
+
+
+MJX_CFG = st.StabilityConfig(samples=4, steps=400, prefilter=False, mjx_min_batch=64)
+
+
+@pytest.fixture(scope="module")
+def mjx_runs():
+    """Both backends on 2 objects x 16 placements x K=2 (one MJX compile per object)."""
+    out = {}
+    for name, seed in (("juice_box", 0), ("hammer", 1)):
+        rng = np.random.default_rng(seed)
+        T, cond = _mixed_set(name, rng)
+        c = _score(name, T, cond, seed, MJX_CFG, "mujoco")
+        j = _score(name, T, cond, seed, MJX_CFG, "mjx")
+        out[name] = (T, cond, seed, c, j)
+    return out
+
+
+def test_backends_agree_on_labels(mjx_runs):
+    agree, total = 0, 0
+    for name, (_, cond, _, c, j) in mjx_runs.items():
+        assert c.backend == "mujoco" and j.backend == "mjx"
+        _check_finite(j, len(cond), MJX_CFG.samples)
+        np.testing.assert_array_equal(c.T_world_obj_release, j.T_world_obj_release)
+        # Clearly decided placements: resting faces stand, other resting conditions do not, on both.
+        for res in (c, j):
+            np.testing.assert_array_equal(res.fraction[0::4], 1.0, err_msg=f"{name} {res.backend}")
+            np.testing.assert_array_equal(res.fraction[1::4], 0.0, err_msg=f"{name} {res.backend}")
+        agree += int((c.stable == j.stable).sum())
+        total += c.stable.size
+        # Where both settled, they settled in the same pose class and near the same place.
+        both = (c.status == st.STATUS_SETTLED) & (j.status == st.STATUS_SETTLED) & (c.stable == j.stable)
+        assert both.mean() > 0.9
+        np.testing.assert_array_equal(c.final_condition[both], j.final_condition[both])
+    assert agree / total >= 0.99, f"backends agree on {agree}/{total} labels"
+
+
+def test_mjx_early_termination_and_divergence(mjx_runs):
+    T, cond, seed, _, j = mjx_runs["hammer"]
+    assert j.steps_run <= MJX_CFG.steps
+    # Same shapes, new traced noise: no recompile; wild velocities diverge and come back as data.
+    wild = dataclasses.replace(MJX_CFG, noise=st.ReleaseNoise(lin_vel_std_mps=1e12, ang_vel_std_radps=1e12))
+    res = _score("hammer", T, cond, seed, wild, "mjx")
+    _check_finite(res, len(cond), MJX_CFG.samples)
+    assert np.all(res.status == st.STATUS_DIVERGED) and not res.stable.any()
+    assert res.steps_run == MJX_CFG.chunk_steps  # every sample finished (diverged) in the first chunk
+    # Resting faces only (same count): every sample settles, the while loop stops early.
+    spec = make_object("hammer").spec
+    rest = [spec.resting_pose(i % 2, yaw=0.3 * i) for i in range(len(cond))]
+    res = _score("hammer", rest, [i % 2 for i in range(len(cond))], seed, MJX_CFG, "mjx")
+    np.testing.assert_array_equal(res.fraction, 1.0)
+    assert res.steps_run < MJX_CFG.steps
+
+
+# ---- validation ---------------------------------------------------------------------------------
+def _bad_cases():
+    spec = make_object("juice_box").spec
+    T = spec.resting_pose(0)[None]
+    scaled = T.copy()
+    scaled[0, :3, :3] *= 1.01
+    mirrored = T.copy()
+    mirrored[0, :3, 0] *= -1
+    nan = T.copy()
+    nan[0, 0, 3] = np.nan
+    lifted = T.copy()
+    lifted[0, 2, 3] += 0.3
+    bottom = T.copy()
+    bottom[0, 3, 0] = 1.0
+    P = lambda **kw: dataclasses.replace(st.Placements.from_spec(spec, T, np.array([0])), **kw)  # noqa: E731
+    xml = stability_mjcf("juice_box")
+    return [
+        ("shape", dict(placements=P(T_world_obj=T[:, :3])), r"shape \(B, 4, 4\)"),
+        ("empty", dict(placements=P(T_world_obj=np.zeros((0, 4, 4)), expected_condition=np.zeros(0, int))),
+         r"B >= 1"),
+        ("scaled", dict(placements=P(T_world_obj=scaled)), "rigid"),
+        ("mirrored", dict(placements=P(T_world_obj=mirrored)), "rigid"),
+        ("bottom_row", dict(placements=P(T_world_obj=bottom)), "rigid"),
+        ("nan", dict(placements=P(T_world_obj=nan)), "NaN"),
+        ("off_table", dict(placements=P(T_world_obj=lifted)), "rest on the table"),
+        ("cond_range", dict(placements=P(expected_condition=np.array([3]))), r"0\.\.2"),
+        ("cond_shape", dict(placements=P(expected_condition=np.array([0, 1]))), r"shape \(B,\)"),
+        ("cond_float", dict(placements=P(expected_condition=np.array([0.0]))), "integers"),
+        ("axes", dict(placements=P(standing_axes_obj=np.array([[0.0, 0.0, 2.0]]))), "unit"),
+        ("grasp_axis", dict(placements=P(grasp_axis_obj=np.zeros(3))), "grasp_axis_obj"),
+        ("not_placements", dict(placements=T), "Placements"),
+        ("K0", dict(config=st.StabilityConfig(samples=0)), r"samples must be an integer >= 1"),
+        ("chunk", dict(config=st.StabilityConfig(steps=110, chunk_steps=25)), "multiple of chunk_steps"),
+        ("tol", dict(config=st.StabilityConfig(standing_tol_rad=2.0)), "standing_tol_rad"),
+        ("noise", dict(config=st.StabilityConfig(noise=st.ReleaseNoise(tilt_std_rad=float("nan")))), "tilt_std_rad"),
+        ("backend", dict(backend="warp"), "unknown backend 'warp'"),
+        ("key", dict(key_or_seed=1.5), "key_or_seed"),
+        ("body", dict(body="box"), "no body named 'box'"),
+        ("no_plane", dict(model=xml.replace('type="plane"', 'type="box"').replace('size="0 0 0.05"', 'size="1 1 0.05"')),
+         "plane"),
+        ("xml", dict(model="<mujoco><bad"), "could not compile"),
+        ("model_type", dict(model=42), "MJCF text or a mujoco.MjModel"),
+    ]
+
+
+@pytest.mark.parametrize("case", _bad_cases(), ids=lambda c: c[0])
+def test_bad_input_raises_value_error(case):
+    _, kw, match = case
+    spec = make_object("juice_box").spec
+    args = dict(model=stability_mjcf("juice_box"),
+                placements=st.Placements.from_spec(spec, spec.resting_pose(0)[None], np.array([0])),
+                key_or_seed=0, config=CFG, backend="mujoco", body=STABILITY_BODY)
+    args.update(kw)
+    with pytest.raises(ValueError, match=match):
+        st.score(args.pop("model"), args.pop("placements"), args.pop("key_or_seed"), args.pop("config"),
+                 args.pop("backend"), **args)
+
+
+def test_model_object_is_not_modified():
+    import mujoco
+
+    m = mujoco.MjModel.from_xml_string(stability_mjcf("hammer"))
+    before = (m.opt.timestep, m.opt.iterations, int(m.opt.disableflags))
+    spec = make_object("hammer").spec
+    res = st.score(m, st.Placements.from_spec(spec, spec.resting_pose(0)[None], np.array([0])), 0, CFG, "mujoco")
+    assert res.fraction[0] == 1.0
+    assert (m.opt.timestep, m.opt.iterations, int(m.opt.disableflags)) == before
+
+
+def test_stability_mjcf():
+    import mujoco
+
+    for name in ("juice_box", "chair", "clothes_stand", "drill", "hammer", "watering_can"):
+        m = mujoco.MjModel.from_xml_string(stability_mjcf(name))
+        assert m.nbody == 2 and m.nq == 7 and m.ngeom == 1 + len(make_object(name).geoms)
+        np.testing.assert_allclose(m.body_mass[1], make_object(name).mass)
+    with pytest.raises(ValueError, match="unknown object"):
+        stability_mjcf("teapot")
