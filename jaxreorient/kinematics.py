@@ -538,6 +538,9 @@ def _solve_target(arm: Arm, T_target, seeds, config: IKConfig):
     dtype = T_target.dtype
     w = jnp.concatenate([jnp.ones(3, dtype), jnp.full(3, config.rot_weight, dtype) ** 2])
 
+    # Keeps the damped normal equations positive definite in the working precision.
+    damping_floor = max(1e-12, 100 * float(jnp.finfo(dtype).eps))
+
     def within_tol(e):
         return (jnp.sum(e[:3] ** 2) <= config.pos_tol**2) & (jnp.sum(e[3:] ** 2) <= config.rot_tol**2)
 
@@ -550,14 +553,17 @@ def _solve_target(arm: Arm, T_target, seeds, config: IKConfig):
         accept = cost_try < cost  # never NaN: the target and q_try are finite
         pick = lambda a, b: jnp.where(accept, a, b)  # noqa: E731
         q, e, J, cost = pick(q_try, q), pick(e_try, e), pick(J_try, J), pick(cost_try, cost)
-        lam = jnp.clip(jnp.where(accept, lam / config.damping_factor, lam * config.damping_factor), 1e-9, 1e6)
+        lam = jnp.clip(jnp.where(accept, lam / config.damping_factor, lam * config.damping_factor), 1e-6, 1e6)
         n_in = jnp.where(within_tol(e), n_in + 1, 0)
+        # Damping proportional to the error (Levenberg-Marquardt after Sugihara 2011): robust far
+        # from the target, Gauss-Newton (quadratic convergence) close to it.
+        mu = lam * cost / (cost + KAPPA) + damping_floor
         # Joint limits: a step past a limit is projected back onto the allowed arc (for a hinge
         # possibly onto the far limit, the short way round the circle); joints that end up
         # clamped are held and the step is re-solved over the others, so the arm slides along
         # the limit instead of stalling on it.
-        _, held = _project_limits(q + _lm_step(J, e, w, lam, config.max_step), lo, hi, arm.is_slide)
-        q_try, _ = _project_limits(q + _lm_step(J * ~held, e, w, lam, config.max_step), lo, hi, arm.is_slide)
+        _, held = _project_limits(q + _lm_step(J, e, w, mu, config.max_step), lo, hi, arm.is_slide)
+        q_try, _ = _project_limits(q + _lm_step(J * ~held, e, w, mu, config.max_step), lo, hi, arm.is_slide)
         return q, e, J, cost, q_try, lam, n_in
 
     step_all = jax.vmap(seed_step)

@@ -101,6 +101,10 @@ class PlannerConfig:
     """Largest change of one joint between consecutive waypoints, radians."""
     table_margin_m: float = 0.01
     """Joint anchors must stay this far above the table, metres."""
+    static_levels: int | None = None
+    """Halving levels evaluated at once (static: it sizes the compiled program). None: the fewest
+    that cover |A| <= pi for this eps and halving, which change with them; a sweep over eps and
+    halving sets one count covering every setting so that it compiles once (checked to cover)."""
 
     def __post_init__(self) -> None:
         for name in ("approach_m", "lift_min_m", "air_clearance_m", "place_clearance_m", "max_lift_m",
@@ -113,6 +117,12 @@ class PlannerConfig:
         if self.max_lift_m < self.lift_min_m:
             raise ValueError(f"max_lift_m {self.max_lift_m} is below lift_min_m {self.lift_min_m}")
         self.ik.validate()
+        if self.static_levels is not None:
+            needed = max(1, num_levels(np.pi, self.search.eps_rad, self.search.halving))
+            if isinstance(self.static_levels, bool) or int(self.static_levels) != self.static_levels or self.static_levels < needed:
+                raise ValueError(f"static_levels must be an integer >= {needed} (the levels eps "
+                                 f"{np.degrees(self.search.eps_rad):.3g} deg and halving {self.search.halving} "
+                                 f"need), got {self.static_levels!r}")
 
     @property
     def num_waypoints(self) -> int:
@@ -120,7 +130,9 @@ class PlannerConfig:
 
     @property
     def levels(self) -> int:
-        """Halving levels evaluated (the most the loop can visit for |A| <= pi)."""
+        """Halving levels evaluated: ``static_levels`` if set, else the most the loop can visit for |A| <= pi."""
+        if self.static_levels is not None:
+            return int(self.static_levels)
         return max(1, num_levels(np.pi, self.search.eps_rad, self.search.halving))
 
     def _traced(self) -> dict[str, Any]:

@@ -3,8 +3,8 @@
 Only the object (a free body whose frame is the object frame) and the table top as a plane at
 z = 0: MJX collides primitives with a plane but not cylinders with boxes, and a batch of
 thousands of rollouts should carry no arm, camera or textures. Solver settings (iterations,
-timestep, eulerdamp) are applied by ``jaxreorient.stability`` from its config, so the XML keeps
-MuJoCo's defaults apart from the contact model, which matches :mod:`sim.scene`.
+timestep, eulerdamp) are applied by ``jaxreorient.stability`` from its config; friction and
+masses are the scene's (:mod:`sim.scene`), the integrator and friction cone MuJoCo's defaults.
 """
 
 from __future__ import annotations
@@ -27,13 +27,15 @@ def stability_mjcf(name: str, timestep: float = 0.004) -> str:
         raise ValueError(f"timestep must be positive seconds, got {timestep!r}")
     obj = make_object(name)  # raises ValueError on an unknown name
     geoms = "\n".join("      " + g.xml("object", obj.friction) for g in obj.geoms)
-    # The scene's friction cone (sim/scene.py) and the table's friction, but the Euler integrator:
-    # with implicitfast, an elliptic cone and the 4 solver iterations a batch of rollouts uses,
-    # MuJoCo C 4.0 diverged on a juice box settling on its base (Euler did not; a free body has no
-    # velocity-dependent forces for implicitfast to treat anyway).
+    # MuJoCo's default integrator settings, not the scene's (implicitfast, elliptic cone, impratio
+    # 10; sim/scene.py), for two measured reasons: with implicitfast, an elliptic cone and the 4
+    # solver iterations a batch of rollouts uses, MuJoCo C diverged on a juice box settling on its
+    # base (Euler did not; a free body has no velocity-dependent forces for implicitfast anyway);
+    # and at impratio 10 MJX and MuJoCo C disagreed on borderline tip-overs (a drill tipped in
+    # MJX where C held it upright) while the pyramidal cone at impratio 1 agreed on all of them.
     return f"""<mujoco model="stability_{obj.name}">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="{timestep}" integrator="Euler" cone="elliptic" impratio="10"/>
+  <option timestep="{timestep}" integrator="Euler" cone="pyramidal"/>
   <asset>
     <material name="object" rgba="{' '.join(f'{c:.3g}' for c in obj.rgba_hint)} 1"/>
     <material name="table" rgba="0.72 0.66 0.58 1"/>

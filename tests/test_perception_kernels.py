@@ -212,7 +212,11 @@ def _hundred_seeds():
 
 
 def test_ransac_hundred_seeds_noisy_no_worse_than_opencv():
-    """1 px noise, 30-50% outliers, 100 seeds in one batched call (mask pads each set to NPAD)."""
+    """1 px noise, 30-50% outliers, 100 seeds in one batched call (mask pads each set to NPAD).
+
+    Both our defaults (EPnP on the inliers plus one re-fit on the re-scored inliers) and the
+    LM-refined estimate must be at least as accurate as OpenCV; OpenCV's own options are its
+    defaults (EPnP on the RANSAC inliers)."""
     scenes = _hundred_seeds()
     stack = lambda k: np.stack([s[k] for s in scenes])
     R_true = stack("R")
@@ -226,11 +230,11 @@ def test_ransac_hundred_seeds_noisy_no_worse_than_opencv():
         assert np.all(np.asarray(est.ok))
         err = rot_err_deg(est.R, R_true)
         true_inl, got = stack("inlier_pad"), np.asarray(est.inliers)
-        recall = (got & true_inl).sum() / true_inl.sum()
-        assert recall > 0.95, recall
+        assert (got & true_inl).sum() / true_inl.sum() > 0.93  # 2.5 px keeps 95.6% of 1 px noise
+        assert (got & ~true_inl).sum() / got.sum() < 0.01
         assert not np.any(got & ~stack("mask"))
         rows.append((f"ours, refine={refine}", err))
-        assert np.median(err) <= np.median(err_cv), (np.median(err), np.median(err_cv))
+        assert np.median(err) <= np.median(err_cv), (refine, np.median(err), np.median(err_cv))
     print("\nrotation error over 100 seeds (deg): median / 90th percentile / max")
     for name, e in rows:
         print(f"  {name:32s} {np.median(e):.4f} / {np.percentile(e, 90):.4f} / {e.max():.4f}")
@@ -300,21 +304,40 @@ def test_ransac_stops_by_confidence_and_caps_at_max_iters():
     assert consensus._cache_size() == before
 
 
-def test_ransac_batch_equals_single_problems_and_keys_are_reproducible():
-    scenes = [make_scene(np.random.default_rng(400 + i), 70, noise_px=1.0, outlier_frac=0.3) for i in range(B_SEEDS)]
-    stack = lambda k: np.stack([s[k] for s in scenes])
+def test_ransac_mixed_batch_equals_single_problems_and_is_reproducible():
+    """Bad problems in a batch get their status without disturbing the good ones, and each
+    problem's result equals a single call with the same key."""
+    names = ["too_few", "none", "collinear", "coincident", "nan_point", "inf_pixel", "all_outliers"]
+    bad = [_bad_case(name) for name in names]
+    good = [make_scene(np.random.default_rng(400 + i), 70, noise_px=1.0, outlier_frac=0.3) for i in range(B_SEEDS - len(bad))]
+    P = np.stack([b[0] for b in bad] + [g["P_pad"] for g in good])
+    uv = np.stack([b[1] for b in bad] + [g["uv_pad"] for g in good])
+    mask = np.stack([b[2] for b in bad] + [g["mask"] for g in good])
     keys = jax.random.split(jax.random.key(5), B_SEEDS)
-    est = ransac_epnp(stack("P_pad"), stack("uv_pad"), K, keys, mask=stack("mask"))
-    for i in (0, 57):
-        one = ransac_epnp(scenes[i]["P_pad"], scenes[i]["uv_pad"], K, keys[i], mask=scenes[i]["mask"])
+    est = ransac_epnp(P, uv, K, keys, mask=mask)
+    status = np.asarray(est.status)
+    np.testing.assert_array_equal(status[: len(bad)], [b[3] for b in bad])
+    assert np.all(status[len(bad) :] == PoseStatus.OK)
+    errs = rot_err_deg(np.asarray(est.R)[len(bad) :], np.stack([g["R"] for g in good]))
+    assert np.max(errs) < 1.0
+    for leaf in jax.tree_util.tree_leaves(est):
+        assert np.all(np.isfinite(np.asarray(leaf, np.float64)))
+    for i in (2, 4, 57):
+        one = ransac_epnp(P[i], uv[i], K, keys[i], mask=mask[i])
         np.testing.assert_allclose(np.asarray(est.R[i]), np.asarray(one.R), atol=1e-10)
         np.testing.assert_array_equal(np.asarray(est.inliers[i]), np.asarray(one.inliers))
-    again = ransac_epnp(stack("P_pad"), stack("uv_pad"), K, keys, mask=stack("mask"))
+        assert int(est.status[i]) == int(one.status)
+    again = ransac_epnp(P, uv, K, keys, mask=mask)
     np.testing.assert_array_equal(np.asarray(again.R), np.asarray(est.R))
 
 
+def _sq_reproj(R, t, s):
+    return float(np.sum((project(s["P"], np.asarray(R), np.asarray(t)) - s["uv"]) ** 2))
+
+
 def test_refine_pose_matches_opencv_refine_lm():
-    """Batched LM from perturbed starts against OpenCV's solvePnPRefineLM from the same starts."""
+    """Batched LM from perturbed starts against OpenCV's solvePnPRefineLM from the same starts:
+    the same minimum (at least as low a cost, poses within 1e-4 deg / 1e-6 m)."""
     rng = np.random.default_rng(13)
     scenes = [make_scene(rng, int(rng.integers(20, NPAD + 1)), noise_px=1.0) for _ in range(B_SEEDS)]
     R0 = np.stack([s["R"] @ Rotation.from_rotvec(rng.normal(0, 0.01, 3)).as_matrix() for s in scenes])
@@ -325,7 +348,8 @@ def test_refine_pose_matches_opencv_refine_lm():
         s = scenes[i]
         rvec, tvec = cv2.solvePnPRefineLM(s["P"], s["uv"], K, None, cv2.Rodrigues(R0[i])[0], t0[i].reshape(3, 1).copy())
         R_cv, t_cv = cv_pose(rvec, tvec)
-        assert float(rot_err_deg(R[i], R_cv)) < 1e-5 and np.abs(np.asarray(t[i]) - t_cv).max() < 1e-7
+        assert _sq_reproj(R[i], t[i], s) <= _sq_reproj(R_cv, t_cv, s) * (1 + 1e-9)
+        assert float(rot_err_deg(R[i], R_cv)) < 1e-4 and np.abs(np.asarray(t[i]) - t_cv).max() < 1e-6
 
 
 def test_pose_estimate_is_a_pytree_and_config_validates():
@@ -335,7 +359,11 @@ def test_pose_estimate_is_a_pytree_and_config_validates():
     assert isinstance(jax.tree_util.tree_unflatten(treedef, leaves), PoseEstimate) and len(leaves) == 8
     with pytest.raises(Exception):
         est.ok = False  # frozen
-    for bad in (dict(inlier_px=-1.0), dict(confidence=1.0), dict(max_iters=0), dict(sample_size=3), dict(batch=2.5)):
+    bad_configs = (
+        dict(inlier_px=-1.0), dict(confidence=1.0), dict(max_iters=0), dict(sample_size=3), dict(batch=2.5),
+        dict(refits=-1), dict(refine=1), dict(min_correspondences=3),
+    )
+    for bad in bad_configs:
         with pytest.raises(ValueError):
             RansacConfig(**bad)
 
@@ -514,36 +542,42 @@ def test_backproject_depth_nearest_and_bilinear():
 
 
 def test_float32_runs_without_nan():
-    """With x64 off (the default outside tests), EPnP, RANSAC and back-projection stay finite and
-    accurate enough; run in a subprocess because x64 is process-wide."""
+    """With x64 off (JAX's default, and the library's outside tests), EPnP, RANSAC and the
+    back-projection stay finite and accurate; a subprocess, since x64 is process-wide."""
     script = textwrap.dedent(
         """
         import numpy as np, jax
-        from jaxreorient._jax_setup import enable_compilation_cache
-        enable_compilation_cache()
         assert not jax.config.jax_enable_x64
-        import sys
-        sys.path.insert(0, %r)
-        import test_perception_kernels as T
-        from jaxreorient.perception import epnp, ransac_epnp, backproject_to_box, PoseStatus
-        s = T.make_scene(np.random.default_rng(0), 100, noise_px=1.0, outlier_frac=0.3)
-        R, t = epnp(s["P_pad"], s["uv_pad"], T.K, s["mask"].astype(np.float32))
-        assert R.dtype == np.float32 and np.all(np.isfinite(R)) and np.all(np.isfinite(t))
-        est = ransac_epnp(s["P_pad"], s["uv_pad"], T.K, jax.random.key(0), mask=s["mask"])
-        assert bool(est.ok), PoseStatus(int(est.status))
-        e = float(T.rot_err_deg(est.R, s["R"]))
-        assert e < 0.5, e
-        P, uv, mask, expected = T._bad_case("nan_point")
-        bad = ransac_epnp(P, uv, T.K, jax.random.key(0), mask=mask)
-        assert int(bad.status) == expected
+        from jaxreorient.perception import PoseStatus, backproject_to_box, epnp, ransac_epnp
+        from scipy.spatial.transform import Rotation
+        K = np.array([[1600.0, 0, 511.5], [0, 1600.0, 511.5], [0, 0, 1]])
+        rng = np.random.default_rng(0)
+        R = Rotation.random(random_state=rng).as_matrix()
+        t = np.array([0.02, -0.03, 0.9]) - R @ np.full(3, 0.1)
+        P = rng.uniform(0, 0.2, (128, 3))
+        X = P @ R.T + t
+        uv = X[:, :2] / X[:, 2:] * 1600 + 511.5 + rng.normal(0, 1.0, (128, 2))
+        uv[:40] = rng.uniform(0, 1023, (40, 2))
+        mask = np.arange(128) < 110
+        rot_err = lambda Ra: np.degrees(Rotation.from_matrix(R.T @ np.asarray(Ra, np.float64)).magnitude())
+        R_e, t_e = epnp(P[40:], uv[40:], K)
+        assert R_e.dtype == np.float32 and rot_err(R_e) < 0.5, rot_err(R_e)
+        est = ransac_epnp(P, uv, K, jax.random.key(0), mask=mask)
+        assert bool(est.ok) and rot_err(est.R) < 0.5, (PoseStatus(int(est.status)), rot_err(est.R))
+        P_bad, uv_bad = P.copy(), uv.copy()
+        P_bad[50, 1], uv_bad[60, 0] = np.nan, np.inf
+        bad = ransac_epnp(P_bad, uv_bad, K, jax.random.key(0), mask=mask)
+        assert int(bad.status) == PoseStatus.NON_FINITE_INPUT
         assert all(np.all(np.isfinite(np.asarray(x, np.float64))) for x in jax.tree_util.tree_leaves(bad))
-        tri = T._spec(np.array([0.1, 0.2, 0.3])).bbox_triangles_obj()
-        Tco = np.eye(4); Tco[:3, 3] = [-0.05, -0.1, 0.8]
-        p, hit = backproject_to_box(np.array([[511.5, 511.5], [0.0, 0.0]]), T.K, Tco, tri)
-        assert bool(hit[0]) and not bool(hit[1]) and np.all(np.isfinite(p))
-        print("float32 ok", e)
+        line = np.stack([np.linspace(0, 0.2, 128)] * 3, -1)
+        col = ransac_epnp(line, uv, K, jax.random.key(0), mask=mask)
+        assert int(col.status) == PoseStatus.DEGENERATE and np.all(np.isfinite(np.asarray(col.R)))
+        tri = np.array([[[0, 0, 0], [1, 0, 0], [0, 1, 0]]], np.float64) * 0.2
+        T = np.eye(4); T[:3, 3] = [-0.05, -0.05, 0.8]
+        p, hit = backproject_to_box(np.array([[511.5, 511.5], [0.0, 0.0], [np.nan, 1.0]]), K, T, tri)
+        assert bool(hit[0]) and not bool(hit[1]) and not bool(hit[2]) and np.all(np.isfinite(p))
+        print("float32 ok", rot_err(est.R))
         """
-        % os.path.dirname(__file__)
     )
     env = {k: v for k, v in os.environ.items() if k != "JAX_ENABLE_X64"}
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=300)

@@ -203,22 +203,17 @@ def _mixed_set(name: str, rng: np.random.Generator, n: int = 16):
 MJX_CFG = st.StabilityConfig(samples=4, steps=400, prefilter=False, mjx_min_batch=64)
 
 
-@pytest.fixture(scope="module")
-def mjx_runs():
-    """Both backends on 2 objects x 16 placements x K=2 (one MJX compile per object)."""
-    out = {}
-    for name, seed in (("juice_box", 0), ("hammer", 1)):
-        rng = np.random.default_rng(seed)
-        T, cond = _mixed_set(name, rng)
+MJX_OBJECTS = ("juice_box", "drill")
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_backends_agree_on_labels(seed):
+    """Both backends on 2 objects x 16 placements x K=4: one MJX compile per object for all seeds."""
+    agree, total = 0, 0
+    for name in MJX_OBJECTS:
+        T, cond = _mixed_set(name, np.random.default_rng(seed))
         c = _score(name, T, cond, seed, MJX_CFG, "mujoco")
         j = _score(name, T, cond, seed, MJX_CFG, "mjx")
-        out[name] = (T, cond, seed, c, j)
-    return out
-
-
-def test_backends_agree_on_labels(mjx_runs):
-    agree, total = 0, 0
-    for name, (_, cond, _, c, j) in mjx_runs.items():
         assert c.backend == "mujoco" and j.backend == "mjx"
         _check_finite(j, len(cond), MJX_CFG.samples)
         np.testing.assert_array_equal(c.T_world_obj_release, j.T_world_obj_release)
@@ -228,28 +223,30 @@ def test_backends_agree_on_labels(mjx_runs):
             np.testing.assert_array_equal(res.fraction[1::4], 0.0, err_msg=f"{name} {res.backend}")
         agree += int((c.stable == j.stable).sum())
         total += c.stable.size
-        # Where both settled, they settled in the same pose class and near the same place.
+        # Where both settled with the same label, they settled in the same condition of S.
         both = (c.status == st.STATUS_SETTLED) & (j.status == st.STATUS_SETTLED) & (c.stable == j.stable)
         assert both.mean() > 0.9
         np.testing.assert_array_equal(c.final_condition[both], j.final_condition[both])
     assert agree / total >= 0.99, f"backends agree on {agree}/{total} labels"
 
 
-def test_mjx_early_termination_and_divergence(mjx_runs):
-    T, cond, seed, _, j = mjx_runs["hammer"]
-    assert j.steps_run <= MJX_CFG.steps
-    # Same shapes, new traced noise: no recompile; wild velocities diverge and come back as data.
+def test_mjx_early_termination_and_divergence():
+    name = "drill"
+    T, cond = _mixed_set(name, np.random.default_rng(0))
+    # Same shapes as above, new traced noise: no recompile; wild velocities diverge, come back as data.
     wild = dataclasses.replace(MJX_CFG, noise=st.ReleaseNoise(lin_vel_std_mps=1e12, ang_vel_std_radps=1e12))
-    res = _score("hammer", T, cond, seed, wild, "mjx")
+    res = _score(name, T, cond, 0, wild, "mjx")
     _check_finite(res, len(cond), MJX_CFG.samples)
     assert np.all(res.status == st.STATUS_DIVERGED) and not res.stable.any()
     assert res.steps_run == MJX_CFG.chunk_steps  # every sample finished (diverged) in the first chunk
-    # Resting faces only (same count): every sample settles, the while loop stops early.
-    spec = make_object("hammer").spec
-    rest = [spec.resting_pose(i % 2, yaw=0.3 * i) for i in range(len(cond))]
-    res = _score("hammer", rest, [i % 2 for i in range(len(cond))], seed, MJX_CFG, "mjx")
+    # Resting faces only (same count): every sample settles and the while loop stops early.
+    spec = make_object(name).spec
+    M = len(spec.standing_names)
+    rest = [spec.resting_pose(i % M, yaw=0.3 * i) for i in range(len(cond))]
+    res = _score(name, rest, [i % M for i in range(len(cond))], 0, MJX_CFG, "mjx")
     np.testing.assert_array_equal(res.fraction, 1.0)
-    assert res.steps_run < MJX_CFG.steps
+    assert 0 < res.steps_run < MJX_CFG.steps
+    assert np.all((res.settle_step > 0) & (res.settle_step <= res.steps_run))
 
 
 # ---- validation ---------------------------------------------------------------------------------

@@ -12,6 +12,7 @@ import dataclasses
 import json
 import os
 import zipfile
+import zlib
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
@@ -149,7 +150,8 @@ class Database:
         """Read a database written by :meth:`save`, checking format, version, shapes and object."""
         path = Path(path)
         try:
-            with np.load(path, allow_pickle=False) as z:
+            # Our own handle: np.load leaks its file when the archive is truncated.
+            with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:
                 files = set(z.files)
                 missing = sorted({"meta", *_ARRAYS, *_VIEW_ARRAYS} - files)
                 if missing:
@@ -158,7 +160,7 @@ class Database:
                 arrays = {name: z[name] for name in (*_ARRAYS, *_VIEW_ARRAYS)}
         except FileNotFoundError:
             raise
-        except (zipfile.BadZipFile, EOFError, OSError, KeyError, json.JSONDecodeError, UnicodeDecodeError) as e:
+        except (zipfile.BadZipFile, zlib.error, EOFError, OSError, KeyError, json.JSONDecodeError, UnicodeDecodeError) as e:
             raise ValueError(f"{path}: truncated or corrupted database file ({type(e).__name__}: {e})") from e
         except ValueError as e:
             if str(e).startswith(str(path)):
@@ -231,13 +233,17 @@ def build_database(
             raise ValueError(f"view {v}: T_cam_obj must be a finite (4, 4) matrix")
         points_px, descriptors = detect_orb(rgb, orb, view.mask)
         if len(points_px):
+            # Pad to one size so every view reuses the same compiled back-projection.
+            n = len(points_px)
+            padded = np.full((max(n, int(orb.num_features)), 2), np.nan, np.float32)
+            padded[:n] = points_px
             if backproject == "bbox":
-                p, ok = backproject_to_box(jnp.asarray(points_px), jnp.asarray(K), jnp.asarray(T), triangles)
+                p, ok = backproject_to_box(jnp.asarray(padded), jnp.asarray(K), jnp.asarray(T), triangles)
             else:
                 if view.depth is None:
                     raise ValueError(f"view {v} has no depth image, needed for backproject='depth'")
-                p, ok = backproject_depth(jnp.asarray(points_px), jnp.asarray(view.depth), jnp.asarray(K), jnp.asarray(T))
-            p, ok = np.asarray(p), np.asarray(ok, bool)
+                p, ok = backproject_depth(jnp.asarray(padded), jnp.asarray(view.depth), jnp.asarray(K), jnp.asarray(T))
+            p, ok = np.asarray(p)[:n], np.asarray(ok, bool)[:n]
             desc.append(descriptors[ok])
             px.append(points_px[ok])
             pobj.append(p[ok].astype(np.float32))

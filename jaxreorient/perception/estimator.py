@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import time
 
+import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -27,6 +28,13 @@ class EstimatorConfig:
     """Descriptor matching (FLANN LSH by default)."""
     ransac: RansacConfig = RansacConfig()
     """EPnP-in-RANSAC (paper: 1000 iterations, 2.5 px, 0.95 confidence, 12 correspondences)."""
+    coarse_views: int = 4
+    """Coarse-to-fine matching: vote for the ``coarse_views`` database views that share the most
+    features with the image (against a per-view subsample of the database), then match the image
+    against those views alone, with the ratio test applied per view. 0 matches against the whole
+    database at once, as the paper does (slower: every database descriptor is a candidate)."""
+    coarse_per_view: int = 96
+    """Descriptors per view in the coarse (voting) index."""
     max_correspondences: int = 1024
     """Correspondences are padded (or cut, keeping the best matches) to this many, so one
     compiled RANSAC serves every frame."""
@@ -34,6 +42,8 @@ class EstimatorConfig:
     """Seed of the RANSAC key when none is passed."""
 
     def __post_init__(self) -> None:
+        if int(self.coarse_views) < 0 or int(self.coarse_per_view) < 1:
+            raise ValueError(f"coarse_views must be >= 0 and coarse_per_view >= 1, got {self.coarse_views}, {self.coarse_per_view}")
         if int(self.max_correspondences) < 12:
             raise ValueError(f"max_correspondences must be >= 12, got {self.max_correspondences!r}")
 
@@ -73,15 +83,57 @@ class PoseEstimator:
     def __init__(self, database: Database, config: EstimatorConfig | None = None):
         self.database = database
         self.config = config if config is not None else EstimatorConfig()
-        self.index = DescriptorIndex(database.descriptors, self.config.match)
         self._calls = 0
+        cfg = self.config
+        if cfg.coarse_views == 0:
+            self.index = DescriptorIndex(database.descriptors, cfg.match)
+        else:
+            # Coarse index: an even subsample of every view; fine matching runs per view (exact Hamming).
+            V = len(database.T_cam_obj_views)
+            order = np.argsort(database.view_index, kind="stable")
+            starts = np.searchsorted(database.view_index[order], np.arange(V + 1))
+            self._view_entries = [order[starts[v]:starts[v + 1]] for v in range(V)]
+            picks = [e[np.linspace(0, len(e) - 1, min(len(e), cfg.coarse_per_view)).astype(int)] if len(e) else e
+                     for e in self._view_entries]
+            self._coarse_entries = np.concatenate(picks) if picks else np.zeros(0, np.int64)
+            self.index = DescriptorIndex(database.descriptors[self._coarse_entries], cfg.match)
+            self._bf = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=False)
+
+    def _match(self, desc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Query indices and database indices of the accepted matches."""
+        cfg = self.config
+        db = self.database
+        if cfg.coarse_views == 0:
+            return match_descriptors(self.index, desc, db.points_obj, cfg.match)
+        if len(desc) == 0 or len(self._coarse_entries) == 0:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        nn, dist = self.index.knn(desc, 1)
+        good = (nn[:, 0] >= 0) & (dist[:, 0] <= cfg.match.max_distance)
+        votes = np.bincount(db.view_index[self._coarse_entries[nn[good, 0]]], minlength=len(db.T_cam_obj_views))
+        top = np.argsort(-votes, kind="stable")[: cfg.coarse_views]
+        top = top[votes[top] > 0]
+        best_d = np.full(len(desc), np.inf)
+        best_db = np.full(len(desc), -1, np.int64)
+        for v in top:
+            entries = self._view_entries[v]
+            if len(entries) < 2:
+                continue
+            for q, row in enumerate(self._bf.knnMatch(desc, db.descriptors[entries], k=2)):
+                if len(row) < 2:
+                    continue
+                m, m2 = row
+                if m.distance <= cfg.match.max_distance and m.distance < cfg.match.ratio * m2.distance and m.distance < best_d[q]:
+                    best_d[q] = m.distance
+                    best_db[q] = entries[m.trainIdx]
+        q_idx = np.flatnonzero(best_db >= 0)
+        return q_idx, best_db[q_idx]
 
     def _correspondences(self, image: np.ndarray):
         cfg = self.config
         t0 = time.perf_counter()
         points_px, desc = detect_orb(image, cfg.orb)
         t1 = time.perf_counter()
-        q_idx, db_idx = match_descriptors(self.index, desc, self.database.points_obj, cfg.match)
+        q_idx, db_idx = self._match(desc)
         t2 = time.perf_counter()
         N = int(cfg.max_correspondences)
         if len(q_idx) > N:  # keep the N closest descriptor matches

@@ -1,0 +1,176 @@
+"""The feature database and the pose estimator end to end on rendered images, against the true pose
+and against OpenCV's own projection; database files against truncation, corruption and foreign data."""
+
+from __future__ import annotations
+
+import json
+import zipfile
+
+import cv2
+import numpy as np
+import pytest
+
+from jaxreorient.geometry import geodesic_angle
+from jaxreorient.perception.database import Database
+from jaxreorient.perception.estimator import EstimatorConfig, PoseEstimator
+from jaxreorient.perception.features import MatchConfig, OrbConfig
+from sim import OBJECT_NAMES, CameraConfig, SimWorld
+from sim.experiments import get_database
+
+CAM = CameraConfig(width=448, height=448)
+
+
+@pytest.fixture(scope="module")
+def databases(tmp_path_factory):
+    """Small databases (45-degree yaw steps) back-projected onto the true surface (depth)."""
+    root = tmp_path_factory.mktemp("dbs")
+    return {name: get_database(name, CAM, yaw_step_deg=45.0, backproject="depth", path=root / f"{name}.npz",
+                               progress=False)
+            for name in OBJECT_NAMES}
+
+
+@pytest.fixture(scope="module")
+def bbox_databases(tmp_path_factory):
+    """The paper's databases: keypoints back-projected onto the bounding box (Moller-Trumbore)."""
+    root = tmp_path_factory.mktemp("bbox_dbs")
+    return {name: get_database(name, CAM, yaw_step_deg=45.0, backproject="bbox", path=root / f"{name}.npz",
+                               progress=False)
+            for name in ("juice_box", "drill", "hammer")}
+
+
+def _noisy(rgb: np.ndarray, rng: np.random.Generator, sigma: float = 3.0) -> np.ndarray:
+    """Sensor noise so the test image is never a database image."""
+    return np.clip(rgb.astype(np.float64) + rng.normal(0, sigma, rgb.shape), 0, 255).astype(np.uint8)
+
+
+@pytest.mark.parametrize("name", OBJECT_NAMES)
+def test_nominal_pose_within_3_degrees_for_every_object(databases, bbox_databases, name):
+    rng = np.random.default_rng(1)
+    with SimWorld(name, camera=CAM) as world:
+        # The nominal orientation, moved 3 cm on the table so the image differs from the database's.
+        T = world.spec.T_world_obj_nominal.copy()
+        T[:2, 3] += [0.03, 0.02]
+        world.set_object_pose(T)
+        frame = world.render(depth=False, segmentation=False)
+        img = _noisy(frame.rgb, rng)
+        T_cam_obj = np.linalg.inv(frame.T_world_cam) @ T
+        for dbs in (databases, bbox_databases):
+            if name not in dbs:
+                continue
+            est = PoseEstimator(dbs[name]).estimate(img, frame.K)
+            assert est.ok, est.status
+            err_deg = np.degrees(float(geodesic_angle(est.R, T_cam_obj[:3, :3])))
+            assert err_deg < 3.0, f"{name} ({dbs[name].backproject}): {err_deg:.2f} deg"
+            assert np.linalg.norm(est.t - T_cam_obj[:3, 3]) < 0.02
+            assert set(est.timings_ms) == {"orb", "match", "ransac", "total"}
+
+
+def test_database_points_reproject_onto_their_keypoints(bbox_databases):
+    """Every stored 3-D point, projected with its view's pose by OpenCV, lands on its keypoint."""
+    db = bbox_databases["drill"]
+    for v in (0, 3, len(db.T_cam_obj_views) - 1):
+        sel = db.view_index == v
+        T = db.T_cam_obj_views[v]
+        rvec, _ = cv2.Rodrigues(T[:3, :3])
+        px, _ = cv2.projectPoints(db.points_obj[sel].astype(np.float64), rvec, T[:3, 3], db.K, None)
+        np.testing.assert_allclose(px.reshape(-1, 2), db.points_px[sel], atol=2e-3)
+    # bbox back-projection: every point lies on the box surface.
+    size = db.spec.bbox_size
+    d = np.minimum(np.abs(db.points_obj), np.abs(db.points_obj - size)).min(axis=1)
+    assert d.max() < 1e-4 and db.points_obj.min() > -1e-4 and np.all(db.points_obj.max(0) < size + 1e-4)
+    assert db.nominal_view == 0
+    np.testing.assert_allclose(db.R_cam_nominal, (np.linalg.inv(SimWorld("drill", camera=CAM).T_world_cam)
+                                                  @ db.spec.T_world_obj_nominal)[:3, :3], atol=1e-9)
+
+
+def test_depth_backprojection_lands_on_the_surface(databases):
+    db = databases["juice_box"]
+    assert db.backproject == "depth" and len(db) > 100
+    # The juice box is a box: its surface points lie on the carton's faces (or the cap).
+    p = db.points_obj
+    carton = np.array([0.095, 0.065, 0.18])
+    on_face = np.minimum(np.abs(p), np.abs(p - carton)).min(axis=1) < 2e-3
+    assert on_face.mean() > 0.9
+
+
+def test_database_round_trip_and_bad_files(databases, tmp_path):
+    db = databases["hammer"]
+    path = db.save(tmp_path / "hammer.npz")
+    back = Database.load(path, expected_object="hammer")
+    for name in ("descriptors", "points_px", "points_obj", "view_index", "T_cam_obj_views"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(db, name))
+    assert back.spec.to_dict() == db.spec.to_dict() and back.params == db.params
+
+    with pytest.raises(ValueError, match="hammer.npz.*not 'drill'"):
+        Database.load(path, expected_object="drill")
+    raw = path.read_bytes()
+    (tmp_path / "cut.npz").write_bytes(raw[: len(raw) // 2])
+    with pytest.raises(ValueError, match="cut.npz: truncated or corrupted"):
+        Database.load(tmp_path / "cut.npz")
+    garbage = bytearray(raw)
+    garbage[len(garbage) // 3: len(garbage) // 3 + 4096] = np.random.default_rng(0).integers(0, 256, 4096, np.uint8).tobytes()
+    (tmp_path / "corrupt.npz").write_bytes(bytes(garbage))
+    with pytest.raises(ValueError, match="corrupt.npz"):
+        Database.load(tmp_path / "corrupt.npz")
+    np.savez(tmp_path / "foreign.npz", weights=np.zeros(3))
+    with pytest.raises(ValueError, match="foreign.npz: not a jaxreorient database"):
+        Database.load(tmp_path / "foreign.npz")
+    (tmp_path / "text.npz").write_text("hello")
+    with pytest.raises(ValueError, match="text.npz"):
+        Database.load(tmp_path / "text.npz")
+    # A newer format version is refused by name.
+    with zipfile.ZipFile(path) as z:
+        members = {n: z.read(n) for n in z.namelist()}
+    meta = json.loads(np.load(path, allow_pickle=False)["meta"][()])
+    meta["format_version"] = 99
+    with zipfile.ZipFile(tmp_path / "future.npz", "w") as z:
+        for n, data in members.items():
+            if n != "meta.npy":
+                z.writestr(n, data)
+        import io
+
+        buf = io.BytesIO()
+        np.save(buf, np.array(json.dumps(meta)))
+        z.writestr("meta.npy", buf.getvalue())
+    with pytest.raises(ValueError, match="version 99 is not supported"):
+        Database.load(tmp_path / "future.npz")
+    # Object arrays (pickles) are never loaded.
+    np.savez(tmp_path / "pickle.npz", meta=np.array([{"a": 1}], dtype=object), descriptors=np.zeros((1, 32), np.uint8),
+             points_px=np.zeros((1, 2)), points_obj=np.zeros((1, 3)), view_index=np.zeros(1), T_cam_obj_views=np.zeros((1, 4, 4)),
+             view_condition=np.zeros(1), view_yaw=np.zeros(1))
+    with pytest.raises(ValueError, match="pickle.npz"):
+        Database.load(tmp_path / "pickle.npz")
+
+
+def test_blank_image_and_bad_input(databases):
+    est = PoseEstimator(databases["drill"])
+    K = databases["drill"].K
+    r = est.estimate(np.full((CAM.height, CAM.width, 3), 128, np.uint8), K)
+    assert not r.ok and r.status.name == "TOO_FEW_CORRESPONDENCES"
+    assert np.all(np.isfinite(r.T_cam_obj))
+    with pytest.raises(ValueError, match="K must be a finite"):
+        est.estimate(np.zeros((8, 8, 3), np.uint8), np.full((3, 3), np.nan))
+    with pytest.raises(ValueError, match="uint8"):
+        est.estimate(np.zeros((8, 8, 3), np.float32), K)
+    with pytest.raises(ValueError, match="ratio"):
+        MatchConfig(ratio=1.5)
+    with pytest.raises(ValueError, match="num_features"):
+        OrbConfig(num_features=0)
+    with pytest.raises(ValueError, match="coarse_views"):
+        EstimatorConfig(coarse_views=-1)
+
+
+def test_full_database_matching_agrees_with_coarse_to_fine(databases):
+    """The paper's way (match against every database descriptor) and ours find the same pose."""
+    rng = np.random.default_rng(4)
+    with SimWorld("watering_can", camera=CAM) as world:
+        T = world.spec.resting_pose(0, yaw=0.6)
+        world.set_object_pose(T)
+        frame = world.render(depth=False, segmentation=False)
+        img = _noisy(frame.rgb, rng)
+        T_cam_obj = np.linalg.inv(frame.T_world_cam) @ T
+        for cfg in (EstimatorConfig(coarse_views=0), EstimatorConfig(coarse_views=3),
+                    EstimatorConfig(coarse_views=0, match=MatchConfig(method="bruteforce"))):
+            est = PoseEstimator(databases["watering_can"], cfg).estimate(img, frame.K)
+            assert est.ok
+            assert np.degrees(float(geodesic_angle(est.R, T_cam_obj[:3, :3]))) < 3.0
