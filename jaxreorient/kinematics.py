@@ -25,17 +25,18 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from jaxreorient.geometry import log_so3, skew
+from jaxreorient.geometry import log_so3
 
 __all__ = ["Arm", "IKConfig", "IKResult"]
 
 _HINGE, _SLIDE = int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)
 # Seed range (per side) for joints without limits: a full turn for hinges, metres for slides.
 _UNLIMITED_SLIDE_SEED = 1.0
-# A seed counts as converged once it has stayed inside the tolerances for this many iterations:
-# Levenberg-Marquardt converges quadratically there, so the returned q sits on the target to
-# rounding rather than just inside the tolerance (what the implicit gradient assumes).
-_POLISH_ITERS = 3
+# A seed counts as converged once it has spent this many iterations inside the tolerances with the
+# damping below _POLISH_DAMPING: Levenberg-Marquardt is then Gauss-Newton, so the returned q sits on
+# the target to rounding rather than just inside the tolerance (what the implicit gradient assumes).
+_POLISH_ITERS = 2
+_POLISH_DAMPING = 1e-5
 
 
 # --------------------------------------------------------------------------------------------
@@ -62,12 +63,6 @@ def _cross(a: jax.Array, b: jax.Array) -> jax.Array:
          a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]],
         axis=-1,
     )
-
-
-def _axis_angle_matrix(axis: jax.Array, angle: jax.Array) -> jax.Array:
-    """Rodrigues for a unit ``axis`` (3,) and ``angle`` () radians -> (3, 3)."""
-    c, s = jnp.cos(angle), jnp.sin(angle)
-    return c * jnp.eye(3, dtype=axis.dtype) + s * skew(axis) + (1.0 - c) * (axis[:, None] * axis[None, :])
 
 
 def _spd_solve(A: jax.Array, b: jax.Array) -> jax.Array:
@@ -102,16 +97,16 @@ class Arm:
     """A serial chain of n hinge/slide joints from a base body to an end-effector site.
 
     The pose of the end effector is
-    ``T_base_ee = T_prev_joint[0] M_0(q_0) T_prev_joint[1] M_1(q_1) ... M_{n-1}(q_{n-1}) T_joint_ee``
-    where ``M_i`` turns about (hinge) or slides along (slide) ``axis_joint[i]`` through the origin
-    of joint i's frame. Build it with :meth:`from_mjcf`.
+    ``T_base_ee = T_prev_joint[0] M(q_0) T_prev_joint[1] M(q_1) ... M(q_{n-1}) T_joint_ee``
+    where ``M(q_i)`` turns about (hinge) or slides along (slide) the z axis of joint i's frame:
+    each joint's axis is folded into its frame, so the axis is ``T_prev_joint[i, :3, 2]`` in the
+    previous moving frame. Build it with :meth:`from_mjcf`.
 
     Attributes:
       T_prev_joint: (n, 4, 4) fixed transform from joint i-1's moving frame (the base for i = 0)
-        to joint i's frame (origin at the joint anchor, before the joint moves). MuJoCo's joint
-        ``ref`` is folded in, so ``q`` here equals MuJoCo's ``qpos``.
+        to joint i's frame (origin at the joint anchor, z along the joint axis, before the joint
+        moves). MuJoCo's joint ``ref`` is folded in, so ``q`` here equals MuJoCo's ``qpos``.
       T_joint_ee: (4, 4) fixed transform from the last joint's moving frame to the site.
-      axis_joint: (n, 3) unit joint axes in their joint frames.
       is_slide: (n,) True for slide (prismatic) joints, False for hinges.
       q_limits: (n, 2) lower and upper joint limits, radians or metres; +-inf where unlimited.
       joint_names: the n MJCF joint names, base outwards (static).
@@ -121,7 +116,6 @@ class Arm:
 
     T_prev_joint: jax.Array
     T_joint_ee: jax.Array
-    axis_joint: jax.Array
     is_slide: jax.Array
     q_limits: jax.Array
     joint_names: tuple[str, ...] = dataclasses.field(metadata=dict(static=True))
@@ -171,7 +165,7 @@ class Arm:
         path.reverse()
 
         T_acc = np.eye(4)  # fixed transform accumulated since the last joint's moving frame
-        T_prev_joint, axes, slides, limits, names = [], [], [], [], []
+        T_prev_joint, slides, limits, names = [], [], [], []
         for b in path:
             T_acc = T_acc @ _T_from_pos_quat(model.body_pos[b], model.body_quat[b])
             for j in range(model.body_jntadr[b], model.body_jntadr[b] + model.body_jntnum[b]):
@@ -181,20 +175,22 @@ class Arm:
                     raise ValueError(f"joint {jname!r} (body {model.body(b).name!r}) between {base_body!r} and "
                                      f"{ee_site!r} is a {kind} joint; only hinge and slide joints are supported")
                 axis = np.asarray(model.jnt_axis[j], dtype=np.float64)
-                axis = axis / np.linalg.norm(axis)
                 ref = float(model.qpos0[model.jnt_qposadr[j]])
-                # MuJoCo moves the body by M(qpos - ref) about the anchor jnt_pos:
-                # T <- T Trans(p) M(q - ref) Trans(-p), and M(q - ref) = M(-ref) M(q).
+                # MuJoCo moves the body by M_axis(qpos - ref) about the anchor jnt_pos:
+                #   T <- T Trans(p) M_axis(q - ref) Trans(-p),
+                # with M_axis(x) = A M_z(x) A^T for a rotation A taking z to the axis, and
+                # M_z(q - ref) = M_z(-ref) M_z(q). So joint i's frame is T Trans(p) A M_z(-ref).
+                A = np.eye(4)
+                A[:3, :3] = _rotation_z_to(axis / np.linalg.norm(axis))
                 T_anchor = np.eye(4)
                 T_anchor[:3, 3] = model.jnt_pos[j]
                 T_ref = np.eye(4)
                 if jtype == _HINGE:
-                    T_ref[:3, :3] = _np_axis_angle(axis, -ref)
+                    T_ref[:2, :2] = [[np.cos(ref), np.sin(ref)], [-np.sin(ref), np.cos(ref)]]
                 else:
-                    T_ref[:3, 3] = -ref * axis
-                T_prev_joint.append(T_acc @ T_anchor @ T_ref)
-                T_acc = np.linalg.inv(T_anchor)
-                axes.append(axis)
+                    T_ref[2, 3] = -ref
+                T_prev_joint.append(T_acc @ T_anchor @ A @ T_ref)
+                T_acc = A.T @ np.linalg.inv(T_anchor)
                 slides.append(jtype == _SLIDE)
                 lo, hi = model.jnt_range[j] if model.jnt_limited[j] else (-np.inf, np.inf)
                 limits.append((lo, hi))
@@ -207,7 +203,6 @@ class Arm:
         return cls(
             T_prev_joint=jnp.asarray(np.stack(T_prev_joint), dtype),
             T_joint_ee=jnp.asarray(T_joint_ee, dtype),
-            axis_joint=jnp.asarray(np.stack(axes), dtype),
             is_slide=jnp.asarray(slides, bool),
             q_limits=jnp.asarray(np.array(limits, dtype=np.float64), dtype),
             joint_names=tuple(names),
@@ -255,8 +250,9 @@ class Arm:
         """Inverse kinematics for any batch of target poses, joint limits respected.
 
         Every target is solved from ``config.num_seeds`` seeds drawn uniformly inside the joint
-        limits (hinges without limits: [-pi, pi]; slides without limits: +-1 m), plus ``q_init``
-        first when given (warm start), all in parallel. The result is the first seed (``q_init``
+        limits (hinges without limits: [-pi, pi]; slides without limits: +-1 m) from ``key``, the
+        same seeds for every target of the batch, plus ``q_init`` first when given (warm start; NaN
+        entries are replaced by mid-range values), all in parallel. The result is the first seed (``q_init``
         first) that meets both tolerances, or, where none does, the one with the smallest error.
 
         Differentiable with respect to ``T_base_target`` (``jax.grad``, ``jax.jvp``, ``jacfwd``)
@@ -313,12 +309,12 @@ class Arm:
 class IKConfig:
     """Settings of :meth:`Arm.ik`. Sizes are static (changing them recompiles); the rest are traced."""
 
-    num_seeds: int = dataclasses.field(default=8, metadata=dict(static=True))
+    num_seeds: int = dataclasses.field(default=16, metadata=dict(static=True))
     """Random seeds per target (``q_init``, when given, is one more)."""
-    max_iters: int = dataclasses.field(default=40, metadata=dict(static=True))
+    max_iters: int = dataclasses.field(default=16, metadata=dict(static=True))
     """Most Levenberg-Marquardt iterations per seed; a target stops early once a seed has converged."""
-    damping: float = 0.1
-    """Initial Levenberg-Marquardt damping (added to the diagonal of J^T W J)."""
+    damping: float = 0.3
+    """Initial Levenberg-Marquardt damping (added to the diagonal of J^T W J, m^2)."""
     damping_factor: float = 4.0
     """The damping is divided by this after an accepted step and multiplied by it after a rejected one."""
     max_step: float = 1.0
@@ -386,9 +382,14 @@ def _load_model(xml_or_path: Any) -> mujoco.MjModel:
         raise ValueError(f"MJCF file {path!r} does not compile: {e}") from e
 
 
-def _np_axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
-    K = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
-    return np.eye(3) + np.sin(angle) * K + (1.0 - np.cos(angle)) * (K @ K)
+def _rotation_z_to(axis: np.ndarray) -> np.ndarray:
+    """A rotation (3, 3) whose z column is the unit ``axis`` (identity when the axis is +z)."""
+    if np.allclose(axis, [0.0, 0.0, 1.0]):
+        return np.eye(3)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    x = np.cross(helper, axis)
+    x /= np.linalg.norm(x)
+    return np.stack([x, np.cross(axis, x), axis], axis=1)
 
 
 def _T_from_pos_quat(pos, quat_wxyz) -> np.ndarray:
@@ -422,17 +423,19 @@ def _fk_one(arm: Arm, q: jax.Array):
 
     def joint(carry, x):
         R, p = carry  # pose of joint i-1's moving frame in the base frame
-        T_prev_joint, axis, slide, q_i = x
+        T_prev_joint, slide, q_i = x
         p = p + _mv(R, T_prev_joint[:3, 3])
         R = _mm(R, T_prev_joint[:3, :3])
-        z = _mv(R, axis)
-        # Hinge: turn about the axis; slide: move along it. Both branches are cheap elementwise math.
-        R_moved = jnp.where(slide, R, _mm(R, _axis_angle_matrix(axis, q_i)))
-        p_moved = jnp.where(slide, p + z * q_i, p)
-        return (R_moved, p_moved), (z, p)
+        x_axis, y_axis, z_axis = R[:, 0], R[:, 1], R[:, 2]
+        # Hinge: R Rz(q); slide: move along z. Both branches are cheap elementwise math.
+        c, s = jnp.cos(q_i), jnp.sin(q_i)
+        R_turned = jnp.stack([c * x_axis + s * y_axis, c * y_axis - s * x_axis, z_axis], axis=1)
+        R_moved = jnp.where(slide, R, R_turned)
+        p_moved = jnp.where(slide, p + z_axis * q_i, p)
+        return (R_moved, p_moved), (z_axis, p)
 
     init = (jnp.eye(3, dtype=q.dtype), jnp.zeros(3, q.dtype))
-    xs = (arm.T_prev_joint.astype(q.dtype), arm.axis_joint.astype(q.dtype), arm.is_slide, q)
+    xs = (arm.T_prev_joint.astype(q.dtype), arm.is_slide, q)
     (R, p), (z_joint, p_joint) = jax.lax.scan(joint, init, xs, unroll=_joint_unroll())
     T = arm.T_joint_ee.astype(q.dtype)
     return _mm(R, T[:3, :3]), p + _mv(R, T[:3, 3]), z_joint, p_joint
@@ -553,11 +556,11 @@ def _solve_target(arm: Arm, T_target, seeds, config: IKConfig):
         accept = cost_try < cost  # never NaN: the target and q_try are finite
         pick = lambda a, b: jnp.where(accept, a, b)  # noqa: E731
         q, e, J, cost = pick(q_try, q), pick(e_try, e), pick(J_try, J), pick(cost_try, cost)
-        lam = jnp.clip(jnp.where(accept, lam / config.damping_factor, lam * config.damping_factor), 1e-6, 1e6)
-        n_in = jnp.where(within_tol(e), n_in + 1, 0)
-        # Damping proportional to the error (Levenberg-Marquardt after Sugihara 2011): robust far
-        # from the target, Gauss-Newton (quadratic convergence) close to it.
-        mu = lam * cost / (cost + KAPPA) + damping_floor
+        lam = jnp.clip(jnp.where(accept, lam / config.damping_factor, lam * config.damping_factor), 1e-7, 1e6)
+        # Count iterations spent inside the tolerances with the damping decayed (LM ~ Gauss-Newton,
+        # so each one shrinks the error by orders of magnitude).
+        n_in = jnp.where(within_tol(e), n_in + (lam <= _POLISH_DAMPING), 0)
+        mu = lam + damping_floor
         # Joint limits: a step past a limit is projected back onto the allowed arc (for a hinge
         # possibly onto the far limit, the short way round the circle); joints that end up
         # clamped are held and the step is re-solved over the others, so the arm slides along
@@ -640,8 +643,9 @@ def _ik_flat(arm: Arm, T_target, key, q_init, config: IKConfig):
     default = jnp.where(arm.is_slide, _UNLIMITED_SLIDE_SEED, jnp.pi).astype(lo.dtype)
     seed_lo = jnp.where(jnp.isfinite(lo), lo, -default)
     seed_hi = jnp.where(jnp.isfinite(hi), hi, default)
-    u = jax.random.uniform(key, (B, config.num_seeds, n), dtype=lo.dtype)
-    seeds = seed_lo + u * (seed_hi - seed_lo)
+    # The same seeds for every target: a target's result does not depend on the rest of the batch.
+    u = jax.random.uniform(key, (config.num_seeds, n), dtype=lo.dtype)
+    seeds = jnp.broadcast_to(seed_lo + u * (seed_hi - seed_lo), (B, config.num_seeds, n))
     if q_init is not None:
         mid = 0.5 * (seed_lo + seed_hi)
         q0 = jnp.clip(jnp.where(jnp.isfinite(q_init), q_init, mid), lo, hi)

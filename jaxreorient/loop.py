@@ -193,7 +193,8 @@ def run_episode(
             _emit(logger, on_step, rec, frame)
             break
         p = result.plan
-        rec.plan = {"axis": AXES[p.axis], "angle_deg": float(np.degrees(p.angle)), "level": p.level}
+        rec.plan = {"axis": AXES[p.axis], "angle_deg": float(np.degrees(p.angle)), "level": p.level,
+                    "grasp_index": p.grasp_index}
         t_exec = time.perf_counter()
         report = world.execute(p, spec)
         rec.timings_ms["execute"] = 1e3 * (time.perf_counter() - t_exec)

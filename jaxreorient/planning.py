@@ -101,6 +101,10 @@ class PlannerConfig:
     """Largest change of one joint between consecutive waypoints, radians."""
     table_margin_m: float = 0.01
     """Joint anchors must stay this far above the table, metres."""
+    alternative_grasps_deg: tuple[float, ...] = (90.0, -90.0, 180.0)
+    """Beyond the paper: when no plan exists with G_f, the search is repeated with G_f turned about
+    the handle's centre line by these angles (degrees; see :meth:`ObjectSpec.grasps_around_handle`),
+    in order, and the first grasp with a plan wins. ``()`` is the paper's algorithm (G_f only)."""
     static_levels: int | None = None
     """Halving levels evaluated at once (static: it sizes the compiled program). None: the fewest
     that cover |A| <= pi for this eps and halving, which change with them; a sweep over eps and
@@ -123,6 +127,15 @@ class PlannerConfig:
                 raise ValueError(f"static_levels must be an integer >= {needed} (the levels eps "
                                  f"{np.degrees(self.search.eps_rad):.3g} deg and halving {self.search.halving} "
                                  f"need), got {self.static_levels!r}")
+        if not all(np.isfinite(a) for a in self.alternative_grasps_deg):
+            raise ValueError(f"alternative_grasps_deg must be finite, got {self.alternative_grasps_deg!r}")
+        object.__setattr__(self, "alternative_grasps_deg", tuple(float(a) for a in self.alternative_grasps_deg))
+
+    def grasps(self, spec: ObjectSpec) -> np.ndarray:
+        """(G, 4, 4) the grasp frames tried in order: G_f, then the alternatives around the handle."""
+        if not self.alternative_grasps_deg:
+            return spec.T_obj_grasp[None]
+        return np.concatenate([spec.T_obj_grasp[None], spec.grasps_around_handle(np.deg2rad(self.alternative_grasps_deg))])
 
     @property
     def num_waypoints(self) -> int:
@@ -207,6 +220,10 @@ class Plan:
     """(W,) waypoint names."""
     T_world_obj_waypoints: np.ndarray
     """(W, 4, 4) predicted object poses."""
+    T_obj_grasp: np.ndarray
+    """(4, 4) the grasp frame the plan uses (G_f, or an alternative around the handle)."""
+    grasp_index: int = 0
+    """0 for G_f, i > 0 for the i-th alternative of ``PlannerConfig.alternative_grasps_deg``."""
 
     @property
     def axis_name(self) -> str:
@@ -227,7 +244,7 @@ class PlanResult:
     A: np.ndarray
     """(3,) roll, pitch, yaw of R_EN, radians."""
     table: PlanTable
-    """Every candidate with its failure flags (numpy arrays)."""
+    """Every candidate of G_f with its failure flags (numpy arrays)."""
     reason: str | None
     """Why there is no plan (None when there is one)."""
 
@@ -248,7 +265,7 @@ class PlanResult:
         chosen = None
         if self.plan is not None:
             chosen = {"axis": self.plan.axis_name, "angle_deg": float(np.degrees(self.plan.angle)),
-                      "level": self.plan.level, "phases": list(self.plan.phases),
+                      "level": self.plan.level, "grasp_index": self.plan.grasp_index, "phases": list(self.plan.phases),
                       "q_waypoints": np.asarray(self.plan.q_waypoints).tolist()}
         return {"A_deg": np.degrees(self.A).tolist(), "chosen": chosen, "candidates": cands, "reason": self.reason}
 
@@ -422,21 +439,26 @@ def _inputs(arm, spec, T_world_obj, R_EN, T_world_base, q_start, config):
     return config, jnp.asarray(T_world_obj, dtype), A, jnp.asarray(T_world_base, dtype), jnp.asarray(q_start, dtype), p
 
 
-def _result(found, level, axis, table, A, config) -> PlanResult:
+def _result(found, level, axis, table, A, config, grasp=None, grasp_index=0, table_gf=None) -> PlanResult:
     table = jax.tree_util.tree_map(np.asarray, table)
+    table_gf = table if table_gf is None else jax.tree_util.tree_map(np.asarray, table_gf)
     phases = phase_names(config.rotation_steps)
     if bool(found):
         lv, ax = int(level), int(axis)
         plan = Plan(axis=ax, angle=float(table.angle[lv, ax]), level=lv, q_waypoints=table.q[lv, ax],
-                    phases=phases, T_world_obj_waypoints=table.T_world_obj[lv, ax])
-        return PlanResult(plan=plan, A=np.asarray(A), table=table, reason=None)
+                    phases=phases, T_world_obj_waypoints=table.T_world_obj[lv, ax], T_obj_grasp=np.asarray(grasp),
+                    grasp_index=int(grasp_index))
+        return PlanResult(plan=plan, A=np.asarray(A), table=table_gf, reason=None)
+    table = table_gf
     tried = table.failure != int(PlanFailure.SKIPPED)
     if not tried.any():
         reason = "already within eps of the nominal orientation: nothing to do"
     else:
         flags = int(np.bitwise_or.reduce(table.failure[tried]))
-        reason = ("no candidate plan is feasible down to eps; a new grasp frame is needed (failures seen: "
-                  + ", ".join(failure_names(flags)) + ")")
+        n_alt = len(config.alternative_grasps_deg)
+        reason = ("no candidate plan is feasible down to eps; a new grasp frame is needed (failures seen with G_f: "
+                  + ", ".join(failure_names(flags)) + ")"
+                  + (f"; none of the {n_alt} alternative grasps around the handle has a plan either" if n_alt else ""))
     return PlanResult(plan=None, A=np.asarray(A), table=table, reason=reason)
 
 
@@ -469,8 +491,16 @@ def plan_reorientation(
     if T0.ndim != 2:
         raise ValueError(f"plan_reorientation takes one pose; use plan_reorientation_batch for {T0.shape[:-2]}")
     geom = ObjectGeometry.from_spec(spec, T0.dtype)
-    found, level, axis, table = _plan_one_jit(arm, geom, T_wb, T0, jnp.asarray(A), key, q0, p, static=config._static())
-    return _result(found, level, axis, table, A, config)
+    grasps = config.grasps(spec)
+    table_gf = None
+    for g, T_obj_grasp in enumerate(grasps):
+        geom_g = dataclasses.replace(geom, T_obj_grasp=jnp.asarray(T_obj_grasp, T0.dtype))
+        found, level, axis, table = _plan_one_jit(arm, geom_g, T_wb, T0, jnp.asarray(A), key, q0, p,
+                                                  static=config._static())
+        table_gf = table if table_gf is None else table_gf
+        if bool(found):
+            break
+    return _result(found, level, axis, table, A, config, grasp=T_obj_grasp, grasp_index=g, table_gf=table_gf)
 
 
 @partial(jax.jit, static_argnames=("static",))
@@ -491,27 +521,39 @@ def plan_reorientation_batch(
     """:func:`plan_reorientation` for P poses at once (``T_world_obj`` (P, 4, 4), ``R_EN`` (P, 3, 3)).
 
     Returns numpy arrays: ``found`` (P,), ``level`` (P,), ``axis`` (P,), ``angle`` (P,) radians of the
-    chosen plan (0 when none), ``A`` (P, 3), ``failure`` (P, L, 3), ``T_world_obj_final`` (P, 4, 4)
-    the predicted pose after the chosen plan (the input pose when none), ``q`` (P, W, n) its waypoints.
+    chosen plan (0 when none), ``A`` (P, 3), ``failure`` (P, L, 3) of G_f's candidates,
+    ``T_world_obj_final`` (P, 4, 4) the predicted pose after the chosen plan (the input pose when
+    none), ``q`` (P, W, n) its waypoints, ``grasp_index`` (P,) the grasp used (-1 when none).
     """
     config, T0, A, T_wb, q0, p = _inputs(arm, spec, T_world_obj, R_EN, T_world_base, q_start, config)
     if T0.ndim != 3:
         raise ValueError(f"T_world_obj must have shape (P, 4, 4), got {T0.shape}")
     geom = ObjectGeometry.from_spec(spec, T0.dtype)
     keys = jax.random.split(key, T0.shape[0])
-    found, level, axis, table = _plan_many(arm, geom, T_wb, T0, jnp.asarray(A), keys, q0, p, static=config._static())
-    found, level, axis = np.asarray(found), np.asarray(level), np.asarray(axis)
-    P = len(found)
-    lv, ax = np.maximum(level, 0), np.maximum(axis, 0)
+    P = T0.shape[0]
     idx = np.arange(P)
-    T_objs = np.asarray(table.T_world_obj)[idx, lv, ax]  # (P, W, 4, 4)
     place = phase_names(config.rotation_steps).index("place")
-    final = np.where(found[:, None, None], T_objs[:, place], np.asarray(T0))
-    return {
-        "found": found, "level": level, "axis": axis,
-        "angle": np.where(found, np.asarray(table.angle)[idx, lv, ax], 0.0), "A": A,
-        "failure": np.asarray(table.failure), "T_world_obj_final": final, "q": np.asarray(table.q)[idx, lv, ax],
-    }
+    out = None
+    for g, T_obj_grasp in enumerate(config.grasps(spec)):
+        geom_g = dataclasses.replace(geom, T_obj_grasp=jnp.asarray(T_obj_grasp, T0.dtype))
+        found, level, axis, table = _plan_many(arm, geom_g, T_wb, T0, jnp.asarray(A), keys, q0, p,
+                                               static=config._static())
+        found, level, axis = np.asarray(found), np.asarray(level), np.asarray(axis)
+        lv, ax = np.maximum(level, 0), np.maximum(axis, 0)
+        T_final = np.where(found[:, None, None], np.asarray(table.T_world_obj)[idx, lv, ax, place], np.asarray(T0))
+        res = {"found": found, "level": level, "axis": axis,
+               "angle": np.where(found, np.asarray(table.angle)[idx, lv, ax], 0.0), "A": A,
+               "failure": np.asarray(table.failure), "T_world_obj_final": T_final,
+               "q": np.asarray(table.q)[idx, lv, ax], "grasp_index": np.where(found, g, -1)}
+        if out is None:
+            out = res
+        else:  # poses G_f could not serve take the first alternative grasp that can
+            take = ~out["found"] & found
+            for k in ("found", "level", "axis", "angle", "T_world_obj_final", "q", "grasp_index"):
+                out[k] = np.where(take.reshape(-1, *([1] * (out[k].ndim - 1))), res[k], out[k])
+        if out["found"].all():
+            break
+    return out
 
 
 def plan_reorientation_reference(
@@ -529,14 +571,19 @@ def plan_reorientation_reference(
     config, T0, A, T_wb, q0, p = _inputs(arm, spec, T_world_obj, R_EN, T_world_base, q_start, config)
     geom = ObjectGeometry.from_spec(spec, T0.dtype)
     static = config._static()
+    for T_obj_grasp in config.grasps(spec):  # G_f first, then the alternatives, as plan_reorientation
+        geom_g = dataclasses.replace(geom, T_obj_grasp=jnp.asarray(T_obj_grasp, T0.dtype))
 
-    def generate_and_evaluate(axis: int, angle: float) -> bool:
-        level = _level_of(A, axis, angle, config.search.halving, config.levels)
-        failure = _candidate_jit(arm, geom, T_wb, T0, level, axis, jnp.asarray(angle, T0.dtype), key, q0, p,
-                                 static=static)
-        return int(failure) == 0
+        def generate_and_evaluate(axis: int, angle: float, geom_g=geom_g) -> bool:
+            level = _level_of(A, axis, angle, config.search.halving, config.levels)
+            failure = _candidate_jit(arm, geom_g, T_wb, T0, level, axis, jnp.asarray(angle, T0.dtype), key, q0, p,
+                                     static=static)
+            return int(failure) == 0
 
-    return algorithm1_reference(A, generate_and_evaluate, config.search)
+        chosen = algorithm1_reference(A, generate_and_evaluate, config.search)
+        if chosen is not None:
+            return chosen
+    return None
 
 
 def _level_of(A, axis, angle, factor, L):

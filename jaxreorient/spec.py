@@ -88,6 +88,9 @@ class ObjectSpec:
     """(4, 4) the nominal pose on the table (world frame, table top at z = 0)."""
     standing_tol_rad: float = float(np.deg2rad(5.0))
     """Angle (radians) within which an axis counts as parallel to the table normal."""
+    handle_depth_m: float = 0.02
+    """Distance (metres) from G_f's origin along its y axis to the handle's centre line: about the
+    handle's half thickness. Alternative grasps turn G_f about that line (:meth:`grasps_around_handle`)."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name:
@@ -115,6 +118,9 @@ class ObjectSpec:
         if not (0 < float(self.standing_tol_rad) < np.pi / 2):
             raise ValueError(f"standing_tol_rad must lie in (0, pi/2), got {self.standing_tol_rad!r}")
         object.__setattr__(self, "standing_tol_rad", float(self.standing_tol_rad))
+        if not (np.isfinite(self.handle_depth_m) and self.handle_depth_m >= 0):
+            raise ValueError(f"handle_depth_m must be finite and >= 0, got {self.handle_depth_m!r}")
+        object.__setattr__(self, "handle_depth_m", float(self.handle_depth_m))
         up = self.T_world_obj_nominal[:3, :3] @ axes[0]
         if np.degrees(np.arccos(np.clip(up[2], -1, 1))) > 1e-3:
             raise ValueError(f"{self.name}: the nominal pose must stand on condition 0 ({names[0]})")
@@ -159,6 +165,30 @@ class ObjectSpec:
         T[:3, 3] = t
         return T
 
+    def grasps_around_handle(self, angles_rad) -> np.ndarray:
+        """(G, 4, 4) grasp frames turned about the handle's centre line (G_f's x axis, ``handle_depth_m``
+        inside the surface) by each angle, each with its origin where the new approach ray from the
+        centre line leaves the bounding box. Angle 0 gives G_f itself (origin moved to the box surface
+        only if G_f lies off it)."""
+        out = []
+        R_g, o = self.T_obj_grasp[:3, :3], self.T_obj_grasp[:3, 3]
+        centre = o + self.handle_depth_m * R_g[:, 1]
+        for phi in np.atleast_1d(np.asarray(angles_rad, np.float64)):
+            c, s = np.cos(phi), np.sin(phi)
+            R = R_g @ np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+            if abs(phi) < 1e-12:
+                origin = o
+            else:
+                d = -R[:, 1]  # from the centre line out towards the approaching hand
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    t = np.where(d > 1e-12, (self.bbox_size - centre) / d, np.where(d < -1e-12, -centre / d, np.inf))
+                origin = centre + float(np.min(t)) * d
+            T = np.eye(4)
+            T[:3, :3] = R
+            T[:3, 3] = origin
+            out.append(T)
+        return np.stack(out)
+
     def _check_condition(self, condition: int) -> int:
         m = int(condition)
         if not 0 <= m < len(self.standing_names):
@@ -179,6 +209,7 @@ class ObjectSpec:
             "standing_names": list(self.standing_names),
             "T_world_obj_nominal": self.T_world_obj_nominal.tolist(),
             "standing_tol_rad": self.standing_tol_rad,
+            "handle_depth_m": self.handle_depth_m,
         }
 
     @classmethod
@@ -201,6 +232,7 @@ class ObjectSpec:
             standing_names=tuple(d["standing_names"]),
             T_world_obj_nominal=np.asarray(d["T_world_obj_nominal"], dtype=np.float64),
             standing_tol_rad=float(d.get("standing_tol_rad", np.deg2rad(5.0))),
+            handle_depth_m=float(d.get("handle_depth_m", 0.02)),
         )
 
     def to_json(self) -> str:

@@ -564,6 +564,12 @@ def _sane(x, xp=jnp):
         return xp.all(xp.isfinite(x) & (xp.abs(x) < _MAX_STATE), axis=1)
 
 
+def _pad_rows(x: np.ndarray, min_rows: int = 8) -> np.ndarray:
+    """``x`` (N, ...) padded to ``_bucket(N, min_rows)`` rows by repeating row 0 (a valid input)."""
+    n = x.shape[0]
+    return np.concatenate([x, np.repeat(x[:1], _bucket(n, min_rows) - n, axis=0)])
+
+
 def _bucket(n: int, min_batch: int) -> int:
     """Padded batch size for ``n`` samples: at least ``min_batch``, at most 25% waste, few shapes."""
     n = max(n, min_batch)
@@ -696,7 +702,7 @@ def _check_placements(placements: Placements, geo: _Body, seat_tol_m: float):
         raise ValueError(f"grasp_axis_obj must be a finite non-zero (3,) vector, got {placements.grasp_axis_obj!r}")
     # Resting: the body's lowest point, or its bounding box's (a pose seated by the bbox, as
     # ObjectSpec.resting_pose does), touches the table; catches mid-air poses and frame mix-ups.
-    lowest, box_lowest = (np.asarray(a) for a in _seat_heights(jnp.asarray(T), geo))
+    lowest, box_lowest = (np.asarray(a)[: T.shape[0]] for a in _seat_heights(jnp.asarray(_pad_rows(T)), geo))
     bad = np.flatnonzero((lowest < -seat_tol_m) | ((np.abs(lowest) > seat_tol_m) & (np.abs(box_lowest) > seat_tol_m)))
     if bad.size:
         raise ValueError(
@@ -741,9 +747,10 @@ def score(model_xml_or_mjmodel: Any, placements: Placements, key_or_seed: Any,
     T, cond, axes, grasp_axis = _check_placements(placements, geo, config.seat_tol_m)
     B, K = T.shape[0], config.samples
 
-    qpos, qvel, T_release, energy_height = jax.device_get(
-        _release_batch(jnp.asarray(_standard_draws(key, B, K)), jnp.asarray(T), jnp.asarray(grasp_axis), config.noise, geo)
-    )
+    # The small jitted kernels see B padded to a bucket (fewer compiled shapes); rows >= B are dropped.
+    qpos, qvel, T_release, energy_height = (np.asarray(a)[:B] for a in jax.device_get(_release_batch(
+        jnp.asarray(_pad_rows(_standard_draws(key, B, K))), jnp.asarray(_pad_rows(T)), jnp.asarray(grasp_axis),
+        config.noise, geo)))
     if config.prefilter:
         h_min = np.array([_min_com_height_in_cap(a, config.standing_tol_rad, geo, reach) for a in axes])
         decided = energy_height < (h_min[cond] - config.prefilter_margin_m)[:, None]  # (B, K)
@@ -764,10 +771,9 @@ def score(model_xml_or_mjmodel: Any, placements: Placements, key_or_seed: Any,
         qpos_final[sim] = np.where(div_s[:, None], qpos_final[sim], q_s)
         at_rest[sim], settle_step[sim], diverged[sim] = rest_s, step_s, div_s
 
-    stable, final_condition, T_final = jax.device_get(
-        _label_batch(jnp.asarray(qpos_final.reshape(B, K, 7)), jnp.asarray(at_rest.reshape(B, K)), jnp.asarray(cond),
-                     jnp.asarray(axes), config.standing_tol_rad)
-    )
+    stable, final_condition, T_final = (np.asarray(a)[:B] for a in jax.device_get(_label_batch(
+        jnp.asarray(_pad_rows(qpos_final.reshape(B, K, 7))), jnp.asarray(_pad_rows(at_rest.reshape(B, K))),
+        jnp.asarray(_pad_rows(cond)), jnp.asarray(axes), config.standing_tol_rad)))
     status = np.full(B * K, STATUS_NOT_SETTLED, np.int8)
     status[at_rest] = STATUS_SETTLED
     status[diverged] = STATUS_DIVERGED

@@ -84,6 +84,56 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_table1(args: argparse.Namespace) -> int:
+    from sim.table1 import format_table1, run_table1
+
+    res = run_table1(objects=args.objects.split(","), trials=args.trials, size=args.size, yaw_step_deg=args.yaw_step_deg,
+                     noise_px=args.noise_px, seed=args.seed, json_out=args.json)
+    print(format_table1(res))
+    if args.json:
+        print(f"wrote {args.json}")
+    return 0
+
+
+def _cmd_table2(args: argparse.Namespace) -> int:
+    from sim.table2 import format_table2, run_table2
+
+    res = run_table2(objects=args.objects.split(","), trials=args.trials, size=args.size,
+                     yaw_step_deg=args.yaw_step_deg, max_steps=args.max_steps, seed=args.seed, json_out=args.json)
+    print(format_table2(res))
+    if args.json:
+        print(f"wrote {args.json}")
+    return 0
+
+
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    if args.distributed:
+        from jaxreorient.evaluate import initialize_distributed
+
+        initialize_distributed()
+    from sim.sweep import SweepStopped, format_summary, run_sweep
+
+    def floats(text: str, flag: str) -> list[float]:
+        try:
+            return [float(v) for v in text.split(",")]
+        except ValueError:
+            raise SystemExit(f"jaxreorient: {flag} expects comma-separated numbers, got {text!r}") from None
+
+    try:
+        summary = run_sweep(args.object, floats(args.eps_deg, "--eps-deg"), floats(args.halving, "--halving"),
+                            args.poses, args.out, seed=args.seed, chunk=args.chunk, max_steps=args.max_steps,
+                            error_model=args.error_model, stability=args.stability)
+    except SweepStopped as exc:
+        print(f"jaxreorient: {exc}", file=sys.stderr)
+        return 3
+    except ValueError as exc:
+        raise SystemExit(f"jaxreorient: {exc}") from None
+    if summary:
+        print(format_summary(summary))
+        print(f"wrote {Path(args.out) / 'results.csv'}, summary.csv, success_vs_eps.png, steps_vs_eps.png")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from sim.objects import DEFAULT_OBJECT, OBJECT_NAMES
 
@@ -112,6 +162,27 @@ def build_parser() -> argparse.ArgumentParser:
     db.add_argument("--features", type=int, default=1000, help="ORB features per image")
     db.set_defaults(func=_cmd_build_db)
 
+    t1 = sub.add_parser("table1", help="the paper's Table I (pose estimation error) in simulation")
+    t1.add_argument("--objects", default="juice_box,chair,drill,hammer,watering_can",
+                    help="comma-separated objects (the paper: all but the clothes stand)")
+    t1.add_argument("--trials", type=int, default=5, help="trials per position, each with new sensor noise")
+    t1.add_argument("--size", type=int, default=1024, help="image size in pixels (square; the paper's 1024)")
+    t1.add_argument("--yaw-step-deg", type=float, default=5.0, help="database yaw step, degrees (the paper's 5)")
+    t1.add_argument("--noise-px", type=float, default=3.0, help="Gaussian pixel noise (8-bit levels)")
+    t1.add_argument("--seed", type=int, default=0)
+    t1.add_argument("--json", default=None, help="write the results as JSON here")
+    t1.set_defaults(func=_cmd_table1)
+
+    t2 = sub.add_parser("table2", help="the paper's Table II (reorientation success) in simulation")
+    t2.add_argument("--objects", default=",".join(OBJECT_NAMES), help="comma-separated objects")
+    t2.add_argument("--trials", type=int, default=50, help="episodes per object and case")
+    t2.add_argument("--size", type=int, default=640, help="camera image size in pixels (square)")
+    t2.add_argument("--yaw-step-deg", type=float, default=10.0, help="database yaw step, degrees")
+    t2.add_argument("--max-steps", type=int, default=6, help="re-grasps per episode before giving up")
+    t2.add_argument("--seed", type=int, default=0)
+    t2.add_argument("--json", default=None, help="write the results as JSON here")
+    t2.set_defaults(func=_cmd_table2)
+
     plan = sub.add_parser("plan", help="what the robot would do for the object lying at a rotation from nominal")
     plan.add_argument("object", choices=OBJECT_NAMES)
     plan.add_argument("--rpy-deg", required=True, help="roll,pitch,yaw from nominal, degrees (object axes)")
@@ -120,6 +191,22 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--seed", type=int, default=0)
     plan.add_argument("--json", default=None, help="write the result as JSON here")
     plan.set_defaults(func=_cmd_plan)
+
+    sw = sub.add_parser("sweep", help="Algorithm 1 over many start poses for every epsilon and halving factor")
+    sw.add_argument("--object", default=DEFAULT_OBJECT, choices=OBJECT_NAMES)
+    sw.add_argument("--eps-deg", default="1,2.5,5,10", help="comma-separated epsilons, degrees")
+    sw.add_argument("--halving", default="0.5,0.6,0.75", help="comma-separated halving factors in (0, 1)")
+    sw.add_argument("--poses", type=int, default=1000, help="start poses (half upright, half arbitrary)")
+    sw.add_argument("--out", required=True, help="output folder (resumable: run again with the same arguments)")
+    sw.add_argument("--seed", type=int, default=0, help="seed of the start poses and of the planner")
+    sw.add_argument("--chunk", type=int, default=None, help="poses per compiled call, a multiple of the device count")
+    sw.add_argument("--max-steps", type=int, default=6, help="re-grasps per pose before giving up")
+    sw.add_argument("--error-model", default="none",
+                    help="pose-estimation error the planner sees: none, paper (Table I) or a JSON file")
+    sw.add_argument("--stability", action="store_true", help="also score each first placement by physics")
+    sw.add_argument("--distributed", action="store_true",
+                    help="jax.distributed across hosts (JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, JAX_PROCESS_ID)")
+    sw.set_defaults(func=_cmd_sweep)
     return parser
 
 

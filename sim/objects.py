@@ -82,7 +82,7 @@ class SimObject:
         return zlib.crc32(f"{self.name}/{self.geoms[geom_index].name}".encode())
 
 
-def _spec(name, size, grasp_origin, axes, names, nominal_yaw=NOMINAL_YAW) -> ObjectSpec:
+def _spec(name, size, grasp_origin, axes, names, handle_depth, nominal_yaw=NOMINAL_YAW) -> ObjectSpec:
     size = np.asarray(size, float)
     c, s = np.cos(nominal_yaw), np.sin(nominal_yaw)
     T_nom = np.eye(4)
@@ -95,6 +95,7 @@ def _spec(name, size, grasp_origin, axes, names, nominal_yaw=NOMINAL_YAW) -> Obj
         standing_axes_obj=np.asarray(axes, float),
         standing_names=tuple(names),
         T_world_obj_nominal=T_nom,
+        handle_depth_m=handle_depth,
     )
 
 
@@ -105,7 +106,7 @@ def _juice_box() -> SimObject:
         _cyl("cap", (0.07, 0.0325, 0.18), (0.07, 0.0325, 0.20), 0.013, 0.01),
     )
     spec = _spec("juice_box", size, (0.0475, 0.0325, 0.18),
-                 [[0, 0, 1], [0, 1, 0], [0, -1, 0]], ["upright", "on_front", "on_back"])
+                 [[0, 0, 1], [0, 1, 0], [0, -1, 0]], ["upright", "on_front", "on_back"], 0.09)
     return SimObject("juice_box", geoms, spec)
 
 
@@ -124,7 +125,7 @@ def _chair() -> SimObject:
         _box("back", (leg, 0.12 - 0.008, 0.10), (0.12 - leg, 0.12, 0.15), 0.01),
         _box("rail", (0, 0.12 - 0.016, 0.16), (0.12, 0.12, 0.18), 0.012),
     ]
-    spec = _spec("chair", size, (0.06, 0.112, 0.18), [[0, 0, 1], [0, -1, 0]], ["upright", "on_back"])
+    spec = _spec("chair", size, (0.06, 0.112, 0.18), [[0, 0, 1], [0, -1, 0]], ["upright", "on_back"], 0.01)
     return SimObject("chair", tuple(geoms), spec)
 
 
@@ -137,7 +138,7 @@ def _clothes_stand() -> SimObject:
         _cyl("column", (0.15, 0.15, 0.02), (0.15, 0.15, 0.22), 0.016, 0.10),
         _box("bar", (0.09, 0.14, 0.22), (0.21, 0.16, 0.24), 0.04),
     )
-    spec = _spec("clothes_stand", size, (0.15, 0.15, 0.24), [[0, 0, 1]], ["upright"])
+    spec = _spec("clothes_stand", size, (0.15, 0.15, 0.24), [[0, 0, 1]], ["upright"], 0.01)
     return SimObject("clothes_stand", geoms, spec)
 
 
@@ -151,7 +152,7 @@ def _drill() -> SimObject:
         _cyl("chuck", (0.18, 0.035, 0.185), (0.22, 0.035, 0.185), 0.018, 0.10),
     )
     spec = _spec("drill", size, (0.07, 0.035, 0.22), [[0, 0, 1], [0, 1, 0], [0, -1, 0]],
-                 ["upright", "on_right", "on_left"])
+                 ["upright", "on_right", "on_left"], 0.035)
     return SimObject("drill", geoms, spec)
 
 
@@ -163,7 +164,7 @@ def _hammer() -> SimObject:
         _cyl("shaft", (0.10, 0.05, 0.015), (0.27, 0.05, 0.015), 0.011, 0.08),
         _box("grip", (0, 0.035, 0), (0.10, 0.065, 0.03), 0.10),
     )
-    spec = _spec("hammer", size, (0.06, 0.05, 0.03), [[0, 0, 1], [0, 0, -1]], ["face_up", "face_down"])
+    spec = _spec("hammer", size, (0.06, 0.05, 0.03), [[0, 0, 1], [0, 0, -1]], ["face_up", "face_down"], 0.015)
     return SimObject("hammer", geoms, spec)
 
 
@@ -178,7 +179,7 @@ def _watering_can() -> SimObject:
         _box("post_b", (0.10, r - 0.01, 0.16), (0.12, r + 0.01, 0.20), 0.01),
         _box("handle", (0.01, r - 0.01, 0.20), (0.13, r + 0.01, 0.22), 0.02),
     )
-    spec = _spec("watering_can", size, (0.07, r, 0.22), [[0, 0, 1]], ["upright"])
+    spec = _spec("watering_can", size, (0.07, r, 0.22), [[0, 0, 1]], ["upright"], 0.01)
     return SimObject("watering_can", geoms, spec)
 
 

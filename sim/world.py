@@ -211,7 +211,7 @@ class SimWorld:
             if phase in record_phases:
                 pictures[phase] = self.render(depth=False, segmentation=False).rgb
 
-        res = execute_plan(self, plan.q_waypoints, plan.phases, spec.T_obj_grasp, self.rng, self.slip, on_phase=on_phase)
+        res = execute_plan(self, plan.q_waypoints, plan.phases, plan.T_obj_grasp, self.rng, self.slip, on_phase=on_phase)
         if "settled" in record_phases:
             pictures["settled"] = self.render(depth=False, segmentation=False).rgb
         T_pred = plan.T_world_obj_final

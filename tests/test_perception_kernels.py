@@ -306,8 +306,9 @@ def test_ransac_stops_by_confidence_and_caps_at_max_iters():
 
 def test_ransac_mixed_batch_equals_single_problems_and_is_reproducible():
     """Bad problems in a batch get their status without disturbing the good ones, and each
-    problem's result equals a single call with the same key."""
-    names = ["too_few", "none", "collinear", "coincident", "nan_point", "inf_pixel", "all_outliers"]
+    problem's result equals a single call with the same key. (No all-outlier problem here: it
+    draws max_iters hypotheses, and a batch runs as long as its slowest problem.)"""
+    names = ["too_few", "none", "collinear", "coincident", "nan_point", "inf_pixel"]
     bad = [_bad_case(name) for name in names]
     good = [make_scene(np.random.default_rng(400 + i), 70, noise_px=1.0, outlier_frac=0.3) for i in range(B_SEEDS - len(bad))]
     P = np.stack([b[0] for b in bad] + [g["P_pad"] for g in good])
@@ -324,9 +325,10 @@ def test_ransac_mixed_batch_equals_single_problems_and_is_reproducible():
         assert np.all(np.isfinite(np.asarray(leaf, np.float64)))
     for i in (2, 4, 57):
         one = ransac_epnp(P[i], uv[i], K, keys[i], mask=mask[i])
-        np.testing.assert_allclose(np.asarray(est.R[i]), np.asarray(one.R), atol=1e-10)
-        np.testing.assert_array_equal(np.asarray(est.inliers[i]), np.asarray(one.inliers))
         assert int(est.status[i]) == int(one.status)
+        if i >= len(bad):  # a degenerate problem's pose is arbitrary: rounding may change it
+            np.testing.assert_allclose(np.asarray(est.R[i]), np.asarray(one.R), atol=1e-10)
+            np.testing.assert_array_equal(np.asarray(est.inliers[i]), np.asarray(one.inliers))
     again = ransac_epnp(P, uv, K, keys, mask=mask)
     np.testing.assert_array_equal(np.asarray(again.R), np.asarray(est.R))
 
@@ -464,19 +466,19 @@ def test_backproject_to_box_matches_mj_ray(seed):
 
 def test_ray_triangle_kernel_edge_cases():
     tri = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 1.0], [0.0, 1.0, 1.0]])
-    o = np.zeros(3)
-    cases = [
-        (o, np.array([0.2, 0.2, 1.0]), True, 1.0),  # inside
-        (o, np.array([0.0, 0.0, 2.0]), True, 0.5),  # on a vertex; t in units of |direction|
-        (o, np.array([0.5, 0.5, 1.0]), True, 1.0),  # on the hypotenuse edge
-        (o, np.array([0.6, 0.6, 1.0]), False, 0.0),  # outside
-        (o, np.array([0.2, 0.2, -1.0]), False, 0.0),  # triangle behind the ray
-        (o, np.array([1.0, 0.0, 0.0]), False, 0.0),  # parallel to the plane
-        (o, np.array([np.nan, 0.0, 1.0]), False, 0.0),  # non-finite
+    cases = [  # direction from the origin, expected hit, expected t (units of |direction|)
+        ([0.2, 0.2, 1.0], True, 1.0),  # inside
+        ([0.0, 0.0, 2.0], True, 0.5),  # through a vertex
+        ([0.5, 0.5, 1.0], True, 1.0),  # on the hypotenuse edge
+        ([0.6, 0.6, 1.0], False, 0.0),  # outside
+        ([0.2, 0.2, -1.0], False, 0.0),  # triangle behind the ray
+        ([1.0, 0.0, 0.0], False, 0.0),  # parallel to the plane
+        ([np.nan, 0.0, 1.0], False, 0.0),  # non-finite
     ]
-    for origin, direction, hit_ref, t_ref in cases:
-        hit, t = ray_triangle(origin, direction, tri)
-        assert bool(hit) == hit_ref and abs(float(t) - t_ref) < 1e-12, (direction, hit, t)
+    dirs = np.array([c[0] for c in cases])
+    hit, t = jax.jit(jax.vmap(ray_triangle, in_axes=(None, 0, None)))(np.zeros(3), dirs, tri)
+    np.testing.assert_array_equal(np.asarray(hit), [c[1] for c in cases])
+    np.testing.assert_allclose(np.asarray(t), [c[2] for c in cases], atol=1e-12)
 
 
 def _depth_image(model, data, K_small, T_cam_obj, shape):
@@ -526,11 +528,13 @@ def test_backproject_depth_nearest_and_bilinear():
     ray = np.concatenate([(points_px - K_small[:2, 2]) / K_small[0, 0], np.ones((N_RAYS, 1))], -1)
     ref = (ray * z[:, None] - T_cam_obj[:3, 3]) @ T_cam_obj[:3, :3]
     np.testing.assert_allclose(pts[valid], ref[valid], atol=1e-9)
-    # Outside the image, holes, NaN pixels and the depth cap: invalid, finite zeros.
-    odd = np.array([[-1.0, 5.0], [64.2, 3.0], [np.nan, 2.0], [10.0, 1e9]])
+    # Outside the image, NaN pixels (placed among valid ones, same compiled shape): invalid, zeros.
+    odd = points_px.copy()
+    odd[:4] = [[-1.0, 5.0], [64.2, 3.0], [np.nan, 2.0], [10.0, 1e9]]
     for interpolation in ("nearest", "bilinear"):
         p, v = backproject_depth(odd, depth, K_small, T_cam_obj, interpolation=interpolation)
-        assert not np.any(np.asarray(v)) and np.all(np.asarray(p) == 0.0)
+        assert not np.any(np.asarray(v)[:4]) and np.all(np.asarray(p)[:4] == 0.0)
+        assert np.all(np.isfinite(np.asarray(p)))
     far = float(np.median(depth[depth > 0]))
     p, v = backproject_depth(points_px, depth, K_small, T_cam_obj, max_depth=far)
     d_nearest = depth[np.floor(points_px[:, 1] + 0.5).astype(int), np.floor(points_px[:, 0] + 0.5).astype(int)]
@@ -541,45 +545,63 @@ def test_backproject_depth_nearest_and_bilinear():
 # float32.
 
 
-def test_float32_runs_without_nan():
-    """With x64 off (JAX's default, and the library's outside tests), EPnP, RANSAC and the
-    back-projection stay finite and accurate; a subprocess, since x64 is process-wide."""
-    script = textwrap.dedent(
-        """
-        import numpy as np, jax
-        assert not jax.config.jax_enable_x64
-        from jaxreorient.perception import PoseStatus, backproject_to_box, epnp, ransac_epnp
-        from scipy.spatial.transform import Rotation
-        K = np.array([[1600.0, 0, 511.5], [0, 1600.0, 511.5], [0, 0, 1]])
-        rng = np.random.default_rng(0)
-        R = Rotation.random(random_state=rng).as_matrix()
-        t = np.array([0.02, -0.03, 0.9]) - R @ np.full(3, 0.1)
-        P = rng.uniform(0, 0.2, (128, 3))
-        X = P @ R.T + t
-        uv = X[:, :2] / X[:, 2:] * 1600 + 511.5 + rng.normal(0, 1.0, (128, 2))
-        uv[:40] = rng.uniform(0, 1023, (40, 2))
-        mask = np.arange(128) < 110
-        rot_err = lambda Ra: np.degrees(Rotation.from_matrix(R.T @ np.asarray(Ra, np.float64)).magnitude())
-        R_e, t_e = epnp(P[40:], uv[40:], K)
-        assert R_e.dtype == np.float32 and rot_err(R_e) < 0.5, rot_err(R_e)
-        est = ransac_epnp(P, uv, K, jax.random.key(0), mask=mask)
-        assert bool(est.ok) and rot_err(est.R) < 0.5, (PoseStatus(int(est.status)), rot_err(est.R))
-        P_bad, uv_bad = P.copy(), uv.copy()
-        P_bad[50, 1], uv_bad[60, 0] = np.nan, np.inf
-        bad = ransac_epnp(P_bad, uv_bad, K, jax.random.key(0), mask=mask)
-        assert int(bad.status) == PoseStatus.NON_FINITE_INPUT
-        assert all(np.all(np.isfinite(np.asarray(x, np.float64))) for x in jax.tree_util.tree_leaves(bad))
-        line = np.stack([np.linspace(0, 0.2, 128)] * 3, -1)
-        col = ransac_epnp(line, uv, K, jax.random.key(0), mask=mask)
-        assert int(col.status) == PoseStatus.DEGENERATE and np.all(np.isfinite(np.asarray(col.R)))
-        tri = np.array([[[0, 0, 0], [1, 0, 0], [0, 1, 0]]], np.float64) * 0.2
-        T = np.eye(4); T[:3, 3] = [-0.05, -0.05, 0.8]
-        p, hit = backproject_to_box(np.array([[511.5, 511.5], [0.0, 0.0], [np.nan, 1.0]]), K, T, tri)
-        assert bool(hit[0]) and not bool(hit[1]) and not bool(hit[2]) and np.all(np.isfinite(p))
-        print("float32 ok", rot_err(est.R))
-        """
-    )
+_FLOAT32_SCRIPT = textwrap.dedent(
+    """
+    import numpy as np, jax
+    assert not jax.config.jax_enable_x64
+    from jaxreorient.perception import PoseStatus, backproject_to_box, epnp, ransac_epnp
+    from scipy.spatial.transform import Rotation
+    K = np.array([[1600.0, 0, 511.5], [0, 1600.0, 511.5], [0, 0, 1]])
+    rng = np.random.default_rng(0)
+    R = Rotation.random(random_state=rng).as_matrix()
+    t = np.array([0.02, -0.03, 0.9]) - R @ np.full(3, 0.1)
+    P = rng.uniform(0, 0.2, (128, 3))
+    X = P @ R.T + t
+    uv = X[:, :2] / X[:, 2:] * 1600 + 511.5 + rng.normal(0, 1.0, (128, 2))
+    uv[:40] = rng.uniform(0, 1023, (40, 2))
+    mask = np.arange(128) < 110
+    rot_err = lambda Ra: np.degrees(Rotation.from_matrix(R.T @ np.asarray(Ra, np.float64)).magnitude())
+    R_e, t_e = epnp(P, uv, K, np.arange(128) >= 40)  # the shape RANSAC's final fit compiles
+    assert R_e.dtype == np.float32 and rot_err(R_e) < 0.5, rot_err(R_e)
+    est = ransac_epnp(P, uv, K, jax.random.key(0), mask=mask)
+    assert bool(est.ok) and rot_err(est.R) < 0.5, (PoseStatus(int(est.status)), rot_err(est.R))
+    P_bad, uv_bad = P.copy(), uv.copy()
+    P_bad[50, 1], uv_bad[60, 0] = np.nan, np.inf
+    bad = ransac_epnp(P_bad, uv_bad, K, jax.random.key(0), mask=mask)
+    assert int(bad.status) == PoseStatus.NON_FINITE_INPUT
+    assert all(np.all(np.isfinite(np.asarray(x, np.float64))) for x in jax.tree_util.tree_leaves(bad))
+    line = np.stack([np.linspace(0, 0.2, 128)] * 3, -1)
+    col = ransac_epnp(line, uv, K, jax.random.key(0), mask=mask)
+    assert int(col.status) == PoseStatus.DEGENERATE and np.all(np.isfinite(np.asarray(col.R)))
+    tri = np.array([[[0, 0, 0], [1, 0, 0], [0, 1, 0]]], np.float64) * 0.2
+    T = np.eye(4); T[:3, 3] = [-0.05, -0.05, 0.8]
+    p, hit = backproject_to_box(np.array([[511.5, 511.5], [0.0, 0.0], [np.nan, 1.0]]), K, T, tri)
+    assert bool(hit[0]) and not bool(hit[1]) and not bool(hit[2]) and np.all(np.isfinite(p))
+    print("float32 ok", rot_err(est.R))
+    """
+)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _float32_subprocess(request):
+    """Start the float32 check when this module's first test runs, so its compiles overlap ours
+    (x64 is process-wide, hence a subprocess); ``test_float32_runs_without_nan`` collects it."""
+    if not any(item.name == "test_float32_runs_without_nan" for item in request.session.items):
+        yield None
+        return
     env = {k: v for k, v in os.environ.items() if k != "JAX_ENABLE_X64"}
-    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=300)
-    assert out.returncode == 0, out.stderr[-3000:]
-    assert "float32 ok" in out.stdout
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _FLOAT32_SCRIPT], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env
+    )
+    yield proc
+    if proc.poll() is None:
+        proc.kill()
+        proc.communicate()
+
+
+def test_float32_runs_without_nan(_float32_subprocess):
+    """With x64 off (JAX's default, and the library's outside tests), EPnP, RANSAC and the
+    back-projection stay finite and accurate (the script above, run in a subprocess)."""
+    out, err = _float32_subprocess.communicate(timeout=300)
+    assert _float32_subprocess.returncode == 0, err[-3000:]
+    assert "float32 ok" in out

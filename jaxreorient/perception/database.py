@@ -24,7 +24,7 @@ from jaxreorient.perception.features import OrbConfig, detect_orb
 from jaxreorient.perception.raycast import backproject_depth, backproject_to_box
 from jaxreorient.spec import ObjectSpec
 
-__all__ = ["DatabaseView", "Database", "build_database", "DATABASE_FORMAT", "DATABASE_VERSION"]
+__all__ = ["DatabaseView", "Database", "build_database", "rebackproject_to_box", "DATABASE_FORMAT", "DATABASE_VERSION"]
 
 DATABASE_FORMAT = "jaxreorient.database"
 DATABASE_VERSION = 1
@@ -184,6 +184,29 @@ class Database:
             )
         except (KeyError, TypeError, ValueError) as e:
             raise ValueError(f"{path}: inconsistent database contents ({e})") from e
+
+
+def rebackproject_to_box(db: Database) -> Database:
+    """The same keypoints and descriptors back-projected onto the bounding box instead (the paper's
+    method), from the stored 2-D points and view poses; entries whose ray misses the box are dropped.
+    Lets one rendering pass give both a depth and a bounding-box database."""
+    triangles = jnp.asarray(db.spec.bbox_triangles_obj())
+    K = jnp.asarray(db.K)
+    keep, points = np.zeros(len(db), bool), np.zeros((len(db), 3), np.float32)
+    n_pad = max(1, int(np.bincount(db.view_index).max())) if len(db) else 1
+    for v, T in enumerate(db.T_cam_obj_views):
+        sel = np.flatnonzero(db.view_index == v)
+        if not len(sel):
+            continue
+        padded = np.full((n_pad, 2), np.nan, np.float32)
+        padded[: len(sel)] = db.points_px[sel]
+        p, ok = backproject_to_box(jnp.asarray(padded), K, jnp.asarray(T), triangles)
+        points[sel] = np.asarray(p)[: len(sel)]
+        keep[sel] = np.asarray(ok, bool)[: len(sel)]
+    return dataclasses.replace(
+        db, descriptors=db.descriptors[keep], points_px=db.points_px[keep], points_obj=points[keep],
+        view_index=db.view_index[keep], backproject="bbox", params={**db.params, "derived_from": db.backproject},
+    )
 
 
 def build_database(

@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxreorient.geometry import exp_so3, project_orthonormal
+from jaxreorient.geometry import skew as skew_matrix
 
 __all__ = ["epnp", "project_points", "reprojection_errors", "refine_pose"]
 
@@ -32,6 +33,9 @@ __all__ = ["epnp", "project_points", "reprojection_errors", "refine_pose"]
 _PAIRS_A = np.array([0, 0, 0, 1, 1, 2])
 _PAIRS_B = np.array([1, 2, 3, 2, 3, 3])
 _MONOMIALS = [(a, b) for b in range(4) for a in range(b + 1)]
+_MONO_A = np.array([a for a, _ in _MONOMIALS])
+_MONO_B = np.array([b for _, b in _MONOMIALS])
+_MONO_FACTOR = np.where(_MONO_A == _MONO_B, 1.0, 2.0)
 # The planar layout drops control point 3: only pairs (0,1), (0,2), (1,2) and three betas remain.
 _PLANAR_PAIRS = np.array([1.0, 1.0, 0.0, 1.0, 0.0, 0.0])
 _PLANAR_BETAS = np.array([1.0, 1.0, 1.0, 0.0])
@@ -229,9 +233,8 @@ def _layout(planar, P, xy, w, W, c0, axes, scales, points_px, K):
     dv = V[:, _PAIRS_A] - V[:, _PAIRS_B]  # (4, 6, 3)
     d_obj = c_obj[_PAIRS_A] - c_obj[_PAIRS_B]
     rho = jnp.sum(d_obj * d_obj, axis=-1) * pair_w
-    L = jnp.stack(
-        [(1.0 if a == b else 2.0) * jnp.sum(dv[a] * dv[b], axis=-1) for a, b in _MONOMIALS], axis=-1
-    ) * pair_w[:, None]  # (6, 10)
+    dots = jnp.einsum("apd,bpd->pab", dv, dv)  # (6, 4, 4)
+    L = dots[:, _MONO_A, _MONO_B] * _MONO_FACTOR * pair_w[:, None]  # (6, 10)
 
     betas0 = _initial_betas(L, rho, dv[0], pair_w, beta_w)
     betas = jax.vmap(_gauss_newton_betas, in_axes=(0, None, None, None, None))(betas0, dv, rho, pair_w, beta_w)
@@ -294,9 +297,11 @@ def _epnp_single(points_obj: jax.Array, points_px: jax.Array, K: jax.Array, weig
         Rs, ts, errs = _layout(planar, P, xy, w, W, c0, axes, scales, uv, K)
     ok = jnp.isfinite(errs) & jnp.all(jnp.isfinite(Rs), (-2, -1)) & jnp.all(jnp.isfinite(ts), -1)
     errs = jnp.where(ok, errs, jnp.inf)
-    best = jnp.argmin(errs)
-    R, t, err = Rs[best], ts[best], errs[best]
-    good = ok[best]
+    onehot = jnp.arange(errs.shape[0]) == jnp.argmin(errs)
+    R = jnp.sum(jnp.where(onehot[:, None, None], Rs, 0.0), axis=0)
+    t = jnp.sum(jnp.where(onehot[:, None], ts, 0.0), axis=0)
+    err = jnp.min(errs)
+    good = jnp.any(onehot & ok)
     R = jnp.where(good, R, jnp.eye(3, dtype=dtype))
     t = jnp.where(good, t, jnp.zeros(3, dtype))
     return R, t, jnp.where(good, err, jnp.finfo(dtype).max)
@@ -322,34 +327,44 @@ def _refine_single(R, t, points_obj, points_px, K, weights, iters: int):
     P = jnp.where(finite[:, None], points_obj, 0.0)
     uv = jnp.where(finite[:, None], points_px, 0.0)
 
-    def residuals(x, R0, t0):
-        proj, _ = _project(P, exp_so3(x[:3]) @ R0, t0 + x[3:], K)
-        return (sw[:, None] * (proj - uv)).reshape(-1)
-
-    def cost(x, R0, t0):
-        r = residuals(x, R0, t0)
+    def residuals(R0, t0):
+        proj, _ = _project(P, R0, t0, K)
+        r = (sw[:, None] * (proj - uv)).reshape(-1)
         c = jnp.sum(r * r)
-        return jnp.where(jnp.isfinite(c), c, jnp.inf)
+        return r, jnp.where(jnp.isfinite(c), c, jnp.inf)
 
-    zero = jnp.zeros(6, dtype)
+    def jacobian(R0, t0):
+        """(2N, 6) d residual / d (omega, dt) at zero for X = exp(omega) R0 P + t0 + dt."""
+        X_rot = P @ R0.T  # dX/domega = -[X_rot]x, dX/ddt = I
+        X = X_rot + t0
+        # Points at or behind the camera (clamped in the projection) contribute no gradient; the
+        # double where keeps 0 * inf out of padded or junk rows.
+        in_front = X[:, 2] > _tiny(dtype)
+        z = jnp.where(in_front, X[:, 2], 1.0)
+        fx, fy, skew = K[0, 0], K[1, 1], K[0, 1]
+        zero_n = jnp.zeros_like(z)
+        du = jnp.stack([fx / z, skew / z, -(fx * X[:, 0] + skew * X[:, 1]) / z**2], -1)
+        dv = jnp.stack([zero_n, fy / z, -fy * X[:, 1] / z**2], -1)
+        d_proj = jnp.stack([du, dv], axis=1)  # (N, 2, 3)
+        dX = jnp.concatenate([-skew_matrix(X_rot), jnp.broadcast_to(jnp.eye(3, dtype=dtype), (P.shape[0], 3, 3))], -1)
+        return (jnp.where(in_front, sw, 0.0)[:, None, None] * (d_proj @ dX)).reshape(-1, 6)
 
     def step(_, state):
         R0, t0, lam, c0 = state
-        r = residuals(zero, R0, t0)
-        J = jax.jacfwd(residuals)(zero, R0, t0)  # (2N, 6)
+        r, _ = residuals(R0, t0)
+        J = jacobian(R0, t0)
         JtJ = J.T @ J
         g = J.T @ r
         A = JtJ + lam * jnp.diag(jnp.diag(JtJ)) + _tiny(dtype) * jnp.eye(6, dtype=dtype)
         dx = -_spd_solve(A, g)
-        dx = jnp.where(jnp.all(jnp.isfinite(dx)), dx, zero)
-        c1 = cost(dx, R0, t0)
+        dx = jnp.where(jnp.all(jnp.isfinite(dx)), dx, 0.0)
+        R1, t1 = exp_so3(dx[:3]) @ R0, t0 + dx[3:]
+        _, c1 = residuals(R1, t1)
         accept = c1 < c0
-        R1 = jnp.where(accept, exp_so3(dx[:3]) @ R0, R0)
-        t1 = jnp.where(accept, t0 + dx[3:], t0)
         lam = jnp.clip(jnp.where(accept, lam * 0.1, lam * 10.0), 1e-12, 1e12)
-        return R1, t1, lam, jnp.where(accept, c1, c0)
+        return jnp.where(accept, R1, R0), jnp.where(accept, t1, t0), lam, jnp.where(accept, c1, c0)
 
-    state = (R, t, jnp.asarray(1e-3, dtype), cost(zero, R, t))
+    state = (R, t, jnp.asarray(1e-3, dtype), residuals(R, t)[1])
     R, t, _, _ = jax.lax.fori_loop(0, iters, step, state)
     return project_orthonormal(R), t
 

@@ -36,7 +36,8 @@ class PoseStatus(enum.IntEnum):
     TOO_FEW_CORRESPONDENCES = 1
     """Fewer valid correspondences than ``min_correspondences`` (or than ``sample_size``)."""
     DEGENERATE = 2
-    """The valid object points (or their pixels) are coincident or collinear: pose not determined."""
+    """The valid object points (or their pixels) are coincident or collinear: pose not determined
+    (no hypotheses are drawn)."""
     NO_CONSENSUS = 3
     """The final pose has fewer than ``min_correspondences`` inliers."""
     NON_FINITE_INPUT = 4
@@ -281,8 +282,9 @@ def _consensus_single(points_obj, points_px, K, key, mask, cfg: RansacConfig) ->
         jnp.zeros((n_slots,), bool),
         jnp.eye(3, dtype=dtype),
         jnp.zeros((3,), dtype),
-        # No rounds at all when sampling is impossible: the status says why.
-        jnp.where(too_few, 0.0, float(cfg.max_iters)).astype(dtype),
+        # No rounds when sampling is impossible or pointless (a batch runs as long as its slowest
+        # problem, so these must not keep it busy): the status says why.
+        jnp.where(too_few | degenerate, 0.0, float(cfg.max_iters)).astype(dtype),
     )
     rnd, best_count, best_inl, best_R, best_t, _ = jax.lax.while_loop(cond, body, init)
     return _Consensus(

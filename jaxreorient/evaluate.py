@@ -1,0 +1,738 @@
+"""Batch evaluation of Algorithm 1 over many object poses, sharded over devices and processes.
+
+For every start pose the planner (:func:`jaxreorient.planning.plan_reorientation_batch`'s jitted
+core) is iterated on its own predicted outcome, as the vision-in-the-loop episode would iterate
+on a fresh estimate, until the object is within eps of its nominal orientation (geodesic angle
+to ``spec.T_world_obj_nominal``), no plan exists, or ``max_steps`` re-grasps are spent. Per pose
+it reports the first step's plan (axis, angle, halving level), why the first step's earlier
+candidates failed, the number of re-grasps and whether the nominal pose was reached.
+
+Optionally a pose-estimation :class:`ErrorModel` perturbs what the planner sees at each step:
+the hand then carries the *true* object through the world motion planned for the *seen* one,
+and success is judged on the true pose (the loop stops when the seen pose is within eps).
+
+Scaling:
+
+* Poses go through fixed-size chunks (the last one padded), so any number of poses runs in
+  bounded memory on one compiled program.
+* The pose axis of every chunk is sharded over all local devices (``jax.sharding.Mesh`` with one
+  axis ``"poses"`` and ``NamedSharding``); results do not depend on the device count.
+* Across hosts, :func:`initialize_distributed` (opt-in) starts ``jax.distributed`` and every
+  process computes its share of the chunks (round-robin over ``jax.process_index()``);
+  :func:`evaluate_poses` then gathers the results on every process.
+
+Every random draw (IK seeds, observation noise, release noise) comes from ``key`` folded with the
+stream, the step and the global pose index, so results depend on neither the chunk size nor the
+devices, only on the key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import json
+import math
+import os
+from collections.abc import Iterable, Iterator, Sequence
+from functools import partial
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from jaxreorient import planning
+from jaxreorient.algorithm1 import SearchConfig, num_levels, reorientation_delta
+from jaxreorient.kinematics import Arm
+from jaxreorient.planning import PlanFailure, PlannerConfig, failure_names
+from jaxreorient.spec import ObjectSpec
+
+__all__ = [
+    "Outcome",
+    "ErrorModel",
+    "StabilityCheck",
+    "PoseEvaluation",
+    "DEFAULT_CHUNK_SIZE",
+    "evaluate_poses",
+    "evaluate_chunks",
+    "num_chunks",
+    "process_chunks",
+    "pose_key",
+    "levels_covering",
+    "sweep_config",
+    "initialize_distributed",
+]
+
+DEFAULT_CHUNK_SIZE = 64
+"""Poses per chunk when none is given (rounded up to a multiple of the device count)."""
+
+# Streams of ``key``: each kind of randomness draws from its own branch.
+_PLAN_STREAM, _NOISE_STREAM, _STABILITY_STREAM = 0, 1, 2
+
+
+class Outcome(enum.IntEnum):
+    """Why the iteration of one pose stopped."""
+
+    REACHED = 0
+    """The pose the planner sees is within eps of the nominal orientation."""
+    NO_PLAN = 1
+    """Algorithm 1 found no plan down to eps (a new grasp frame is needed)."""
+    STEP_LIMIT = 2
+    """``max_steps`` re-grasps were spent first."""
+
+
+# ------------------------------------------------------------------------------------------------
+# Pose-estimation error model
+# ------------------------------------------------------------------------------------------------
+
+# The paper's Table I: expected and estimated (roll, pitch, yaw) in degrees, five objects x five
+# positions. The differences are per-measurement estimation errors.
+_TABLE1_EXPECTED_DEG = [(0.0, 0.0, 22.5), (0.0, 0.0, 50.0), (0.0, 0.0, 75.5), (30.0, 0.0, 30.0), (60.0, 0.0, 30.0)]
+_TABLE1_ESTIMATED_DEG = {
+    "juice_box": [(3.1, 5.3, 28.7), (1.5, 2.5, 53.3), (2.2, 3.5, 72.2), (24.3, 4.6, 36.7), (69.1, 6.3, 35.1)],
+    "chair": [(6.2, 3.2, 23.1), (3.2, 4.6, 55.7), (3.6, 5.1, 71.8), (22.6, 5.3, 38.5), (67.1, 4.7, 37.2)],
+    "drill": [(6.1, 3.3, 31.0), (3.2, 0.3, 44.5), (5.6, 0.8, 78.0), (36.5, 3.5, 33.4), (53.4, 1.8, 21.6)],
+    "hammer": [(4.3, 6.1, 31.1), (2.6, 0.8, 47.6), (4.2, 3.9, 69.2), (38.5, 6.7, 25.7), (53.2, 5.1, 22.6)],
+    "watering_can": [(7.2, 4.2, 33.6), (2.4, 5.4, 56.7), (3.5, 4.3, 81.1), (34.5, 2.3, 37.3), (66.4, 2.1, 36.4)],
+}
+
+
+def _triple(value: Any, name: str) -> tuple[float, float, float]:
+    v = np.broadcast_to(np.asarray(value, np.float64), (3,)) if np.ndim(value) == 0 else np.asarray(value, np.float64)
+    if v.shape != (3,) or not np.all(np.isfinite(v)) or np.any(v < 0):
+        raise ValueError(f"ErrorModel.{name} must be one or three finite numbers >= 0, got {value!r}")
+    return tuple(float(x) for x in v)
+
+
+@dataclasses.dataclass(frozen=True)
+class ErrorModel:
+    """Zero-mean Gaussian pose-estimation error applied to what the planner sees.
+
+    The seen pose is ``R_seen = R_true @ rpy_to_matrix(d_rpy)`` (an error of the object's own
+    roll, pitch, yaw, the quantities of the paper's Table I) and ``t_seen = t_true + d_t``
+    (world frame), with ``d_rpy ~ N(0, rot_std)`` and ``d_t ~ N(0, trans_std)`` per axis.
+    """
+
+    rot_std_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Standard deviation of the roll, pitch, yaw error about the object's axes, degrees."""
+    trans_std_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Standard deviation of the position error along world x, y, z, millimetres."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "rot_std_deg", _triple(self.rot_std_deg, "rot_std_deg"))
+        object.__setattr__(self, "trans_std_mm", _triple(self.trans_std_mm, "trans_std_mm"))
+
+    @classmethod
+    def from_errors(cls, errors_deg: Any, translation_errors_mm: Any = None) -> "ErrorModel":
+        """Fit the standard deviations to measured errors: the root mean square per axis (the
+        maximum-likelihood std of a zero-mean Gaussian; signed or absolute errors give the same).
+
+        Args:
+          errors_deg: (N, 3) roll, pitch, yaw errors of N estimates, degrees.
+          translation_errors_mm: optional (M, 3) position errors along world x, y, z, millimetres.
+        """
+        e = np.asarray(errors_deg, np.float64)
+        if e.ndim != 2 or e.shape[1] != 3 or e.shape[0] < 1 or not np.all(np.isfinite(e)):
+            raise ValueError(f"errors_deg must be a finite (N, 3) array with N >= 1, got shape {e.shape}")
+        trans = (0.0, 0.0, 0.0)
+        if translation_errors_mm is not None:
+            t = np.asarray(translation_errors_mm, np.float64)
+            if t.ndim != 2 or t.shape[1] != 3 or t.shape[0] < 1 or not np.all(np.isfinite(t)):
+                raise ValueError(f"translation_errors_mm must be a finite (M, 3) array with M >= 1, got shape {t.shape}")
+            trans = tuple(np.sqrt(np.mean(t**2, axis=0)))
+        return cls(rot_std_deg=tuple(np.sqrt(np.mean(e**2, axis=0))), trans_std_mm=trans)
+
+    @classmethod
+    def paper_table1(cls, objects: Sequence[str] | None = None) -> "ErrorModel":
+        """Fitted to the paper's Table I (estimated minus expected roll, pitch, yaw; all five
+        measured objects, or those named). The paper reports no position errors: zero."""
+        names = list(_TABLE1_ESTIMATED_DEG) if objects is None else list(objects)
+        unknown = [n for n in names if n not in _TABLE1_ESTIMATED_DEG]
+        if unknown or not names:
+            raise ValueError(f"Table I measures {sorted(_TABLE1_ESTIMATED_DEG)}; got {names!r}")
+        errors = [np.subtract(est, exp) for n in names for est, exp in zip(_TABLE1_ESTIMATED_DEG[n], _TABLE1_EXPECTED_DEG)]
+        return cls.from_errors(np.stack(errors))
+
+    @classmethod
+    def from_json(cls, path: str | os.PathLike, method: str = "bbox") -> "ErrorModel":
+        """Fit to a JSON file: either ``{"errors_deg": [[roll, pitch, yaw], ...]}`` (optionally with
+        ``"translation_errors_mm"``), fitted by :meth:`from_errors`, or the Table I results that
+        ``jaxreorient table1 --json`` writes, whose per-object mean absolute errors (positions
+        P1-P3 and P4-P5, back-projection ``method``) give ``std = sqrt(pi / 2) * mean|error|``
+        per axis (the mean of a half-normal is ``std * sqrt(2 / pi)``)."""
+        with open(path) as f:
+            d = json.load(f)
+        if not isinstance(d, dict):
+            raise ValueError(f"{path}: expected a JSON object, got {type(d).__name__}")
+        if "errors_deg" in d:
+            return cls.from_errors(d["errors_deg"], d.get("translation_errors_mm"))
+        if "methods" in d:
+            try:
+                rows = d["methods"][method]["objects"]
+                means = [r[k] for r in rows.values() for k in ("mean_abs_err_rpy_deg_p1_p3", "mean_abs_err_rpy_deg_p4_p5")]
+            except (KeyError, TypeError, AttributeError) as exc:
+                raise ValueError(f"{path}: not a Table I result with method {method!r} ({exc!r})") from None
+            m = np.asarray(means, np.float64)
+            if m.ndim != 2 or m.shape[1] != 3 or not np.all(np.isfinite(m)):
+                raise ValueError(f"{path}: mean absolute errors must be finite (roll, pitch, yaw) triples")
+            return cls(rot_std_deg=tuple(np.sqrt(np.pi / 2) * m.mean(axis=0)))
+        raise ValueError(f"{path}: expected a key 'errors_deg' or a Table I result ('methods'), found {sorted(d)}")
+
+    @property
+    def is_zero(self) -> bool:
+        return not any(self.rot_std_deg) and not any(self.trans_std_mm)
+
+    def observe(self, T_world_obj: np.ndarray, key: jax.Array, pose_ids: np.ndarray, step: int) -> np.ndarray:
+        """What the planner sees at ``step``: (P, 4, 4) true poses -> (P, 4, 4) perturbed poses.
+
+        ``key`` is :func:`evaluate_poses`'s key; draws depend only on it, the pose ids (P,) and the step.
+        """
+        z = np.asarray(_standard_normals(jax.random.fold_in(key, _NOISE_STREAM), jnp.int32(step),
+                                         jnp.asarray(pose_ids, jnp.int32)), np.float64)  # (P, 6)
+        d_rpy = np.deg2rad(np.asarray(self.rot_std_deg)) * z[:, :3]
+        d_t = 1e-3 * np.asarray(self.trans_std_mm) * z[:, 3:]
+        T = np.array(T_world_obj, np.float64, copy=True)
+        T[:, :3, :3] = T[:, :3, :3] @ _rpy_to_matrix_np(d_rpy)
+        T[:, :3, 3] += d_t
+        return T
+
+
+def _rpy_to_matrix_np(rpy: np.ndarray) -> np.ndarray:
+    """(..., 3) roll, pitch, yaw -> (..., 3, 3) ``Rz Ry Rx`` in float64 on the host (as
+    :func:`jaxreorient.geometry.rpy_to_matrix`, but independent of JAX's x64 setting)."""
+    (cr, cp, cy), (sr, sp, sy) = np.moveaxis(np.cos(rpy), -1, 0), np.moveaxis(np.sin(rpy), -1, 0)
+    return np.stack([
+        np.stack([cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr], -1),
+        np.stack([sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr], -1),
+        np.stack([-sp, cp * sr, cp * cr], -1),
+    ], -2)
+
+
+@jax.jit
+def _standard_normals(key, step, pose_ids):
+    """(P, 6) float32 standard normals, one independent stream per (step, pose id)."""
+    k_step = jax.random.fold_in(key, step)
+    return jax.vmap(lambda i: jax.random.normal(jax.random.fold_in(k_step, i), (6,), jnp.float32))(pose_ids)
+
+
+# ------------------------------------------------------------------------------------------------
+# Optional physics stability check
+# ------------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class StabilityCheck:
+    """Score the first step's predicted placement with :func:`jaxreorient.stability.score`
+    (release noise and physics). Each pose is scored on its own, with its own key, so the
+    result does not depend on the chunking."""
+
+    model_xml: str
+    """MJCF of the object alone above the table plane (``sim.stability_model.stability_mjcf(name)``)."""
+    config: Any = None
+    """``jaxreorient.stability.StabilityConfig`` (None: its defaults)."""
+    backend: str | None = None
+    """``"mjx"``, ``"mujoco"`` or None (the stability module's default for the platform)."""
+    body: str = "object"
+    """Name of the object's free body in ``model_xml``."""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.model_xml, str) or "<mujoco" not in self.model_xml:
+            raise ValueError("StabilityCheck.model_xml must be MJCF text")
+
+
+def _score_placements(check: StabilityCheck, spec: ObjectSpec, T_world_obj: np.ndarray, key: jax.Array,
+                      pose_ids: np.ndarray) -> np.ndarray:
+    """(B,) fraction of release samples that end standing as predicted, for (B, 4, 4) placements."""
+    from jaxreorient import stability
+
+    up = np.einsum("bj,mj->bm", T_world_obj[:, 2, :3], spec.standing_axes_obj)  # (B, M) z of each S axis
+    expected = np.argmax(up, axis=1)
+    k_stab = jax.random.fold_in(key, _STABILITY_STREAM)
+    out = np.empty(len(T_world_obj))
+    for b in range(len(T_world_obj)):
+        placements = stability.Placements.from_spec(spec, T_world_obj[b : b + 1], expected[b : b + 1])
+        res = stability.score(check.model_xml, placements, jax.random.fold_in(k_stab, int(pose_ids[b])),
+                              check.config, check.backend, body=check.body)
+        out[b] = float(res.fraction[0])
+    return out
+
+
+# ------------------------------------------------------------------------------------------------
+# Results
+# ------------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class PoseEvaluation:
+    """Per-pose results of :func:`evaluate_poses` (host numpy arrays with a leading pose axis P)."""
+
+    pose_id: np.ndarray
+    """(P,) int64 index of the pose in the input."""
+    found: np.ndarray
+    """(P,) bool: the first step has a plan (False when the start is already within eps)."""
+    axis: np.ndarray
+    """(P,) int32 first plan's axis: 0 roll, 1 pitch, 2 yaw; -1 without one."""
+    angle_rad: np.ndarray
+    """(P,) first plan's rotation about that axis, radians (0 without one)."""
+    level: np.ndarray
+    """(P,) int32 first plan's halving level (0: the full angle); -1 without one."""
+    grasp_index: np.ndarray
+    """(P,) int32 first plan's grasp: 0 for G_f, i > 0 for the i-th of
+    ``PlannerConfig.alternative_grasps_deg``; -1 without one."""
+    A_rad: np.ndarray
+    """(P, 3) roll, pitch, yaw of ``R_EN`` the planner saw at the start, radians."""
+    failure: np.ndarray
+    """(P,) int32 :class:`~jaxreorient.planning.PlanFailure` flags of the first step's G_f
+    candidates that Algorithm 1 tried before the one it took (all tried ones when none, or when
+    the plan uses another grasp): why the more ambitious plans were infeasible. 0 when the first
+    candidate worked or nothing was tried."""
+    failure_table: np.ndarray
+    """(P, L, 3) int32 flags of every (level, axis) candidate of the first step with G_f (SKIPPED
+    where the loop never gets there, everywhere when the start is within eps)."""
+    steps: np.ndarray
+    """(P,) int32 re-grasps executed."""
+    outcome: np.ndarray
+    """(P,) int8 :class:`Outcome` code: why the iteration stopped."""
+    success: np.ndarray
+    """(P,) bool: the true final pose is within eps of the nominal orientation."""
+    final_err_rad: np.ndarray
+    """(P,) geodesic angle from the true final pose to the nominal orientation, radians."""
+    T_world_obj_final: np.ndarray
+    """(P, 4, 4) the true final pose."""
+    stable_fraction: np.ndarray
+    """(P,) fraction of physics release samples of the first plan's placement that ended standing
+    as predicted; -1 where not scored (no first plan, or no :class:`StabilityCheck`)."""
+
+    def __len__(self) -> int:
+        return len(self.pose_id)
+
+    def reasons(self) -> list[str]:
+        """(P,) the first step's failure names joined by ``|`` (empty where none)."""
+        return ["|".join(failure_names(int(c))) for c in self.failure]
+
+    def outcome_names(self) -> list[str]:
+        return [Outcome(int(c)).name.lower() for c in self.outcome]
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray]) -> "PoseEvaluation":
+        missing = [f.name for f in dataclasses.fields(cls) if f.name not in arrays]
+        if missing:
+            raise ValueError(f"missing result arrays {missing}")
+        return cls(**{f.name: np.asarray(arrays[f.name]) for f in dataclasses.fields(cls)})
+
+    @classmethod
+    def concatenate(cls, parts: Sequence["PoseEvaluation"]) -> "PoseEvaluation":
+        if not parts:
+            raise ValueError("nothing to concatenate")
+        return cls(**{f.name: np.concatenate([getattr(p, f.name) for p in parts]) for f in dataclasses.fields(cls)})
+
+    def _slice(self, sl: slice) -> "PoseEvaluation":
+        return PoseEvaluation(**{f.name: getattr(self, f.name)[sl] for f in dataclasses.fields(self)})
+
+    def summary(self) -> dict[str, float]:
+        """Success rate, first-plan rate, mean re-grasps (all poses and successful ones), outcome rates."""
+        n = len(self)
+        ok = self.success
+        return {
+            "poses": n,
+            "success_rate": float(ok.mean()) if n else 0.0,
+            "first_plan_rate": float(self.found.mean()) if n else 0.0,
+            "mean_steps": float(self.steps.mean()) if n else 0.0,
+            "mean_steps_success": float(self.steps[ok].mean()) if ok.any() else 0.0,
+            **{f"{o.name.lower()}_rate": float((self.outcome == o).mean()) if n else 0.0 for o in Outcome},
+        }
+
+
+# ------------------------------------------------------------------------------------------------
+# Keys, levels, chunks
+# ------------------------------------------------------------------------------------------------
+
+
+def pose_key(key: jax.Array, pose_id: int, step: int) -> jax.Array:
+    """The planner key of pose ``pose_id`` at re-grasp ``step``: a sequential loop calling
+    :func:`jaxreorient.planning.plan_reorientation` with it reproduces :func:`evaluate_poses`."""
+    return jax.random.fold_in(jax.random.fold_in(jax.random.fold_in(key, _PLAN_STREAM), step), pose_id)
+
+
+@jax.jit
+def _step_keys(key, step, pose_ids):
+    k_step = jax.random.fold_in(jax.random.fold_in(key, _PLAN_STREAM), step)
+    return jax.vmap(lambda i: jax.random.fold_in(k_step, i))(pose_ids)
+
+
+def levels_covering(eps_rad: Iterable[float], halving: Iterable[float]) -> int:
+    """The fewest halving levels that cover |A| <= pi for every (eps, halving) pair: the one static
+    level count (``PlannerConfig.static_levels``) with which a sweep compiles once."""
+    pairs = [(float(e), float(h)) for e in eps_rad for h in halving]
+    if not pairs:
+        raise ValueError("levels_covering needs at least one eps and one halving factor")
+    for e, h in pairs:
+        SearchConfig(eps_rad=e, halving=h, max_levels=10**6)  # validates the pair
+    return max(max(1, num_levels(np.pi, e, h)) for e, h in pairs)
+
+
+def sweep_config(base: PlannerConfig, eps_rad: float, halving: float, static_levels: int) -> PlannerConfig:
+    """``base`` with Algorithm 1's eps and halving factor replaced and ``static_levels`` fixed, so
+    that every configuration of a sweep shares one compiled program (eps and halving are traced)."""
+    search = dataclasses.replace(base.search, eps_rad=float(eps_rad), halving=float(halving),
+                                 max_levels=max(base.search.max_levels, int(static_levels)))
+    return dataclasses.replace(base, search=search, static_levels=int(static_levels))
+
+
+def num_chunks(num_poses: int, chunk_size: int) -> int:
+    return -(-int(num_poses) // int(chunk_size))
+
+
+def process_chunks(n_chunks: int, process_index: int | None = None, process_count: int | None = None) -> list[int]:
+    """This process's share of ``n_chunks`` chunks: round-robin over ``jax.process_index()``."""
+    pi = jax.process_index() if process_index is None else int(process_index)
+    pc = jax.process_count() if process_count is None else int(process_count)
+    return list(range(pi, int(n_chunks), pc))
+
+
+def initialize_distributed() -> tuple[int, int]:
+    """Opt-in multi-host set-up: ``jax.distributed.initialize()`` from the environment.
+
+    Reads ``JAX_COORDINATOR_ADDRESS`` (host:port of process 0; JAX reads it too),
+    ``JAX_NUM_PROCESSES`` and ``JAX_PROCESS_ID`` when set; otherwise JAX detects the cluster
+    (Slurm, Open MPI, TPU pods). Call it before any other JAX work. Returns
+    ``(jax.process_index(), jax.process_count())``.
+    """
+    kwargs: dict[str, Any] = {}
+    for env, name in (("JAX_COORDINATOR_ADDRESS", "coordinator_address"), ("JAX_NUM_PROCESSES", "num_processes"),
+                      ("JAX_PROCESS_ID", "process_id")):
+        value = os.environ.get(env)
+        if value:
+            try:
+                kwargs[name] = value if name == "coordinator_address" else int(value)
+            except ValueError:
+                raise ValueError(f"{env} must be an integer, got {value!r}") from None
+    jax.distributed.initialize(**kwargs)
+    return jax.process_index(), jax.process_count()
+
+
+# ------------------------------------------------------------------------------------------------
+# The evaluator
+# ------------------------------------------------------------------------------------------------
+
+
+def _geodesic_np(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) x (3, 3) -> (...,) angle of ``R_a^T R_b`` in float64, atan2 form (accurate near 0)."""
+    R = np.swapaxes(R_a, -1, -2) @ R_b
+    cos = 0.5 * (np.trace(R, axis1=-2, axis2=-1) - 1.0)
+    v = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
+    return np.arctan2(0.5 * np.linalg.norm(v, axis=-1), cos)
+
+
+def _lowest_z(T_world_obj: np.ndarray, corners_obj: np.ndarray) -> np.ndarray:
+    """(P, 4, 4) -> (P,) world height of the lowest bounding-box corner, metres."""
+    return np.min(np.einsum("pj,cj->pc", T_world_obj[:, 2, :3], corners_obj), axis=1) + T_world_obj[:, 2, 3]
+
+
+@partial(jax.jit, static_argnames=("place",))
+def _select(T_world_obj_table, angle_table, T_world_obj0, found, level, axis, place):
+    """The chosen candidate's predicted outcome (P, 4, 4) and angle (P,) out of the full tables."""
+    lv, ax = jnp.maximum(level, 0), jnp.maximum(axis, 0)
+    T_sel = jax.vmap(lambda t, l, a: t[l, a, place])(T_world_obj_table, lv, ax)
+    angle = jax.vmap(lambda t, l, a: t[l, a])(angle_table, lv, ax)
+    return jnp.where(found[:, None, None], T_sel, T_world_obj0), jnp.where(found, angle, 0.0)
+
+
+def _first_failures(table: np.ndarray, found: np.ndarray, level: np.ndarray, axis: np.ndarray,
+                    axis_order: tuple[int, ...]) -> np.ndarray:
+    """(P, L, 3) flags -> (P,) OR of the candidates the sequential loop tried before its choice."""
+    order = list(axis_order)
+    flat = table[:, :, order].reshape(len(table), -1)  # loop order: level by level, axes in order
+    rank = np.zeros(3, np.int64)
+    rank[order] = np.arange(len(order))
+    pos = np.where(found, level * len(order) + rank[np.maximum(axis, 0)], flat.shape[1])
+    tried = (np.arange(flat.shape[1])[None] < pos[:, None]) & (flat != int(PlanFailure.SKIPPED))
+    return np.bitwise_or.reduce(np.where(tried, flat, 0), axis=1).astype(np.int32)
+
+
+class _Evaluator:
+    """Validated inputs and the device layout of one evaluation; runs chunks."""
+
+    def __init__(self, arm, spec, T_world_obj, config, key, error_model, max_steps, chunk_size, T_world_base,
+                 q_start, devices, stability):
+        if not isinstance(arm, Arm):
+            raise ValueError(f"arm must be a jaxreorient.kinematics.Arm, got {type(arm).__name__}")
+        if not isinstance(spec, ObjectSpec):
+            raise ValueError(f"spec must be an ObjectSpec, got {type(spec).__name__}")
+        config = PlannerConfig() if config is None else config
+        if not isinstance(config, PlannerConfig):
+            raise ValueError(f"config must be a PlannerConfig, got {type(config).__name__}")
+        T = np.asarray(T_world_obj, np.float64)
+        if T.ndim != 3 or T.shape[1:] != (4, 4) or T.shape[0] < 1:
+            raise ValueError(f"T_world_obj must have shape (P, 4, 4) with P >= 1, got {T.shape}")
+        bad = np.flatnonzero(~np.all(np.isfinite(T), axis=(1, 2)))
+        if bad.size:
+            raise ValueError(f"T_world_obj contains NaN or inf at poses {bad[:10].tolist()}")
+        planning._check_pose(T, "T_world_obj")
+        if not (isinstance(key, jax.Array) and ((jnp.issubdtype(key.dtype, jax.dtypes.prng_key) and key.shape == ())
+                                                or (key.dtype == jnp.uint32 and key.shape == (2,)))):
+            raise ValueError(f"key must be one jax.random key, got {key!r}")
+        if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
+            raise ValueError(f"max_steps must be an integer >= 1, got {max_steps!r}")
+        if error_model is not None and not isinstance(error_model, ErrorModel):
+            raise ValueError(f"error_model must be an ErrorModel or None, got {type(error_model).__name__}")
+        if stability is not None and not isinstance(stability, StabilityCheck):
+            raise ValueError(f"stability must be a StabilityCheck or None, got {type(stability).__name__}")
+        devices = list(jax.local_devices() if devices is None else devices)
+        if not devices:
+            raise ValueError("devices is empty")
+        n_dev = len(devices)
+        if chunk_size is None:
+            chunk_size = -(-DEFAULT_CHUNK_SIZE // n_dev) * n_dev
+        if isinstance(chunk_size, bool) or not isinstance(chunk_size, (int, np.integer)) or chunk_size < 1:
+            raise ValueError(f"chunk_size must be an integer >= 1, got {chunk_size!r}")
+        if chunk_size % n_dev:
+            raise ValueError(f"chunk_size {chunk_size} must be a multiple of the {n_dev} devices the poses are "
+                             f"sharded over")
+        self.arm, self.spec, self.config, self.key = arm, spec, config, key
+        self.T_world_obj, self.P = T, T.shape[0]
+        self.error_model = None if error_model is None or error_model.is_zero else error_model
+        self.max_steps, self.chunk_size = int(max_steps), int(chunk_size)
+        self.T_world_base, self.q_start, self.stability = T_world_base, q_start, stability
+        self.R_nominal = spec.T_world_obj_nominal[:3, :3]
+        self.corners_obj = spec.bbox_corners_obj()
+        self.place = planning.phase_names(config.rotation_steps).index("place")
+        self.grasps = config.grasps(spec)  # (G, 4, 4): G_f, then the alternatives around the handle
+        # One device: plain arrays, i.e. exactly the program plan_reorientation_batch compiles
+        # (and shares the compilation cache with); several: the pose axis split over a mesh.
+        self.mesh = Mesh(np.array(devices), ("poses",))
+        self.sharding = NamedSharding(self.mesh, PartitionSpec("poses")) if n_dev > 1 else None
+        # Checks T_world_base and q_start once, before anything compiles.
+        planning._inputs(arm, spec, T[:1], np.eye(3)[None], T_world_base, q_start, config)
+
+    @property
+    def num_chunks(self) -> int:
+        return num_chunks(self.P, self.chunk_size)
+
+    def _put(self, x):
+        return x if self.sharding is None else jax.device_put(x, self.sharding)
+
+    def _plan(self, T_seen: np.ndarray, pose_ids: np.ndarray, step: int, active: np.ndarray) -> dict[str, np.ndarray]:
+        """Algorithm 1 for a chunk (C, 4, 4) of seen poses, grasp by grasp as
+        :func:`~jaxreorient.planning.plan_reorientation_batch`: G_f first, then the alternatives
+        around the handle for the poses still without a plan (stopping once every active one has one)."""
+        R_EN = np.swapaxes(T_seen[:, :3, :3], -1, -2) @ self.R_nominal
+        config, T0, A, T_wb, q0, p = planning._inputs(self.arm, self.spec, T_seen, R_EN, self.T_world_base,
+                                                      self.q_start, self.config)
+        geom = planning.ObjectGeometry.from_spec(self.spec, T0.dtype)
+        keys = _step_keys(self.key, jnp.int32(step), jnp.asarray(pose_ids, jnp.int32))
+        T0, A_dev, keys = self._put(T0), self._put(jnp.asarray(A)), self._put(keys)
+        out: dict[str, np.ndarray] = {}
+        for g, T_obj_grasp in enumerate(self.grasps):
+            geom_g = dataclasses.replace(geom, T_obj_grasp=jnp.asarray(T_obj_grasp, T0.dtype))
+            found, level, axis, table = planning._plan_many(self.arm, geom_g, T_wb, T0, A_dev, keys, q0, p,
+                                                            static=config._static())
+            T_final, angle = _select(table.T_world_obj, table.angle, T0, found, level, axis, place=self.place)
+            found = np.asarray(found)
+            res = {"found": found, "level": np.asarray(level, np.int32), "axis": np.asarray(axis, np.int32),
+                   "angle": np.asarray(angle, np.float64), "T_final": np.asarray(T_final, np.float64),
+                   "grasp_index": np.where(found, g, -1).astype(np.int32)}
+            if not out:
+                out = res | {"A": np.asarray(A, np.float64), "failure": np.asarray(table.failure, np.int32)}
+            else:
+                take = ~out["found"] & found
+                for k, v in res.items():
+                    out[k] = np.where(take.reshape(-1, *([1] * (v.ndim - 1))), v, out[k])
+            if np.all(out["found"] | ~active):
+                break
+        return out
+
+    def _observe(self, T_true: np.ndarray, pose_ids: np.ndarray, step: int) -> np.ndarray:
+        if self.error_model is None:
+            return T_true
+        return self.error_model.observe(T_true, self.key, pose_ids, step)
+
+    def _carry(self, T_true: np.ndarray, T_seen: np.ndarray, T_pred: np.ndarray) -> np.ndarray:
+        """The true pose after a plan made for the seen pose: the hand moves the true object by the
+        world motion planned for the seen one and releases it at the planned height."""
+        if self.error_model is None:
+            return T_pred  # seen == true: the prediction is the outcome
+        T_next = T_pred @ np.linalg.inv(T_seen) @ T_true
+        T_next[:, 2, 3] += _lowest_z(T_pred, self.corners_obj) - _lowest_z(T_next, self.corners_obj)
+        return T_next
+
+    def run_chunk(self, index: int) -> PoseEvaluation:
+        """Poses ``[index * C, min((index + 1) * C, P))``, computed on a padded chunk of C."""
+        if not 0 <= index < self.num_chunks:
+            raise ValueError(f"chunk {index} out of range 0..{self.num_chunks - 1}")
+        C, L = self.chunk_size, self.config.levels
+        lo, hi = index * C, min((index + 1) * C, self.P)
+        n = hi - lo
+        pose_ids = np.arange(lo, lo + C, dtype=np.int64)
+        T_true = self.T_world_obj[np.minimum(pose_ids, hi - 1)].copy()  # padding: copies of the last pose
+        active = np.arange(C) < n  # padded rows never keep the loop running
+        eps = float(self.config.search.eps_rad)
+        steps = np.zeros(C, np.int32)
+        outcome = np.full(C, int(Outcome.STEP_LIMIT), np.int8)
+        first = {"found": np.zeros(C, bool), "level": np.full(C, -1, np.int32), "axis": np.full(C, -1, np.int32),
+                 "grasp_index": np.full(C, -1, np.int32),
+                 "angle": np.zeros(C), "failure_table": np.full((C, L, 3), int(PlanFailure.SKIPPED), np.int32),
+                 "T_final": T_true.copy()}
+        A0 = None
+        for step in range(self.max_steps + 1):
+            T_seen = self._observe(T_true, pose_ids, step)
+            if step == 0:
+                R_EN = np.swapaxes(T_seen[:, :3, :3], -1, -2) @ self.R_nominal
+                dtype = self.arm.T_joint_ee.dtype
+                A0 = np.asarray(reorientation_delta(jnp.eye(3, dtype=dtype), jnp.asarray(R_EN, dtype))[1], np.float64)
+            reached = active & (_geodesic_np(T_seen[:, :3, :3], self.R_nominal) < eps)
+            outcome[reached] = int(Outcome.REACHED)
+            active &= ~reached
+            if step == self.max_steps or not active.any():
+                break
+            out = self._plan(T_seen, pose_ids, step, active)
+            if step == 0:
+                m = active
+                first["found"] = m & out["found"]
+                for k in ("level", "axis", "grasp_index"):
+                    first[k] = np.where(first["found"], out[k], -1).astype(np.int32)
+                first["angle"] = np.where(first["found"], out["angle"], 0.0)
+                first["failure_table"] = np.where(m[:, None, None], out["failure"], int(PlanFailure.SKIPPED))
+                first["T_final"] = np.where(first["found"][:, None, None], out["T_final"], T_true)
+            moved = active & out["found"]
+            stuck = active & ~out["found"]
+            outcome[stuck] = int(Outcome.NO_PLAN)
+            active &= ~stuck
+            T_true = np.where(moved[:, None, None], self._carry(T_true, T_seen, out["T_final"]), T_true)
+            steps += moved
+        final_err = _geodesic_np(T_true[:, :3, :3], self.R_nominal)
+        stable = np.full(C, -1.0)
+        if self.stability is not None and first["found"][:n].any():
+            idx = np.flatnonzero(first["found"][:n])
+            stable[idx] = _score_placements(self.stability, self.spec, first["T_final"][idx], self.key, pose_ids[idx])
+        res = PoseEvaluation(
+            pose_id=pose_ids, found=first["found"], axis=first["axis"], angle_rad=first["angle"], level=first["level"],
+            grasp_index=first["grasp_index"],
+            A_rad=A0, failure=_first_failures(first["failure_table"], first["found"] & (first["grasp_index"] == 0),
+                                              first["level"], first["axis"], self.config.search.axis_order),
+            failure_table=first["failure_table"], steps=steps, outcome=outcome, success=final_err < eps,
+            final_err_rad=final_err, T_world_obj_final=T_true, stable_fraction=stable,
+        )
+        return res._slice(slice(0, n))
+
+
+def evaluate_chunks(
+    arm: Arm,
+    spec: ObjectSpec,
+    T_world_obj: np.ndarray,
+    config: PlannerConfig | None,
+    key: jax.Array,
+    *,
+    chunks: Iterable[int] | None = None,
+    error_model: ErrorModel | None = None,
+    max_steps: int = 6,
+    chunk_size: int | None = None,
+    T_world_base: np.ndarray | None = None,
+    q_start: np.ndarray | None = None,
+    devices: Sequence[jax.Device] | None = None,
+    stability: StabilityCheck | None = None,
+) -> Iterator[tuple[int, PoseEvaluation]]:
+    """Like :func:`evaluate_poses`, chunk by chunk: yields ``(chunk index, evaluation of poses
+    [index * chunk_size, (index + 1) * chunk_size))`` for ``chunks`` (default: all, in order) on
+    this process alone, so that a caller can store each chunk as it finishes (resumable sweeps).
+    Inputs are validated before the first chunk runs."""
+    ev = _Evaluator(arm, spec, T_world_obj, config, key, error_model, max_steps, chunk_size, T_world_base, q_start,
+                    devices, stability)
+    todo = list(range(ev.num_chunks) if chunks is None else chunks)
+    for c in todo:
+        if isinstance(c, bool) or not isinstance(c, (int, np.integer)) or not 0 <= c < ev.num_chunks:
+            raise ValueError(f"chunk index {c!r} out of range 0..{ev.num_chunks - 1}")
+
+    def run() -> Iterator[tuple[int, PoseEvaluation]]:
+        for c in todo:
+            yield int(c), ev.run_chunk(int(c))
+
+    return run()
+
+
+def evaluate_poses(
+    arm: Arm,
+    spec: ObjectSpec,
+    T_world_obj: np.ndarray,
+    config: PlannerConfig | None,
+    key: jax.Array,
+    *,
+    error_model: ErrorModel | None = None,
+    max_steps: int = 6,
+    chunk_size: int | None = None,
+    T_world_base: np.ndarray | None = None,
+    q_start: np.ndarray | None = None,
+    devices: Sequence[jax.Device] | None = None,
+    stability: StabilityCheck | None = None,
+    progress: bool = False,
+) -> PoseEvaluation:
+    """Algorithm 1 iterated to the nominal pose for P object poses, in chunks sharded over devices.
+
+    Args:
+      arm: the arm's kinematics.
+      spec: the object.
+      T_world_obj: (P, 4, 4) start poses resting on the table (world frame, metres).
+      config: planner settings (``PlannerConfig()`` when None); eps and halving are traced, and a
+        fixed ``static_levels`` (:func:`sweep_config`) keeps a sweep on one compiled program.
+      key: ``jax.random`` key; results depend only on it (not on chunking, devices or processes).
+      error_model: optional :class:`ErrorModel` perturbing the pose the planner sees each step.
+      max_steps: most re-grasps per pose (>= 1).
+      chunk_size: poses per compiled call (default :data:`DEFAULT_CHUNK_SIZE` rounded up to a
+        multiple of the device count); a multiple of the number of devices; the last chunk is padded.
+      T_world_base: (4, 4) arm base in the world (identity when None).
+      q_start: (n,) joint configuration every first IK is warm-started from.
+      devices: devices the pose axis is sharded over (default: all local devices).
+      stability: optional :class:`StabilityCheck` scoring the first plan's placement by physics.
+      progress: show a tqdm progress bar over chunks.
+
+    Returns:
+      :class:`PoseEvaluation` of all P poses (on every process when ``jax.process_count() > 1``:
+      each process computes its round-robin share of the chunks, then all are gathered).
+
+    Raises:
+      ValueError: bad shapes, NaN/inf or non-rigid poses, ``chunk_size`` < 1 or not a multiple of
+        the device count, ``max_steps`` < 1, a bad key or config.
+    """
+    ev = _Evaluator(arm, spec, T_world_obj, config, key, error_model, max_steps, chunk_size, T_world_base, q_start,
+                    devices, stability)
+    mine = process_chunks(ev.num_chunks)
+    from tqdm.auto import tqdm
+
+    parts = {}
+    with tqdm(total=len(mine), desc=f"evaluate {spec.name}", unit="chunk", disable=not progress) as bar:
+        for c in mine:
+            parts[c] = ev.run_chunk(c)
+            bar.update(1)
+    if jax.process_count() > 1:
+        parts = _gather_chunks(parts, ev)
+    return PoseEvaluation.concatenate([parts[c] for c in range(ev.num_chunks)])
+
+
+def _gather_chunks(parts: dict[int, PoseEvaluation], ev: _Evaluator) -> dict[int, PoseEvaluation]:
+    """Every process's chunks on every process (``multihost_utils.process_allgather``)."""
+    from jax.experimental import multihost_utils
+
+    C, per_process = ev.chunk_size, math.ceil(ev.num_chunks / jax.process_count())
+    template = next(iter(parts.values())) if parts else ev.run_chunk(0)
+    ids = np.full(per_process, -1, np.int64)
+    stacked = {}
+    for name, x in template.arrays().items():
+        buf = np.zeros((per_process, C, *x.shape[1:]), x.dtype)
+        for j, (c, part) in enumerate(sorted(parts.items())):
+            v = getattr(part, name)
+            buf[j, : len(v)] = v
+            ids[j] = c
+        stacked[name] = buf
+    gathered = multihost_utils.process_allgather({"ids": ids, **stacked})  # leading axis: process
+    out: dict[int, PoseEvaluation] = {}
+    for proc in range(gathered["ids"].shape[0]):
+        for j, c in enumerate(gathered["ids"][proc]):
+            if c < 0:
+                continue
+            n = min(C, ev.P - int(c) * C)
+            out[int(c)] = PoseEvaluation.from_arrays({k: v[proc, j, :n] for k, v in gathered.items() if k != "ids"})
+    return out

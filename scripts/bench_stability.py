@@ -1,0 +1,124 @@
+"""Benchmark: placements scored per second by ``jaxreorient.stability.score``, MJX vs MuJoCo C.
+
+Both backends score the same placements with the same release samples, side by side in one
+process: MJX on JAX's default device (a GPU where there is one) and MuJoCo C ``rollout`` on all
+CPU cores. The placement set is mixed like a planner's candidates: a quarter resting on a face
+of S as predicted, a quarter resting in another condition than predicted (what the analytic
+pre-filter can decide), half tilted at random by up to 60 degrees from a resting pose.
+
+    python scripts/bench_stability.py --placements 32768 --samples 4 --json out/bench_stability.json
+
+Prints placements/s of each backend, their ratio (MJX / C) and the label agreement.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import jax  # noqa: E402
+
+from jaxreorient import stability  # noqa: E402
+from jaxreorient._jax_setup import enable_compilation_cache  # noqa: E402
+from sim.objects import OBJECT_NAMES, make_object  # noqa: E402
+from sim.stability_model import STABILITY_BODY, stability_mjcf  # noqa: E402
+
+
+def mixed_placements(name: str, n: int, seed: int) -> stability.Placements:
+    """``n`` placements of object ``name``: resting as predicted, resting otherwise, random tilts."""
+    from scipy.spatial.transform import Rotation
+
+    spec = make_object(name).spec
+    rng = np.random.default_rng(seed)
+    M = len(spec.standing_names)
+    T = np.zeros((n, 4, 4))
+    cond = rng.integers(0, M, n)
+    corners = spec.bbox_corners_obj()
+    for i in range(n):
+        yaw = rng.uniform(-np.pi, np.pi)
+        kind = i % 4
+        if kind == 0:
+            T[i] = spec.resting_pose(cond[i], yaw=yaw)
+        elif kind == 1:
+            T[i] = spec.resting_pose((cond[i] + 1) % M, yaw=yaw)
+        else:
+            axis = np.r_[rng.normal(size=2), 0.0]
+            tilt = Rotation.from_rotvec(axis / np.linalg.norm(axis) * np.deg2rad(rng.uniform(0, 60))).as_matrix()
+            R = tilt @ spec.resting_rotation(cond[i], yaw=yaw)
+            T[i] = np.eye(4)
+            T[i, :3, :3] = R
+            T[i, :2, 3] = spec.T_world_obj_nominal[:2, 3]
+            T[i, 2, 3] = -(corners @ R.T)[:, 2].min()
+    return stability.Placements.from_spec(spec, T, cond)
+
+
+def time_backend(xml, placements, config, backend, repeats):
+    """Best wall time (s) of ``repeats`` calls after one warm-up call (which compiles MJX)."""
+    t0 = time.perf_counter()
+    res = stability.score(xml, placements, 0, config, backend, body=STABILITY_BODY)
+    first = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        res = stability.score(xml, placements, 0, config, backend, body=STABILITY_BODY)
+        times.append(time.perf_counter() - t0)
+    return res, first, min(times)
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--object", default="juice_box", choices=OBJECT_NAMES)
+    ap.add_argument("--placements", type=int, default=32768)
+    ap.add_argument("--samples", type=int, default=4, help="K release samples per placement")
+    ap.add_argument("--steps", type=int, default=500, help="T, the most steps per sample")
+    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=None, help="C rollout threads (default: all cores)")
+    ap.add_argument("--no-prefilter", action="store_true")
+    ap.add_argument("--json", default=None, help="write the results here")
+    args = ap.parse_args(argv)
+    enable_compilation_cache()
+
+    xml = stability_mjcf(args.object)
+    placements = mixed_placements(args.object, args.placements, seed=0)
+    config = stability.StabilityConfig(samples=args.samples, steps=args.steps, threads=args.threads,
+                                       prefilter=not args.no_prefilter)
+    rows = {}
+    for backend in ("mujoco", "mjx"):
+        res, first, best = time_backend(xml, placements, config, backend, args.repeats)
+        rows[backend] = dict(
+            seconds=best, first_call_seconds=first, placements_per_s=args.placements / best,
+            steps_run=res.steps_run, samples_simulated=res.n_samples_simulated,
+            placements_decided_analytically=res.n_decided_analytically, mean_fraction=float(res.fraction.mean()),
+            device=str(jax.devices()[0]) if backend == "mjx" else f"{platform.processor() or 'cpu'} x "
+                                                                   f"{args.threads or os.cpu_count()} threads",
+        )
+        rows[backend]["_stable"] = res.stable
+        print(f"{backend:7s} {rows[backend]['placements_per_s']:12.1f} placements/s  ({best:.3f} s best of "
+              f"{args.repeats}; first call {first:.2f} s; {res.n_samples_simulated} samples simulated, "
+              f"{res.n_decided_analytically} placements decided analytically, steps run {res.steps_run})")
+    agree = float((rows["mujoco"].pop("_stable") == rows["mjx"].pop("_stable")).mean())
+    ratio = rows["mjx"]["placements_per_s"] / rows["mujoco"]["placements_per_s"]
+    print(f"ratio MJX / C: {ratio:.2f}x   label agreement: {100 * agree:.2f}%   "
+          f"(jax {jax.__version__} on {jax.default_backend()}, {os.cpu_count()} CPU cores)")
+    out = dict(
+        object=args.object, placements=args.placements, samples=args.samples, steps=args.steps,
+        prefilter=not args.no_prefilter, cpu_count=os.cpu_count(), jax_backend=jax.default_backend(),
+        jax_version=jax.__version__, ratio_mjx_over_c=ratio, label_agreement=agree, backends=rows,
+    )
+    if args.json:
+        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=2)
+    return out
+
+
+if __name__ == "__main__":
+    main()

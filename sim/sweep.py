@@ -1,0 +1,369 @@
+"""``jaxreorient sweep``: Algorithm 1 over many start poses for every (eps, halving) setting.
+
+For one object, ``poses`` start poses are drawn from the seed (half upright and turned about
+the table normal only, the paper's Case 1; half arbitrary rotations from nominal, uniform on
+SO(3); all resting on the table through :func:`sim.experiments.pose_from_nominal`) and every
+pose is evaluated by :func:`jaxreorient.evaluate.evaluate_poses`'s chunked, sharded evaluator
+under every (eps, halving) pair. All settings share one compiled program: eps and halving are
+traced and one static level count covers them all.
+
+Output in ``DIR``:
+
+* ``manifest.json``: the sweep's parameters. A sweep started again in the same ``DIR`` with the
+  same arguments continues where it stopped; different arguments are refused.
+* ``chunks/``: one ``.npz`` per finished (setting, chunk), written atomically (temporary name,
+  then ``os.replace``) as it finishes, so a killed sweep loses at most the chunks in flight.
+* ``results.csv``: one row per setting x pose; ``summary.csv``: one row per setting (also
+  printed); ``success_vs_eps.png`` and ``steps_vs_eps.png``: one line per halving factor.
+
+``JAXREORIENT_SWEEP_STOP_AFTER=N`` stops a run after it has written N chunks (a stand-in for a
+kill, for tests). Across hosts (``--distributed``), every process computes its round-robin share
+of the chunks into a shared ``DIR`` and process 0 writes the tables and plots.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["FORMAT_VERSION", "STOP_AFTER_ENV", "SweepStopped", "start_poses", "run_sweep", "read_results",
+           "summarize", "plot_sweep"]
+
+FORMAT_VERSION = 1
+STOP_AFTER_ENV = "JAXREORIENT_SWEEP_STOP_AFTER"
+_MANIFEST_KIND = "jaxreorient-sweep"
+
+RESULT_COLUMNS = ("object", "eps_deg", "halving", "pose_id", "start", "roll_deg", "pitch_deg", "yaw_deg", "found",
+                  "axis", "angle_deg", "level", "steps", "success", "outcome", "final_err_deg", "failure_code",
+                  "reasons")
+SUMMARY_COLUMNS = ("object", "eps_deg", "halving", "poses", "success_rate", "success_rate_upright",
+                   "success_rate_arbitrary", "first_plan_rate", "mean_steps_success", "no_plan_rate",
+                   "step_limit_rate", "top_reason")
+
+
+class SweepStopped(RuntimeError):
+    """The run stopped early on purpose (``JAXREORIENT_SWEEP_STOP_AFTER``); start it again to resume."""
+
+
+# ------------------------------------------------------------------------------------------------
+# Start poses
+# ------------------------------------------------------------------------------------------------
+
+
+def start_poses(spec, n: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``n`` start poses of the object, from ``seed``.
+
+    Returns:
+      ``rpy_deg`` (n, 3) roll, pitch, yaw from nominal (object axes, degrees); ``upright`` (n,)
+      bool, True for yaw-only starts; ``T_world_obj`` (n, 4, 4) resting on the table.
+    """
+    from sim.experiments import pose_from_nominal
+
+    rng = np.random.default_rng(seed)
+    upright = rng.random(n) < 0.5
+    u = rng.random((n, 3))
+    # Uniform rotations in Z-Y-X angles: yaw and roll uniform, sin(pitch) uniform (the Haar
+    # measure is cos(pitch) d(yaw) d(pitch) d(roll)).
+    yaw = 360.0 * u[:, 0] - 180.0
+    pitch = np.degrees(np.arcsin(2.0 * u[:, 1] - 1.0))
+    roll = 360.0 * u[:, 2] - 180.0
+    rpy = np.stack([np.where(upright, 0.0, roll), np.where(upright, 0.0, pitch), yaw], axis=1)
+    T = np.stack([pose_from_nominal(spec, r) for r in rpy]) if n else np.zeros((0, 4, 4))
+    return rpy, upright, T
+
+
+# ------------------------------------------------------------------------------------------------
+# Files: manifest and chunks (no pickles; written atomically)
+# ------------------------------------------------------------------------------------------------
+
+
+def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _chunk_path(out: Path, config_index: int, chunk_index: int) -> Path:
+    return out / "chunks" / f"config{config_index:03d}-chunk{chunk_index:06d}.npz"
+
+
+def _write_chunk(path: Path, arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> None:
+    buf = io.BytesIO()
+    np.savez(buf, meta=np.array(json.dumps(meta, sort_keys=True)), **arrays)
+    _atomic_write_bytes(path, buf.getvalue())
+
+
+def _read_chunk(path: Path, meta_expected: dict[str, Any]):
+    from jaxreorient.evaluate import PoseEvaluation
+
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(str(z["meta"]))
+            arrays = {k: z[k] for k in z.files if k != "meta"}
+    except (OSError, ValueError, KeyError) as exc:
+        raise ValueError(f"unreadable chunk file {path} ({exc}); delete it to recompute that chunk") from None
+    if meta != meta_expected:
+        raise ValueError(f"chunk file {path} belongs to another sweep ({meta} != {meta_expected}); delete it")
+    return PoseEvaluation.from_arrays(arrays)
+
+
+def _check_manifest(out: Path, manifest: dict[str, Any], write: bool) -> None:
+    path = out / "manifest.json"
+    if path.exists():
+        try:
+            old = json.loads(path.read_text())
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{path} is not valid JSON ({exc}); use another --out") from None
+        if old != manifest:
+            diffs = [f"{k}: {old.get(k)!r} there, {manifest.get(k)!r} now" for k in sorted(set(old) | set(manifest))
+                     if old.get(k) != manifest.get(k)]
+            raise ValueError(f"{out} holds a sweep with other arguments ({'; '.join(diffs)}); resume it with the same "
+                             f"arguments, or use another --out")
+    elif write:
+        out.mkdir(parents=True, exist_ok=True)
+        _atomic_write_bytes(path, (json.dumps(manifest, indent=1, sort_keys=True) + "\n").encode())
+
+
+# ------------------------------------------------------------------------------------------------
+# The sweep
+# ------------------------------------------------------------------------------------------------
+
+
+def _error_model(spec_text: str | None):
+    from jaxreorient.evaluate import ErrorModel
+
+    if spec_text in (None, "", "none"):
+        return None
+    if spec_text == "paper":
+        return ErrorModel.paper_table1()
+    if not Path(spec_text).is_file():
+        raise ValueError(f"--error-model must be 'none', 'paper' or a JSON file, got {spec_text!r}")
+    return ErrorModel.from_json(spec_text)
+
+
+def run_sweep(object_name: str, eps_deg: list[float], halving: list[float], poses: int, out: str | os.PathLike,
+              seed: int = 0, chunk: int | None = None, max_steps: int = 6, error_model: str | None = None,
+              stability: bool = False, progress: bool = True, stop_after: int | None = None) -> list[dict[str, Any]]:
+    """Run (or resume) a sweep into ``out``; returns the summary rows (process 0; others: []).
+
+    Raises:
+      ValueError: bad arguments, or ``out`` holds a sweep with other arguments.
+      SweepStopped: ``stop_after`` chunks were written (``JAXREORIENT_SWEEP_STOP_AFTER``).
+    """
+    import jax
+    from tqdm import tqdm
+
+    from jaxreorient.evaluate import DEFAULT_CHUNK_SIZE, StabilityCheck, evaluate_chunks, levels_covering, sweep_config
+    from jaxreorient.planning import PlannerConfig
+    from sim.arm import PANDA_HOME
+    from sim.experiments import default_arm
+    from sim.objects import OBJECT_NAMES, make_object
+
+    out = Path(out)
+    if object_name not in OBJECT_NAMES:
+        raise ValueError(f"unknown object {object_name!r}; choose from {', '.join(OBJECT_NAMES)}")
+    eps_deg, halving = [float(e) for e in eps_deg], [float(h) for h in halving]
+    if not eps_deg or not all(np.isfinite(e) and e > 0 for e in eps_deg) or len(set(eps_deg)) != len(eps_deg):
+        raise ValueError(f"--eps-deg must be distinct positive degrees, got {eps_deg}")
+    if not halving or not all(0 < h < 1 for h in halving) or len(set(halving)) != len(halving):
+        raise ValueError(f"--halving must be distinct factors in (0, 1), got {halving}")
+    if int(poses) < 1 or int(max_steps) < 1:
+        raise ValueError(f"--poses and --max-steps must be >= 1, got {poses}, {max_steps}")
+    n_dev = jax.local_device_count()
+    chunk = int(chunk) if chunk is not None else -(-DEFAULT_CHUNK_SIZE // n_dev) * n_dev
+    if chunk < 1 or chunk % n_dev:
+        raise ValueError(f"--chunk must be a positive multiple of the {n_dev} local devices, got {chunk}")
+    if stop_after is None and os.environ.get(STOP_AFTER_ENV):
+        stop_after = int(os.environ[STOP_AFTER_ENV])
+    errors = _error_model(error_model)
+    settings = [(e, h) for e in eps_deg for h in halving]
+    static_levels = levels_covering([np.deg2rad(e) for e in eps_deg], halving)
+    n_chunks = -(-int(poses) // chunk)
+    manifest = {
+        "format_version": FORMAT_VERSION, "kind": _MANIFEST_KIND, "object": object_name, "eps_deg": eps_deg,
+        "halving": halving, "poses": int(poses), "seed": int(seed), "chunk": chunk, "max_steps": int(max_steps),
+        "error_model": None if errors is None else dataclasses.asdict(errors), "stability": bool(stability),
+        "static_levels": static_levels, "dtype": "float64" if jax.config.jax_enable_x64 else "float32",
+    }
+    pid, nproc = jax.process_index(), jax.process_count()
+    # The manifest is checked (and on a fresh DIR written) before anything is computed or compiled.
+    _check_manifest(out, manifest, write=(pid == 0))
+    if nproc > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices("jaxreorient-sweep-manifest")
+        _check_manifest(out, manifest, write=False)
+    (out / "chunks").mkdir(parents=True, exist_ok=True)
+
+    spec = make_object(object_name).spec
+    rpy_deg, upright, T_world_obj = start_poses(spec, int(poses), int(seed))
+    arm = default_arm()
+    key = jax.random.key(int(seed))
+    check = None
+    if stability:
+        from sim.stability_model import STABILITY_BODY, stability_mjcf
+
+        check = StabilityCheck(model_xml=stability_mjcf(object_name), body=STABILITY_BODY)
+
+    def meta(ci: int, k: int) -> dict[str, Any]:
+        return {"format_version": FORMAT_VERSION, "config_index": ci, "chunk_index": k,
+                "eps_deg": settings[ci][0], "halving": settings[ci][1]}
+
+    all_chunks = [(ci, k) for ci in range(len(settings)) for k in range(n_chunks)]
+    done = {(ci, k) for ci, k in all_chunks if _chunk_path(out, ci, k).exists()}
+    mine = [ck for g, ck in enumerate(all_chunks) if g % nproc == pid and ck not in done]
+    written = 0
+    with tqdm(total=len(all_chunks), initial=len(done), desc=f"sweep {object_name}", unit="chunk",
+              disable=not progress) as bar:
+        for ci, (e, h) in enumerate(settings):
+            todo = [k for c, k in mine if c == ci]
+            if not todo:
+                continue
+            config = sweep_config(PlannerConfig(), np.deg2rad(e), h, static_levels)
+            for k, res in evaluate_chunks(arm, spec, T_world_obj, config, key, chunks=todo, max_steps=int(max_steps),
+                                          chunk_size=chunk, error_model=errors, q_start=PANDA_HOME, stability=check):
+                _write_chunk(_chunk_path(out, ci, k), res.arrays(), meta(ci, k))
+                written += 1
+                bar.update(1)
+                if stop_after is not None and written >= stop_after:
+                    raise SweepStopped(f"stopped after {written} chunks ({STOP_AFTER_ENV}={stop_after}); "
+                                       f"run the same command again to resume")
+    if nproc > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices("jaxreorient-sweep-done")
+    if pid != 0:
+        return []
+
+    rows = []
+    for ci, (e, h) in enumerate(settings):
+        for k in range(n_chunks):
+            res = _read_chunk(_chunk_path(out, ci, k), meta(ci, k))
+            rows.extend(_result_rows(object_name, e, h, res, rpy_deg, upright, stability))
+    columns = RESULT_COLUMNS + (("stable_fraction",) if stability else ())
+    _write_csv(out / "results.csv", columns, rows)
+    summary = summarize(rows)
+    _write_csv(out / "summary.csv", SUMMARY_COLUMNS, summary)
+    plot_sweep(summary, out)
+    return summary
+
+
+# ------------------------------------------------------------------------------------------------
+# Tables and plots
+# ------------------------------------------------------------------------------------------------
+
+
+def _result_rows(object_name, eps, halving, res, rpy_deg, upright, stability) -> list[dict[str, str]]:
+    from jaxreorient.algorithm1 import AXES
+
+    rows = []
+    reasons, outcomes = res.reasons(), res.outcome_names()
+    for j, i in enumerate(res.pose_id):
+        row = {
+            "object": object_name, "eps_deg": f"{eps:g}", "halving": f"{halving:g}", "pose_id": str(int(i)),
+            "start": "upright" if upright[i] else "arbitrary",
+            "roll_deg": f"{rpy_deg[i, 0]:.3f}", "pitch_deg": f"{rpy_deg[i, 1]:.3f}", "yaw_deg": f"{rpy_deg[i, 2]:.3f}",
+            "found": str(int(res.found[j])), "axis": AXES[int(res.axis[j])] if res.found[j] else "",
+            "angle_deg": f"{np.degrees(res.angle_rad[j]):.4f}", "level": str(int(res.level[j])),
+            "steps": str(int(res.steps[j])), "success": str(int(res.success[j])), "outcome": outcomes[j],
+            "final_err_deg": f"{np.degrees(res.final_err_rad[j]):.4f}", "failure_code": str(int(res.failure[j])),
+            "reasons": reasons[j],
+        }
+        if stability:
+            row["stable_fraction"] = f"{res.stable_fraction[j]:.4f}"
+        rows.append(row)
+    return rows
+
+
+def _write_csv(path: Path, columns, rows) -> None:
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(columns), lineterminator="\n")
+    w.writeheader()
+    w.writerows(rows)
+    _atomic_write_bytes(path, buf.getvalue().encode())
+
+
+def read_results(path: str | os.PathLike) -> list[dict[str, str]]:
+    """The rows of a ``results.csv``."""
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def summarize(rows: list[dict[str, str]]) -> list[dict[str, str]]:
+    """One row per (object, eps, halving) of ``results.csv`` rows, in first-seen order."""
+    groups: dict[tuple[str, str, str], list[dict[str, str]]] = {}
+    for r in rows:
+        groups.setdefault((r["object"], r["eps_deg"], r["halving"]), []).append(r)
+    out = []
+    for (obj, eps, h), g in groups.items():
+        ok = np.array([r["success"] == "1" for r in g])
+        up = np.array([r["start"] == "upright" for r in g])
+        steps = np.array([int(r["steps"]) for r in g])
+        reasons: dict[str, int] = {}
+        for r in g:
+            for name in filter(None, r["reasons"].split("|")):
+                reasons[name] = reasons.get(name, 0) + 1
+
+        def rate(mask):
+            return f"{mask.mean():.4f}" if mask.size else ""
+
+        out.append({
+            "object": obj, "eps_deg": eps, "halving": h, "poses": str(len(g)), "success_rate": rate(ok),
+            "success_rate_upright": rate(ok[up]), "success_rate_arbitrary": rate(ok[~up]),
+            "first_plan_rate": rate(np.array([r["found"] == "1" for r in g])),
+            "mean_steps_success": f"{steps[ok].mean():.3f}" if ok.any() else "",
+            "no_plan_rate": rate(np.array([r["outcome"] == "no_plan" for r in g])),
+            "step_limit_rate": rate(np.array([r["outcome"] == "step_limit" for r in g])),
+            "top_reason": max(sorted(reasons), key=reasons.get) if reasons else "",
+        })
+    return out
+
+
+def format_summary(summary: list[dict[str, str]]) -> str:
+    """The summary as an aligned text table."""
+    cols = SUMMARY_COLUMNS
+    widths = [max(len(c), *(len(r[c]) for r in summary)) for c in cols]
+    lines = ["  ".join(c.rjust(w) for c, w in zip(cols, widths))]
+    lines += ["  ".join(r[c].rjust(w) for c, w in zip(cols, widths)) for r in summary]
+    return "\n".join(lines)
+
+
+def plot_sweep(summary: list[dict[str, str]], out: str | os.PathLike) -> list[Path]:
+    """``success_vs_eps.png`` and ``steps_vs_eps.png`` in ``out``: one panel per object, one line per
+    halving factor. Uses matplotlib's object API (Agg canvas), so it leaves pyplot's state alone."""
+    from matplotlib.figure import Figure
+
+    out = Path(out)
+    objects = list(dict.fromkeys(r["object"] for r in summary))
+    paths = []
+    for fname, col, ylabel, scale in (("success_vs_eps.png", "success_rate", "success rate (%)", 100.0),
+                                      ("steps_vs_eps.png", "mean_steps_success", "mean re-grasps (successful)", 1.0)):
+        fig = Figure(figsize=(4.5 * len(objects), 3.6), layout="constrained")
+        axes = fig.subplots(1, len(objects), squeeze=False)[0]
+        for ax, obj in zip(axes, objects):
+            rows = [r for r in summary if r["object"] == obj]
+            for h in dict.fromkeys(r["halving"] for r in rows):
+                pts = sorted((float(r["eps_deg"]), scale * float(r[col])) for r in rows if r["halving"] == h and r[col])
+                if pts:
+                    ax.plot(*zip(*pts), marker="o", label=f"halving {h}")
+            ax.set_title(obj)
+            ax.set_xlabel("epsilon (deg)")
+            ax.set_ylabel(ylabel)
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=8)
+        path = out / fname
+        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}.png")
+        fig.savefig(tmp, dpi=110)
+        os.replace(tmp, path)
+        paths.append(path)
+    return paths

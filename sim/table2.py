@@ -1,0 +1,117 @@
+"""``jaxreorient table2``: the paper's Table II (reorientation success) reproduced in simulation.
+
+Case 1: the object stands on its support face at a random yaw; done when within 5 degrees of the
+nominal pose. Case 2: the object lies in another resting pose of S (a random one, at a random yaw);
+done when it stands on its support face again (within 5 degrees). Objects whose S holds only the
+support face have no Case 2 start (n/a), as the clothes stand has no Case 1 in the paper.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from jaxreorient.loop import EpisodeConfig, Goal, run_episode
+from jaxreorient.perception.estimator import PoseEstimator
+from sim.arm import PANDA_HOME
+from sim.experiments import default_arm, get_database
+from sim.objects import OBJECT_NAMES
+from sim.scene import CameraConfig
+from sim.world import SimWorld
+
+__all__ = ["PAPER_TABLE2", "run_table2", "format_table2"]
+
+PAPER_TABLE2 = {  # success rate in % over 10 trials (None: not run in the paper)
+    "juice_box": (60, 40), "chair": (60, 40), "clothes_stand": (None, 80), "drill": (80, 40), "hammer": (80, 40),
+    "watering_can": (80, 40), "average": (72, 46.7),
+}
+
+
+def _start(spec, case: int, rng: np.random.Generator):
+    yaw = float(rng.uniform(-np.pi, np.pi))
+    if case == 1:
+        # Far enough from nominal that there is work to do.
+        yaw = float(np.sign(yaw) * rng.uniform(np.deg2rad(15), np.pi))
+        return spec.resting_pose(0, yaw=yaw)
+    m = int(rng.integers(1, len(spec.standing_names)))
+    return spec.resting_pose(m, yaw=yaw)
+
+
+def run_table2(objects=OBJECT_NAMES, trials: int = 50, size: int = 640, yaw_step_deg: float = 10.0,
+               max_steps: int = 6, seed: int = 0, json_out: str | None = None, progress: bool = True) -> dict:
+    if trials < 1:
+        raise ValueError(f"trials must be >= 1, got {trials}")
+    for o in objects:
+        if o not in OBJECT_NAMES:
+            raise ValueError(f"unknown object {o!r}; choose from {', '.join(OBJECT_NAMES)}")
+    camera = CameraConfig(width=size, height=size)
+    arm = default_arm()
+    out = {"settings": {"trials": trials, "size_px": size, "yaw_step_deg": yaw_step_deg, "max_steps": max_steps,
+                        "seed": seed}, "paper": PAPER_TABLE2}
+    for case in (1, 2):
+        per_object, est_ms, plan_ms, steps_all, outcomes = {}, [], [], [], {}
+        for name in objects:
+            db = get_database(name, camera, yaw_step_deg=yaw_step_deg, progress=progress)
+            with SimWorld(name, camera=camera, seed=seed) as world:
+                spec = world.spec
+                if case == 2 and len(spec.standing_names) < 2:
+                    per_object[name] = None
+                    continue
+                estimator = PoseEstimator(db)
+                goal = Goal.NOMINAL if case == 1 else Goal.SUPPORT_FACE
+                rng = np.random.default_rng([seed, case, OBJECT_NAMES.index(name)])
+                wins, steps = 0, []
+                for k in tqdm(range(trials), desc=f"case {case} {name}", disable=not progress, leave=False):
+                    world.reset(_start(spec, case, rng))
+                    world.settle()
+                    res = run_episode(world, estimator, arm, spec,
+                                      EpisodeConfig(goal=goal, max_steps=max_steps, seed=int(rng.integers(1 << 30))),
+                                      q_home=PANDA_HOME)
+                    wins += int(res.success)
+                    steps.append(res.num_regrasps)
+                    outcomes.setdefault(name, {}).setdefault(res.steps[-1].outcome, 0)
+                    outcomes[name][res.steps[-1].outcome] += 1
+                    for s in res.steps:
+                        est_ms.append(s.timings_ms.get("estimate", np.nan))
+                        if "plan" in s.timings_ms:
+                            plan_ms.append(s.timings_ms["plan"])
+                per_object[name] = wins / trials
+                steps_all += steps
+        rates = [v for v in per_object.values() if v is not None]
+        # Medians: the first call of each object pays for compiles, which a mean would fold in.
+        out[f"case{case}"] = {
+            "success_rate": float(np.mean(rates)) if rates else None,
+            "per_object": per_object,
+            "mean_regrasps": float(np.mean(steps_all)) if steps_all else None,
+            "ms_per_step_estimation": float(np.nanmedian(est_ms)) if est_ms else None,
+            "ms_per_step_planning": float(np.median(plan_ms)) if plan_ms else None,
+            "final_outcomes": outcomes,
+        }
+    if json_out:
+        Path(json_out).parent.mkdir(parents=True, exist_ok=True)
+        Path(json_out).write_text(json.dumps(out, indent=1))
+    return out
+
+
+def format_table2(res: dict) -> str:
+    lines = [f"{'object':<14} {'paper case 1':>12} {'ours case 1':>12} {'paper case 2':>13} {'ours case 2':>12}"]
+
+    def pct(v):
+        return "n/a" if v is None else f"{100 * v:.0f}%"
+
+    for name in res["case1"]["per_object"]:
+        p1, p2 = PAPER_TABLE2.get(name, (None, None))
+        lines.append(f"{name:<14} {('n/a' if p1 is None else f'{p1}%'):>12} {pct(res['case1']['per_object'][name]):>12} "
+                     f"{('n/a' if p2 is None else f'{p2}%'):>13} {pct(res['case2']['per_object'].get(name)):>12}")
+    lines.append(f"{'average':<14} {'72%':>12} {pct(res['case1']['success_rate']):>12} {'46.7%':>13} "
+                 f"{pct(res['case2']['success_rate']):>12}")
+    for c in ("case1", "case2"):
+        r = res[c]
+        if r["mean_regrasps"] is not None:
+            lines.append(f"{c}: mean re-grasps {r['mean_regrasps']:.2f}; per step (median): estimation "
+                         f"{r['ms_per_step_estimation']:.1f} ms, planning {r['ms_per_step_planning'] or float('nan'):.1f} ms "
+                         f"(the paper: about 45 ms for both)")
+    return "\n".join(lines)

@@ -1,0 +1,345 @@
+"""Batch evaluation: against a per-pose sequential loop over plan_reorientation, invariant to the
+chunk size and to the number of devices, one compiled program for a whole eps/halving sweep,
+the pose-error model, bad input.
+
+Compiles dominate: every evaluation here uses chunks of 8 poses and the default planner
+config (so they share one program with each other, with test_planning's batch of 8, with the
+sweep tests and the notebooks); the 4-device run compiles its own program in a subprocess that
+starts with this module, so that its compile overlaps the ones here.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import numpy as np
+import pytest
+
+from jaxreorient import planning
+from jaxreorient.algorithm1 import SearchConfig
+from jaxreorient.evaluate import (
+    ErrorModel,
+    Outcome,
+    StabilityCheck,
+    evaluate_chunks,
+    evaluate_poses,
+    levels_covering,
+    pose_key,
+    sweep_config,
+)
+from jaxreorient.geometry import geodesic_angle
+from jaxreorient.planning import PlanFailure, PlannerConfig, plan_reorientation
+from sim.arm import PANDA_HOME
+from sim.experiments import default_arm, pose_from_nominal
+from sim.objects import make_object
+
+# Upright yaw offsets (one and two steps), arbitrary ones (several steps, no plan), already nominal.
+RPYS_DEG = [(0, 0, 60), (0, 0, 170), (0, 90, 30), (90, 0, -40), (0, 0, -100), (0, 0, 2)]
+CHUNK = 8
+MAX_STEPS = 4
+SEED = 7
+
+_FOUR_DEVICES = textwrap.dedent(
+    """
+    import os, sys
+    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    from jaxreorient._jax_setup import enable_compilation_cache
+    enable_compilation_cache()
+    import numpy as np
+    from jaxreorient.evaluate import evaluate_poses
+    from sim.arm import PANDA_HOME
+    from sim.experiments import default_arm
+    from sim.objects import make_object
+    assert jax.local_device_count() == 4, jax.devices()
+    T = np.load(sys.argv[1])
+    res = evaluate_poses(default_arm(), make_object("drill").spec, T, None, jax.random.key(int(sys.argv[3])),
+                         chunk_size=int(sys.argv[4]), max_steps=int(sys.argv[5]), q_start=PANDA_HOME)
+    np.savez(sys.argv[2], **res.arrays())
+    """
+)
+
+
+@pytest.fixture(scope="module")
+def arm():
+    return default_arm()
+
+
+@pytest.fixture(scope="module")
+def spec():
+    return make_object("drill").spec
+
+
+@pytest.fixture(scope="module")
+def poses(spec):
+    return np.stack([pose_from_nominal(spec, rpy) for rpy in RPYS_DEG])
+
+
+@pytest.fixture(scope="module")
+def four_device_run(request, tmp_path_factory, poses):
+    """Starts the 4-device evaluation in a subprocess at once (if its test is selected); its test waits."""
+    if not any(item.name == "test_four_devices_equal_one_device" for item in request.session.items):
+        yield None
+        return
+    d = tmp_path_factory.mktemp("four_devices")
+    np.save(d / "poses.npy", poses)
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    proc = subprocess.Popen([sys.executable, "-c", _FOUR_DEVICES, str(d / "poses.npy"), str(d / "out.npz"), str(SEED),
+                             str(CHUNK), str(MAX_STEPS)], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+    yield proc, d / "out.npz"
+    if proc.poll() is None:
+        proc.kill()
+        proc.wait()
+
+
+@pytest.fixture(scope="module")
+def result(arm, spec, poses, four_device_run):
+    return evaluate_poses(arm, spec, poses, None, jax.random.key(SEED), chunk_size=CHUNK, max_steps=MAX_STEPS,
+                          q_start=PANDA_HOME)
+
+
+def _sequential(arm, spec, T0, pose_id, key, config, max_steps):
+    """The loop evaluate_poses vectorises, one pose and one plan_reorientation call at a time."""
+    eps = config.search.eps_rad
+    R_nom = spec.T_world_obj_nominal[:3, :3]
+    T, steps, outcome, first = T0, 0, Outcome.STEP_LIMIT, None
+    for step in range(max_steps + 1):
+        if float(geodesic_angle(T[:3, :3], R_nom)) < eps:
+            outcome = Outcome.REACHED
+            break
+        if step == max_steps:
+            break
+        res = plan_reorientation(arm, spec, T, T[:3, :3].T @ R_nom, pose_key(key, pose_id, step), config, q_start=PANDA_HOME)
+        if step == 0:
+            first = res
+        if res.plan is None:
+            outcome = Outcome.NO_PLAN
+            break
+        T, steps = res.plan.T_world_obj_final, steps + 1
+    return first, steps, outcome, T
+
+
+def _visited_failures(table_failure, plan, axis_order):
+    """OR of the flags of the candidates the sequential loop tries before its choice (all if none)."""
+    flags = 0
+    for level in range(table_failure.shape[0]):
+        for axis in axis_order:
+            if plan is not None and (level, axis) == (plan.level, plan.axis):
+                return flags
+            code = int(table_failure[level, axis])
+            if code != int(PlanFailure.SKIPPED):
+                flags |= code
+    return flags
+
+
+def test_matches_the_sequential_loop(arm, spec, poses, result):
+    config = PlannerConfig()
+    key = jax.random.key(SEED)
+    assert len(result) == len(poses) and np.array_equal(result.pose_id, np.arange(len(poses)))
+    for i, T0 in enumerate(poses):
+        first, steps, outcome, T_final = _sequential(arm, spec, T0, i, key, config, MAX_STEPS)
+        msg = f"pose {i} rpy {RPYS_DEG[i]}"
+        assert result.steps[i] == steps and result.outcome[i] == outcome, msg
+        assert result.success[i] == (outcome == Outcome.REACHED), msg
+        np.testing.assert_allclose(result.T_world_obj_final[i], T_final, atol=1e-9, err_msg=msg)
+        if first is None:  # already within eps: nothing planned
+            assert not result.found[i] and result.axis[i] == -1 and result.failure[i] == 0, msg
+            assert np.all(result.failure_table[i] == int(PlanFailure.SKIPPED)), msg
+            continue
+        plan = first.plan
+        assert result.found[i] == (plan is not None), msg
+        if plan is not None:
+            assert (result.axis[i], result.level[i], result.grasp_index[i]) == (plan.axis, plan.level, plan.grasp_index), msg
+            np.testing.assert_allclose(result.angle_rad[i], plan.angle, atol=1e-9, err_msg=msg)
+        np.testing.assert_array_equal(result.failure_table[i], first.table.failure, err_msg=msg)  # G_f's table
+        np.testing.assert_allclose(result.A_rad[i], first.A, atol=1e-12, err_msg=msg)
+        plan_gf = plan if plan is not None and plan.grasp_index == 0 else None
+        assert result.failure[i] == _visited_failures(first.table.failure, plan_gf, config.search.axis_order), msg
+    # The poses exercise every path: several re-grasps, no plan, already nominal, reasons given.
+    assert result.steps.max() >= 2
+    assert (result.outcome == Outcome.NO_PLAN).any() and (result.outcome == Outcome.REACHED).any()
+    assert result.success[-1] and result.steps[-1] == 0
+    assert all(r == "|".join(planning.failure_names(int(c))) for r, c in zip(result.reasons(), result.failure))
+    assert any(result.reasons()) and np.all(np.isfinite(result.final_err_rad))
+
+
+def test_chunking_does_not_change_results(arm, spec, poses, result):
+    # 6 poses: chunks of 4 (the second padded) against one padded chunk of 8.
+    small = evaluate_poses(arm, spec, poses, None, jax.random.key(SEED), chunk_size=4, max_steps=MAX_STEPS,
+                           q_start=PANDA_HOME)
+    for name, value in result.arrays().items():
+        np.testing.assert_array_equal(getattr(small, name), value, err_msg=name)
+    # Chunk by chunk, as a resumable sweep consumes them: the same rows.
+    parts = dict(evaluate_chunks(arm, spec, poses, None, jax.random.key(SEED), chunks=[1, 0], chunk_size=4,
+                                 max_steps=MAX_STEPS, q_start=PANDA_HOME))
+    assert sorted(parts) == [0, 1] and len(parts[1]) == 2
+    np.testing.assert_array_equal(np.concatenate([parts[0].steps, parts[1].steps]), result.steps)
+
+
+def test_a_sweep_over_eps_and_halving_compiles_once(arm, spec, poses, result):
+    eps = np.deg2rad([5.0, 10.0])
+    halving = [0.5, 0.55]
+    levels = levels_covering(eps, halving)
+    assert levels == PlannerConfig().levels  # chosen so that the sweep shares the default program
+    # Without a common static level count, settings would need programs of different sizes.
+    assert PlannerConfig(search=SearchConfig(eps_rad=np.deg2rad(1.0), halving=0.75, max_levels=24)).levels != levels
+    before = planning._plan_many._cache_size()
+    outs = {}
+    for e in eps:
+        for h in halving:
+            cfg = sweep_config(PlannerConfig(), e, h, levels)
+            assert cfg.levels == levels and cfg.search.eps_rad == e and cfg.search.halving == h
+            outs[(e, h)] = evaluate_poses(arm, spec, poses[:3], cfg, jax.random.key(SEED), chunk_size=CHUNK,
+                                          max_steps=1, q_start=PANDA_HOME)
+    assert planning._plan_many._cache_size() == before, "a traced eps/halving setting recompiled the planner"
+    # The first step under the default setting is the one of the full evaluation...
+    base = outs[(eps[0], halving[0])]
+    for name in ("found", "axis", "level", "angle_rad", "failure_table"):
+        np.testing.assert_array_equal(getattr(base, name), getattr(result, name)[:3], err_msg=name)
+    # ...and the traced halving factor is the one used: (0, 0, 170) turns 170 * 0.55 deg at level 1.
+    other = outs[(eps[0], halving[1])]
+    both = (base.level == 1) & (other.level == 1)
+    assert both.any()
+    np.testing.assert_allclose(other.angle_rad[both], base.angle_rad[both] * 0.55 / 0.5, rtol=1e-12)
+    with pytest.raises(ValueError, match="static_levels must be an integer >= 8"):
+        PlannerConfig(search=SearchConfig(halving=0.6), static_levels=6)
+
+
+def test_error_model_fit_and_draws():
+    rng = np.random.default_rng(0)
+    e = rng.normal(0.0, [1.0, 2.0, 4.0], size=(20000, 3))
+    fit = ErrorModel.from_errors(e)
+    np.testing.assert_allclose(fit.rot_std_deg, [1.0, 2.0, 4.0], rtol=0.03)
+    assert ErrorModel.from_errors(np.abs(e)) == fit  # signed or absolute errors: the same RMS
+    paper = ErrorModel.paper_table1()
+    assert all(3.0 < s < 8.0 for s in paper.rot_std_deg) and paper.trans_std_mm == (0.0, 0.0, 0.0)
+    # Draws: only yaw, with the given spread, independent per pose, repeatable per key.
+    model = ErrorModel(rot_std_deg=(0.0, 0.0, 3.0), trans_std_mm=2.0)
+    T = np.repeat(np.eye(4)[None], 4000, axis=0)
+    ids = np.arange(4000)
+    seen = model.observe(T, jax.random.key(1), ids, step=0)
+    yaw = np.degrees(np.arctan2(seen[:, 1, 0], seen[:, 0, 0]))
+    np.testing.assert_allclose(np.std(yaw), 3.0, rtol=0.06)
+    np.testing.assert_allclose(seen[:, 2, :3], np.tile([0.0, 0.0, 1.0], (4000, 1)), atol=1e-12)
+    np.testing.assert_allclose(np.std(seen[:, :3, 3], axis=0), 2e-3, rtol=0.06)
+    np.testing.assert_array_equal(model.observe(T[:10], jax.random.key(1), ids[:10], 0), seen[:10])
+    assert not np.array_equal(model.observe(T[:10], jax.random.key(1), ids[:10], 1), seen[:10])
+    for bad in [dict(rot_std_deg=(-1, 0, 0)), dict(trans_std_mm=(np.nan, 0, 0)), dict(rot_std_deg=(1, 2))]:
+        with pytest.raises(ValueError, match="ErrorModel"):
+            ErrorModel(**bad)
+    with pytest.raises(ValueError, match="errors_deg"):
+        ErrorModel.from_errors(np.zeros((3, 2)))
+
+
+def test_error_model_from_json(tmp_path):
+    (tmp_path / "e.json").write_text(json.dumps({"errors_deg": [[1, -2, 3], [-1, 2, -3]]}))
+    assert ErrorModel.from_json(tmp_path / "e.json").rot_std_deg == (1.0, 2.0, 3.0)
+    table1 = {"methods": {"bbox": {"objects": {"drill": {"mean_abs_err_rpy_deg_p1_p3": [2.0, 2.0, 2.0],
+                                                          "mean_abs_err_rpy_deg_p4_p5": [4.0, 2.0, 0.0]}}}}}
+    (tmp_path / "t1.json").write_text(json.dumps(table1))
+    np.testing.assert_allclose(ErrorModel.from_json(tmp_path / "t1.json").rot_std_deg, np.sqrt(np.pi / 2) * np.array([3, 2, 1]))
+    (tmp_path / "bad.json").write_text(json.dumps({"rows": []}))
+    with pytest.raises(ValueError, match="errors_deg"):
+        ErrorModel.from_json(tmp_path / "bad.json")
+
+
+def test_pose_errors_change_the_outcome_deterministically(arm, spec, poses, result):
+    model = ErrorModel(rot_std_deg=(2.0, 2.0, 8.0))
+    kw = dict(chunk_size=CHUNK, max_steps=2, q_start=PANDA_HOME, error_model=model)
+    a = evaluate_poses(arm, spec, poses, None, jax.random.key(SEED), **kw)
+    b = evaluate_poses(arm, spec, poses, None, jax.random.key(SEED), **kw)
+    for name, value in a.arrays().items():
+        np.testing.assert_array_equal(getattr(b, name), value, err_msg=name)
+    # What the planner saw differs from the truth, so the first step's angles differ...
+    planned = a.found & result.found
+    assert planned.any() and np.all(np.abs(a.angle_rad[planned] - result.angle_rad[planned]) > 1e-6)
+    # ...and success is judged on the true pose, not on what the planner saw.
+    np.testing.assert_array_equal(a.success, a.final_err_rad < PlannerConfig().search.eps_rad)
+    assert np.all(np.isfinite(a.final_err_rad)) and np.all(np.isfinite(a.T_world_obj_final))
+    # The true object stays on the table: its lowest corner is at the planned release height or at rest.
+    z_low = np.min(np.einsum("pj,cj->pc", a.T_world_obj_final[:, 2, :3], spec.bbox_corners_obj()), axis=1)
+    z_low += a.T_world_obj_final[:, 2, 3]
+    assert np.all(np.abs(z_low) < 5e-3)
+
+
+def test_stability_scores_the_first_placement(arm, spec, poses):
+    from sim.stability_model import STABILITY_BODY, stability_mjcf
+
+    check = StabilityCheck(model_xml=stability_mjcf("drill"), body=STABILITY_BODY)
+    res = evaluate_poses(arm, spec, poses, None, jax.random.key(SEED), chunk_size=CHUNK, max_steps=1,
+                         q_start=PANDA_HOME, stability=check)
+    scored = res.stable_fraction >= 0
+    np.testing.assert_array_equal(scored, res.found)
+    assert np.all(res.stable_fraction[scored] <= 1.0)
+    # The yaw-only re-grasp puts the drill down upright on its base: it stays standing.
+    assert res.stable_fraction[0] >= 0.75
+
+
+@pytest.mark.parametrize(
+    "bad, match",
+    [
+        ("nan", r"NaN or inf at poses \[1\]"),
+        ("shape", r"shape \(P, 4, 4\)"),
+        ("single", r"shape \(P, 4, 4\)"),
+        ("empty", "P >= 1"),
+        ("rotation", "not a rotation matrix"),
+        ("chunk0", "chunk_size must be an integer >= 1"),
+        ("chunk_float", "chunk_size must be an integer >= 1"),
+        ("steps", "max_steps must be an integer >= 1"),
+        ("key", "key must be one jax.random key"),
+        ("config", "config must be a PlannerConfig"),
+        ("q_start", "q_start must be 7 finite joint values"),
+        ("chunk_index", "out of range"),
+    ],
+)
+def test_bad_input_is_refused_before_compiling(arm, spec, poses, bad, match):
+    T = poses.copy()
+    kw: dict = dict(chunk_size=CHUNK, q_start=PANDA_HOME)
+    key, config = jax.random.key(0), None
+    if bad == "nan":
+        T[1, 0, 3] = np.nan
+    elif bad == "shape":
+        T = T[:, :3, :3]
+    elif bad == "single":
+        T = T[0]
+    elif bad == "empty":
+        T = T[:0]
+    elif bad == "rotation":
+        T[0, :3, :3] *= 1.1
+    elif bad == "chunk0":
+        kw["chunk_size"] = 0
+    elif bad == "chunk_float":
+        kw["chunk_size"] = 4.0
+    elif bad == "steps":
+        kw["max_steps"] = 0
+    elif bad == "key":
+        key = 3
+    elif bad == "config":
+        config = SearchConfig()
+    elif bad == "q_start":
+        kw["q_start"] = np.zeros(6)
+    before = planning._plan_many._cache_size()
+    with pytest.raises(ValueError, match=match):
+        if bad == "chunk_index":
+            evaluate_chunks(arm, spec, T, config, key, chunks=[5], **kw)
+        else:
+            evaluate_poses(arm, spec, T, config, key, **kw)
+    assert planning._plan_many._cache_size() == before
+
+
+def test_four_devices_equal_one_device(result, four_device_run):
+    proc, out = four_device_run
+    log, _ = proc.communicate(timeout=600)
+    assert proc.returncode == 0, log[-3000:]
+    with np.load(out, allow_pickle=False) as z:
+        sharded = {k: z[k] for k in z.files}
+    assert set(sharded) == set(result.arrays())
+    for name, value in result.arrays().items():
+        np.testing.assert_array_equal(sharded[name], value, err_msg=name)
