@@ -32,11 +32,10 @@ __all__ = ["Arm", "IKConfig", "IKResult"]
 _HINGE, _SLIDE = int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)
 # Seed range (per side) for joints without limits: a full turn for hinges, metres for slides.
 _UNLIMITED_SLIDE_SEED = 1.0
-# A seed counts as converged once it has spent this many iterations inside the tolerances with the
-# damping below _POLISH_DAMPING: Levenberg-Marquardt is then Gauss-Newton, so the returned q sits on
-# the target to rounding rather than just inside the tolerance (what the implicit gradient assumes).
-_POLISH_ITERS = 2
-_POLISH_DAMPING = 1e-5
+# A target stops early once a seed's errors are below this fraction of the tolerances times the
+# square root of the working precision's epsilon (1.5e-10 m in float64 at pos_tol = 1 mm): q then
+# sits on the target to rounding, not just inside the tolerance (what the implicit gradient assumes).
+_POLISH = 10.0
 
 
 # --------------------------------------------------------------------------------------------
@@ -534,7 +533,8 @@ def _solve_target(arm: Arm, T_target, seeds, config: IKConfig):
     """Levenberg-Marquardt from each of the seeds (S, n) for one finite target (4, 4), in lock step.
 
     Returns, per seed, the best point found: q (S, n), its pose error e (S, 6) (see
-    :func:`_residual`), its Jacobian J (S, 6, n) and its weighted squared error (S,).
+    :func:`_residual`), its Jacobian J (S, 6, n), its weighted squared error (S,) and whether it
+    is polished (S,) (errors far below the tolerances).
     """
     R_t, p_t = T_target[:3, :3], T_target[:3, 3]
     lo, hi = arm.q_limits[:, 0], arm.q_limits[:, 1]
@@ -543,37 +543,40 @@ def _solve_target(arm: Arm, T_target, seeds, config: IKConfig):
 
     # Keeps the damped normal equations positive definite in the working precision.
     damping_floor = max(1e-12, 100 * float(jnp.finfo(dtype).eps))
+    polish = _POLISH * float(np.sqrt(jnp.finfo(dtype).eps))
+    cost_tol = config.pos_tol**2 + config.rot_weight**2 * config.rot_tol**2
 
-    def within_tol(e):
-        return (jnp.sum(e[:3] ** 2) <= config.pos_tol**2) & (jnp.sum(e[3:] ** 2) <= config.rot_tol**2)
+    def below(e, scale):
+        pos_ok = jnp.sum(e[:3] ** 2) <= (scale * config.pos_tol) ** 2
+        return pos_ok & (jnp.sum(e[3:] ** 2) <= (scale * config.rot_tol) ** 2)
 
     def seed_step(state):
         # One FK per iteration: evaluate the point proposed last time, keep it if it lowers the
         # cost (else raise the damping), then propose the next point from the best one.
-        q, e, J, cost, q_try, lam, n_in = state
+        q, e, J, cost, q_try, lam, done = state
         e_try, J_try = _residual(arm, q_try, R_t, p_t)
         cost_try = jnp.sum(w * e_try * e_try)
         accept = cost_try < cost  # never NaN: the target and q_try are finite
         pick = lambda a, b: jnp.where(accept, a, b)  # noqa: E731
         q, e, J, cost = pick(q_try, q), pick(e_try, e), pick(J_try, J), pick(cost_try, cost)
         lam = jnp.clip(jnp.where(accept, lam / config.damping_factor, lam * config.damping_factor), 1e-7, 1e6)
-        # Count iterations spent inside the tolerances with the damping decayed (LM ~ Gauss-Newton,
-        # so each one shrinks the error by orders of magnitude).
-        n_in = jnp.where(within_tol(e), n_in + (lam <= _POLISH_DAMPING), 0)
-        mu = lam + damping_floor
+        done = below(e, polish)
+        # Inside the tolerances the damping shrinks with the error, so the last steps are
+        # Gauss-Newton and converge quadratically.
+        mu = lam * jnp.minimum(1.0, cost / cost_tol) + damping_floor
         # Joint limits: a step past a limit is projected back onto the allowed arc (for a hinge
         # possibly onto the far limit, the short way round the circle); joints that end up
         # clamped are held and the step is re-solved over the others, so the arm slides along
         # the limit instead of stalling on it.
         _, held = _project_limits(q + _lm_step(J, e, w, mu, config.max_step), lo, hi, arm.is_slide)
         q_try, _ = _project_limits(q + _lm_step(J * ~held, e, w, mu, config.max_step), lo, hi, arm.is_slide)
-        return q, e, J, cost, q_try, lam, n_in
+        return q, e, J, cost, q_try, lam, done
 
     step_all = jax.vmap(seed_step)
 
     def cond(carry):
         it, state = carry
-        return (it <= config.max_iters) & ~jnp.any(state[-1] >= _POLISH_ITERS)
+        return (it <= config.max_iters) & ~jnp.any(state[-1])
 
     def body(carry):
         it, state = carry
@@ -582,21 +585,22 @@ def _solve_target(arm: Arm, T_target, seeds, config: IKConfig):
     S, n = seeds.shape
     # Iteration 0 only evaluates the seeds (infinite cost: always accepted).
     state0 = (seeds, jnp.zeros((S, 6), dtype), jnp.zeros((S, 6, n), dtype), jnp.full(S, jnp.inf, dtype), seeds,
-              jnp.full(S, config.damping * config.damping_factor, dtype), jnp.zeros(S, jnp.int32))
-    _, (q, e, J, cost, _, _, _) = jax.lax.while_loop(cond, body, (jnp.int32(0), state0))
-    return q, e, J, cost
+              jnp.full(S, config.damping * config.damping_factor, dtype), jnp.zeros(S, bool))
+    _, (q, e, J, cost, _, _, done) = jax.lax.while_loop(cond, body, (jnp.int32(0), state0))
+    return q, e, J, cost, done
 
 
 def _ik_one_primal(arm: Arm, T_target, seeds, config: IKConfig):
     """One target (4, 4) with seeds (S, n) -> (q (n,), ok (), pos_err (), rot_err (), J (6, n))."""
     finite = jnp.all(jnp.isfinite(T_target))
     T_safe = jnp.where(finite, T_target, jnp.eye(4, dtype=T_target.dtype))  # flagged below
-    q_all, e_all, J_all, cost = _solve_target(arm, T_safe, seeds, config)
+    q_all, e_all, J_all, cost, polished = _solve_target(arm, T_safe, seeds, config)
     pos_err = _norm(e_all[:, :3])
     rot_err = _norm(e_all[:, 3:])  # |log(R_target R_ee^T)| is the geodesic angle
     ok_all = (pos_err <= config.pos_tol) & (rot_err <= config.rot_tol)
-    # First successful seed (q_init is seed 0), else the lowest cost.
-    best = jnp.where(jnp.any(ok_all), jnp.argmax(ok_all), jnp.argmin(cost))
+    # The first polished seed, else the first successful one (q_init is seed 0), else the lowest cost.
+    rank = jnp.where(polished & ok_all, 0, jnp.where(ok_all, 1, 2))
+    best = jnp.where(jnp.any(ok_all), jnp.argmin(rank), jnp.argmin(cost))
     ok = ok_all[best] & finite
     return q_all[best], ok, pos_err[best], rot_err[best], J_all[best]
 

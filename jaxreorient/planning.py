@@ -68,6 +68,9 @@ class PlanFailure(enum.IntFlag):
     """Evaluate: the final orientation meets no condition of S."""
     UNSTABLE = 64
     """Physics: the placement did not end standing as predicted often enough."""
+    NOT_EVALUATED = 128
+    """The lazy search chose an earlier candidate, so (as in the sequential loop) it never solved
+    this one's IK; its analytic checks passed."""
 
 
 def failure_names(code: int) -> list[str]:
@@ -101,6 +104,10 @@ class PlannerConfig:
     """Largest change of one joint between consecutive waypoints, radians."""
     table_margin_m: float = 0.01
     """Joint anchors must stay this far above the table, metres."""
+    ik_chunk: int = 3
+    """Lazy search (static): candidates whose analytic checks pass (stands in S, lift in range) are
+    IK-solved this many at a time in the loop's trial order, stopping at the first round with a
+    feasible one, so the choice is the sequential loop's. 0 solves every candidate (full table)."""
     alternative_grasps_deg: tuple[float, ...] = (90.0, -90.0, 180.0)
     """Beyond the paper: when no plan exists with G_f, the search is repeated with G_f turned about
     the handle's centre line by these angles (degrees; see :meth:`ObjectSpec.grasps_around_handle`),
@@ -116,6 +123,8 @@ class PlannerConfig:
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"PlannerConfig.{name} must be finite and >= 0, got {v!r}")
+        if isinstance(self.ik_chunk, bool) or int(self.ik_chunk) != self.ik_chunk or self.ik_chunk < 0:
+            raise ValueError(f"ik_chunk must be an integer >= 0, got {self.ik_chunk!r}")
         if int(self.rotation_steps) < 1 or int(self.ik_path_seeds) < 1:
             raise ValueError(f"rotation_steps and ik_path_seeds must be >= 1, got {self.rotation_steps}, {self.ik_path_seeds}")
         if self.max_lift_m < self.lift_min_m:
@@ -155,7 +164,8 @@ class PlannerConfig:
             "eps": float(self.search.eps_rad), "halving": float(self.search.halving)}
 
     def _static(self) -> tuple:
-        return (self.search.axis_order, self.levels, int(self.rotation_steps), int(self.ik_path_seeds), self.ik)
+        return (self.search.axis_order, self.levels, int(self.rotation_steps), int(self.ik_path_seeds), self.ik,
+                int(self.ik_chunk))
 
 
 def phase_names(rotation_steps: int) -> tuple[str, ...]:
@@ -329,7 +339,7 @@ def _solve_path(arm: Arm, T_base_targets, key, q_start, ik: IKConfig, path_seeds
 
 def _candidate(arm, geom, T_world_base, T_world_obj0, axis, angle, key, q_start, p, static):
     """Generate + Evaluate for ONE candidate -> failure flags (), q (W, n), T_world_obj (W, 4, 4), lift ()."""
-    _, _, k, path_seeds, ik = static
+    _, _, k, path_seeds, ik, _ = static
     T_objs, lift, lift_ok = _object_waypoints(T_world_obj0, geom, axis, angle, p, k)
     T_base_ee = jnp.linalg.inv(T_world_base) @ _ee_waypoints(T_objs, geom, p["approach_m"])
     q, ok = _solve_path(arm, T_base_ee, key, q_start, ik, path_seeds)
@@ -365,20 +375,60 @@ def _angles(A, p, L: int):
 
 
 def _plan_one(arm, geom, T_world_base, T_world_obj0, A, key, q_start, p, static):
-    axis_order, L, _, _, _ = static
+    axis_order, L, k, _, _, chunk = static
     angles, valid = _angles(A, p, L)
     levels = jnp.repeat(jnp.arange(L), 3)
     axes = jnp.tile(jnp.arange(3), L)
     keys = jax.vmap(lambda lv, ax: _candidate_key(key, lv, ax))(levels, axes)
-    failure, q, T_objs, lift = jax.vmap(
-        lambda ax, th, kk: _candidate(arm, geom, T_world_base, T_world_obj0, ax, th, kk, q_start, p, static)
-    )(axes, angles.reshape(-1), keys)
+    run = jax.vmap(lambda ax, th, kk: _candidate(arm, geom, T_world_base, T_world_obj0, ax, th, kk, q_start, p, static))
+    flat_angles = angles.reshape(-1)
+    if chunk == 0:  # full table: every candidate solved
+        failure, q, T_objs, lift = run(axes, flat_angles, keys)
+    else:
+        failure, q, T_objs, lift = _lazy_search(run, geom, T_world_obj0, axes, flat_angles, keys, valid.reshape(-1),
+                                                p, axis_order, L, k, chunk, q_start)
     failure = jnp.where(valid.reshape(-1), failure, int(PlanFailure.SKIPPED)).astype(jnp.int32)
     W, n = q.shape[1], q.shape[2]
     table = PlanTable(angle=angles, failure=failure.reshape(L, 3), q=q.reshape(L, 3, W, n),
                       T_world_obj=T_objs.reshape(L, 3, W, 4, 4), lift_m=lift.reshape(L, 3))
     found, level, axis = select_plan(table.failure == 0, valid, axis_order)
     return found, level, axis, table
+
+
+def _lazy_search(run, geom, T_world_obj0, axes, flat_angles, keys, valid, p, axis_order, L, k, chunk, q_start):
+    """Solve IK only for analytically admissible candidates, ``chunk`` at a time in trial order, until
+    one is feasible. Returns the same (failure, q, T_objs, lift) arrays as solving all of them, with
+    NOT_EVALUATED where the search stopped before a candidate."""
+    N = flat_angles.shape[0]
+    T_objs, lift, lift_ok = jax.vmap(lambda ax, th: _object_waypoints(T_world_obj0, geom, ax, th, p, k))(axes, flat_angles)
+    stands = jax.vmap(lambda T: _stands(T[-1, :3, :3], geom))(T_objs)
+    analytic = (jnp.where(lift_ok, 0, int(PlanFailure.LIFT_OUT_OF_RANGE))
+                | jnp.where(stands, 0, int(PlanFailure.NOT_STANDING))).astype(jnp.int32)
+    trial = jnp.asarray([lv * 3 + a for lv in range(L) for a in axis_order], jnp.int32)  # flat index, trial order
+    admissible = (valid & (analytic == 0))[trial]
+    rank = jnp.cumsum(admissible) - 1
+    n_adm = jnp.sum(admissible)
+    failure0 = jnp.where(analytic == 0, int(PlanFailure.NOT_EVALUATED), analytic).astype(jnp.int32)
+    q0 = jnp.broadcast_to(q_start, (N, T_objs.shape[1], q_start.shape[0])).astype(q_start.dtype)
+
+    def cond(state):
+        c, found, _, _ = state
+        return (~found) & (c * chunk < n_adm)
+
+    def body(state):
+        c, found, failure, q = state
+        r = c * chunk + jnp.arange(chunk)
+        live = r < n_adm
+        pos = jnp.argmax((rank[None, :] == r[:, None]) & admissible[None, :], axis=1)
+        idx = trial[pos]
+        f, qq, _, _ = run(axes[idx], flat_angles[idx], keys[idx])
+        idx_w = jnp.where(live, idx, N)  # out of range: dropped by the scatter
+        failure = failure.at[idx_w].set(f, mode="drop")
+        q = q.at[idx_w].set(qq, mode="drop")
+        return c + 1, found | jnp.any(live & (f == 0)), failure, q
+
+    _, _, failure, q = jax.lax.while_loop(cond, body, (jnp.int32(0), jnp.bool_(False), failure0, q0))
+    return failure, q, T_objs, lift
 
 
 _plan_one_jit = jax.jit(_plan_one, static_argnames=("static",))

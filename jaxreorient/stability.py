@@ -138,6 +138,9 @@ class StabilityConfig:
     """Run MJX in float64 (slow on accelerators); by default MJX runs in float32 whatever JAX's x64 flag."""
     mjx_min_batch: int = _static(256)
     """MJX pads the simulated samples to a bucket of at least this many (fewer compiled shapes)."""
+    mjx_compact: bool = _static(True)
+    """MJX: once at most a quarter of a batch is still moving, continue with only those in a
+    smaller bucket (settled samples stop costing steps; one compile per bucket size)."""
     threads: int | None = _static(None)
     """Threads of the C rollout pool (None: all CPU cores)."""
     seat_tol_m: float = _static(0.02)
@@ -235,6 +238,8 @@ class StabilityResult:
     """Physics steps of the longest-running sample (early termination stops before ``steps``)."""
     backend: str = _static()
     """The backend that ran: ``"mjx"`` or ``"mujoco"``."""
+    batch_sizes: tuple[int, ...] = _static()
+    """Samples stepped together: MJX, the padded batch of each stage; C, the samples rolled per chunk."""
 
 
 def default_backend() -> str:
@@ -523,25 +528,35 @@ def _mjx_chunk_one(mx, d, chunk_steps: int):
     return d, v_max, w_max
 
 
-@functools.partial(jax.jit, static_argnames=("chunk_steps", "n_chunks"))
-def _mjx_settle(mx, qpos, qvel, rest_lin_vel, rest_ang_vel, *, chunk_steps: int, n_chunks: int):
-    """Roll N samples (``qpos`` (N, 7), ``qvel`` (N, 6)) until every one is at rest or diverged, or
-    ``n_chunks`` chunks have run. Returns final ``qpos`` (N, 7), ``at_rest`` (N,), ``settle_step``
-    (N,) int32 (-1: never), ``diverged`` (N,) and the steps run ()."""
+@jax.jit
+def _mjx_init(mx, qpos, qvel):
+    """Batched MJX data (N,) from ``qpos`` (N, 7) and ``qvel`` (N, 6)."""
     from mujoco import mjx
 
     d0 = mjx.make_data(mx)
-    d = jax.vmap(lambda q, v: d0.replace(qpos=q, qvel=v))(qpos, qvel)
-    n = qpos.shape[0]
-    chunk = jax.vmap(_mjx_chunk_one, in_axes=(None, 0, None))
+    return jax.vmap(lambda q, v: d0.replace(qpos=q, qvel=v))(qpos, qvel)
+
+
+@functools.partial(jax.jit, static_argnames=("chunk_steps", "n_chunks"))
+def _mjx_stage(mx, d, done, settle_step, diverged, chunk, rest_lin_vel, rest_ang_vel, min_active, *,
+               chunk_steps: int, n_chunks: int):
+    """Roll the batch ``d`` (N,) chunk by chunk from chunk index ``chunk`` () until every sample is
+    done (at rest or diverged), ``n_chunks`` chunks have run, or at most ``min_active`` () samples
+    are still active (the caller then compacts them into a smaller batch).
+
+    ``done``, ``diverged`` (N,) bool and ``settle_step`` (N,) int32 (-1: not yet) carry over
+    between stages; returns them updated with ``d`` and the chunk index reached."""
+    n = done.shape[0]
+    step_chunk = jax.vmap(_mjx_chunk_one, in_axes=(None, 0, None))
 
     def cond(carry):
         i, _, done, _, _ = carry
-        return (i < n_chunks) & ~jnp.all(done)
+        n_active = jnp.sum(~done)
+        return (i < n_chunks) & (n_active > 0) & (n_active > min_active)
 
     def body(carry):
         i, d, done, settle_step, diverged = carry
-        d_new, v_max, w_max = chunk(mx, d, chunk_steps)
+        d_new, v_max, w_max = step_chunk(mx, d, chunk_steps)
         finite = _sane(d_new.qpos) & _sane(d_new.qvel)
         rest = finite & (v_max < rest_lin_vel) & (w_max < rest_ang_vel)
         # Freeze finished samples, as the C backend stops rolling them: same semantics on both.
@@ -552,9 +567,14 @@ def _mjx_settle(mx, qpos, qvel, rest_lin_vel, rest_ang_vel, *, chunk_steps: int,
         diverged = diverged | (~done & ~finite)
         return i + 1, d, done | rest | ~finite, settle_step, diverged
 
-    init = (jnp.int32(0), d, jnp.zeros(n, bool), jnp.full(n, -1, jnp.int32), jnp.zeros(n, bool))
-    i, d, done, settle_step, diverged = jax.lax.while_loop(cond, body, init)
-    return d.qpos, settle_step >= 0, settle_step, diverged, i * chunk_steps
+    chunk, d, done, settle_step, diverged = jax.lax.while_loop(cond, body, (chunk, d, done, settle_step, diverged))
+    return d, done, settle_step, diverged, chunk
+
+
+@functools.partial(jax.jit, static_argnames=("size",))
+def _mjx_gather(d, rows, *, size: int):
+    """The samples ``rows`` (size,) of the batch ``d``: a compacted batch of ``size``."""
+    return jax.tree_util.tree_map(lambda x: x[rows], d)
 
 
 def _sane(x, xp=jnp):
@@ -577,23 +597,67 @@ def _bucket(n: int, min_batch: int) -> int:
     return -(-n // step) * step
 
 
+def _x64(enabled: bool):
+    """Context manager pinning JAX's x64 flag (``jax.enable_x64``; older JAX: ``jax.experimental``)."""
+    if hasattr(jax, "enable_x64"):
+        return jax.enable_x64(enabled)
+    from jax import experimental
+
+    return experimental.enable_x64() if enabled else experimental.disable_x64()
+
+
 def _run_mjx(m, qpos: np.ndarray, qvel: np.ndarray, config: StabilityConfig):
+    """All N samples (``qpos`` (N, 7), ``qvel`` (N, 6)) in MJX batches padded to buckets; once at
+    most a quarter of a batch is still moving, the moving samples continue in a smaller batch, so
+    settled samples stop costing steps (as in the C backend) at the price of one compile per size."""
     from mujoco import mjx
 
     n = qpos.shape[0]
-    n_pad = _bucket(n, config.mjx_min_batch)
+    n_chunks = config.steps // config.chunk_steps
     dtype = np.float64 if config.mjx_float64 else np.float32
-    # Padding repeats sample 0 (a valid state); its results are dropped.
-    qpos_p = np.concatenate([qpos, np.repeat(qpos[:1], n_pad - n, axis=0)]).astype(dtype)
-    qvel_p = np.concatenate([qvel, np.repeat(qvel[:1], n_pad - n, axis=0)]).astype(dtype)
+    qpos_f = qpos.astype(np.float64).copy()
+    at_rest = np.zeros(n, bool)
+    settle_out = np.full(n, -1, np.int32)
+    diverged_out = np.zeros(n, bool)
+    sizes = []
     # MJX must trace with one float width throughout: pin x64 to the requested width.
-    with jax.enable_x64(config.mjx_float64):
+    with _x64(config.mjx_float64):
         mx = mjx.put_model(m, impl="jax")
-        out = _mjx_settle(mx, qpos_p, qvel_p, dtype(config.rest_lin_vel_mps), dtype(config.rest_ang_vel_radps),
-                          chunk_steps=config.chunk_steps, n_chunks=config.steps // config.chunk_steps)
-        qpos_f, at_rest, settle_step, diverged, steps = jax.device_get(out)
-    return (np.asarray(qpos_f[:n], np.float64), np.asarray(at_rest[:n]), np.asarray(settle_step[:n]),
-            np.asarray(diverged[:n]), int(steps))
+        size = _bucket(n, config.mjx_min_batch)
+        # rows: which sample each batch row holds; padding rows repeat sample 0 and start done.
+        rows = np.concatenate([np.arange(n), np.zeros(size - n, np.int64)])
+        d = _mjx_init(mx, jnp.asarray(qpos[rows].astype(dtype)), jnp.asarray(qvel[rows].astype(dtype)))
+        real = np.arange(size) < n
+        done = jnp.asarray(~real)
+        settle_step = jnp.full(size, -1, jnp.int32)
+        diverged = jnp.zeros(size, bool)
+        chunk = jnp.int32(0)
+        lin, ang = dtype(config.rest_lin_vel_mps), dtype(config.rest_ang_vel_radps)
+        while True:
+            sizes.append(size)
+            can_shrink = config.mjx_compact and size > config.mjx_min_batch
+            d, done, settle_step, diverged, chunk = _mjx_stage(
+                mx, d, done, settle_step, diverged, chunk, lin, ang, np.int32(size // 4 if can_shrink else 0),
+                chunk_steps=config.chunk_steps, n_chunks=n_chunks)
+            q_h, done_h, settle_h, div_h = (np.asarray(a) for a in jax.device_get(
+                (d.qpos, done, settle_step, diverged)))
+            # Record the real rows (finished rows are frozen, so rewriting them later is harmless).
+            qpos_f[rows[real]] = q_h[real]
+            at_rest[rows[real]] = settle_h[real] >= 0
+            settle_out[rows[real]] = settle_h[real]
+            diverged_out[rows[real]] = div_h[real]
+            active = np.flatnonzero(~done_h)
+            if active.size == 0 or int(chunk) >= n_chunks:
+                break
+            size = _bucket(active.size, config.mjx_min_batch)
+            sel = np.concatenate([active, np.repeat(active[:1], size - active.size)])
+            d = _mjx_gather(d, jnp.asarray(sel), size=size)
+            rows = rows[sel]
+            real = np.arange(size) < active.size  # repeated rows start done: out of the loop
+            done = jnp.asarray(~real)
+            settle_step = jnp.asarray(np.where(real, settle_h[sel], -1).astype(np.int32))
+            diverged = jnp.asarray(div_h[sel] & real)
+    return qpos_f, at_rest, settle_out, diverged_out, int(chunk) * config.chunk_steps, tuple(sizes)
 
 
 # ---- backend: MuJoCo C rollout ------------------------------------------------------------------
@@ -628,10 +692,12 @@ def _run_mujoco(m, qpos: np.ndarray, qvel: np.ndarray, config: StabilityConfig):
     nthread = config.threads or os.cpu_count() or 1
     datas = [mujoco.MjData(m) for _ in range(nthread)]
     steps_run = 0
+    sizes = []
     with rollout.Rollout(nthread=nthread) as pool:
         for c in range(config.steps // config.chunk_steps):
             if active.size == 0:
                 break
+            sizes.append(int(active.size))
             traj, _ = pool.rollout(m, datas, state[active], nstep=config.chunk_steps)  # (n, chunk, nstate)
             steps_run = (c + 1) * config.chunk_steps
             end = traj[:, -1]
@@ -647,7 +713,7 @@ def _run_mujoco(m, qpos: np.ndarray, qvel: np.ndarray, config: StabilityConfig):
             settle_step[active[rest]] = steps_run
             diverged[active] = ~finite
             active = active[~(rest | ~finite)]
-    return qpos_f, at_rest, settle_step, diverged, steps_run
+    return qpos_f, at_rest, settle_step, diverged, steps_run, tuple(sizes)
 
 
 # ---- public entry -------------------------------------------------------------------------------
@@ -762,10 +828,10 @@ def score(model_xml_or_mjmodel: Any, placements: Placements, key_or_seed: Any,
     at_rest = np.zeros(B * K, bool)
     settle_step = np.full(B * K, -1, np.int32)
     diverged = np.zeros(B * K, bool)
-    steps_run = 0
+    steps_run, sizes = 0, ()
     if sim.size:
         run = _run_mjx if backend == "mjx" else _run_mujoco
-        q_s, rest_s, step_s, div_s, steps_run = run(
+        q_s, rest_s, step_s, div_s, steps_run, sizes = run(
             m, qpos.reshape(B * K, 7)[sim].astype(np.float64), qvel.reshape(B * K, 6)[sim].astype(np.float64), config
         )
         qpos_final[sim] = np.where(div_s[:, None], qpos_final[sim], q_s)
@@ -791,4 +857,5 @@ def score(model_xml_or_mjmodel: Any, placements: Placements, key_or_seed: Any,
         n_samples_simulated=int(sim.size),
         steps_run=int(steps_run),
         backend=backend,
+        batch_sizes=sizes,
     )

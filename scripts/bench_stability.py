@@ -8,7 +8,9 @@ pre-filter can decide), half tilted at random by up to 60 degrees from a resting
 
     python scripts/bench_stability.py --placements 32768 --samples 4 --json out/bench_stability.json
 
-Prints placements/s of each backend, their ratio (MJX / C) and the label agreement.
+Prints placements/s of each backend, their ratio (MJX / C) and the label agreement. On a machine
+without OpenCV (which ``sim`` needs for textures), export the model and spec first with
+``--export-inputs DIR`` and pass ``--inputs DIR`` there: then only ``jaxreorient`` is imported.
 """
 
 from __future__ import annotations
@@ -28,15 +30,37 @@ import jax  # noqa: E402
 
 from jaxreorient import stability  # noqa: E402
 from jaxreorient._jax_setup import enable_compilation_cache  # noqa: E402
-from sim.objects import OBJECT_NAMES, make_object  # noqa: E402
-from sim.stability_model import STABILITY_BODY, stability_mjcf  # noqa: E402
+from jaxreorient.spec import ObjectSpec  # noqa: E402
+
+BODY = "object"  # sim.stability_model.STABILITY_BODY (not imported: see --inputs)
 
 
-def mixed_placements(name: str, n: int, seed: int) -> stability.Placements:
-    """``n`` placements of object ``name``: resting as predicted, resting otherwise, random tilts."""
-    from scipy.spatial.transform import Rotation
+def _rotvec_to_matrix(v: np.ndarray) -> np.ndarray:
+    """Rodrigues' formula, (3,) axis * angle (radians) -> (3, 3)."""
+    theta = np.linalg.norm(v)
+    if theta < 1e-12:
+        return np.eye(3)
+    k = v / theta
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(theta) * K + (1 - np.cos(theta)) * K @ K
 
-    spec = make_object(name).spec
+
+def load_inputs(name: str, inputs: str | None) -> tuple[str, ObjectSpec]:
+    """The stability MJCF and the ObjectSpec of ``name``: from ``sim``, or files exported to ``inputs``."""
+    if inputs is None:
+        from sim.objects import make_object
+        from sim.stability_model import stability_mjcf
+
+        return stability_mjcf(name), make_object(name).spec
+    with open(os.path.join(inputs, f"{name}.xml")) as f:
+        xml = f.read()
+    with open(os.path.join(inputs, f"{name}.spec.json")) as f:
+        spec = ObjectSpec.from_json(f.read())
+    return xml, spec
+
+
+def mixed_placements(spec: ObjectSpec, n: int, seed: int) -> stability.Placements:
+    """``n`` placements of the object: resting as predicted, resting otherwise, random tilts."""
     rng = np.random.default_rng(seed)
     M = len(spec.standing_names)
     T = np.zeros((n, 4, 4))
@@ -51,7 +75,7 @@ def mixed_placements(name: str, n: int, seed: int) -> stability.Placements:
             T[i] = spec.resting_pose((cond[i] + 1) % M, yaw=yaw)
         else:
             axis = np.r_[rng.normal(size=2), 0.0]
-            tilt = Rotation.from_rotvec(axis / np.linalg.norm(axis) * np.deg2rad(rng.uniform(0, 60))).as_matrix()
+            tilt = _rotvec_to_matrix(axis / np.linalg.norm(axis) * np.deg2rad(rng.uniform(0, 60)))
             R = tilt @ spec.resting_rotation(cond[i], yaw=yaw)
             T[i] = np.eye(4)
             T[i, :3, :3] = R
@@ -63,19 +87,19 @@ def mixed_placements(name: str, n: int, seed: int) -> stability.Placements:
 def time_backend(xml, placements, config, backend, repeats):
     """Best wall time (s) of ``repeats`` calls after one warm-up call (which compiles MJX)."""
     t0 = time.perf_counter()
-    res = stability.score(xml, placements, 0, config, backend, body=STABILITY_BODY)
+    res = stability.score(xml, placements, 0, config, backend, body=BODY)
     first = time.perf_counter() - t0
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        res = stability.score(xml, placements, 0, config, backend, body=STABILITY_BODY)
+        res = stability.score(xml, placements, 0, config, backend, body=BODY)
         times.append(time.perf_counter() - t0)
     return res, first, min(times)
 
 
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--object", default="juice_box", choices=OBJECT_NAMES)
+    ap.add_argument("--object", default="juice_box", help="one of sim.objects.OBJECT_NAMES")
     ap.add_argument("--placements", type=int, default=32768)
     ap.add_argument("--samples", type=int, default=4, help="K release samples per placement")
     ap.add_argument("--steps", type=int, default=500, help="T, the most steps per sample")
@@ -83,11 +107,20 @@ def main(argv=None) -> dict:
     ap.add_argument("--threads", type=int, default=None, help="C rollout threads (default: all cores)")
     ap.add_argument("--no-prefilter", action="store_true")
     ap.add_argument("--json", default=None, help="write the results here")
+    ap.add_argument("--inputs", default=None, help="read <object>.xml and <object>.spec.json from here, not sim")
+    ap.add_argument("--export-inputs", default=None, help="write those two files here and exit")
     args = ap.parse_args(argv)
     enable_compilation_cache()
 
-    xml = stability_mjcf(args.object)
-    placements = mixed_placements(args.object, args.placements, seed=0)
+    xml, spec = load_inputs(args.object, args.inputs)
+    if args.export_inputs:
+        os.makedirs(args.export_inputs, exist_ok=True)
+        with open(os.path.join(args.export_inputs, f"{args.object}.xml"), "w") as f:
+            f.write(xml)
+        with open(os.path.join(args.export_inputs, f"{args.object}.spec.json"), "w") as f:
+            f.write(spec.to_json())
+        return {}
+    placements = mixed_placements(spec, args.placements, seed=0)
     config = stability.StabilityConfig(samples=args.samples, steps=args.steps, threads=args.threads,
                                        prefilter=not args.no_prefilter)
     rows = {}

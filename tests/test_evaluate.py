@@ -10,6 +10,7 @@ starts with this module, so that its compile overlaps the ones here.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -38,8 +39,10 @@ from sim.arm import PANDA_HOME
 from sim.experiments import default_arm, pose_from_nominal
 from sim.objects import make_object
 
-# Upright yaw offsets (one and two steps), arbitrary ones (several steps, no plan), already nominal.
-RPYS_DEG = [(0, 0, 60), (0, 0, 170), (0, 90, 30), (90, 0, -40), (0, 0, -100), (0, 0, 2)]
+# Upright yaw offsets (one and more steps), arbitrary ones, already nominal, just beyond eps, and
+# one out of the arm's reach (no plan with any grasp). 7 poses: chunks of 8 and of 4 are padded.
+RPYS_DEG = [(0, 0, 60), (0, 0, 170), (0, 90, 30), (90, 0, -40), (0, 0, 2), (0, 0, 7), (0, 0, 60)]
+FAR_XY = (1.35, 0.0)
 CHUNK = 8
 MAX_STEPS = 4
 SEED = 7
@@ -59,11 +62,33 @@ _FOUR_DEVICES = textwrap.dedent(
     from sim.objects import make_object
     assert jax.local_device_count() == 4, jax.devices()
     T = np.load(sys.argv[1])
-    res = evaluate_poses(default_arm(), make_object("drill").spec, T, None, jax.random.key(int(sys.argv[3])),
-                         chunk_size=int(sys.argv[4]), max_steps=int(sys.argv[5]), q_start=PANDA_HOME)
-    np.savez(sys.argv[2], **res.arrays())
+    for chunk in (8, 4):
+        res = evaluate_poses(default_arm(), make_object("drill").spec, T, None, jax.random.key(int(sys.argv[3])),
+                             chunk_size=chunk, max_steps=int(sys.argv[4]), q_start=PANDA_HOME)
+        np.savez(sys.argv[2] + f"-chunk{chunk}.npz", **res.arrays())
     """
 )
+
+
+_FOUR_DEVICE_TESTS = ("test_chunking_does_not_change_results", "test_four_devices_equal_one_device")
+
+
+class _Subprocess:
+    """The 4-device evaluation running beside this module's tests; ``results()`` waits for it."""
+
+    def __init__(self, proc: subprocess.Popen, folder):
+        self.proc, self.folder, self._results = proc, folder, None
+
+    def results(self) -> dict[int, dict[str, np.ndarray]]:
+        """Chunk size (8, 4) -> that run's result arrays (poses sharded over 4 devices)."""
+        if self._results is None:
+            log, _ = self.proc.communicate(timeout=600)
+            assert self.proc.returncode == 0, log[-3000:]
+            self._results = {}
+            for chunk in (8, 4):
+                with np.load(self.folder / f"out-chunk{chunk}.npz", allow_pickle=False) as z:
+                    self._results[chunk] = {k: z[k] for k in z.files}
+        return self._results
 
 
 @pytest.fixture(scope="module")
@@ -78,22 +103,27 @@ def spec():
 
 @pytest.fixture(scope="module")
 def poses(spec):
-    return np.stack([pose_from_nominal(spec, rpy) for rpy in RPYS_DEG])
+    xy = [None] * (len(RPYS_DEG) - 1) + [FAR_XY]
+    return np.stack([pose_from_nominal(spec, rpy, xy=p) for rpy, p in zip(RPYS_DEG, xy)])
+
+
+def _no_alternative_grasps() -> PlannerConfig:
+    """G_f only: one planner call per step where a test does not need the alternatives (same program)."""
+    return dataclasses.replace(PlannerConfig(), alternative_grasps_deg=())
 
 
 @pytest.fixture(scope="module")
 def four_device_run(request, tmp_path_factory, poses):
     """Starts the 4-device evaluation in a subprocess at once (if its test is selected); its test waits."""
-    if not any(item.name == "test_four_devices_equal_one_device" for item in request.session.items):
+    if not any(item.name in _FOUR_DEVICE_TESTS for item in request.session.items):
         yield None
         return
     d = tmp_path_factory.mktemp("four_devices")
     np.save(d / "poses.npy", poses)
     env = dict(os.environ, JAX_PLATFORMS="cpu")
-    proc = subprocess.Popen([sys.executable, "-c", _FOUR_DEVICES, str(d / "poses.npy"), str(d / "out.npz"), str(SEED),
-                             str(CHUNK), str(MAX_STEPS)], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True)
-    yield proc, d / "out.npz"
+    proc = subprocess.Popen([sys.executable, "-c", _FOUR_DEVICES, str(d / "poses.npy"), str(d / "out"), str(SEED),
+                             str(MAX_STEPS)], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    yield _Subprocess(proc, d)
     if proc.poll() is None:
         proc.kill()
         proc.wait()
@@ -165,49 +195,34 @@ def test_matches_the_sequential_loop(arm, spec, poses, result):
     # The poses exercise every path: several re-grasps, no plan, already nominal, reasons given.
     assert result.steps.max() >= 2
     assert (result.outcome == Outcome.NO_PLAN).any() and (result.outcome == Outcome.REACHED).any()
-    assert result.success[-1] and result.steps[-1] == 0
+    assert result.success[4] and result.steps[4] == 0 and not result.found[6]
     assert all(r == "|".join(planning.failure_names(int(c))) for r, c in zip(result.reasons(), result.failure))
     assert any(result.reasons()) and np.all(np.isfinite(result.final_err_rad))
 
 
-def test_chunking_does_not_change_results(arm, spec, poses, result):
-    # 6 poses: chunks of 4 (the second padded) against one padded chunk of 8.
-    small = evaluate_poses(arm, spec, poses, None, jax.random.key(SEED), chunk_size=4, max_steps=MAX_STEPS,
-                           q_start=PANDA_HOME)
-    for name, value in result.arrays().items():
-        np.testing.assert_array_equal(getattr(small, name), value, err_msg=name)
-    # Chunk by chunk, as a resumable sweep consumes them: the same rows.
-    parts = dict(evaluate_chunks(arm, spec, poses, None, jax.random.key(SEED), chunks=[1, 0], chunk_size=4,
-                                 max_steps=MAX_STEPS, q_start=PANDA_HOME))
-    assert sorted(parts) == [0, 1] and len(parts[1]) == 2
-    np.testing.assert_array_equal(np.concatenate([parts[0].steps, parts[1].steps]), result.steps)
-
-
 def test_a_sweep_over_eps_and_halving_compiles_once(arm, spec, poses, result):
+    from jaxreorient.algorithm1 import num_levels
+
     eps = np.deg2rad([5.0, 10.0])
     halving = [0.5, 0.55]
     levels = levels_covering(eps, halving)
     assert levels == PlannerConfig().levels  # chosen so that the sweep shares the default program
     # Without a common static level count, settings would need programs of different sizes.
     assert PlannerConfig(search=SearchConfig(eps_rad=np.deg2rad(1.0), halving=0.75, max_levels=24)).levels != levels
+    T = poses[[5, 6]]  # 7 deg from nominal; out of reach at 60 deg
     before = planning._plan_many._cache_size()
-    outs = {}
     for e in eps:
         for h in halving:
-            cfg = sweep_config(PlannerConfig(), e, h, levels)
+            cfg = sweep_config(_no_alternative_grasps(), e, h, levels)
             assert cfg.levels == levels and cfg.search.eps_rad == e and cfg.search.halving == h
-            outs[(e, h)] = evaluate_poses(arm, spec, poses[:3], cfg, jax.random.key(SEED), chunk_size=CHUNK,
-                                          max_steps=1, q_start=PANDA_HOME)
+            res = evaluate_poses(arm, spec, T, cfg, jax.random.key(SEED), chunk_size=CHUNK, max_steps=1,
+                                 q_start=PANDA_HOME)
+            # The traced eps is the one used: 7 deg needs a plan under eps 5, none under eps 10.
+            assert res.found[0] == (e < np.deg2rad(7.0)) and res.success[0] == (e > np.deg2rad(7.0))
+            # The traced eps and halving set how many levels the loop visits before it gives up.
+            visited = np.any(res.failure_table[1] != int(PlanFailure.SKIPPED), axis=1).sum()
+            assert visited == num_levels(np.max(np.abs(res.A_rad[1])), e, h) and not res.found[1]
     assert planning._plan_many._cache_size() == before, "a traced eps/halving setting recompiled the planner"
-    # The first step under the default setting is the one of the full evaluation...
-    base = outs[(eps[0], halving[0])]
-    for name in ("found", "axis", "level", "angle_rad", "failure_table"):
-        np.testing.assert_array_equal(getattr(base, name), getattr(result, name)[:3], err_msg=name)
-    # ...and the traced halving factor is the one used: (0, 0, 170) turns 170 * 0.55 deg at level 1.
-    other = outs[(eps[0], halving[1])]
-    both = (base.level == 1) & (other.level == 1)
-    assert both.any()
-    np.testing.assert_allclose(other.angle_rad[both], base.angle_rad[both] * 0.55 / 0.5, rtol=1e-12)
     with pytest.raises(ValueError, match="static_levels must be an integer >= 8"):
         PlannerConfig(search=SearchConfig(halving=0.6), static_levels=6)
 
@@ -253,12 +268,12 @@ def test_error_model_from_json(tmp_path):
 def test_pose_errors_change_the_outcome_deterministically(arm, spec, poses, result):
     model = ErrorModel(rot_std_deg=(2.0, 2.0, 8.0))
     kw = dict(chunk_size=CHUNK, max_steps=2, q_start=PANDA_HOME, error_model=model)
-    a = evaluate_poses(arm, spec, poses, None, jax.random.key(SEED), **kw)
-    b = evaluate_poses(arm, spec, poses, None, jax.random.key(SEED), **kw)
+    a = evaluate_poses(arm, spec, poses, _no_alternative_grasps(), jax.random.key(SEED), **kw)
+    b = evaluate_poses(arm, spec, poses, _no_alternative_grasps(), jax.random.key(SEED), **kw)
     for name, value in a.arrays().items():
         np.testing.assert_array_equal(getattr(b, name), value, err_msg=name)
     # What the planner saw differs from the truth, so the first step's angles differ...
-    planned = a.found & result.found
+    planned = a.found & result.found & (a.grasp_index == 0) & (result.grasp_index == 0)
     assert planned.any() and np.all(np.abs(a.angle_rad[planned] - result.angle_rad[planned]) > 1e-6)
     # ...and success is judged on the true pose, not on what the planner saw.
     np.testing.assert_array_equal(a.success, a.final_err_rad < PlannerConfig().search.eps_rad)
@@ -273,8 +288,8 @@ def test_stability_scores_the_first_placement(arm, spec, poses):
     from sim.stability_model import STABILITY_BODY, stability_mjcf
 
     check = StabilityCheck(model_xml=stability_mjcf("drill"), body=STABILITY_BODY)
-    res = evaluate_poses(arm, spec, poses, None, jax.random.key(SEED), chunk_size=CHUNK, max_steps=1,
-                         q_start=PANDA_HOME, stability=check)
+    res = evaluate_poses(arm, spec, poses, _no_alternative_grasps(), jax.random.key(SEED), chunk_size=CHUNK,
+                         max_steps=1, q_start=PANDA_HOME, stability=check)
     scored = res.stable_fraction >= 0
     np.testing.assert_array_equal(scored, res.found)
     assert np.all(res.stable_fraction[scored] <= 1.0)
@@ -335,11 +350,25 @@ def test_bad_input_is_refused_before_compiling(arm, spec, poses, bad, match):
 
 
 def test_four_devices_equal_one_device(result, four_device_run):
-    proc, out = four_device_run
-    log, _ = proc.communicate(timeout=600)
-    assert proc.returncode == 0, log[-3000:]
-    with np.load(out, allow_pickle=False) as z:
-        sharded = {k: z[k] for k in z.files}
+    sharded = four_device_run.results()[8]
     assert set(sharded) == set(result.arrays())
     for name, value in result.arrays().items():
         np.testing.assert_array_equal(sharded[name], value, err_msg=name)
+
+
+def test_chunking_does_not_change_results(arm, spec, poses, result, four_device_run):
+    # 7 poses in chunks of 4 (the second padded) and in one padded chunk of 8: the same results.
+    sharded = four_device_run.results()
+    for name, value in result.arrays().items():
+        np.testing.assert_array_equal(sharded[4][name], value, err_msg=name)
+    # One chunk alone, as a resumable sweep asks for it: its poses keep their global ids (and keys).
+    T9 = np.concatenate([poses, poses[:2]])
+    parts = list(evaluate_chunks(arm, spec, T9, _no_alternative_grasps(), jax.random.key(SEED), chunks=[1],
+                                 chunk_size=CHUNK, max_steps=MAX_STEPS, q_start=PANDA_HOME))
+    assert [c for c, _ in parts] == [1]
+    part = parts[0][1]
+    assert part.pose_id.tolist() == [8]
+    first, steps, outcome, T_final = _sequential(arm, spec, T9[8], 8, jax.random.key(SEED), _no_alternative_grasps(),
+                                                 MAX_STEPS)
+    assert (part.steps[0], part.outcome[0], part.found[0]) == (steps, outcome, first.plan is not None)
+    np.testing.assert_allclose(part.T_world_obj_final[0], T_final, atol=1e-9)

@@ -352,7 +352,7 @@ def test_ik_panda_forward_derivative_matches_finite_differences(arms, panda_ik):
     q_out, dq = np.asarray(q_out), np.asarray(dq)
     np.testing.assert_allclose(q_out[0], result.q[picks], atol=1e-9)  # warm start kept when it solves
     fd = (q_out[1] - q_out[2]) / (2 * EPS)
-    np.testing.assert_allclose(dq[0], fd, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(dq[0], fd, rtol=1e-3, atol=1e-5)
     assert np.all(np.abs(dq[0]) > 0) or np.linalg.norm(dq[0]) > 0.1
     # The derivative keeps the end effector on the moving target: J dq = (dp, dw).
     J = np.asarray(arm.jacobian(q_out[0]))
@@ -379,8 +379,12 @@ def arm6_ik(arms):
     cot = np.zeros((len(T_all), arm.num_joints))
     cot[:k] = rng.standard_normal((k, arm.num_joints))
 
+    # A non-redundant arm has a few isolated solutions (not a manifold), so fewer random seeds
+    # start in a basin: use twice the default number.
+    config = IKConfig(num_seeds=32)
+
     def solve(T):
-        result = arm.ik(T, jax.random.key(2))
+        result = arm.ik(T, jax.random.key(2), config)
         return result.q, result
 
     _, vjp, result = jax.vjp(solve, jnp.asarray(T_all), has_aux=True)

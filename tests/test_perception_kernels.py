@@ -3,7 +3,8 @@
 bilinear depth sampling against scipy.
 
 Compiles dominate on CPU, so every call uses one of a few fixed shapes: correspondences padded
-to ``NPAD`` slots, problem batches of 1 or ``B_SEEDS``; rays in sets of ``N_RAYS``.
+to ``NPAD`` slots; EPnP batches of 1 or ``B_SEEDS`` problems, RANSAC batches of ``B_SEEDS`` (its
+unbatched path runs in the float32 subprocess); rays in sets of ``N_RAYS``.
 Print the accuracy table with ``python -m pytest tests/test_perception_kernels.py -k hundred -s``.
 """
 
@@ -181,26 +182,40 @@ def test_epnp_weights_ignore_padding_and_non_finite_rows():
 # RANSAC.
 
 
-@pytest.mark.parametrize("seed", range(3))
-def test_ransac_noise_free_with_outliers_matches_opencv(seed):
-    s = make_scene(np.random.default_rng(200 + seed), 100, outlier_frac=0.3)
-    est = ransac_epnp(s["P_pad"], s["uv_pad"], K, jax.random.key(seed), mask=s["mask"])
-    assert bool(est.ok) and int(est.status) == PoseStatus.OK
-    assert_pose_close(est.R, est.t, s["R"], s["t"], "ours vs truth")
-    R_cv, t_cv = cv_ransac(s)
-    assert_pose_close(R_cv, t_cv, s["R"], s["t"], "OpenCV vs truth")
-    assert_pose_close(est.R, est.t, R_cv, t_cv, "ours vs OpenCV")
-    np.testing.assert_array_equal(np.asarray(est.inliers), s["inlier_pad"])
-    assert int(est.num_inliers) == int(s["inlier_pad"].sum())
-    assert float(est.rms_px) < 1e-6
+# Every RANSAC call here is a batch of B_SEEDS problems (flat or as (4, 25)): one compiled
+# program serves them all; the unbatched path runs in the float32 subprocess below.
 
 
-def test_ransac_planar_box_face_with_outliers():
-    s = make_scene(np.random.default_rng(300), 80, planar=True, outlier_frac=0.4)
-    est = ransac_epnp(s["P_pad"], s["uv_pad"], K, jax.random.key(3), mask=s["mask"])
-    assert bool(est.ok)
-    assert_pose_close(est.R, est.t, s["R"], s["t"], "ours vs truth")
-    np.testing.assert_array_equal(np.asarray(est.inliers), s["inlier_pad"])
+def _stack(scenes, key, shape=(B_SEEDS,)):
+    return np.stack([s[key] for s in scenes]).reshape(*shape, *scenes[0][key].shape)
+
+
+def test_ransac_noise_free_with_outliers_matches_opencv():
+    """100 noise-free scenes with 30% outliers, every fourth on one box face (coplanar), as a
+    (4, 25) batch: exact poses and exactly the true inliers; OpenCV agrees where its EPnP has no
+    planar blind spot (the non-planar scenes)."""
+    rng = np.random.default_rng(200)
+    scenes = [
+        make_scene(rng, int(rng.integers(40, NPAD + 1)), planar=i % 4 == 0, outlier_frac=0.3) for i in range(B_SEEDS)
+    ]
+    shape = (4, 25)
+    est = ransac_epnp(
+        _stack(scenes, "P_pad", shape), _stack(scenes, "uv_pad", shape), K, jax.random.key(0),
+        mask=_stack(scenes, "mask", shape),
+    )
+    assert est.R.shape == (*shape, 3, 3) and est.status.shape == shape
+    assert np.all(np.asarray(est.ok))
+    R, t = np.asarray(est.R).reshape(-1, 3, 3), np.asarray(est.t).reshape(-1, 3)
+    inliers = np.asarray(est.inliers).reshape(B_SEEDS, NPAD)
+    for i, s in enumerate(scenes):
+        assert_pose_close(R[i], t[i], s["R"], s["t"], f"ours vs truth, scene {i}")
+        np.testing.assert_array_equal(inliers[i], s["inlier_pad"])
+        if i % 4:
+            R_cv, t_cv = cv_ransac(s)
+            assert_pose_close(R_cv, t_cv, s["R"], s["t"], f"OpenCV vs truth, scene {i}")
+            assert_pose_close(R[i], t[i], R_cv, t_cv, f"ours vs OpenCV, scene {i}")
+    assert np.all(np.asarray(est.num_inliers).ravel() == _stack(scenes, "inlier_pad").sum(-1))
+    assert np.all(np.asarray(est.rms_px) < 1e-6)
 
 
 def _hundred_seeds():
@@ -214,34 +229,35 @@ def _hundred_seeds():
 def test_ransac_hundred_seeds_noisy_no_worse_than_opencv():
     """1 px noise, 30-50% outliers, 100 seeds in one batched call (mask pads each set to NPAD).
 
-    Both our defaults (EPnP on the inliers plus one re-fit on the re-scored inliers) and the
-    LM-refined estimate must be at least as accurate as OpenCV; OpenCV's own options are its
-    defaults (EPnP on the RANSAC inliers)."""
+    Both our default (EPnP on the inliers plus one re-fit on the re-scored inliers) and the
+    LM-refined estimate must be at least as accurate as OpenCV with the same settings."""
     scenes = _hundred_seeds()
-    stack = lambda k: np.stack([s[k] for s in scenes])
-    R_true = stack("R")
+    R_true = _stack(scenes, "R")
     err_cv = np.array([float(rot_err_deg(cv_ransac(s)[0], s["R"])) for s in scenes])
     rows = [("OpenCV solvePnPRansac (EPnP)", err_cv)]
+    consensus = sys.modules["jaxreorient.perception.ransac"]._consensus_batch
     for refine in (False, True):
         est = ransac_epnp(
-            stack("P_pad"), stack("uv_pad"), K, jax.random.key(0), RansacConfig(refine=refine), mask=stack("mask")
+            _stack(scenes, "P_pad"), _stack(scenes, "uv_pad"), K, jax.random.key(0), RansacConfig(refine=refine),
+            mask=_stack(scenes, "mask"),
         )
-        assert est.R.shape == (B_SEEDS, 3, 3) and est.inliers.shape == (B_SEEDS, NPAD)
+        if not refine:
+            compiled = consensus._cache_size()
         assert np.all(np.asarray(est.ok))
         err = rot_err_deg(est.R, R_true)
-        true_inl, got = stack("inlier_pad"), np.asarray(est.inliers)
+        true_inl, got = _stack(scenes, "inlier_pad"), np.asarray(est.inliers)
         assert (got & true_inl).sum() / true_inl.sum() > 0.93  # 2.5 px keeps 95.6% of 1 px noise
         assert (got & ~true_inl).sum() / got.sum() < 0.01
-        assert not np.any(got & ~stack("mask"))
+        assert not np.any(got & ~_stack(scenes, "mask"))
         rows.append((f"ours, refine={refine}", err))
         assert np.median(err) <= np.median(err_cv), (refine, np.median(err), np.median(err_cv))
+    assert consensus._cache_size() == compiled  # refinement settings don't recompile the loop
     print("\nrotation error over 100 seeds (deg): median / 90th percentile / max")
     for name, e in rows:
         print(f"  {name:32s} {np.median(e):.4f} / {np.percentile(e, 90):.4f} / {e.max():.4f}")
 
 
-def _bad_case(name):
-    rng = np.random.default_rng(9)
+def _bad_case(name, rng):
     s = make_scene(rng, 60, noise_px=0.5)
     P, uv, mask = s["P_pad"].copy(), s["uv_pad"].copy(), s["mask"].copy()
     valid = np.flatnonzero(mask)
@@ -266,71 +282,62 @@ def _bad_case(name):
     elif name == "inf_pixel":
         uv[valid[5], 0] = np.inf
         expected = PoseStatus.NON_FINITE_INPUT
-    elif name == "all_outliers":
-        uv[valid] = rng.uniform(0, IMAGE - 1, (len(valid), 2))
+    elif name == "no_consensus":  # 14 valid, 11 consistent: RANSAC finds them, 11 < 12
+        mask[valid[14:]] = False
+        uv[valid[11:14]] += 50.0
         expected = PoseStatus.NO_CONSENSUS
     else:
         raise AssertionError(name)
     return P, uv, mask, expected
 
 
-@pytest.mark.parametrize(
-    "name", ["too_few", "none", "collinear", "coincident", "nan_point", "inf_pixel", "all_outliers"]
-)
-def test_ransac_bad_input_is_a_status_with_finite_outputs(name):
-    P, uv, mask, expected = _bad_case(name)
-    est = ransac_epnp(P, uv, K, jax.random.key(1), mask=mask)
-    assert int(est.status) == expected, (PoseStatus(int(est.status)).name, expected.name)
-    assert not bool(est.ok)
-    for leaf in jax.tree_util.tree_leaves(est):
-        assert np.all(np.isfinite(np.asarray(leaf, np.float64)))
-    assert abs(np.linalg.det(np.asarray(est.R)) - 1.0) < 1e-9
+_BAD = ["too_few", "none", "collinear", "coincident", "nan_point", "inf_pixel", "no_consensus"]
 
 
-def test_ransac_stops_by_confidence_and_caps_at_max_iters():
-    cfg = RansacConfig()
-    clean = make_scene(np.random.default_rng(11), 100)
-    est = ransac_epnp(clean["P_pad"], clean["uv_pad"], K, jax.random.key(0), cfg, mask=clean["mask"])
-    assert int(est.num_hypotheses) == cfg.batch  # all inliers: w = 1 stops after the first round
-    dirty = make_scene(np.random.default_rng(12), 100, outlier_frac=0.6)
-    greedy = RansacConfig(confidence=1.0 - 1e-9)  # needs ~5000 hypotheses at w = 0.4: capped
-    est = ransac_epnp(dirty["P_pad"], dirty["uv_pad"], K, jax.random.key(0), greedy, mask=dirty["mask"])
-    assert int(est.num_hypotheses) == cfg.max_iters
-    assert bool(est.ok)
-    # The same compiled program served both confidences (thresholds are traced, not static).
-    consensus = sys.modules["jaxreorient.perception.ransac"]._consensus_batch
-    before = consensus._cache_size()
-    ransac_epnp(dirty["P_pad"], dirty["uv_pad"], K, jax.random.key(0), RansacConfig(inlier_px=1.5), mask=dirty["mask"])
-    assert consensus._cache_size() == before
-
-
-def test_ransac_mixed_batch_equals_single_problems_and_is_reproducible():
-    """Bad problems in a batch get their status without disturbing the good ones, and each
-    problem's result equals a single call with the same key. (No all-outlier problem here: it
-    draws max_iters hypotheses, and a batch runs as long as its slowest problem.)"""
-    names = ["too_few", "none", "collinear", "coincident", "nan_point", "inf_pixel"]
-    bad = [_bad_case(name) for name in names]
-    good = [make_scene(np.random.default_rng(400 + i), 70, noise_px=1.0, outlier_frac=0.3) for i in range(B_SEEDS - len(bad))]
-    P = np.stack([b[0] for b in bad] + [g["P_pad"] for g in good])
-    uv = np.stack([b[1] for b in bad] + [g["uv_pad"] for g in good])
-    mask = np.stack([b[2] for b in bad] + [g["mask"] for g in good])
+def test_ransac_bad_input_in_a_batch_is_a_status_and_problems_are_independent():
+    """Fewer than 12 correspondences, collinear or coincident points, NaN/inf and no consensus in
+    one batch with good problems: each bad one gets its status and finite outputs, the good
+    ones are unaffected, and a problem's result does not depend on its batch position."""
+    rng = np.random.default_rng(9)
+    bad = [_bad_case(name, rng) for name in _BAD]
+    clean = make_scene(rng, 50)  # all inliers: the confidence rule stops after one round
+    good = [make_scene(rng, 70, noise_px=1.0, outlier_frac=0.3) for _ in range(B_SEEDS - len(bad) - 1)]
+    P = np.stack([b[0] for b in bad] + [g["P_pad"] for g in [clean] + good])
+    uv = np.stack([b[1] for b in bad] + [g["uv_pad"] for g in [clean] + good])
+    mask = np.stack([b[2] for b in bad] + [g["mask"] for g in [clean] + good])
     keys = jax.random.split(jax.random.key(5), B_SEEDS)
-    est = ransac_epnp(P, uv, K, keys, mask=mask)
-    status = np.asarray(est.status)
-    np.testing.assert_array_equal(status[: len(bad)], [b[3] for b in bad])
-    assert np.all(status[len(bad) :] == PoseStatus.OK)
-    errs = rot_err_deg(np.asarray(est.R)[len(bad) :], np.stack([g["R"] for g in good]))
-    assert np.max(errs) < 1.0
+    cfg = RansacConfig()
+    est = ransac_epnp(P, uv, K, keys, cfg, mask=mask)
+    status, nb = np.asarray(est.status), len(bad)
+    np.testing.assert_array_equal(status[:nb], [b[3] for b in bad])
+    assert np.all(status[nb:] == PoseStatus.OK) and not np.any(np.asarray(est.ok)[:nb])
     for leaf in jax.tree_util.tree_leaves(est):
         assert np.all(np.isfinite(np.asarray(leaf, np.float64)))
-    for i in (2, 4, 57):
-        one = ransac_epnp(P[i], uv[i], K, keys[i], mask=mask[i])
-        assert int(est.status[i]) == int(one.status)
-        if i >= len(bad):  # a degenerate problem's pose is arbitrary: rounding may change it
-            np.testing.assert_allclose(np.asarray(est.R[i]), np.asarray(one.R), atol=1e-10)
-            np.testing.assert_array_equal(np.asarray(est.inliers[i]), np.asarray(one.inliers))
-    again = ransac_epnp(P, uv, K, keys, mask=mask)
-    np.testing.assert_array_equal(np.asarray(again.R), np.asarray(est.R))
+    np.testing.assert_allclose(np.linalg.det(np.asarray(est.R)), 1.0, atol=1e-9)
+    assert rot_err_deg(est.R[nb], clean["R"]) < 1e-6
+    assert np.max(rot_err_deg(np.asarray(est.R)[nb + 1 :], np.stack([g["R"] for g in good]))) < 1.0
+    hyps = np.asarray(est.num_hypotheses)
+    assert hyps[nb] == cfg.batch  # w = 1: one round
+    assert np.all(hyps[:4] == 0)  # too few / degenerate: no sampling at all
+    assert np.all(hyps <= cfg.max_iters) and np.all((hyps % cfg.batch == 0) | (hyps == cfg.max_iters))
+    # Reversed batch order (keys travel with their problems): the same results.
+    rev = ransac_epnp(P[::-1], uv[::-1], K, keys[::-1], cfg, mask=mask[::-1])
+    np.testing.assert_array_equal(np.asarray(rev.status)[::-1], status)
+    np.testing.assert_allclose(np.asarray(rev.R)[::-1][nb:], np.asarray(est.R)[nb:], atol=1e-10)
+    np.testing.assert_array_equal(np.asarray(rev.inliers)[::-1], np.asarray(est.inliers))
+
+
+@pytest.mark.parametrize(
+    "confidence, ratio, expected",
+    [(0.95, 0.5, 95), (0.95, 0.9, 4), (0.99, 0.7, 26), (0.95, 1.0, 0), (0.95, 0.0, 1000), (0.95, 0.2, 1000)],
+)
+def test_stopping_rule_is_the_standard_formula(confidence, ratio, expected):
+    """k = log(1 - confidence) / log(1 - w^s), rounded up, capped at max_iters (s = 5)."""
+    needed = sys.modules["jaxreorient.perception.ransac"]._needed_hypotheses
+    k = float(needed(np.float64(confidence), np.float64(ratio), 5, 1000))
+    with np.errstate(divide="ignore"):
+        ref = np.log(1 - confidence) / np.log1p(-(ratio**5)) if 0 < ratio < 1 else (0.0 if ratio == 1 else np.inf)
+    assert k == min(np.ceil(ref), 1000) == expected
 
 
 def _sq_reproj(R, t, s):
@@ -354,13 +361,17 @@ def test_refine_pose_matches_opencv_refine_lm():
         assert float(rot_err_deg(R[i], R_cv)) < 1e-4 and np.abs(np.asarray(t[i]) - t_cv).max() < 1e-6
 
 
-def test_pose_estimate_is_a_pytree_and_config_validates():
-    s = make_scene(np.random.default_rng(14), 50)
-    est = ransac_epnp(s["P_pad"], s["uv_pad"], K, jax.random.key(0), mask=s["mask"])
+def test_pose_estimate_and_config_are_pytrees_and_config_validates():
+    est = PoseEstimate(*[np.zeros(1)] * 8)
     leaves, treedef = jax.tree_util.tree_flatten(est)
     assert isinstance(jax.tree_util.tree_unflatten(treedef, leaves), PoseEstimate) and len(leaves) == 8
     with pytest.raises(Exception):
         est.ok = False  # frozen
+    # Thresholds are leaves (traced: sweeping them reuses the compiled program), sizes are static.
+    cfg = RansacConfig(inlier_px=3.0)
+    assert jax.tree_util.tree_leaves(cfg) == [3.0, 0.95, 12]
+    assert jax.tree_util.tree_structure(cfg) == jax.tree_util.tree_structure(RansacConfig(confidence=0.5))
+    assert jax.tree_util.tree_structure(cfg) != jax.tree_util.tree_structure(RansacConfig(batch=8))
     bad_configs = (
         dict(inlier_px=-1.0), dict(confidence=1.0), dict(max_iters=0), dict(sample_size=3), dict(batch=2.5),
         dict(refits=-1), dict(refine=1), dict(min_correspondences=3),
@@ -549,7 +560,7 @@ _FLOAT32_SCRIPT = textwrap.dedent(
     """
     import numpy as np, jax
     assert not jax.config.jax_enable_x64
-    from jaxreorient.perception import PoseStatus, backproject_to_box, epnp, ransac_epnp
+    from jaxreorient.perception import PoseStatus, RansacConfig, backproject_to_box, epnp, ransac_epnp
     from scipy.spatial.transform import Rotation
     K = np.array([[1600.0, 0, 511.5], [0, 1600.0, 511.5], [0, 0, 1]])
     rng = np.random.default_rng(0)
@@ -565,6 +576,10 @@ _FLOAT32_SCRIPT = textwrap.dedent(
     assert R_e.dtype == np.float32 and rot_err(R_e) < 0.5, rot_err(R_e)
     est = ransac_epnp(P, uv, K, jax.random.key(0), mask=mask)
     assert bool(est.ok) and rot_err(est.R) < 0.5, (PoseStatus(int(est.status)), rot_err(est.R))
+    assert est.R.shape == (3, 3) and est.inliers.shape == (128,)  # the unbatched path
+    few = np.arange(128) < 60  # 20 inliers among 60: w^5 = 0.004 needs ~3400 hypotheses
+    greedy = ransac_epnp(P, uv, K, jax.random.key(1), RansacConfig(confidence=1 - 1e-6), mask=few)
+    assert int(greedy.num_hypotheses) == 1000 and bool(greedy.ok), greedy  # capped at max_iters
     P_bad, uv_bad = P.copy(), uv.copy()
     P_bad[50, 1], uv_bad[60, 0] = np.nan, np.inf
     bad = ransac_epnp(P_bad, uv_bad, K, jax.random.key(0), mask=mask)

@@ -1,7 +1,8 @@
 """Stability by physics (issue 5): placements released onto the table, scored by MuJoCo C and MJX.
 
-MJX on this CPU is slow to compile (seconds per model), so the MJX tests share one compiled
-shape per object: same placements count, same K, same config sizes; only traced values change.
+MJX on this CPU is slow to compile (10-50 s per model and batch size), so the MJX tests share
+one object and its two batch sizes: same placement count, K and config sizes; only traced
+values (poses, noise) change between calls.
 """
 
 from __future__ import annotations
@@ -200,50 +201,50 @@ def _mixed_set(name: str, rng: np.random.Generator, n: int = 16):
     return T, cond
 
 
-MJX_CFG = st.StabilityConfig(samples=4, steps=400, prefilter=False, mjx_min_batch=64)
-
-
-MJX_OBJECTS = ("juice_box", "drill")
+# One object in MJX: each model is its own compile (10-50 s on this CPU), and compaction adds a
+# second batch size (128 samples, then 32); the other objects are covered by the C tests above.
+MJX_CFG = st.StabilityConfig(samples=4, steps=400, prefilter=False, mjx_min_batch=32)
+MJX_OBJECT, MJX_PLACEMENTS = "drill", 32
 
 
 @pytest.mark.parametrize("seed", SEEDS)
 def test_backends_agree_on_labels(seed):
-    """Both backends on 2 objects x 16 placements x K=4: one MJX compile per object for all seeds."""
-    agree, total = 0, 0
-    for name in MJX_OBJECTS:
-        T, cond = _mixed_set(name, np.random.default_rng(seed))
-        c = _score(name, T, cond, seed, MJX_CFG, "mujoco")
-        j = _score(name, T, cond, seed, MJX_CFG, "mjx")
-        assert c.backend == "mujoco" and j.backend == "mjx"
-        _check_finite(j, len(cond), MJX_CFG.samples)
-        np.testing.assert_array_equal(c.T_world_obj_release, j.T_world_obj_release)
-        # Clearly decided placements: resting faces stand, other resting conditions do not, on both.
-        for res in (c, j):
-            np.testing.assert_array_equal(res.fraction[0::4], 1.0, err_msg=f"{name} {res.backend}")
-            np.testing.assert_array_equal(res.fraction[1::4], 0.0, err_msg=f"{name} {res.backend}")
-        agree += int((c.stable == j.stable).sum())
-        total += c.stable.size
-        # Where both settled with the same label, they settled in the same condition of S.
-        both = (c.status == st.STATUS_SETTLED) & (j.status == st.STATUS_SETTLED) & (c.stable == j.stable)
-        assert both.mean() > 0.9
-        np.testing.assert_array_equal(c.final_condition[both], j.final_condition[both])
-    assert agree / total >= 0.99, f"backends agree on {agree}/{total} labels"
+    """Both backends on 32 drill placements x K=4 (the drill has borderline tip-overs)."""
+    T, cond = _mixed_set(MJX_OBJECT, np.random.default_rng(seed), MJX_PLACEMENTS)
+    c = _score(MJX_OBJECT, T, cond, seed, MJX_CFG, "mujoco")
+    j = _score(MJX_OBJECT, T, cond, seed, MJX_CFG, "mjx")
+    assert c.backend == "mujoco" and j.backend == "mjx"
+    _check_finite(j, len(cond), MJX_CFG.samples)
+    np.testing.assert_array_equal(c.T_world_obj_release, j.T_world_obj_release)
+    # Clearly decided placements: resting faces stand, other resting conditions do not, on both.
+    for res in (c, j):
+        np.testing.assert_array_equal(res.fraction[0::4], 1.0, err_msg=res.backend)
+        np.testing.assert_array_equal(res.fraction[1::4], 0.0, err_msg=res.backend)
+    agree = (c.stable == j.stable).mean()
+    assert agree >= 0.99, f"backends agree on {agree:.1%} of {c.stable.size} labels"
+    # Where both settled with the same label, they settled in the same condition of S.
+    both = (c.status == st.STATUS_SETTLED) & (j.status == st.STATUS_SETTLED) & (c.stable == j.stable)
+    assert both.mean() > 0.9
+    np.testing.assert_array_equal(c.final_condition[both], j.final_condition[both])
+    # Early termination in both; MJX went on with only the moving samples in a smaller batch.
+    assert c.batch_sizes[0] == 128 and list(c.batch_sizes) == sorted(c.batch_sizes, reverse=True)
+    assert j.batch_sizes == (128, 32), j.batch_sizes
+    assert c.steps_run <= MJX_CFG.steps and j.steps_run <= MJX_CFG.steps
 
 
 def test_mjx_early_termination_and_divergence():
-    name = "drill"
-    T, cond = _mixed_set(name, np.random.default_rng(0))
+    T, cond = _mixed_set(MJX_OBJECT, np.random.default_rng(0), MJX_PLACEMENTS)
     # Same shapes as above, new traced noise: no recompile; wild velocities diverge, come back as data.
     wild = dataclasses.replace(MJX_CFG, noise=st.ReleaseNoise(lin_vel_std_mps=1e12, ang_vel_std_radps=1e12))
-    res = _score(name, T, cond, 0, wild, "mjx")
+    res = _score(MJX_OBJECT, T, cond, 0, wild, "mjx")
     _check_finite(res, len(cond), MJX_CFG.samples)
     assert np.all(res.status == st.STATUS_DIVERGED) and not res.stable.any()
     assert res.steps_run == MJX_CFG.chunk_steps  # every sample finished (diverged) in the first chunk
-    # Resting faces only (same count): every sample settles and the while loop stops early.
-    spec = make_object(name).spec
+    # Resting faces only: every sample settles and the while loop stops early.
+    spec = make_object(MJX_OBJECT).spec
     M = len(spec.standing_names)
     rest = [spec.resting_pose(i % M, yaw=0.3 * i) for i in range(len(cond))]
-    res = _score(name, rest, [i % M for i in range(len(cond))], 0, MJX_CFG, "mjx")
+    res = _score(MJX_OBJECT, rest, [i % M for i in range(len(cond))], 0, MJX_CFG, "mjx")
     np.testing.assert_array_equal(res.fraction, 1.0)
     assert 0 < res.steps_run < MJX_CFG.steps
     assert np.all((res.settle_step > 0) & (res.settle_step <= res.steps_run))

@@ -4,7 +4,7 @@ Host-side parts (ORB features, matching, databases) build on these; everything h
 JAX with Python-side validation, NaN-free, batched over leading dimensions where documented.
 """
 
-from jaxreorient.perception.epnp import epnp, project_points, refine_pose, reprojection_errors
+from jaxreorient.perception.epnp import epnp, project_points, refine_pose
 from jaxreorient.perception.ransac import PoseEstimate, PoseStatus, RansacConfig, ransac_epnp
 from jaxreorient.perception.raycast import (
     backproject_depth,
@@ -18,7 +18,6 @@ __all__ = [
     "epnp",
     "project_points",
     "refine_pose",
-    "reprojection_errors",
     "PoseEstimate",
     "PoseStatus",
     "RansacConfig",

@@ -6,8 +6,9 @@ from the centroid and PCA, barycentric coordinates, the 2N x 12 matrix ``M``, th
 mean reprojection error wins), with three additions:
 
 * the paper's planar case: three control points, a 2N x 9 ``M`` and three distance constraints.
-  Both the general and the planar solutions are computed for every problem and the lowest
-  reprojection error chooses, so no planarity threshold decides the branch;
+  :func:`epnp` solves both the general and the planar layout and the lower reprojection error
+  chooses, so no planarity threshold decides; RANSAC's minimal samples solve one layout,
+  picked by their flatness, at half the cost;
 * the paper's N = 1 closed-form beta (OpenCV keeps only its three linearisations);
 * per-correspondence weights (a 0/1 mask pads a problem to a fixed N).
 
@@ -26,7 +27,7 @@ import numpy as np
 from jaxreorient.geometry import exp_so3, project_orthonormal
 from jaxreorient.geometry import skew as skew_matrix
 
-__all__ = ["epnp", "project_points", "reprojection_errors", "refine_pose"]
+__all__ = ["epnp", "project_points", "refine_pose"]
 
 # Control-point pairs whose distances constrain the betas, and the products beta_a beta_b in
 # OpenCV's column order [B11 B12 B22 B13 B23 B33 B14 B24 B34 B44] of L.
@@ -106,7 +107,8 @@ def _project(points_obj: jax.Array, R: jax.Array, t: jax.Array, K: jax.Array):
 
 
 def project_points(points_obj: jax.Array, R_cam_obj: jax.Array, t_cam_obj: jax.Array, K: jax.Array) -> jax.Array:
-    """Project object points into the image (OpenCV pinhole, no distortion).
+    """Project object points into the image (OpenCV pinhole, no distortion). A kernel: call it
+    inside your own jit/vmap.
 
     Args:
       points_obj: (N, 3) metres, object frame.
@@ -125,12 +127,6 @@ def _pixel_errors(points_obj, points_px, R, t, K):
     d = proj - points_px
     sq = jnp.sum(d * d, axis=-1)
     return jnp.sqrt(jnp.where(jnp.isfinite(sq), sq, jnp.finfo(sq.dtype).max)), z
-
-
-def reprojection_errors(points_obj, points_px, R_cam_obj, t_cam_obj, K) -> jax.Array:
-    """(N,) pixel distance between ``points_px`` (N, 2) and the projections of ``points_obj``
-    (N, 3) under ``R_cam_obj`` (3, 3), ``t_cam_obj`` (3,) with intrinsics ``K`` (3, 3)."""
-    return _pixel_errors(points_obj, points_px, R_cam_obj, t_cam_obj, K)[0]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -156,7 +152,7 @@ def _betas_two(b: jax.Array) -> tuple[jax.Array, jax.Array]:
     return beta0, beta1
 
 
-def _initial_betas(L: jax.Array, rho: jax.Array, dv0: jax.Array, pair_w: jax.Array, beta_w: jax.Array) -> jax.Array:
+def _initial_betas(L, rho, dv0, pair_w, beta_w) -> jax.Array:
     """(4, 4) starting betas, one row per approximation: N = 1 (the paper's closed form) and
     OpenCV's three linearisations (approx_1: [B11 B12 B13 B14], approx_2: [B11 B12 B22],
     approx_3: [B11 B12 B22 B13 B23]). ``L`` (6, 10) and ``rho`` (6,) have their unused pairs
@@ -237,7 +233,8 @@ def _layout(planar, P, xy, w, W, c0, axes, scales, points_px, K):
     L = dots[:, _MONO_A, _MONO_B] * _MONO_FACTOR * pair_w[:, None]  # (6, 10)
 
     betas0 = _initial_betas(L, rho, dv[0], pair_w, beta_w)
-    betas = jax.vmap(_gauss_newton_betas, in_axes=(0, None, None, None, None))(betas0, dv, rho, pair_w, beta_w)
+    refine_betas = jax.vmap(_gauss_newton_betas, in_axes=(0, None, None, None, None))
+    betas = refine_betas(betas0, dv, rho, pair_w, beta_w)
     W_safe = jnp.where(W > 0, W, 1.0)
 
     def pose(b):
@@ -259,7 +256,7 @@ def _layout(planar, P, xy, w, W, c0, axes, scales, points_px, K):
 _SAMPLE_PLANAR_RATIO = 1e-2
 
 
-def _epnp_single(points_obj: jax.Array, points_px: jax.Array, K: jax.Array, weights: jax.Array, both_layouts: bool = True):
+def _epnp_single(points_obj, points_px, K, weights, both_layouts: bool = True):
     """One EPnP problem. (N, 3), (N, 2), (3, 3), (N,) -> R (3, 3), t (3,), mean pixel error ().
 
     ``both_layouts`` (static): solve the general and the planar layout and keep the lower error;
@@ -346,7 +343,8 @@ def _refine_single(R, t, points_obj, points_px, K, weights, iters: int):
         du = jnp.stack([fx / z, skew / z, -(fx * X[:, 0] + skew * X[:, 1]) / z**2], -1)
         dv = jnp.stack([zero_n, fy / z, -fy * X[:, 1] / z**2], -1)
         d_proj = jnp.stack([du, dv], axis=1)  # (N, 2, 3)
-        dX = jnp.concatenate([-skew_matrix(X_rot), jnp.broadcast_to(jnp.eye(3, dtype=dtype), (P.shape[0], 3, 3))], -1)
+        eye = jnp.broadcast_to(jnp.eye(3, dtype=dtype), (P.shape[0], 3, 3))
+        dX = jnp.concatenate([-skew_matrix(X_rot), eye], -1)
         return (jnp.where(in_front, sw, 0.0)[:, None, None] * (d_proj @ dX)).reshape(-1, 6)
 
     def step(_, state):
@@ -423,8 +421,8 @@ def check_correspondences(points_obj, points_px, weights=None, weights_name: str
             f"points_px must have shape {points_obj.shape[:-1] + (2,)} to match points_obj "
             f"{points_obj.shape}, got {points_px.shape}"
         )
-    if points_obj.shape[-2] < 1:
-        raise ValueError(f"need at least one correspondence slot, got points_obj {points_obj.shape}")
+    if 0 in points_obj.shape[:-1]:
+        raise ValueError(f"need at least one problem and one correspondence slot, got points_obj {points_obj.shape}")
     if weights is None:
         weights = jnp.ones(points_obj.shape[:-1], dtype=bool)
     weights = jnp.asarray(weights)

@@ -3,7 +3,9 @@
 Each round draws ``batch`` minimal samples, solves EPnP for all of them at once (vmap) and scores
 every hypothesis against all correspondences; rounds run in a ``lax.while_loop`` that stops by
 the standard confidence rule or at ``max_iters`` hypotheses. EPnP on the consensus set (weights =
-inlier mask) and an optional Levenberg–Marquardt refinement follow. Failure is data: a
+inlier mask), ``refits`` re-fits on the re-scored inliers and an optional Levenberg–Marquardt
+refinement follow. Many problems (padded to one N with a mask) run in one call, vmapped; note
+that a batch runs as many rounds as its slowest problem needs. Failure is data: a
 :class:`PoseStatus` code and ``ok`` mask, finite outputs always.
 """
 
@@ -64,11 +66,10 @@ class RansacConfig:
     min_correspondences: int = 12
     """Traced. Fewest valid correspondences accepted, and fewest inliers for ``ok``."""
     sample_size: int = 5
-    """Static. Correspondences per hypothesis, >= 4. 5, as OpenCV's EPnP-in-RANSAC: measured on
-    100 scenes (1 px noise, 30-50% outliers), 6-point samples were no more accurate (median
-    0.16-0.18 deg against 0.16-0.17 over three keys) but drew 1.7x the hypotheses (0.95
-    confidence at 50% inliers: 190 vs 94), and 5 points still pin EPnP down through its
-    two-beta approximation (10 rows of M, 2-D null space)."""
+    """Static. Correspondences per hypothesis, >= 4. 5, as OpenCV's EPnP-in-RANSAC: on 100 scenes
+    (1 px noise, 30-50% outliers) 6-point samples were no more accurate but drew 1.7x the
+    hypotheses (0.95 confidence at 50% inliers: 190 vs 95); 5 points still determine EPnP
+    through its two-beta approximation (10 rows of M, a 2-D null space)."""
     batch: int = 32
     """Static. Hypotheses drawn and scored in parallel per round; the stopping rule is checked
     between rounds, so up to ``batch - 1`` more hypotheses than needed may be drawn. Small
@@ -77,7 +78,7 @@ class RansacConfig:
     """Static. EPnP re-fits after the fit on the RANSAC inliers, each on the inliers of the
     previous fit (a local optimisation step, as in LO-RANSAC: the best minimal sample
     misclassifies points near the threshold). 0 is OpenCV's behaviour; 1 lowered the median
-    rotation error by 5-15% in every one of 8 runs of 100 noisy scenes."""
+    rotation error by 2-15% in each of 8 runs of 100 noisy scenes."""
     refine: bool = False
     """Static. Levenberg–Marquardt on the reprojection error over the final inliers after EPnP
     (the paper uses EPnP alone)."""
@@ -339,7 +340,9 @@ def _finalize_single(c: _Consensus, R1, t1, inlier_px, min_correspondences) -> P
 
 
 @functools.partial(jax.jit, static_argnames=("max_iters", "sample_size", "batch"))
-def _consensus_batch(points_obj, points_px, K, keys, mask, inlier_px, confidence, min_correspondences, *, max_iters, sample_size, batch):
+def _consensus_batch(
+    points_obj, points_px, K, keys, mask, inlier_px, confidence, min_correspondences, *, max_iters, sample_size, batch
+):
     cfg = RansacConfig(
         max_iters=max_iters,
         inlier_px=inlier_px,
@@ -348,17 +351,20 @@ def _consensus_batch(points_obj, points_px, K, keys, mask, inlier_px, confidence
         sample_size=sample_size,
         batch=batch,
     )
-    return jax.vmap(_consensus_single, in_axes=(0, 0, None, 0, 0, None))(points_obj, points_px, K, keys, mask, cfg)
+    consensus = jax.vmap(_consensus_single, in_axes=(0, 0, None, 0, 0, None))
+    return consensus(points_obj, points_px, K, keys, mask, cfg)
 
 
 @jax.jit
 def _finalize_batch(consensus, R1, t1, inlier_px, min_correspondences):
-    return jax.vmap(_finalize_single, in_axes=(0, 0, 0, None, None))(consensus, R1, t1, inlier_px, min_correspondences)
+    finalize = jax.vmap(_finalize_single, in_axes=(0, 0, 0, None, None))
+    return finalize(consensus, R1, t1, inlier_px, min_correspondences)
 
 
 @jax.jit
 def _rescore_batch(P, uv, K, valid, R, t, inlier_px):
-    return jax.vmap(_inliers, in_axes=(0, 0, None, 0, 0, 0, None))(P, uv, K, valid, R, t, jnp.asarray(inlier_px, P.dtype))
+    score = jax.vmap(_inliers, in_axes=(0, 0, None, 0, 0, 0, None))
+    return score(P, uv, K, valid, R, t, jnp.asarray(inlier_px, P.dtype))
 
 
 def _ransac_flat(points_obj, points_px, K, keys, mask, cfg: RansacConfig) -> PoseEstimate:
@@ -402,7 +408,8 @@ def _as_keys(key, batch: tuple[int, ...]) -> jax.Array:
         typed = jax.random.wrap_key_data(key)
     else:
         raise ValueError(
-            f"key must be a jax.random.key(...) or jax.random.PRNGKey(...) array, got dtype {key.dtype} shape {key.shape}"
+            "key must be a jax.random.key(...) or jax.random.PRNGKey(...) array, "
+            f"got dtype {key.dtype} shape {key.shape}"
         )
     if typed.shape == batch:
         return typed.reshape(-1)

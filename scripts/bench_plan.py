@@ -1,0 +1,100 @@
+"""Planner latency and throughput: the vectorised Algorithm 1 beside the sequential reference, in one process.
+
+    python scripts/bench_plan.py [--object drill] [--poses 64] [--batch 256] [--repeats 5] [--one-core] [--json OUT]
+
+(a) Latency of one pose (all axes x halving levels at once, after compile) vs the sequential
+    reference loop (one jitted candidate at a time, as Algorithm 1 is written), median of repeats.
+(b) Throughput of ``plan_reorientation_batch`` on a batch of random poses (poses per second).
+``--one-core`` restricts XLA and the process to one CPU core (set before JAX starts).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--object", default="drill")
+    ap.add_argument("--poses", type=int, default=32, help="poses for the latency comparison")
+    ap.add_argument("--batch", type=int, default=256, help="batch size for the throughput run")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--one-core", action="store_true")
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+    if args.one_core:
+        os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false"
+        if hasattr(os, "sched_setaffinity"):
+            os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
+    import jax
+    import numpy as np
+    from tqdm import tqdm
+
+    from jaxreorient._jax_setup import enable_compilation_cache
+    from jaxreorient.planning import PlannerConfig, plan_reorientation, plan_reorientation_batch, plan_reorientation_reference
+    from sim.arm import PANDA_HOME
+    from sim.experiments import default_arm, pose_from_nominal
+    from sim.objects import make_object
+
+    enable_compilation_cache()
+    arm = default_arm()
+    spec = make_object(args.object).spec
+    cfg = PlannerConfig()
+    rng = np.random.default_rng(0)
+
+    def random_pose():
+        if rng.random() < 0.5:
+            rpy = (0.0, 0.0, rng.uniform(-180, 180))
+        else:
+            rpy = rng.uniform([-180, -90, -180], [180, 90, 180])
+        T = pose_from_nominal(spec, rpy)
+        return T, T[:3, :3].T @ spec.T_world_obj_nominal[:3, :3]
+
+    poses = [random_pose() for _ in range(args.poses)]
+    key = jax.random.key(0)
+    plan_reorientation(arm, spec, poses[0][0], poses[0][1], key, cfg, q_start=PANDA_HOME)  # compile
+    plan_reorientation_reference(arm, spec, poses[0][0], poses[0][1], key, cfg, q_start=PANDA_HOME)
+    lat_vec, lat_ref, agree = [], [], 0
+    for T, R in tqdm(poses, desc="latency"):
+        tv = []
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            res = plan_reorientation(arm, spec, T, R, key, cfg, q_start=PANDA_HOME)
+            tv.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        ref = plan_reorientation_reference(arm, spec, T, R, key, cfg, q_start=PANDA_HOME)
+        lat_ref.append(time.perf_counter() - t0)
+        lat_vec.append(min(tv))
+        agree += int((res.plan is None and ref is None) or
+                     (res.plan is not None and ref is not None and (res.plan.axis, res.plan.angle) == ref))
+    B = args.batch
+    batch = [random_pose() for _ in range(B)]
+    Tb = np.stack([b[0] for b in batch])
+    Rb = np.stack([b[1] for b in batch])
+    plan_reorientation_batch(arm, spec, Tb, Rb, key, cfg, q_start=PANDA_HOME)  # compile
+    tb = []
+    for _ in range(args.repeats):
+        t0 = time.perf_counter()
+        out = plan_reorientation_batch(arm, spec, Tb, Rb, key, cfg, q_start=PANDA_HOME)
+        tb.append(time.perf_counter() - t0)
+    res = {
+        "device": str(jax.devices()[0]), "one_core": bool(args.one_core), "object": args.object,
+        "latency_ms_median_vectorised": 1e3 * float(np.median(lat_vec)),
+        "latency_ms_median_sequential_reference": 1e3 * float(np.median(lat_ref)),
+        "speedup_vs_sequential": float(np.median(lat_ref) / np.median(lat_vec)),
+        "selections_agree": f"{agree}/{len(poses)}",
+        "batch": B, "batch_seconds": float(np.min(tb)), "poses_per_second": float(B / np.min(tb)),
+        "found_rate": float(np.mean(out["found"])),
+    }
+    print(json.dumps(res, indent=1))
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(res, fh, indent=1)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,139 @@
+"""``jaxreorient sweep``: a run stopped midway and started again equals an uninterrupted one byte for
+byte, without recomputing finished chunks; a folder holding another sweep is refused; the tables,
+plots and start poses are what they say.
+
+The uninterrupted and the resumed runs go through ``sim.cli.main`` in this process (float64, one
+compiled program shared with test_evaluate); the stopped run is a real ``python -m sim.cli``
+process that exits after two chunks (float64 too, so the compilation cache serves it).
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from sim.cli import main
+from sim.objects import make_object
+from sim.sweep import RESULT_COLUMNS, STOP_AFTER_ENV, SUMMARY_COLUMNS, start_poses
+
+ARGS = ["sweep", "--object", "drill", "--eps-deg", "5,10", "--halving", "0.5,0.55", "--poses", "8", "--chunk", "8",
+        "--max-steps", "2", "--seed", "3"]
+
+
+def _rows(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.fixture(scope="module")
+def fresh(tmp_path_factory):
+    out = tmp_path_factory.mktemp("fresh")
+    assert main(ARGS + ["--out", str(out)]) == 0
+    return out
+
+
+def test_a_resumed_sweep_equals_an_uninterrupted_one(fresh, tmp_path):
+    out = tmp_path / "resumed"
+    env = dict(os.environ, JAX_ENABLE_X64="1", JAX_PLATFORMS="cpu", **{STOP_AFTER_ENV: "2"})
+    proc = subprocess.run([sys.executable, "-m", "sim.cli", *ARGS, "--out", str(out)], env=env, capture_output=True,
+                          text=True, timeout=600)
+    assert proc.returncode == 3, proc.stdout[-2000:] + proc.stderr[-3000:]
+    assert "run the same command again to resume" in proc.stderr
+    chunks = sorted((out / "chunks").glob("*.npz"))
+    assert len(chunks) == 2 and not (out / "results.csv").exists()
+    stamps = {p: (p.stat().st_ino, p.stat().st_mtime_ns) for p in chunks}
+    assert main(ARGS + ["--out", str(out)]) == 0
+    assert all((p.stat().st_ino, p.stat().st_mtime_ns) == s for p, s in stamps.items()), "a finished chunk was redone"
+    assert len(list((out / "chunks").glob("*.npz"))) == 4 and not list((out / "chunks").glob(".*tmp*"))
+    for name in ("results.csv", "summary.csv", "manifest.json"):
+        assert (out / name).read_bytes() == (fresh / name).read_bytes(), name
+    # Started once more, a finished sweep computes nothing and writes the same tables.
+    assert main(ARGS + ["--out", str(out)]) == 0
+    assert (out / "results.csv").read_bytes() == (fresh / "results.csv").read_bytes()
+
+
+@pytest.mark.parametrize(
+    "change, match",
+    [
+        (["--eps-deg", "5,20"], r"other arguments \(eps_deg: \[5\.0, 10\.0\] there, \[5\.0, 20\.0\] now\)"),
+        (["--seed", "4"], r"seed: 3 there, 4 now"),
+        (["--error-model", "paper"], r"error_model: None there"),
+    ],
+)
+def test_a_folder_of_another_sweep_is_refused(fresh, change, match):
+    before = sorted((p.name, p.stat().st_mtime_ns) for p in fresh.rglob("*"))
+    args = list(ARGS)
+    for flag, value in zip(change[::2], change[1::2]):
+        if flag in args:
+            args[args.index(flag) + 1] = value
+        else:
+            args += [flag, value]
+    with pytest.raises(SystemExit, match=match):
+        main(args + ["--out", str(fresh)])
+    assert sorted((p.name, p.stat().st_mtime_ns) for p in fresh.rglob("*")) == before
+
+
+@pytest.mark.parametrize(
+    "change, match",
+    [(["--halving", "0.5,1.5"], r"--halving must be distinct factors in \(0, 1\)"),
+     (["--eps-deg", "5,x"], "--eps-deg expects comma-separated numbers"),
+     (["--eps-deg", "5,5"], "--eps-deg must be distinct positive degrees"),
+     (["--chunk", "0"], "--chunk must be a positive multiple")],
+)
+def test_bad_arguments_are_refused(tmp_path, change, match):
+    args = list(ARGS)
+    args[args.index(change[0]) + 1] = change[1]
+    with pytest.raises(SystemExit, match=match):
+        main(args + ["--out", str(tmp_path / "x")])
+    assert not (tmp_path / "x").exists()
+
+
+def test_tables_and_plots(fresh):
+    rows = _rows(fresh / "results.csv")
+    assert tuple(rows[0]) == RESULT_COLUMNS
+    settings = [(e, h) for e in ("5", "10") for h in ("0.5", "0.55")]
+    assert [(r["eps_deg"], r["halving"]) for r in rows] == [s for s in settings for _ in range(8)]
+    assert [r["pose_id"] for r in rows] == [str(i) for i in range(8)] * 4
+    for r in rows:
+        assert r["object"] == "drill" and r["outcome"] in ("reached", "no_plan", "step_limit")
+        if r["success"] == "1":
+            assert float(r["final_err_deg"]) < float(r["eps_deg"]) and r["outcome"] == "reached"
+        if r["found"] == "0":
+            assert r["axis"] == "" and float(r["angle_deg"]) == 0.0 and r["level"] == "-1"
+        else:
+            assert r["axis"] in ("roll", "pitch", "yaw")
+        if r["start"] == "upright":
+            assert float(r["roll_deg"]) == 0.0 and float(r["pitch_deg"]) == 0.0
+    summary = _rows(fresh / "summary.csv")
+    assert tuple(summary[0]) == SUMMARY_COLUMNS and [(s["eps_deg"], s["halving"]) for s in summary] == settings
+    for s in summary:
+        mine = [r for r in rows if (r["eps_deg"], r["halving"]) == (s["eps_deg"], s["halving"])]
+        assert float(s["success_rate"]) == pytest.approx(np.mean([r["success"] == "1" for r in mine]), abs=1e-4)
+        assert int(s["poses"]) == 8
+    assert any(r["success"] == "1" for r in rows)
+    for name in ("success_vs_eps.png", "steps_vs_eps.png"):
+        data = (fresh / name).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000
+
+
+def test_start_poses_mix_upright_and_arbitrary_rotations_resting_on_the_table():
+    spec = make_object("hammer").spec
+    rpy, upright, T = start_poses(spec, 4000, seed=11)
+    rpy2, upright2, T2 = start_poses(spec, 4000, seed=11)
+    assert np.array_equal(T, T2) and np.array_equal(upright, upright2)
+    assert not np.array_equal(start_poses(spec, 10, seed=12)[2], T[:10])
+    assert 0.45 < upright.mean() < 0.55
+    assert np.all(rpy[upright, :2] == 0.0)
+    # Upright starts only turn about the table normal; arbitrary ones cover SO(3) uniformly, where
+    # sin(pitch) is uniform on [-1, 1] (the Haar measure in Z-Y-X angles).
+    R_nom = spec.T_world_obj_nominal[:3, :3]
+    np.testing.assert_allclose((T[upright, :3, :3] @ R_nom.T)[:, 2], np.tile([0, 0, 1.0], (upright.sum(), 1)), atol=1e-12)
+    s = np.sin(np.deg2rad(rpy[~upright, 1]))
+    assert abs(s.mean()) < 0.05 and abs(np.mean(np.abs(s)) - 0.5) < 0.03
+    z_low = np.min(np.einsum("pj,cj->pc", T[:, 2, :3], spec.bbox_corners_obj()), axis=1) + T[:, 2, 3]
+    np.testing.assert_allclose(z_low, 0.0, atol=1e-12)
