@@ -1,10 +1,33 @@
-"""jaxreorient: vision-in-the-loop preparatory object reorientation in JAX."""
+"""jaxreorient: vision-in-the-loop preparatory object reorientation in JAX.
+
+The pipeline of the paper's Fig. 2, one module per stage: :mod:`jaxreorient.perception`
+(database, matching, EPnP/RANSAC), :mod:`jaxreorient.algorithm1` and :mod:`jaxreorient.planning`
+(Algorithm 1 with Generate and Evaluate), :mod:`jaxreorient.kinematics` (arm FK/IK from MJCF),
+:mod:`jaxreorient.stability` (physics), :mod:`jaxreorient.loop` (the episode).
+"""
 
 from jaxreorient import geometry
+from jaxreorient.algorithm1 import SearchConfig, algorithm1_reference, reorientation_delta
 from jaxreorient.geometry import geodesic_angle, matrix_to_rpy, rpy_to_matrix
+from jaxreorient.kinematics import Arm, IKConfig, IKResult
+from jaxreorient.perception import PoseEstimate, PoseStatus, RansacConfig, epnp, ransac_epnp
+from jaxreorient.planning import (
+    PlannerConfig,
+    PlanResult,
+    plan_reorientation,
+    plan_reorientation_batch,
+    plan_reorientation_reference,
+)
 from jaxreorient.spec import ObjectSpec
 from jaxreorient.world import Frame, World
 
 __version__ = "0.1.0"
 
-__all__ = ["geometry", "geodesic_angle", "matrix_to_rpy", "rpy_to_matrix", "ObjectSpec", "Frame", "World", "__version__"]
+__all__ = [
+    "geometry", "geodesic_angle", "matrix_to_rpy", "rpy_to_matrix",
+    "SearchConfig", "algorithm1_reference", "reorientation_delta",
+    "Arm", "IKConfig", "IKResult",
+    "PoseEstimate", "PoseStatus", "RansacConfig", "epnp", "ransac_epnp",
+    "PlannerConfig", "PlanResult", "plan_reorientation", "plan_reorientation_batch", "plan_reorientation_reference",
+    "ObjectSpec", "Frame", "World", "__version__",
+]
