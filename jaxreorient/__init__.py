@@ -6,7 +6,14 @@ The pipeline of the paper's Fig. 2, one module per stage: :mod:`jaxreorient.perc
 :mod:`jaxreorient.stability` (physics), :mod:`jaxreorient.loop` (the episode).
 """
 
-from jaxreorient import geometry
+import os as _os
+import sys as _sys
+
+if _sys.platform.startswith("linux"):
+    # MuJoCo (imported for MJCF kinematics) picks its GL backend at import; headless EGL is the safe default.
+    _os.environ.setdefault("MUJOCO_GL", "egl")
+
+from jaxreorient import geometry  # noqa: E402
 from jaxreorient.algorithm1 import SearchConfig, algorithm1_reference, reorientation_delta
 from jaxreorient.geometry import geodesic_angle, matrix_to_rpy, rpy_to_matrix
 from jaxreorient.kinematics import Arm, IKConfig, IKResult

@@ -1,11 +1,11 @@
 """Batch evaluation: against a per-pose sequential loop over plan_reorientation, invariant to the
 chunk size and to the number of devices, one compiled program for a whole eps/halving sweep,
-the pose-error model, bad input.
+the pose-error model, the physics check, bad input.
 
 Compiles dominate: every evaluation here uses chunks of 8 poses and the default planner
 config (so they share one program with each other, with test_planning's batch of 8, with the
-sweep tests and the notebooks); the 4-device run compiles its own program in a subprocess that
-starts with this module, so that its compile overlaps the ones here.
+sweep tests and the notebooks); the 4-device runs (chunks of 8 and of 4) compile their own
+programs in a subprocess that starts with this module, so that its compiles overlap the ones here.
 """
 
 from __future__ import annotations
@@ -217,8 +217,8 @@ def test_a_sweep_over_eps_and_halving_compiles_once(arm, spec, poses, result):
             assert cfg.levels == levels and cfg.search.eps_rad == e and cfg.search.halving == h
             res = evaluate_poses(arm, spec, T, cfg, jax.random.key(SEED), chunk_size=CHUNK, max_steps=1,
                                  q_start=PANDA_HOME)
-            # The traced eps is the one used: 7 deg needs a plan under eps 5, none under eps 10.
-            assert res.found[0] == (e < np.deg2rad(7.0)) and res.success[0] == (e > np.deg2rad(7.0))
+            # The traced eps is the one used: 7 deg from nominal takes one re-grasp under eps 5, none under 10.
+            assert res.found[0] == (e < np.deg2rad(7.0)) and res.steps[0] == int(e < np.deg2rad(7.0)) and res.success[0]
             # The traced eps and halving set how many levels the loop visits before it gives up.
             visited = np.any(res.failure_table[1] != int(PlanFailure.SKIPPED), axis=1).sum()
             assert visited == num_levels(np.max(np.abs(res.A_rad[1])), e, h) and not res.found[1]
@@ -244,8 +244,8 @@ def test_error_model_fit_and_draws():
     np.testing.assert_allclose(np.std(yaw), 3.0, rtol=0.06)
     np.testing.assert_allclose(seen[:, 2, :3], np.tile([0.0, 0.0, 1.0], (4000, 1)), atol=1e-12)
     np.testing.assert_allclose(np.std(seen[:, :3, 3], axis=0), 2e-3, rtol=0.06)
-    np.testing.assert_array_equal(model.observe(T[:10], jax.random.key(1), ids[:10], 0), seen[:10])
-    assert not np.array_equal(model.observe(T[:10], jax.random.key(1), ids[:10], 1), seen[:10])
+    np.testing.assert_array_equal(model.observe(T, jax.random.key(1), ids, 0), seen)
+    assert not np.any(np.all(model.observe(T, jax.random.key(1), ids, 1) == seen, axis=(1, 2)))  # a new draw per step
     for bad in [dict(rot_std_deg=(-1, 0, 0)), dict(trans_std_mm=(np.nan, 0, 0)), dict(rot_std_deg=(1, 2))]:
         with pytest.raises(ValueError, match="ErrorModel"):
             ErrorModel(**bad)

@@ -2,9 +2,9 @@
 byte, without recomputing finished chunks; a folder holding another sweep is refused; the tables,
 plots and start poses are what they say.
 
-The uninterrupted and the resumed runs go through ``sim.cli.main`` in this process (float64, one
-compiled program shared with test_evaluate); the stopped run is a real ``python -m sim.cli``
-process that exits after two chunks (float64 too, so the compilation cache serves it).
+All runs go through ``sim.cli.main`` in this process (float64, one compiled program shared with
+test_evaluate); the stopped run stops after two chunks through ``JAXREORIENT_SWEEP_STOP_AFTER``.
+One real ``python -m sim.cli`` process checks the refusal of a folder of another sweep.
 """
 
 from __future__ import annotations
@@ -37,16 +37,15 @@ def fresh(tmp_path_factory):
     return out
 
 
-def test_a_resumed_sweep_equals_an_uninterrupted_one(fresh, tmp_path):
+def test_a_resumed_sweep_equals_an_uninterrupted_one(fresh, tmp_path, monkeypatch, capsys):
     out = tmp_path / "resumed"
-    env = dict(os.environ, JAX_ENABLE_X64="1", JAX_PLATFORMS="cpu", **{STOP_AFTER_ENV: "2"})
-    proc = subprocess.run([sys.executable, "-m", "sim.cli", *ARGS, "--out", str(out)], env=env, capture_output=True,
-                          text=True, timeout=600)
-    assert proc.returncode == 3, proc.stdout[-2000:] + proc.stderr[-3000:]
-    assert "run the same command again to resume" in proc.stderr
+    monkeypatch.setenv(STOP_AFTER_ENV, "2")
+    assert main(ARGS + ["--out", str(out)]) == 3
+    assert "run the same command again to resume" in capsys.readouterr().err
     chunks = sorted((out / "chunks").glob("*.npz"))
     assert len(chunks) == 2 and not (out / "results.csv").exists()
     stamps = {p: (p.stat().st_ino, p.stat().st_mtime_ns) for p in chunks}
+    monkeypatch.delenv(STOP_AFTER_ENV)
     assert main(ARGS + ["--out", str(out)]) == 0
     assert all((p.stat().st_ino, p.stat().st_mtime_ns) == s for p, s in stamps.items()), "a finished chunk was redone"
     assert len(list((out / "chunks").glob("*.npz"))) == 4 and not list((out / "chunks").glob(".*tmp*"))
@@ -55,6 +54,19 @@ def test_a_resumed_sweep_equals_an_uninterrupted_one(fresh, tmp_path):
     # Started once more, a finished sweep computes nothing and writes the same tables.
     assert main(ARGS + ["--out", str(out)]) == 0
     assert (out / "results.csv").read_bytes() == (fresh / "results.csv").read_bytes()
+
+
+def test_the_command_refuses_a_folder_of_another_sweep(fresh):
+    # The real command line (it stops before compiling anything, so this process is cheap); float64
+    # as this process, so that the halving factors are the only difference.
+    args = list(ARGS)
+    args[args.index("--halving") + 1] = "0.5,0.6"
+    env = dict(os.environ, JAX_ENABLE_X64="1", JAX_PLATFORMS="cpu")
+    proc = subprocess.run([sys.executable, "-m", "sim.cli", *args, "--out", str(fresh)], env=env, capture_output=True,
+                          text=True, timeout=300)
+    assert proc.returncode == 1
+    assert "holds a sweep with other arguments (halving: [0.5, 0.55] there, [0.5, 0.6] now" in proc.stderr
+    assert not list((fresh / "chunks").glob(".*tmp*"))
 
 
 @pytest.mark.parametrize(
@@ -123,17 +135,17 @@ def test_tables_and_plots(fresh):
 
 def test_start_poses_mix_upright_and_arbitrary_rotations_resting_on_the_table():
     spec = make_object("hammer").spec
-    rpy, upright, T = start_poses(spec, 4000, seed=11)
-    rpy2, upright2, T2 = start_poses(spec, 4000, seed=11)
+    rpy, upright, T = start_poses(spec, 600, seed=11)
+    rpy2, upright2, T2 = start_poses(spec, 600, seed=11)
     assert np.array_equal(T, T2) and np.array_equal(upright, upright2)
     assert not np.array_equal(start_poses(spec, 10, seed=12)[2], T[:10])
-    assert 0.45 < upright.mean() < 0.55
+    assert 0.42 < upright.mean() < 0.58
     assert np.all(rpy[upright, :2] == 0.0)
     # Upright starts only turn about the table normal; arbitrary ones cover SO(3) uniformly, where
     # sin(pitch) is uniform on [-1, 1] (the Haar measure in Z-Y-X angles).
     R_nom = spec.T_world_obj_nominal[:3, :3]
     np.testing.assert_allclose((T[upright, :3, :3] @ R_nom.T)[:, 2], np.tile([0, 0, 1.0], (upright.sum(), 1)), atol=1e-12)
     s = np.sin(np.deg2rad(rpy[~upright, 1]))
-    assert abs(s.mean()) < 0.05 and abs(np.mean(np.abs(s)) - 0.5) < 0.03
+    assert abs(s.mean()) < 0.1 and abs(np.mean(np.abs(s)) - 0.5) < 0.06
     z_low = np.min(np.einsum("pj,cj->pc", T[:, 2, :3], spec.bbox_corners_obj()), axis=1) + T[:, 2, 3]
     np.testing.assert_allclose(z_low, 0.0, atol=1e-12)

@@ -1,0 +1,131 @@
+"""Pose estimation speed, ours beside OpenCV in one process.
+
+    python scripts/bench_pose.py [--object drill] [--size 1024] [--frames 10] [--batches 1,64,1024] [--json OUT]
+
+(a) Per frame on rendered images: ORB + matching + our jitted RANSAC-EPnP, against ORB + the same
+    matching + ``cv2.solvePnPRansac`` (EPnP, 1000 iterations, 2.5 px, 0.95), both single-threaded.
+(b) Batched RANSAC-EPnP over B sets of 500 synthetic correspondences (40% outliers, 1 px noise)
+    in one call, against a loop of ``cv2.solvePnPRansac`` calls (OpenCV's threads on all cores).
+Runs on whatever JAX's default device is (GPU when present).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+
+
+def synthetic_sets(rng, B: int, N: int = 500, outliers: float = 0.4):
+    from scipy.spatial.transform import Rotation
+
+    K = np.array([[1400.0, 0, 511.5], [0, 1400.0, 511.5], [0, 0, 1]])
+    R = Rotation.random(B, random_state=int(rng.integers(1 << 31))).as_matrix()
+    t = np.stack([rng.uniform(-0.1, 0.1, B), rng.uniform(-0.1, 0.1, B), rng.uniform(0.7, 1.2, B)], axis=1)
+    pts = rng.uniform(-0.1, 0.1, (B, N, 3))
+    cam = np.einsum("bij,bnj->bni", R, pts) + t[:, None]
+    px = cam[..., :2] / cam[..., 2:] * 1400.0 + 511.5 + rng.normal(0, 1.0, (B, N, 2))
+    bad = rng.random((B, N)) < outliers
+    px[bad] = rng.uniform(0, 1024, (int(bad.sum()), 2))
+    return pts, px, K, R, t
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--object", default="drill")
+    ap.add_argument("--size", type=int, default=1024)
+    ap.add_argument("--yaw-step-deg", type=float, default=10.0)
+    ap.add_argument("--frames", type=int, default=10)
+    ap.add_argument("--batches", default="1,64,1024")
+    ap.add_argument("--skip-frames", action="store_true", help="only the batched part (b)")
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+
+    import cv2
+    import jax
+    import jax.numpy as jnp
+
+    from jaxreorient._jax_setup import enable_compilation_cache
+    from jaxreorient.geometry import geodesic_angle
+    from jaxreorient.perception.ransac import RansacConfig, ransac_epnp
+
+    enable_compilation_cache()
+    out = {"device": str(jax.devices()[0]), "cv2_threads_default": cv2.getNumThreads()}
+    rng = np.random.default_rng(0)
+
+    if not args.skip_frames:
+        from jaxreorient.perception.estimator import PoseEstimator
+        from sim.experiments import get_database
+        from sim.scene import CameraConfig
+        from sim.world import SimWorld
+
+        cam = CameraConfig(width=args.size, height=args.size)
+        db = get_database(args.object, cam, yaw_step_deg=args.yaw_step_deg)
+        est = PoseEstimator(db)
+        cv2.setNumThreads(1)
+        ours, theirs, err_ours, err_cv = [], [], [], []
+        with SimWorld(args.object, camera=cam) as world:
+            frames = []
+            for i in range(args.frames + 1):
+                m = i % len(world.spec.standing_names)
+                T = world.spec.resting_pose(m, yaw=float(rng.uniform(-np.pi, np.pi)))
+                world.set_object_pose(T)
+                f = world.render(depth=False, segmentation=False)
+                frames.append((f, np.linalg.inv(f.T_world_cam) @ T))
+        est.estimate(frames[0][0].rgb, frames[0][0].K)  # compile
+        for f, T_true in frames[1:]:
+            t0 = time.perf_counter()
+            r = est.estimate(f.rgb, f.K)
+            ours.append(time.perf_counter() - t0)
+            err_ours.append(np.degrees(float(geodesic_angle(r.R, T_true[:3, :3]))) if r.ok else np.nan)
+            # The same ORB + matching, then OpenCV's RANSAC-EPnP.
+            t0 = time.perf_counter()
+            px, obj, mask, *_ = est._correspondences(f.rgb)
+            ok, rvec, tvec, _ = cv2.solvePnPRansac(obj[mask], px[mask], f.K, None, iterationsCount=1000,
+                                                   reprojectionError=2.5, confidence=0.95, flags=cv2.SOLVEPNP_EPNP)
+            theirs.append(time.perf_counter() - t0)
+            err_cv.append(np.degrees(float(geodesic_angle(cv2.Rodrigues(rvec)[0], T_true[:3, :3]))) if ok else np.nan)
+        out["per_frame"] = {
+            "object": args.object, "size_px": args.size, "database_entries": len(db),
+            "ours_ms_median": 1e3 * float(np.median(ours)), "opencv_ms_median": 1e3 * float(np.median(theirs)),
+            "ratio_opencv_over_ours": float(np.median(theirs) / np.median(ours)),
+            "ours_err_deg_median": float(np.nanmedian(err_ours)), "opencv_err_deg_median": float(np.nanmedian(err_cv)),
+            "stage_ms_last_frame": r.timings_ms,
+        }
+        cv2.setNumThreads(-1)
+
+    cfg = RansacConfig()
+    out["batched"] = []
+    for B in (int(b) for b in args.batches.split(",")):
+        pts, px, K, R, t = synthetic_sets(rng, B)
+        keys = jax.random.split(jax.random.key(1), B)
+        args_j = (jnp.asarray(pts, jnp.float32), jnp.asarray(px, jnp.float32), jnp.asarray(K, jnp.float32))
+        jax.block_until_ready(ransac_epnp(*args_j, keys, cfg))  # compile
+        t0 = time.perf_counter()
+        res = jax.block_until_ready(ransac_epnp(*args_j, keys, cfg))
+        t_ours = time.perf_counter() - t0
+        n_cv = min(B, 64)
+        t0 = time.perf_counter()
+        cv_R = []
+        for b in range(n_cv):
+            _, rvec, _, _ = cv2.solvePnPRansac(pts[b], px[b], K, None, iterationsCount=1000, reprojectionError=2.5,
+                                               confidence=0.95, flags=cv2.SOLVEPNP_EPNP)
+            cv_R.append(cv2.Rodrigues(rvec)[0])
+        t_cv = (time.perf_counter() - t0) * B / n_cv  # extrapolated from n_cv calls
+        e_ours = np.degrees(np.asarray(geodesic_angle(np.asarray(res.R, np.float64), R)))
+        e_cv = np.degrees(np.asarray(geodesic_angle(np.stack(cv_R), R[:n_cv])))
+        row = {"B": B, "ours_s": t_ours, "opencv_loop_s": t_cv, "ratio": t_cv / t_ours,
+               "ours_err_deg_median": float(np.median(e_ours)), "opencv_err_deg_median": float(np.median(e_cv)),
+               "opencv_calls_timed": n_cv}
+        out["batched"].append(row)
+        print(row)
+    print(json.dumps(out, indent=1))
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(out, fh, indent=1)
+
+
+if __name__ == "__main__":
+    main()
