@@ -502,8 +502,9 @@ class _Evaluator:
         self.corners_obj = spec.bbox_corners_obj()
         self.place = planning.phase_names(config.rotation_steps).index("place")
         self.grasps = config.grasps(spec)  # (G, 4, 4): G_f, then the alternatives around the handle
-        # One device: plain arrays, i.e. exactly the program plan_reorientation_batch compiles
-        # (and shares the compilation cache with); several: the pose axis split over a mesh.
+        # One device: plain (uncommitted) arrays on it, i.e. exactly the program plan_reorientation_batch
+        # compiles (and shares the compilation cache with); several: the pose axis split over a mesh.
+        self.devices = devices
         self.mesh = Mesh(np.array(devices), ("poses",))
         self.sharding = NamedSharding(self.mesh, PartitionSpec("poses")) if n_dev > 1 else None
         # Checks T_world_base and q_start once, before anything compiles.
@@ -520,6 +521,12 @@ class _Evaluator:
         """Algorithm 1 for a chunk (C, 4, 4) of seen poses, grasp by grasp as
         :func:`~jaxreorient.planning.plan_reorientation_batch`: G_f first, then the alternatives
         around the handle for the poses still without a plan (stopping once every active one has one)."""
+        if self.sharding is None:
+            with jax.default_device(self.devices[0]):
+                return self._plan_on_devices(T_seen, pose_ids, step, active)
+        return self._plan_on_devices(T_seen, pose_ids, step, active)
+
+    def _plan_on_devices(self, T_seen, pose_ids, step, active) -> dict[str, np.ndarray]:
         R_EN = np.swapaxes(T_seen[:, :3, :3], -1, -2) @ self.R_nominal
         config, T0, A, T_wb, q0, p = planning._inputs(self.arm, self.spec, T_seen, R_EN, self.T_world_base,
                                                       self.q_start, self.config)

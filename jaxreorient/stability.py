@@ -288,9 +288,10 @@ def _load_model(model_xml_or_mjmodel: Any, body: str, config: StabilityConfig):
         )
     if np.any(m.body_parentid[1:] == b):
         raise ValueError(f"body {body!r} must have no child bodies (put all its geoms on the body)")
-    gids = np.flatnonzero(m.geom_bodyid == b)
+    # Only colliding geoms touch the table: visual-only geoms take no part in seating or energy.
+    gids = np.flatnonzero((m.geom_bodyid == b) & ((m.geom_contype != 0) | (m.geom_conaffinity != 0)))
     if gids.size == 0:
-        raise ValueError(f"body {body!r} has no geoms")
+        raise ValueError(f"body {body!r} has no colliding geoms")
     bad = [int(t) for t in m.geom_type[gids] if int(t) not in _SUPPORTED_GEOMS]
     if bad:
         raise ValueError(f"body {body!r} has geom types {bad}; supported: {sorted(_SUPPORTED_GEOMS.values())}")

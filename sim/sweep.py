@@ -28,13 +28,14 @@ import dataclasses
 import io
 import json
 import os
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-__all__ = ["FORMAT_VERSION", "STOP_AFTER_ENV", "SweepStopped", "start_poses", "run_sweep", "read_results",
-           "summarize", "plot_sweep"]
+__all__ = ["FORMAT_VERSION", "STOP_AFTER_ENV", "RESULT_COLUMNS", "SUMMARY_COLUMNS", "SweepStopped", "start_poses",
+           "run_sweep", "read_results", "summarize", "format_summary", "plot_sweep"]
 
 FORMAT_VERSION = 1
 STOP_AFTER_ENV = "JAXREORIENT_SWEEP_STOP_AFTER"
@@ -245,14 +246,15 @@ def run_sweep(object_name: str, eps_deg: list[float], halving: list[float], pose
     if pid != 0:
         return []
 
-    rows = []
-    for ci, (e, h) in enumerate(settings):
-        for k in range(n_chunks):
-            res = _read_chunk(_chunk_path(out, ci, k), meta(ci, k))
-            rows.extend(_result_rows(object_name, e, h, res, rpy_deg, upright, stability))
-    columns = RESULT_COLUMNS + (("stable_fraction",) if stability else ())
-    _write_csv(out / "results.csv", columns, rows)
-    summary = summarize(rows)
+    # Rows stream from the chunk files into the table, so memory stays bounded by one chunk.
+    def rows():
+        for ci, (e, h) in enumerate(settings):
+            for k in range(n_chunks):
+                res = _read_chunk(_chunk_path(out, ci, k), meta(ci, k))
+                yield from _result_rows(object_name, e, h, res, rpy_deg, upright, stability)
+
+    summary = summarize(_write_csv(out / "results.csv", RESULT_COLUMNS + (("stable_fraction",) if stability else ()),
+                                   rows()))
     _write_csv(out / "summary.csv", SUMMARY_COLUMNS, summary)
     plot_sweep(summary, out)
     return summary
@@ -285,45 +287,63 @@ def _result_rows(object_name, eps, halving, res, rpy_deg, upright, stability) ->
     return rows
 
 
-def _write_csv(path: Path, columns, rows) -> None:
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=list(columns), lineterminator="\n")
-    w.writeheader()
-    w.writerows(rows)
-    _atomic_write_bytes(path, buf.getvalue().encode())
+def _write_csv(path: Path, columns, rows: Iterable[dict[str, str]]) -> Iterator[dict[str, str]]:
+    """Write ``rows`` as CSV to ``path`` atomically, streaming; returns an iterator over the rows
+    written (replayed from the file, for :func:`summarize`)."""
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    with open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(columns), lineterminator="\n")
+        w.writeheader()
+        w.writerows(rows)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    return _iter_csv(path)
+
+
+def _iter_csv(path: Path) -> Iterator[dict[str, str]]:
+    with open(path, newline="") as f:
+        yield from csv.DictReader(f)
 
 
 def read_results(path: str | os.PathLike) -> list[dict[str, str]]:
     """The rows of a ``results.csv``."""
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))
+    return list(_iter_csv(Path(path)))
 
 
-def summarize(rows: list[dict[str, str]]) -> list[dict[str, str]]:
-    """One row per (object, eps, halving) of ``results.csv`` rows, in first-seen order."""
-    groups: dict[tuple[str, str, str], list[dict[str, str]]] = {}
+def summarize(rows: Iterable[dict[str, str]]) -> list[dict[str, str]]:
+    """One row per (object, eps, halving) of ``results.csv`` rows, in first-seen order (one pass,
+    counters only)."""
+    groups: dict[tuple[str, str, str], dict[str, Any]] = {}
     for r in rows:
-        groups.setdefault((r["object"], r["eps_deg"], r["halving"]), []).append(r)
+        g = groups.setdefault((r["object"], r["eps_deg"], r["halving"]), {
+            "n": 0, "ok": 0, "n_up": 0, "ok_up": 0, "found": 0, "steps_ok": 0, "no_plan": 0, "step_limit": 0,
+            "reasons": {}})
+        ok, up = r["success"] == "1", r["start"] == "upright"
+        g["n"] += 1
+        g["ok"] += ok
+        g["n_up"] += up
+        g["ok_up"] += ok and up
+        g["found"] += r["found"] == "1"
+        g["steps_ok"] += int(r["steps"]) if ok else 0
+        g["no_plan"] += r["outcome"] == "no_plan"
+        g["step_limit"] += r["outcome"] == "step_limit"
+        for name in filter(None, r["reasons"].split("|")):
+            g["reasons"][name] = g["reasons"].get(name, 0) + 1
+
+    def rate(k: int, n: int) -> str:
+        return f"{k / n:.4f}" if n else ""
+
     out = []
     for (obj, eps, h), g in groups.items():
-        ok = np.array([r["success"] == "1" for r in g])
-        up = np.array([r["start"] == "upright" for r in g])
-        steps = np.array([int(r["steps"]) for r in g])
-        reasons: dict[str, int] = {}
-        for r in g:
-            for name in filter(None, r["reasons"].split("|")):
-                reasons[name] = reasons.get(name, 0) + 1
-
-        def rate(mask):
-            return f"{mask.mean():.4f}" if mask.size else ""
-
+        n, n_arb = g["n"], g["n"] - g["n_up"]
+        reasons = g["reasons"]
         out.append({
-            "object": obj, "eps_deg": eps, "halving": h, "poses": str(len(g)), "success_rate": rate(ok),
-            "success_rate_upright": rate(ok[up]), "success_rate_arbitrary": rate(ok[~up]),
-            "first_plan_rate": rate(np.array([r["found"] == "1" for r in g])),
-            "mean_steps_success": f"{steps[ok].mean():.3f}" if ok.any() else "",
-            "no_plan_rate": rate(np.array([r["outcome"] == "no_plan" for r in g])),
-            "step_limit_rate": rate(np.array([r["outcome"] == "step_limit" for r in g])),
+            "object": obj, "eps_deg": eps, "halving": h, "poses": str(n), "success_rate": rate(g["ok"], n),
+            "success_rate_upright": rate(g["ok_up"], g["n_up"]),
+            "success_rate_arbitrary": rate(g["ok"] - g["ok_up"], n_arb), "first_plan_rate": rate(g["found"], n),
+            "mean_steps_success": f"{g['steps_ok'] / g['ok']:.3f}" if g["ok"] else "",
+            "no_plan_rate": rate(g["no_plan"], n), "step_limit_rate": rate(g["step_limit"], n),
             "top_reason": max(sorted(reasons), key=reasons.get) if reasons else "",
         })
     return out

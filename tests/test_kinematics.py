@@ -21,7 +21,9 @@ from jaxreorient import geometry
 from jaxreorient.kinematics import Arm, IKConfig, IKResult
 from sim import arm as sim_arm
 
-N_IK_TARGETS = 10_000  # the acceptance test: >= 99.5% success at 1 mm / 0.5 deg
+# The acceptance test is >= 99.5% success at 1 mm / 0.5 deg on 10,000 targets; that takes
+# about a minute on a 2-core CPU, so the suite runs 2,000 and scripts/bench_ik.py runs 10,000.
+N_IK_TARGETS = 2_000
 
 # A 6-DoF arm unlike the Panda: degrees, a slide joint, frames given by euler, axisangle, xyaxes,
 # zaxis and quat, unnormalised and negative joint axes, a base that is not the root and sits on

@@ -85,3 +85,35 @@ def test_demo_command_writes_log_and_pictures(tmp_path):
         assert (out / name).stat().st_size > 0
     episode = json.loads((out / "episode.json").read_text())
     assert episode["success"] and episode["num_regrasps"] >= 1
+    # The log holds one image, transform set, box pair and metrics record per loop step, plus the plans.
+    from jaxreorient.logging_mcap import read_messages
+
+    msgs = read_messages(out / "episode.mcap")
+    assert not msgs.truncated
+    by_topic: dict[str, list] = {}
+    for m in msgs:
+        by_topic.setdefault(m.topic, []).append(m)
+    steps = len(episode["steps"])
+    assert len(by_topic["/camera/image"]) == steps and by_topic["/camera/image"][0].schema_name == "foxglove.CompressedImage"
+    assert len(by_topic["/tf"]) == steps and by_topic["/tf"][0].schema_name == "foxglove.FrameTransforms"
+    assert len(by_topic["/metrics"]) == steps and len(by_topic["/plan"]) == episode["num_regrasps"]
+    assert by_topic["/scene"][0].schema_name == "foxglove.SceneUpdate"
+    times = [m.log_time_ns for m in by_topic["/camera/image"]]
+    assert times == sorted(times)
+
+
+def test_object_that_slips_and_falls_ends_the_episode_cleanly(drill_db, arm):
+    from sim.execution import SlipModel
+
+    with SimWorld("drill", camera=CAM, seed=5, slip=SlipModel(rot_std_rad=2.5, shift_std_m=0.0)) as world:
+        world.reset(pose_from_nominal(world.spec, (0, 0, 75)))
+        res = run_episode(world, PoseEstimator(drill_db), arm, world.spec, EpisodeConfig(max_steps=2), q_home=PANDA_HOME)
+        failed = [s for s in res.steps if s.outcome == "execution_failed"]
+        assert failed, [s.outcome for s in res.steps]
+        assert "fell" in failed[0].reason and res.reason == failed[0].reason and not res.success
+        assert abs(failed[0].execution["slip_deg"]) > 30
+        # The next trial starts clean: no weld, arm at home, object where it is put.
+        world.reset(world.spec.T_world_obj_nominal)
+        assert not world.data.eq_active.any()
+        np.testing.assert_allclose(world.arm_q(), PANDA_HOME, atol=1e-9)
+        np.testing.assert_allclose(world.object_pose(), world.spec.T_world_obj_nominal, atol=1e-9)
