@@ -47,6 +47,11 @@ class EpisodeConfig:
     """Algorithm 1 and the arm plan."""
     seed: int = 0
     """Seed of the planner's IK keys."""
+    support_face_yaws_deg: tuple[float, ...] = (0.0, 45.0, 90.0, 135.0, 180.0, 225.0, 270.0, 315.0)
+    """Case 2 (goal ``support_face``): any heading on the support face will do, so Algorithm 1 is
+    run towards the nominal turned by each of these yaws, and a plan that stands the object on its
+    support face in this one step is preferred (the paper stresses doing that in one step); failing
+    that, the first plan found in this order. Beyond the paper, which targets the nominal only."""
 
     def __post_init__(self) -> None:
         if self.goal not in (Goal.NOMINAL, Goal.SUPPORT_FACE):
@@ -184,8 +189,7 @@ def run_episode(
         rec.A_deg = np.degrees(np.asarray(A)).tolist()
         t_plan = time.perf_counter()
         key, sub = jax.random.split(key)
-        result = plan_reorientation(arm, spec, T_world_obj_est, np.asarray(R_EN), sub, config.planner,
-                                    T_world_base=T_world_base, q_start=q_home)
+        result = _plan_step(arm, spec, T_world_obj_est, est.R, R_CN_db, frame.T_world_cam, sub, config, T_world_base, q_home)
         rec.timings_ms["plan"] = 1e3 * (time.perf_counter() - t_plan)
         if result.plan is None:
             rec.outcome, rec.reason = "no_plan", result.reason
@@ -213,6 +217,26 @@ def run_episode(
     else:
         success = steps[-1].outcome == "done"
     return EpisodeResult(success=success, reason=reason, steps=steps, final_goal_err_deg=final_err)
+
+
+def _plan_step(arm, spec, T_world_obj_est, R_CE, R_CN, T_world_cam, key, config: EpisodeConfig, T_world_base, q_home):
+    """Algorithm 1 towards the nominal; for the support-face goal, towards each allowed heading."""
+    yaws = (0.0,) if config.goal == Goal.NOMINAL else config.support_face_yaws_deg
+    R_world_cam = T_world_cam[:3, :3]
+    first = None
+    for yaw in yaws:
+        c, s = np.cos(np.deg2rad(yaw)), np.sin(np.deg2rad(yaw))
+        Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        R_CN_yaw = R_world_cam.T @ Rz @ R_world_cam @ R_CN  # the nominal turned about the table normal
+        R_EN, _ = reorientation_delta(R_CE, R_CN_yaw)
+        result = plan_reorientation(arm, spec, T_world_obj_est, np.asarray(R_EN), key, config.planner,
+                                    T_world_base=T_world_base, q_start=q_home)
+        if first is None or (first.plan is None and result.plan is not None):
+            first = result if first is None or result.plan is not None else first
+        if result.plan is not None and config.goal == Goal.SUPPORT_FACE:
+            if _goal_error(result.plan.T_world_obj_final[:3, :3], spec, config.goal) < np.degrees(config.success_tol_rad):
+                return result
+    return first
 
 
 def _emit(logger, on_step, rec: StepRecord, frame) -> None:

@@ -177,7 +177,8 @@ class StabilityConfig:
             raise ValueError(f"StabilityConfig.standing_tol_rad must lie in (0, pi/2), got {self.standing_tol_rad!r}")
         if not (isinstance(self.prefilter_margin_m, (int, float)) and math.isfinite(self.prefilter_margin_m)
                 and self.prefilter_margin_m >= 0):
-            raise ValueError(f"StabilityConfig.prefilter_margin_m must be finite and >= 0, got {self.prefilter_margin_m!r}")
+            raise ValueError(
+                f"StabilityConfig.prefilter_margin_m must be finite and >= 0, got {self.prefilter_margin_m!r}")
         if not isinstance(self.noise, ReleaseNoise):
             raise ValueError(f"StabilityConfig.noise must be a ReleaseNoise, got {type(self.noise).__name__}")
         self.noise.validate()
@@ -663,6 +664,9 @@ def _run_mjx(m, qpos: np.ndarray, qvel: np.ndarray, config: StabilityConfig):
 
 # ---- backend: MuJoCo C rollout ------------------------------------------------------------------
 def _run_mujoco(m, qpos: np.ndarray, qvel: np.ndarray, config: StabilityConfig):
+    """All N samples (``qpos`` (N, 7), ``qvel`` (N, 6)) through ``mujoco.rollout`` on a thread
+    pool, one chunk of steps at a time, re-rolling only the samples still moving. Returns final
+    ``qpos`` (N, 7), ``at_rest``, ``settle_step``, ``diverged`` (N,), steps run and samples per chunk."""
     import mujoco
     from mujoco import rollout
 
@@ -781,7 +785,8 @@ def _check_placements(placements: Placements, geo: _Body, seat_tol_m: float):
 
 
 def score(model_xml_or_mjmodel: Any, placements: Placements, key_or_seed: Any,
-          config: StabilityConfig | None = None, backend: str | None = None, *, body: str = "object") -> StabilityResult:
+          config: StabilityConfig | None = None, backend: str | None = None, *,
+          body: str = "object") -> StabilityResult:
     """Score B placements by releasing each K times onto the table and simulating.
 
     Args:

@@ -288,8 +288,7 @@ def _bad_cases():
         ("backend", dict(backend="warp"), "unknown backend 'warp'"),
         ("key", dict(key_or_seed=1.5), "key_or_seed"),
         ("body", dict(body="box"), "no body named 'box'"),
-        ("no_plane", dict(model=xml.replace('type="plane"', 'type="box"').replace('size="0 0 0.05"', 'size="1 1 0.05"')),
-         "plane"),
+        ("no_plane", dict(model=xml.replace('type="plane" size="0 0 0.05"', 'type="box" size="1 1 0.05"')), "plane"),
         ("xml", dict(model="<mujoco><bad"), "could not compile"),
         ("model_type", dict(model=42), "MJCF text or a mujoco.MjModel"),
     ]
