@@ -30,11 +30,20 @@ from jaxreorient.world import Frame, World
 
 __version__ = "0.1.0"
 
+
+def __getattr__(name: str):
+    # jaxreorient.stability (MuJoCo and MJX) loads on first use, so the rest imports without them.
+    if name == "stability":
+        import importlib
+
+        return importlib.import_module("jaxreorient.stability")
+    raise AttributeError(f"module 'jaxreorient' has no attribute {name!r}")
+
 __all__ = [
     "geometry", "geodesic_angle", "matrix_to_rpy", "rpy_to_matrix",
     "SearchConfig", "algorithm1_reference", "reorientation_delta",
     "Arm", "IKConfig", "IKResult",
     "PoseEstimate", "PoseStatus", "RansacConfig", "epnp", "ransac_epnp",
     "PlannerConfig", "PlanResult", "plan_reorientation", "plan_reorientation_batch", "plan_reorientation_reference",
-    "ObjectSpec", "Frame", "World", "__version__",
+    "ObjectSpec", "Frame", "World", "stability", "__version__",
 ]

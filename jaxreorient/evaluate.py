@@ -4,8 +4,12 @@ For every start pose the planner (:func:`jaxreorient.planning.plan_reorientation
 core) is iterated on its own predicted outcome, as the vision-in-the-loop episode would iterate
 on a fresh estimate, until the object is within eps of its nominal orientation (geodesic angle
 to ``spec.T_world_obj_nominal``), no plan exists, or ``max_steps`` re-grasps are spent. Per pose
-it reports the first step's plan (axis, angle, halving level), why the first step's earlier
-candidates failed, the number of re-grasps and whether the nominal pose was reached.
+it reports the first step's plan (axis, angle, halving level, grasp), why the first step's earlier
+candidates failed, the number of re-grasps and whether the nominal pose was reached. Each step
+tries the grasps as :func:`~jaxreorient.planning.plan_reorientation_batch` does: G_f, then the
+alternatives around the handle (``PlannerConfig.alternative_grasps_deg``) for the poses still
+without a plan. A sequential loop of :func:`~jaxreorient.planning.plan_reorientation` calls with
+the keys of :func:`pose_key` gives the same results (the tests check it).
 
 Optionally a pose-estimation :class:`ErrorModel` perturbs what the planner sees at each step:
 the hand then carries the *true* object through the world motion planned for the *seen* one,
@@ -53,7 +57,7 @@ __all__ = [
     "ErrorModel",
     "StabilityCheck",
     "PoseEvaluation",
-    "DEFAULT_CHUNK_SIZE",
+    "default_chunk_size",
     "evaluate_poses",
     "evaluate_chunks",
     "num_chunks",
@@ -64,8 +68,17 @@ __all__ = [
     "initialize_distributed",
 ]
 
-DEFAULT_CHUNK_SIZE = 64
-"""Poses per chunk when none is given (rounded up to a multiple of the device count)."""
+ACCELERATOR_CHUNK_PER_DEVICE = 64
+"""Default poses per accelerator (GPU/TPU) and chunk: the lanes of one call run in parallel there."""
+
+
+def default_chunk_size(devices: Sequence[jax.Device] | None = None) -> int:
+    """Poses per compiled call when none is given: 64 per accelerator; on CPUs one per device,
+    because the planner's ``while_loop``s run, under ``vmap``, until the chunk's slowest pose is
+    done (a chunk of 8 costs about 8 times its worst pose there; see docs/benchmarks.md)."""
+    devices = list(jax.local_devices() if devices is None else devices)
+    per_device = 1 if devices[0].platform == "cpu" else ACCELERATOR_CHUNK_PER_DEVICE
+    return per_device * len(devices)
 
 # Streams of ``key``: each kind of randomness draws from its own branch.
 _PLAN_STREAM, _NOISE_STREAM, _STABILITY_STREAM = 0, 1, 2
@@ -487,7 +500,7 @@ class _Evaluator:
             raise ValueError("devices is empty")
         n_dev = len(devices)
         if chunk_size is None:
-            chunk_size = -(-DEFAULT_CHUNK_SIZE // n_dev) * n_dev
+            chunk_size = default_chunk_size(devices)
         if isinstance(chunk_size, bool) or not isinstance(chunk_size, (int, np.integer)) or chunk_size < 1:
             raise ValueError(f"chunk_size must be an integer >= 1, got {chunk_size!r}")
         if chunk_size % n_dev:
@@ -597,13 +610,12 @@ class _Evaluator:
             if step == self.max_steps or not active.any():
                 break
             out = self._plan(T_seen, pose_ids, step, active)
-            if step == 0:
-                m = active
-                first["found"] = m & out["found"]
+            if step == 0:  # the first step's plan is reported for the poses that needed one
+                first["found"] = active & out["found"]
                 for k in ("level", "axis", "grasp_index"):
                     first[k] = np.where(first["found"], out[k], -1).astype(np.int32)
                 first["angle"] = np.where(first["found"], out["angle"], 0.0)
-                first["failure_table"] = np.where(m[:, None, None], out["failure"], int(PlanFailure.SKIPPED))
+                first["failure_table"] = np.where(active[:, None, None], out["failure"], int(PlanFailure.SKIPPED))
                 first["T_final"] = np.where(first["found"][:, None, None], out["T_final"], T_true)
             moved = active & out["found"]
             stuck = active & ~out["found"]
@@ -688,8 +700,8 @@ def evaluate_poses(
       key: ``jax.random`` key; results depend only on it (not on chunking, devices or processes).
       error_model: optional :class:`ErrorModel` perturbing the pose the planner sees each step.
       max_steps: most re-grasps per pose (>= 1).
-      chunk_size: poses per compiled call (default :data:`DEFAULT_CHUNK_SIZE` rounded up to a
-        multiple of the device count); a multiple of the number of devices; the last chunk is padded.
+      chunk_size: poses per compiled call, a multiple of the number of devices (default
+        :func:`default_chunk_size`: 64 per accelerator, 1 per CPU device); the last chunk is padded.
       T_world_base: (4, 4) arm base in the world (identity when None).
       q_start: (n,) joint configuration every first IK is warm-started from.
       devices: devices the pose axis is sharded over (default: all local devices).
@@ -724,22 +736,28 @@ def _gather_chunks(parts: dict[int, PoseEvaluation], ev: _Evaluator) -> dict[int
     from jax.experimental import multihost_utils
 
     C, per_process = ev.chunk_size, math.ceil(ev.num_chunks / jax.process_count())
-    template = next(iter(parts.values())) if parts else ev.run_chunk(0)
+    template = next(iter(parts.values())) if parts else ev.run_chunk(0)  # only its dtypes and shapes are used
     ids = np.full(per_process, -1, np.int64)
-    stacked = {}
-    for name, x in template.arrays().items():
-        buf = np.zeros((per_process, C, *x.shape[1:]), x.dtype)
-        for j, (c, part) in enumerate(sorted(parts.items())):
-            v = getattr(part, name)
+    for j, c in enumerate(sorted(parts)):
+        ids[j] = c
+    # As raw bytes: JAX without x64 would turn float64/int64 into float32/int32 on the way.
+    layout = {name: (x.dtype, x.shape[1:]) for name, x in template.arrays().items()}
+    payload = {"ids": ids.view(np.uint8)}
+    for name, (dtype, shape) in layout.items():
+        buf = np.zeros((per_process, C, *shape), dtype)
+        for j, c in enumerate(sorted(parts)):
+            v = getattr(parts[c], name)
             buf[j, : len(v)] = v
-            ids[j] = c
-        stacked[name] = buf
-    gathered = multihost_utils.process_allgather({"ids": ids, **stacked})  # leading axis: process
+        payload[name] = buf.reshape(per_process, -1).view(np.uint8)
+    gathered = jax.tree.map(np.asarray, multihost_utils.process_allgather(payload))  # leading axis: process
     out: dict[int, PoseEvaluation] = {}
     for proc in range(gathered["ids"].shape[0]):
-        for j, c in enumerate(gathered["ids"][proc]):
+        proc_ids = np.ascontiguousarray(gathered["ids"][proc]).view(np.int64)
+        fields = {name: np.ascontiguousarray(gathered[name][proc]).view(dtype).reshape(per_process, C, *shape)
+                  for name, (dtype, shape) in layout.items()}
+        for j, c in enumerate(proc_ids):
             if c < 0:
                 continue
             n = min(C, ev.P - int(c) * C)
-            out[int(c)] = PoseEvaluation.from_arrays({k: v[proc, j, :n] for k, v in gathered.items() if k != "ids"})
+            out[int(c)] = PoseEvaluation.from_arrays({name: v[j, :n] for name, v in fields.items()})
     return out

@@ -22,14 +22,26 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-import mujoco
+
+
+class _LazyMujoco:
+    """MuJoCo, imported on first use: only MJCF parsing needs it, so the kinematics itself (FK, IK)
+    runs where MuJoCo is not installed."""
+
+    def __getattr__(self, name: str):
+        import mujoco as _mujoco
+
+        return getattr(_mujoco, name)
+
+
+mujoco = _LazyMujoco()
 import numpy as np
 
 from jaxreorient.geometry import log_so3
 
 __all__ = ["Arm", "IKConfig", "IKResult"]
 
-_HINGE, _SLIDE = int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)
+_HINGE, _SLIDE = 3, 2  # mujoco.mjtJoint.mjJNT_HINGE, mjJNT_SLIDE (checked in the tests)
 # Seed range (per side) for joints without limits: a full turn for hinges, metres for slides.
 _UNLIMITED_SLIDE_SEED = 1.0
 # A target stops early once a seed's errors are below this fraction of the tolerances times the
@@ -203,7 +215,7 @@ class Arm:
             T_prev_joint=jnp.asarray(np.stack(T_prev_joint), dtype),
             T_joint_ee=jnp.asarray(T_joint_ee, dtype),
             is_slide=jnp.asarray(slides, bool),
-            q_limits=jnp.asarray(np.array(limits, dtype=np.float64), dtype),
+            q_limits=jnp.asarray(_round_inwards(np.array(limits, dtype=np.float64), dtype)),
             joint_names=tuple(names),
             base_body=base_body,
             ee_site=ee_site,
@@ -250,9 +262,11 @@ class Arm:
 
         Every target is solved from ``config.num_seeds`` seeds drawn uniformly inside the joint
         limits (hinges without limits: [-pi, pi]; slides without limits: +-1 m) from ``key``, the
-        same seeds for every target of the batch, plus ``q_init`` first when given (warm start; NaN
-        entries are replaced by mid-range values), all in parallel. The result is the first seed (``q_init``
-        first) that meets both tolerances, or, where none does, the one with the smallest error.
+        same seeds for every target of the batch (so a target's result does not depend on the rest
+        of the batch), plus ``q_init`` first when given (warm start; NaN entries are replaced by
+        mid-range values), all in parallel. A target stops iterating once one seed has converged to
+        rounding. The result is the first such seed (``q_init`` first), else the first that meets both
+        tolerances, else, where none does, the one with the smallest error.
 
         Differentiable with respect to ``T_base_target`` (``jax.grad``, ``jax.jvp``, ``jacfwd``)
         by the implicit function theorem at the solution: ``dq = J^+ (dp, dw)`` with ``J`` the
@@ -313,7 +327,8 @@ class IKConfig:
     max_iters: int = dataclasses.field(default=16, metadata=dict(static=True))
     """Most Levenberg-Marquardt iterations per seed; a target stops early once a seed has converged."""
     damping: float = 0.3
-    """Initial Levenberg-Marquardt damping (added to the diagonal of J^T W J, m^2)."""
+    """Initial Levenberg-Marquardt damping, m^2 (added to the diagonal of the normal equations;
+    adapted by ``damping_factor``, and scaled down with the error inside the tolerances)."""
     damping_factor: float = 4.0
     """The damping is divided by this after an accepted step and multiplied by it after a rejected one."""
     max_step: float = 1.0
@@ -372,13 +387,24 @@ def _load_model(xml_or_path: Any) -> mujoco.MjModel:
             return mujoco.MjModel.from_xml_string(xml_or_path)
         path = os.fspath(xml_or_path)
     except TypeError:
-        raise ValueError(f"xml_or_path must be MJCF text, a path or an MjModel, got {type(xml_or_path).__name__}") from None
+        raise ValueError(f"xml_or_path must be MJCF text, a path or an MjModel, "
+                         f"got {type(xml_or_path).__name__}") from None
     if not os.path.isfile(path):
         raise ValueError(f"MJCF file {path!r} does not exist")
     try:
         return mujoco.MjModel.from_xml_path(path)
     except Exception as e:  # MuJoCo raises ValueError or its own error types for XML errors
         raise ValueError(f"MJCF file {path!r} does not compile: {e}") from e
+
+
+def _round_inwards(limits: np.ndarray, dtype) -> np.ndarray:
+    """(n, 2) limits in ``dtype``, rounded towards the inside so that a q clipped to them in that
+    precision is inside the exact limits too."""
+    out = limits.astype(dtype)
+    lo, hi = out[:, 0], out[:, 1]
+    lo = np.where(lo < limits[:, 0], np.nextafter(lo, np.array(np.inf, dtype)), lo)
+    hi = np.where(hi > limits[:, 1], np.nextafter(hi, np.array(-np.inf, dtype)), hi)
+    return np.stack([lo, hi], axis=1)
 
 
 def _rotation_z_to(axis: np.ndarray) -> np.ndarray:

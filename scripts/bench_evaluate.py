@@ -1,14 +1,14 @@
 """Batch evaluation throughput: ``evaluate_poses`` beside the per-pose sequential loop, in one process.
 
     python scripts/bench_evaluate.py [--object drill] [--poses 24] [--chunk 8] [--max-steps 3]
-                                     [--sequential 4] [--repeats 1] [--x64] [--json OUT]
+                                     [--sequential N] [--repeats 1] [--x64] [--json OUT]
 
 (a) Poses per second through :func:`jaxreorient.evaluate.evaluate_poses`: every start pose
     (half upright, half arbitrary, as ``jaxreorient sweep`` draws them) iterated with Algorithm 1
     to the nominal pose (or no plan, or ``--max-steps``), in chunks sharded over all local
     devices. Timed after a warm-up run that compiles; best of ``--repeats``.
 (b) The peer: the same loop one pose at a time with ``plan_reorientation`` (what a user without
-    the batch evaluator writes; the tests' reference), on the first ``--sequential`` poses.
+    the batch evaluator writes; the tests' reference), on the first ``--sequential`` poses (all).
 
 Runs unchanged on a GPU (or several: ``--chunk`` must be a multiple of the device count; use
 chunks of 1024 or more there).
@@ -29,12 +29,13 @@ def main() -> int:
     ap.add_argument("--poses", type=int, default=24, help="start poses for the batch evaluation")
     ap.add_argument("--chunk", type=int, default=8, help="poses per compiled call (a multiple of the device count)")
     ap.add_argument("--max-steps", type=int, default=3, help="re-grasps per pose before giving up")
-    ap.add_argument("--sequential", type=int, default=4, help="poses for the per-pose loop (0: skip it)")
+    ap.add_argument("--sequential", type=int, default=None, help="poses for the per-pose loop (default: all; 0: skip it)")
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--x64", action="store_true", help="float64 (default: JAX's float32)")
     ap.add_argument("--json", default=None, help="write the numbers as JSON here")
     args = ap.parse_args()
+    args.sequential = args.poses if args.sequential is None else args.sequential
     if args.poses < 1 or args.chunk < 1 or args.max_steps < 1 or args.repeats < 1 or args.sequential < 0:
         ap.error("--poses, --chunk, --max-steps and --repeats must be >= 1, --sequential >= 0")
     if sys.platform.startswith("linux"):

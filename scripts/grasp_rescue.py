@@ -27,9 +27,8 @@ def main() -> None:
 
     from jaxreorient._jax_setup import enable_compilation_cache
     from jaxreorient.planning import PlannerConfig, plan_reorientation_batch
-    from sim.arm import PANDA_HOME
-    from sim.experiments import default_arm, pose_from_nominal
-    from sim.objects import make_object
+    from sim.arm import PANDA_HOME, default_arm
+    from sim.objects import make_object, pose_from_nominal
 
     enable_compilation_cache()
     arm = default_arm()

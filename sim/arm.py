@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["PANDA_DH", "PANDA_LIMITS", "PANDA_HOME", "BASE_BODY", "EE_SITE", "arm_body_xml", "arm_mjcf", "joint_names"]
+__all__ = ["default_arm", "PANDA_DH", "PANDA_LIMITS", "PANDA_HOME", "BASE_BODY", "EE_SITE", "arm_body_xml", "arm_mjcf", "joint_names"]
 
 # (a_{i-1}, d_i, alpha_{i-1}) in metres / radians; the last row is the flange.
 PANDA_DH = np.array(
@@ -121,6 +121,13 @@ def arm_actuators_xml(kp: float = 4000.0, kv: float = 400.0) -> str:
     for f in ("finger_left", "finger_right"):
         out.append(f'<position name="act_{f}" joint="{f}" kp="200" kv="20" ctrlrange="0 0.04"/>')
     return "\n".join(out)
+
+
+def default_arm():
+    """The default arm's kinematics (:class:`jaxreorient.Arm`), read from the same MJCF the simulation runs."""
+    from jaxreorient.kinematics import Arm
+
+    return Arm.from_mjcf(arm_mjcf(), BASE_BODY, EE_SITE)
 
 
 def arm_mjcf() -> str:

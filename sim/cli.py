@@ -199,7 +199,8 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--poses", type=int, default=1000, help="start poses (half upright, half arbitrary)")
     sw.add_argument("--out", required=True, help="output folder (resumable: run again with the same arguments)")
     sw.add_argument("--seed", type=int, default=0, help="seed of the start poses and of the planner")
-    sw.add_argument("--chunk", type=int, default=None, help="poses per compiled call, a multiple of the device count")
+    sw.add_argument("--chunk", type=int, default=None,
+                    help="poses per compiled call, a multiple of the device count (default: 1 per CPU device, 64 per GPU)")
     sw.add_argument("--max-steps", type=int, default=6, help="re-grasps per pose before giving up")
     sw.add_argument("--error-model", default="none",
                     help="pose-estimation error the planner sees: none, paper (Table I) or a JSON file")

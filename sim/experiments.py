@@ -7,14 +7,11 @@ import json
 import os
 from pathlib import Path
 
-import numpy as np
 from tqdm import tqdm
 
-from jaxreorient.geometry import rpy_to_matrix
-from jaxreorient.kinematics import Arm
 from jaxreorient.perception.database import Database, build_database
-from jaxreorient.spec import ObjectSpec
-from sim import arm as arm_mod
+from sim.arm import default_arm  # noqa: F401  (re-exported)
+from sim.objects import pose_from_nominal  # noqa: F401  (re-exported)
 from sim.scene import CameraConfig
 from sim.views import database_view_poses, render_database_views
 from sim.world import SimWorld
@@ -24,11 +21,6 @@ __all__ = ["default_arm", "database_path", "get_database", "pose_from_nominal", 
 
 def cache_dir() -> Path:
     return Path(os.environ.get("JAXREORIENT_CACHE", Path.home() / ".cache" / "jaxreorient"))
-
-
-def default_arm() -> Arm:
-    """The default arm's kinematics, read from the same MJCF the simulation runs."""
-    return Arm.from_mjcf(arm_mod.arm_mjcf(), arm_mod.BASE_BODY, arm_mod.EE_SITE)
 
 
 def database_path(object_name: str, size: int, yaw_step_deg: float, backproject: str, num_features: int) -> Path:
@@ -56,20 +48,3 @@ def get_database(object_name: str, camera: CameraConfig, yaw_step_deg: float = 5
                                 params={"yaw_step_deg": yaw_step_deg, "image_px": camera.width}, progress=bar.update)
     db.save(path)
     return db
-
-
-def pose_from_nominal(spec: ObjectSpec, rpy_deg, xy=None) -> np.ndarray:
-    """(4, 4) the object turned by ``rpy_deg`` (roll, pitch, yaw about its own axes) from the nominal,
-    its lowest bounding-box corner on the table, its box centre above ``xy`` (default: the nominal's)."""
-    rpy = np.asarray(rpy_deg, float)
-    if rpy.shape != (3,) or not np.all(np.isfinite(rpy)):
-        raise ValueError(f"rpy_deg must be 3 finite angles, got {rpy_deg!r}")
-    R_nom = spec.T_world_obj_nominal[:3, :3]
-    R = R_nom @ np.asarray(rpy_to_matrix(np.deg2rad(rpy)), float)
-    if xy is None:
-        xy = (spec.T_world_obj_nominal[:3, :3] @ (0.5 * spec.bbox_size) + spec.T_world_obj_nominal[:3, 3])[:2]
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:2, 3] = np.asarray(xy, float) - (R @ (0.5 * spec.bbox_size))[:2]
-    T[2, 3] = -(spec.bbox_corners_obj() @ R.T)[:, 2].min()
-    return T

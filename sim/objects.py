@@ -16,7 +16,7 @@ import numpy as np
 
 from jaxreorient.spec import ObjectSpec
 
-__all__ = ["Geom", "SimObject", "OBJECT_NAMES", "DEFAULT_OBJECT", "make_object", "NOMINAL_XY", "NOMINAL_YAW"]
+__all__ = ["Geom", "SimObject", "OBJECT_NAMES", "DEFAULT_OBJECT", "make_object", "pose_from_nominal", "NOMINAL_XY", "NOMINAL_YAW"]
 
 # Where nominal poses stand on the table (world frame; the arm base is at the origin facing +x).
 NOMINAL_XY = np.array([0.52, 0.0])
@@ -193,6 +193,25 @@ _BUILDERS = {
 }
 OBJECT_NAMES: tuple[str, ...] = tuple(_BUILDERS)
 DEFAULT_OBJECT = "drill"
+
+
+def pose_from_nominal(spec: ObjectSpec, rpy_deg, xy=None) -> np.ndarray:
+    """(4, 4) the object turned by ``rpy_deg`` (roll, pitch, yaw about its own axes) from the nominal,
+    its lowest bounding-box corner on the table, its box centre above ``xy`` (default: the nominal's)."""
+    from jaxreorient.geometry import rpy_to_matrix
+
+    rpy = np.asarray(rpy_deg, float)
+    if rpy.shape != (3,) or not np.all(np.isfinite(rpy)):
+        raise ValueError(f"rpy_deg must be 3 finite angles, got {rpy_deg!r}")
+    R_nom = spec.T_world_obj_nominal[:3, :3]
+    R = R_nom @ np.asarray(rpy_to_matrix(np.deg2rad(rpy)), float)
+    if xy is None:
+        xy = (spec.T_world_obj_nominal[:3, :3] @ (0.5 * spec.bbox_size) + spec.T_world_obj_nominal[:3, 3])[:2]
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:2, 3] = np.asarray(xy, float) - (R @ (0.5 * spec.bbox_size))[:2]
+    T[2, 3] = -(spec.bbox_corners_obj() @ R.T)[:, 2].min()
+    return T
 
 
 def make_object(name: str) -> SimObject:

@@ -11,14 +11,16 @@ Output in ``DIR``:
 
 * ``manifest.json``: the sweep's parameters. A sweep started again in the same ``DIR`` with the
   same arguments continues where it stopped; different arguments are refused.
-* ``chunks/``: one ``.npz`` per finished (setting, chunk), written atomically (temporary name,
-  then ``os.replace``) as it finishes, so a killed sweep loses at most the chunks in flight.
+* ``chunks/``: one ``.npz`` per finished (setting, block of poses), written atomically (temporary
+  name, then ``os.replace``) as it finishes, so a killed sweep loses at most the block in flight.
+  A block is the smallest whole number of compiled chunks (``--chunk`` poses each) holding at
+  least 64 poses, so that small chunks (fast on a CPU) do not make one file per pose.
 * ``results.csv``: one row per setting x pose; ``summary.csv``: one row per setting (also
   printed); ``success_vs_eps.png`` and ``steps_vs_eps.png``: one line per halving factor.
 
-``JAXREORIENT_SWEEP_STOP_AFTER=N`` stops a run after it has written N chunks (a stand-in for a
-kill, for tests). Across hosts (``--distributed``), every process computes its round-robin share
-of the chunks into a shared ``DIR`` and process 0 writes the tables and plots.
+``JAXREORIENT_SWEEP_STOP_AFTER=N`` stops a run after it has written N block files (a stand-in for
+a kill, for tests). Across hosts (``--distributed``), every process computes its round-robin share
+of the blocks into a shared ``DIR`` and process 0 writes the tables and plots.
 """
 
 from __future__ import annotations
@@ -39,6 +41,8 @@ __all__ = ["FORMAT_VERSION", "STOP_AFTER_ENV", "RESULT_COLUMNS", "SUMMARY_COLUMN
 
 FORMAT_VERSION = 1
 STOP_AFTER_ENV = "JAXREORIENT_SWEEP_STOP_AFTER"
+MIN_BLOCK_POSES = 64
+"""A block file holds at least this many poses (whole chunks), unless the sweep has fewer."""
 _MANIFEST_KIND = "jaxreorient-sweep"
 
 RESULT_COLUMNS = ("object", "eps_deg", "halving", "pose_id", "start", "roll_deg", "pitch_deg", "yaw_deg", "found",
@@ -81,7 +85,7 @@ def start_poses(spec, n: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.nda
 
 
 # ------------------------------------------------------------------------------------------------
-# Files: manifest and chunks (no pickles; written atomically)
+# Files: manifest and blocks (no pickles; written atomically)
 # ------------------------------------------------------------------------------------------------
 
 
@@ -94,17 +98,17 @@ def _atomic_write_bytes(path: Path, data: bytes) -> None:
     os.replace(tmp, path)
 
 
-def _chunk_path(out: Path, config_index: int, chunk_index: int) -> Path:
-    return out / "chunks" / f"config{config_index:03d}-chunk{chunk_index:06d}.npz"
+def _block_path(out: Path, config_index: int, block_index: int) -> Path:
+    return out / "chunks" / f"config{config_index:03d}-block{block_index:06d}.npz"
 
 
-def _write_chunk(path: Path, arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> None:
+def _write_block(path: Path, arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> None:
     buf = io.BytesIO()
     np.savez(buf, meta=np.array(json.dumps(meta, sort_keys=True)), **arrays)
     _atomic_write_bytes(path, buf.getvalue())
 
 
-def _read_chunk(path: Path, meta_expected: dict[str, Any]):
+def _read_block(path: Path, meta_expected: dict[str, Any]):
     from jaxreorient.evaluate import PoseEvaluation
 
     try:
@@ -112,9 +116,9 @@ def _read_chunk(path: Path, meta_expected: dict[str, Any]):
             meta = json.loads(str(z["meta"]))
             arrays = {k: z[k] for k in z.files if k != "meta"}
     except (OSError, ValueError, KeyError) as exc:
-        raise ValueError(f"unreadable chunk file {path} ({exc}); delete it to recompute that chunk") from None
+        raise ValueError(f"unreadable block file {path} ({exc}); delete it to recompute that block") from None
     if meta != meta_expected:
-        raise ValueError(f"chunk file {path} belongs to another sweep ({meta} != {meta_expected}); delete it")
+        raise ValueError(f"block file {path} belongs to another sweep ({meta} != {meta_expected}); delete it")
     return PoseEvaluation.from_arrays(arrays)
 
 
@@ -159,12 +163,19 @@ def run_sweep(object_name: str, eps_deg: list[float], halving: list[float], pose
 
     Raises:
       ValueError: bad arguments, or ``out`` holds a sweep with other arguments.
-      SweepStopped: ``stop_after`` chunks were written (``JAXREORIENT_SWEEP_STOP_AFTER``).
+      SweepStopped: ``stop_after`` block files were written (``JAXREORIENT_SWEEP_STOP_AFTER``).
     """
     import jax
     from tqdm import tqdm
 
-    from jaxreorient.evaluate import DEFAULT_CHUNK_SIZE, StabilityCheck, evaluate_chunks, levels_covering, sweep_config
+    from jaxreorient.evaluate import (
+        PoseEvaluation,
+        StabilityCheck,
+        default_chunk_size,
+        evaluate_chunks,
+        levels_covering,
+        sweep_config,
+    )
     from jaxreorient.planning import PlannerConfig
     from sim.arm import PANDA_HOME
     from sim.experiments import default_arm
@@ -181,7 +192,7 @@ def run_sweep(object_name: str, eps_deg: list[float], halving: list[float], pose
     if int(poses) < 1 or int(max_steps) < 1:
         raise ValueError(f"--poses and --max-steps must be >= 1, got {poses}, {max_steps}")
     n_dev = jax.local_device_count()
-    chunk = int(chunk) if chunk is not None else -(-DEFAULT_CHUNK_SIZE // n_dev) * n_dev
+    chunk = int(chunk) if chunk is not None else default_chunk_size()
     if chunk < 1 or chunk % n_dev:
         raise ValueError(f"--chunk must be a positive multiple of the {n_dev} local devices, got {chunk}")
     if stop_after is None and os.environ.get(STOP_AFTER_ENV):
@@ -190,11 +201,14 @@ def run_sweep(object_name: str, eps_deg: list[float], halving: list[float], pose
     settings = [(e, h) for e in eps_deg for h in halving]
     static_levels = levels_covering([np.deg2rad(e) for e in eps_deg], halving)
     n_chunks = -(-int(poses) // chunk)
+    chunks_per_block = -(-MIN_BLOCK_POSES // chunk)
+    n_blocks = -(-n_chunks // chunks_per_block)
     manifest = {
         "format_version": FORMAT_VERSION, "kind": _MANIFEST_KIND, "object": object_name, "eps_deg": eps_deg,
         "halving": halving, "poses": int(poses), "seed": int(seed), "chunk": chunk, "max_steps": int(max_steps),
         "error_model": None if errors is None else dataclasses.asdict(errors), "stability": bool(stability),
         "static_levels": static_levels, "dtype": "float64" if jax.config.jax_enable_x64 else "float32",
+        "block_poses": chunks_per_block * chunk,
     }
     pid, nproc = jax.process_index(), jax.process_count()
     # The manifest is checked (and on a fresh DIR written) before anything is computed or compiled.
@@ -216,28 +230,36 @@ def run_sweep(object_name: str, eps_deg: list[float], halving: list[float], pose
 
         check = StabilityCheck(model_xml=stability_mjcf(object_name), body=STABILITY_BODY)
 
-    def meta(ci: int, k: int) -> dict[str, Any]:
-        return {"format_version": FORMAT_VERSION, "config_index": ci, "chunk_index": k,
+    def meta(ci: int, b: int) -> dict[str, Any]:
+        return {"format_version": FORMAT_VERSION, "config_index": ci, "block_index": b,
                 "eps_deg": settings[ci][0], "halving": settings[ci][1]}
 
-    all_chunks = [(ci, k) for ci in range(len(settings)) for k in range(n_chunks)]
-    done = {(ci, k) for ci, k in all_chunks if _chunk_path(out, ci, k).exists()}
-    mine = [ck for g, ck in enumerate(all_chunks) if g % nproc == pid and ck not in done]
+    def block_chunks(b: int) -> list[int]:
+        return list(range(b * chunks_per_block, min((b + 1) * chunks_per_block, n_chunks)))
+
+    all_blocks = [(ci, b) for ci in range(len(settings)) for b in range(n_blocks)]
+    done = {(ci, b) for ci, b in all_blocks if _block_path(out, ci, b).exists()}
+    mine = [cb for g, cb in enumerate(all_blocks) if g % nproc == pid and cb not in done]
     written = 0
-    with tqdm(total=len(all_chunks), initial=len(done), desc=f"sweep {object_name}", unit="chunk",
-              disable=not progress) as bar:
+    with tqdm(total=len(settings) * n_chunks, initial=sum(len(block_chunks(b)) for _, b in done),
+              desc=f"sweep {object_name}", unit="chunk", disable=not progress) as bar:
         for ci, (e, h) in enumerate(settings):
-            todo = [k for c, k in mine if c == ci]
-            if not todo:
+            blocks = [b for c, b in mine if c == ci]
+            if not blocks:
                 continue
             config = sweep_config(PlannerConfig(), np.deg2rad(e), h, static_levels)
-            for k, res in evaluate_chunks(arm, spec, T_world_obj, config, key, chunks=todo, max_steps=int(max_steps),
-                                          chunk_size=chunk, error_model=errors, q_start=PANDA_HOME, stability=check):
-                _write_chunk(_chunk_path(out, ci, k), res.arrays(), meta(ci, k))
+            todo = [k for b in blocks for k in block_chunks(b)]
+            results = evaluate_chunks(arm, spec, T_world_obj, config, key, chunks=todo, max_steps=int(max_steps),
+                                      chunk_size=chunk, error_model=errors, q_start=PANDA_HOME, stability=check)
+            for b in blocks:
+                parts = []
+                for _ in block_chunks(b):
+                    parts.append(next(results)[1])
+                    bar.update(1)
+                _write_block(_block_path(out, ci, b), PoseEvaluation.concatenate(parts).arrays(), meta(ci, b))
                 written += 1
-                bar.update(1)
                 if stop_after is not None and written >= stop_after:
-                    raise SweepStopped(f"stopped after {written} chunks ({STOP_AFTER_ENV}={stop_after}); "
+                    raise SweepStopped(f"stopped after {written} block files ({STOP_AFTER_ENV}={stop_after}); "
                                        f"run the same command again to resume")
     if nproc > 1:
         from jax.experimental import multihost_utils
@@ -246,11 +268,11 @@ def run_sweep(object_name: str, eps_deg: list[float], halving: list[float], pose
     if pid != 0:
         return []
 
-    # Rows stream from the chunk files into the table, so memory stays bounded by one chunk.
+    # Rows stream from the block files into the table, so memory stays bounded by one block.
     def rows():
         for ci, (e, h) in enumerate(settings):
-            for k in range(n_chunks):
-                res = _read_chunk(_chunk_path(out, ci, k), meta(ci, k))
+            for b in range(n_blocks):
+                res = _read_block(_block_path(out, ci, b), meta(ci, b))
                 yield from _result_rows(object_name, e, h, res, rpy_deg, upright, stability)
 
     summary = summarize(_write_csv(out / "results.csv", RESULT_COLUMNS + (("stable_fraction",) if stability else ()),

@@ -355,7 +355,7 @@ def test_ik_panda_forward_derivative_matches_finite_differences(arms, panda_ik):
     np.testing.assert_allclose(q_out[0], result.q[picks], atol=1e-9)  # warm start kept when it solves
     fd = (q_out[1] - q_out[2]) / (2 * EPS)
     np.testing.assert_allclose(dq[0], fd, rtol=1e-3, atol=1e-5)
-    assert np.all(np.abs(dq[0]) > 0) or np.linalg.norm(dq[0]) > 0.1
+    assert np.all(np.linalg.norm(dq[0], axis=-1) > 0.1)  # a non-trivial derivative
     # The derivative keeps the end effector on the moving target: J dq = (dp, dw).
     J = np.asarray(arm.jacobian(q_out[0]))
     np.testing.assert_allclose(np.einsum("kij,kj->ki", J, dq[0]), twists, atol=1e-6)
@@ -377,9 +377,12 @@ def arm6_ik(arms):
     twists = rng.standard_normal((k, 6))
     T_plus = np.stack([perturbed(T, w, EPS) for T, w in zip(T_c, twists)])
     T_minus = np.stack([perturbed(T, w, -EPS) for T, w in zip(T_c, twists)])
-    T_all = np.concatenate([T_rand, T_plus, T_minus])
+    T_nan = T_c[:1].copy()
+    T_nan[0, 0, 0] = np.nan
+    T_all = np.concatenate([T_rand, T_plus, T_minus, T_nan])
     cot = np.zeros((len(T_all), arm.num_joints))
     cot[:k] = rng.standard_normal((k, arm.num_joints))
+    cot[-1] = 1.0  # a gradient through a NaN target must come back zero, not NaN
 
     # A non-redundant arm has a few isolated solutions (not a manifold), so fewer random seeds
     # start in a basin: use twice the default number.
@@ -398,7 +401,7 @@ def arm6_ik(arms):
 def test_ik_second_arm_solves_random_targets(arms, arm6_ik):
     arm = arms["arm6_offsets"]
     result, n = arm6_ik["result"], arm6_ik["n_rand"]
-    assert result.ok[:n].mean() >= 0.995
+    assert result.ok[:n].mean() >= 0.995, f"IK success {result.ok[:n].mean():.4f} on {n} targets"
     assert_inside_limits(arm, result.q)
     T_q = np.asarray(arm.fk(result.q[:n]))
     np.testing.assert_allclose(result.pos_err[:n], np.linalg.norm(T_q[:, :3, 3] - arm6_ik["T"][:n, :3, 3], axis=-1),
@@ -409,10 +412,11 @@ def test_ik_second_arm_reverse_derivative_matches_finite_differences(arm6_ik):
     """Non-redundant arm, cold start: the same seeds from a nudged target reach the same branch."""
     k, n = arm6_ik["k"], arm6_ik["n_rand"]
     result, grad_T = arm6_ik["result"], arm6_ik["grad_T"]
-    assert np.all(result.ok[:k]) and np.all(result.ok[n:])
-    fd = (result.q[n:n + k] - result.q[n + k:]) / (2 * EPS)  # (k, n_joints)
+    assert np.all(result.ok[:k]) and np.all(result.ok[n:-1])
+    fd = (result.q[n:n + k] - result.q[n + k:n + 2 * k]) / (2 * EPS)  # (k, n_joints)
     lhs = np.einsum("kj,kj->k", arm6_ik["cot"][:k], fd)
     dT = np.stack([tangent(T, w) for T, w in zip(arm6_ik["T"][:k], arm6_ik["twists"])])
     rhs = np.einsum("kij,kij->k", grad_T[:k], dT)
     np.testing.assert_allclose(rhs, lhs, rtol=1e-4, atol=1e-5)
     assert np.all(grad_T[k:] == 0) and np.all(np.isfinite(grad_T))
+    assert not result.ok[-1] and np.all(np.isfinite(result.q[-1]))  # the NaN target
