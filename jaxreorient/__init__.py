@@ -15,6 +15,7 @@ if _sys.platform.startswith("linux"):
 
 from jaxreorient import geometry  # noqa: E402
 from jaxreorient.algorithm1 import SearchConfig, algorithm1_reference, reorientation_delta
+from jaxreorient.evaluate import ErrorModel, PoseEvaluation, evaluate_poses, initialize_distributed
 from jaxreorient.geometry import geodesic_angle, matrix_to_rpy, rpy_to_matrix
 from jaxreorient.kinematics import Arm, IKConfig, IKResult
 from jaxreorient.perception import PoseEstimate, PoseStatus, RansacConfig, epnp, ransac_epnp
@@ -42,6 +43,7 @@ def __getattr__(name: str):
 __all__ = [
     "geometry", "geodesic_angle", "matrix_to_rpy", "rpy_to_matrix",
     "SearchConfig", "algorithm1_reference", "reorientation_delta",
+    "ErrorModel", "PoseEvaluation", "evaluate_poses", "initialize_distributed",
     "Arm", "IKConfig", "IKResult",
     "PoseEstimate", "PoseStatus", "RansacConfig", "epnp", "ransac_epnp",
     "PlannerConfig", "PlanResult", "plan_reorientation", "plan_reorientation_batch", "plan_reorientation_reference",

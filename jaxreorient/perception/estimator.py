@@ -28,12 +28,12 @@ class EstimatorConfig:
     """Descriptor matching (FLANN LSH by default)."""
     ransac: RansacConfig = RansacConfig()
     """EPnP-in-RANSAC (paper: 1000 iterations, 2.5 px, 0.95 confidence, 12 correspondences)."""
-    coarse_views: int = 4
+    coarse_views: int = 2
     """Coarse-to-fine matching: vote for the ``coarse_views`` database views that share the most
     features with the image (against a per-view subsample of the database), then match the image
     against those views alone, with the ratio test applied per view. 0 matches against the whole
     database at once, as the paper does (slower: every database descriptor is a candidate)."""
-    coarse_per_view: int = 96
+    coarse_per_view: int = 32
     """Descriptors per view in the coarse (voting) index."""
     max_correspondences: int = 1024
     """Correspondences are padded (or cut, keeping the best matches) to this many, so one
