@@ -41,6 +41,12 @@ class World(Protocol):
         """Capture a frame from the head camera."""
         ...
 
+    def execute(self, plan, spec) -> dict:
+        """Run a :class:`jaxreorient.planning.Plan` (joint waypoints, phases, the grasp frame it uses)
+        and report ``{"ok": bool, "reason": str | None, ...}``; ``ok`` is False when the object was lost."""
+        ...
+
     def object_pose(self) -> np.ndarray:
-        """(4, 4) ground-truth ``T_world_obj``; only tests and metrics may call it."""
+        """(4, 4) ground-truth ``T_world_obj``; only tests and metrics may call it (a real robot
+        without ground truth simply leaves it out)."""
         ...

@@ -35,7 +35,6 @@ def test_rpy_to_matrix_matches_scipy(seed, shape):
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_matrix_to_rpy_matches_scipy_away_from_lock(seed):
-    rng = np.random.default_rng(seed)
     R = Rotation.random(500, random_state=seed).as_matrix()
     ours = np.asarray(G.matrix_to_rpy(R))
     theirs = Rotation.from_matrix(R).as_euler("ZYX")[:, ::-1]
@@ -43,7 +42,6 @@ def test_matrix_to_rpy_matches_scipy_away_from_lock(seed):
     diff = np.angle(np.exp(1j * (ours - theirs)))
     assert np.abs(diff[keep]).max() < 1e-9
     np.testing.assert_allclose(np.asarray(G.rpy_to_matrix(ours)), R, atol=1e-12)
-    del rng
 
 
 @pytest.mark.parametrize("pitch", [np.pi / 2, -np.pi / 2])
