@@ -220,11 +220,32 @@ def run_episode(
 
 
 def _plan_step(arm, spec, T_world_obj_est, R_CE, R_CN, T_world_cam, key, config: EpisodeConfig, T_world_base, q_home):
-    """Algorithm 1 towards the nominal; for the support-face goal, towards each allowed heading."""
-    yaws = (0.0,) if config.goal == Goal.NOMINAL else config.support_face_yaws_deg
+    """Algorithm 1 towards the nominal; for the support-face goal, towards each allowed heading.
+
+    For the nominal goal, when no plan towards the nominal exists and the object is off its support
+    face, the support-face search runs as a fallback: stand the object up at any heading first, then
+    later steps turn it to the nominal about the table normal."""
+    if config.goal == Goal.SUPPORT_FACE:
+        return _plan_towards(arm, spec, T_world_obj_est, R_CE, R_CN, T_world_cam, key, config, T_world_base, q_home,
+                             config.support_face_yaws_deg)
+    result = _plan_towards(arm, spec, T_world_obj_est, R_CE, R_CN, T_world_cam, key, config, T_world_base, q_home, (0.0,))
+    off_face = _goal_error(T_world_obj_est[:3, :3], spec, Goal.SUPPORT_FACE) >= np.degrees(config.success_tol_rad)
+    if result.plan is None and off_face:
+        fallback = _plan_towards(arm, spec, T_world_obj_est, R_CE, R_CN, T_world_cam, key,
+                                 dataclasses.replace(config, goal=Goal.SUPPORT_FACE), T_world_base, q_home,
+                                 config.support_face_yaws_deg[1:])
+        if fallback.plan is not None:
+            return fallback
+    return result
+
+
+def _plan_towards(arm, spec, T_world_obj_est, R_CE, R_CN, T_world_cam, key, config: EpisodeConfig, T_world_base, q_home,
+                  yaws_deg):
+    """Run Algorithm 1 towards the nominal turned by each yaw; for the support-face goal, return the first
+    plan that stands the object on its support face, else the first plan found (else the first result)."""
     R_world_cam = T_world_cam[:3, :3]
     first = None
-    for yaw in yaws:
+    for yaw in yaws_deg:
         c, s = np.cos(np.deg2rad(yaw)), np.sin(np.deg2rad(yaw))
         Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
         R_CN_yaw = R_world_cam.T @ Rz @ R_world_cam @ R_CN  # the nominal turned about the table normal
@@ -232,7 +253,7 @@ def _plan_step(arm, spec, T_world_obj_est, R_CE, R_CN, T_world_cam, key, config:
         result = plan_reorientation(arm, spec, T_world_obj_est, np.asarray(R_EN), key, config.planner,
                                     T_world_base=T_world_base, q_start=q_home)
         if first is None or (first.plan is None and result.plan is not None):
-            first = result if first is None or result.plan is not None else first
+            first = result
         if result.plan is not None and config.goal == Goal.SUPPORT_FACE:
             if _goal_error(result.plan.T_world_obj_final[:3, :3], spec, config.goal) < np.degrees(config.success_tol_rad):
                 return result
