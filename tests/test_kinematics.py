@@ -385,8 +385,8 @@ def arm6_ik(arms):
     cot[-1] = 1.0  # a gradient through a NaN target must come back zero, not NaN
 
     # A non-redundant arm has a few isolated solutions (not a manifold), so fewer random seeds
-    # start in a basin: use twice the default number.
-    config = IKConfig(num_seeds=32)
+    # start in a basin and they take longer: twice the default seeds and iterations.
+    config = IKConfig(num_seeds=32, max_iters=32)
 
     def solve(T):
         result = arm.ik(T, jax.random.key(2), config)
