@@ -220,7 +220,11 @@ def main(argv: list[str] | None = None) -> int:
     if getattr(args, "size", 1) <= 0:
         raise SystemExit(f"jaxreorient: --size must be positive, got {args.size}")
     enable_compilation_cache()
-    return int(args.func(args) or 0)
+    try:
+        return int(args.func(args) or 0)
+    except ValueError as e:  # bad input found by the library: say what, without a traceback
+        print(f"jaxreorient {args.command}: error: {e}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -117,3 +117,25 @@ def test_object_that_slips_and_falls_ends_the_episode_cleanly(drill_db, arm):
         assert not world.data.eq_active.any()
         np.testing.assert_allclose(world.arm_q(), PANDA_HOME, atol=1e-9)
         np.testing.assert_allclose(world.object_pose(), world.spec.T_world_obj_nominal, atol=1e-9)
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["table1", "--objects", "spoon", "--trials", "1"], "unknown Table I object 'spoon'"),
+        (["plan", "drill", "--rpy-deg", "1,2"], "expects 3 comma-separated"),
+        (["plan", "drill", "--rpy-deg", "0,0,30", "--halving", "1.5"], "--halving must lie in"),
+        (["demo", "--size", "0"], "--size must be positive"),
+    ],
+)
+def test_command_line_refuses_bad_input_with_a_message(argv, message, capsys):
+    from sim.cli import main
+
+    try:
+        rc = main(argv)
+    except SystemExit as e:
+        rc = e.code if isinstance(e.code, int) else 1
+        err = str(e.code)
+    else:
+        err = capsys.readouterr().err
+    assert rc != 0 and message in err
