@@ -129,9 +129,9 @@ class Arm:
     T_joint_ee: jax.Array
     is_slide: jax.Array
     q_limits: jax.Array
-    joint_names: tuple[str, ...] = dataclasses.field(metadata=dict(static=True))
-    base_body: str = dataclasses.field(metadata=dict(static=True))
-    ee_site: str = dataclasses.field(metadata=dict(static=True))
+    joint_names: tuple[str, ...] = dataclasses.field(metadata={"static": True})
+    base_body: str = dataclasses.field(metadata={"static": True})
+    ee_site: str = dataclasses.field(metadata={"static": True})
 
     @property
     def num_joints(self) -> int:
@@ -289,7 +289,7 @@ class Arm:
         """
         config = IKConfig() if config is None else config
         if not isinstance(config, IKConfig):
-            raise ValueError(f"config must be an IKConfig, got {type(config).__name__}")
+            raise TypeError(f"config must be an IKConfig, got {type(config).__name__}")
         config.validate()
         T = jnp.asarray(T_base_target)
         if T.ndim < 2 or T.shape[-2:] != (4, 4):
@@ -322,9 +322,9 @@ class Arm:
 class IKConfig:
     """Settings of :meth:`Arm.ik`. Sizes are static (changing them recompiles); the rest are traced."""
 
-    num_seeds: int = dataclasses.field(default=16, metadata=dict(static=True))
+    num_seeds: int = dataclasses.field(default=16, metadata={"static": True})
     """Random seeds per target (``q_init``, when given, is one more)."""
-    max_iters: int = dataclasses.field(default=16, metadata=dict(static=True))
+    max_iters: int = dataclasses.field(default=16, metadata={"static": True})
     """Most Levenberg-Marquardt iterations per seed; a target stops early once a seed has converged."""
     damping: float = 0.3
     """Initial Levenberg-Marquardt damping, m^2 (added to the diagonal of the normal equations;
@@ -583,7 +583,7 @@ def _solve_target(arm: Arm, T_target, seeds, config: IKConfig):
         e_try, J_try = _residual(arm, q_try, R_t, p_t)
         cost_try = jnp.sum(w * e_try * e_try)
         accept = cost_try < cost  # never NaN: the target and q_try are finite
-        pick = lambda a, b: jnp.where(accept, a, b)  # noqa: E731
+        pick = lambda a, b: jnp.where(accept, a, b)
         q, e, J, cost = pick(q_try, q), pick(e_try, e), pick(J_try, J), pick(cost_try, cost)
         lam = jnp.clip(jnp.where(accept, lam / config.damping_factor, lam * config.damping_factor), 1e-7, 1e6)
         done = below(e, polish)

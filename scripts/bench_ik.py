@@ -61,9 +61,9 @@ def main() -> None:
 
     import jax
     import mujoco
-    import torch
     import pytorch_kinematics as pk
     import pytorch_kinematics.mjcf
+    import torch
 
     from jaxreorient._jax_setup import enable_compilation_cache
     from jaxreorient.kinematics import Arm, IKConfig
@@ -171,14 +171,14 @@ def main() -> None:
         t0 = time.perf_counter()
         jax.block_until_ready(arm.ik(T_j, key, config))  # compile
         first = time.perf_counter() - t0
-        t_ours, n_ours, res = timed(lambda: jax.block_until_ready(arm.ik(T_j, key, config)), args.repeats)
+        t_ours, n_ours, res = timed(lambda T=T_j: jax.block_until_ready(arm.ik(T, key, config)), args.repeats)
         ok_ours = success(np.asarray(res.q), T_np)
 
         T_t = torch.tensor(T_np, dtype=torch.float32, device=tdev)
         if not pk_warm or gpu:  # CUDA context / kernels; on the CPU warming once is enough
             pk_solve(T_t[: 1 if not gpu else B])
             pk_warm = True
-        t_pk, n_pk, q_pk = timed(lambda: pk_solve(T_t), args.repeats)
+        t_pk, n_pk, q_pk = timed(lambda T=T_t: pk_solve(T), args.repeats)
         ok_pk = success(q_pk.cpu().numpy(), T_np)
         row = {"batch": B, "ours_ms": 1e3 * t_ours, "ours_runs": n_ours, "ours_success": float(ok_ours.mean()),
                "ours_first_call_s": first, "ours_reported_ok": float(np.mean(np.asarray(res.ok))),

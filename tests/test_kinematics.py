@@ -7,14 +7,14 @@ arm's reverse-mode derivative.
 
 from __future__ import annotations
 
+import jax
+import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
-import torch
-import jax
-import jax.numpy as jnp
 import pytorch_kinematics as pk
-import pytorch_kinematics.mjcf  # noqa: F401  (pk.mjcf)
+import pytorch_kinematics.mjcf  # makes pk.mjcf available
+import torch
 from scipy.spatial.transform import Rotation
 
 from jaxreorient import geometry
@@ -394,8 +394,8 @@ def arm6_ik(arms):
 
     _, vjp, result = jax.vjp(solve, jnp.asarray(T_all), has_aux=True)
     (grad_T,) = vjp(jnp.asarray(cot))
-    return dict(T=T_all, grad_T=np.asarray(grad_T), cot=cot, twists=twists, n_rand=n_rand, k=k,
-                result=jax.tree.map(np.asarray, result))
+    return {"T": T_all, "grad_T": np.asarray(grad_T), "cot": cot, "twists": twists, "n_rand": n_rand, "k": k,
+            "result": jax.tree.map(np.asarray, result)}
 
 
 def test_ik_second_arm_solves_random_targets(arms, arm6_ik):
