@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["ObjectSpec", "FORMAT_VERSION"]
+__all__ = ["ObjectSpec", "FORMAT_VERSION", "check_rigid"]
 
 FORMAT_VERSION = 1
 
@@ -38,15 +38,18 @@ _BOX_TRIANGLES = np.array(
 )
 
 
-def _check_rigid(name: str, T: np.ndarray) -> np.ndarray:
+def check_rigid(T: np.ndarray, name: str = "T") -> np.ndarray:
+    """``T`` as a float64 (4, 4) rigid transform, or a ValueError naming ``name`` and what is wrong
+    (shape, NaN/inf, a rotation that is not orthonormal with det +1, the last row)."""
     T = np.asarray(T, dtype=np.float64)
     if T.shape != (4, 4):
         raise ValueError(f"{name} must have shape (4, 4), got {T.shape}")
     if not np.all(np.isfinite(T)):
-        raise ValueError(f"{name} contains NaN or inf: {T.tolist()}")
+        raise ValueError(f"{name} contains NaN or inf: {np.array2string(T, precision=4)}")
     R = T[:3, :3]
-    if np.abs(R.T @ R - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0:
-        raise ValueError(f"{name} rotation is not a proper orthonormal matrix: {R.tolist()}")
+    err = np.abs(R.T @ R - np.eye(3)).max()
+    if err > 1e-6 or np.linalg.det(R) <= 0:
+        raise ValueError(f"{name} rotation is not orthonormal with det +1 (error {err:.2e}): {R.tolist()}")
     if np.abs(T[3] - [0, 0, 0, 1]).max() > 0:
         raise ValueError(f"{name} last row must be [0, 0, 0, 1], got {T[3].tolist()}")
     return T
@@ -99,9 +102,9 @@ class ObjectSpec:
         if size.shape != (3,) or not np.all(np.isfinite(size)) or np.any(size <= 0):
             raise ValueError(f"bbox_size must be 3 positive finite lengths, got {self.bbox_size!r}")
         object.__setattr__(self, "bbox_size", size)
-        object.__setattr__(self, "T_obj_grasp", _check_rigid("T_obj_grasp", self.T_obj_grasp))
+        object.__setattr__(self, "T_obj_grasp", check_rigid(self.T_obj_grasp, "T_obj_grasp"))
         object.__setattr__(
-            self, "T_world_obj_nominal", _check_rigid("T_world_obj_nominal", self.T_world_obj_nominal)
+            self, "T_world_obj_nominal", check_rigid(self.T_world_obj_nominal, "T_world_obj_nominal")
         )
         axes = np.asarray(self.standing_axes_obj, dtype=np.float64)
         if axes.ndim != 2 or axes.shape[1] != 3 or axes.shape[0] == 0:

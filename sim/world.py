@@ -16,6 +16,7 @@ if sys.platform.startswith("linux"):
 import mujoco
 import numpy as np
 
+from jaxreorient.spec import check_rigid
 from jaxreorient.world import Frame
 from sim import arm as arm_mod
 from sim.camera import T_world_cvcam_from_mujoco, intrinsics_from_fovy
@@ -25,21 +26,6 @@ from sim.scene import CAMERA_NAME, OBJECT_BODY, TABLE_CENTRE_XY, TABLE_HALF_EXTE
 __all__ = ["SimWorld", "CameraConfig"]
 
 BELOW_TABLE_TOL = 1e-3  # metres a pose may reach below the table top (contact penetration)
-
-
-def _check_pose(T: np.ndarray, name: str = "T_world_obj") -> np.ndarray:
-    T = np.asarray(T, dtype=np.float64)
-    if T.shape != (4, 4):
-        raise ValueError(f"{name} must have shape (4, 4), got {T.shape}")
-    if not np.all(np.isfinite(T)):
-        raise ValueError(f"{name} contains NaN or inf: {np.array2string(T, precision=4)}")
-    R = T[:3, :3]
-    err = np.abs(R.T @ R - np.eye(3)).max()
-    if err > 1e-6 or np.linalg.det(R) <= 0:
-        raise ValueError(f"{name} rotation is not orthonormal with det +1 (error {err:.2e}): {R.tolist()}")
-    if np.abs(T[3] - [0, 0, 0, 1]).max() > 0:
-        raise ValueError(f"{name} last row must be [0, 0, 0, 1], got {T[3].tolist()}")
-    return T
 
 
 def _quat_wxyz_from_matrix(R: np.ndarray) -> np.ndarray:
@@ -123,7 +109,7 @@ class SimWorld:
 
     def validate_object_pose(self, T_world_obj: np.ndarray) -> np.ndarray:
         """Check a requested object pose: rigid, finite, on the table, not below its top."""
-        T = _check_pose(T_world_obj)
+        T = check_rigid(T_world_obj, "T_world_obj")
         corners_world = self.spec.bbox_corners_obj() @ T[:3, :3].T + T[:3, 3]
         lowest = corners_world[:, 2].min()
         if lowest < -BELOW_TABLE_TOL:
