@@ -262,13 +262,11 @@ def _score_placements(check: StabilityCheck, spec: ObjectSpec, T_world_obj: np.n
     up = np.einsum("bj,mj->bm", T_world_obj[:, 2, :3], spec.standing_axes_obj)  # (B, M) z of each S axis
     expected = np.argmax(up, axis=1)
     k_stab = jax.random.fold_in(key, _STABILITY_STREAM)
-    out = np.empty(len(T_world_obj))
-    for b in range(len(T_world_obj)):
-        placements = stability.Placements.from_spec(spec, T_world_obj[b : b + 1], expected[b : b + 1])
-        res = stability.score(check.model_xml, placements, jax.random.fold_in(k_stab, int(pose_ids[b])),
-                              check.config, check.backend, body=check.body)
-        out[b] = float(res.fraction[0])
-    return out
+    # One key per pose id and one call per chunk: a pose's samples depend only on its own key.
+    keys = jax.vmap(lambda i: jax.random.fold_in(k_stab, i))(jnp.asarray(pose_ids, jnp.uint32))
+    placements = stability.Placements.from_spec(spec, T_world_obj, expected)
+    res = stability.score(check.model_xml, placements, keys, check.config, check.backend, body=check.body)
+    return np.asarray(res.fraction, np.float64)
 
 
 # ------------------------------------------------------------------------------------------------

@@ -473,9 +473,20 @@ def _release_batch(z, T_world_obj, grasp_axis_obj, noise, geo):
 def _standard_draws(key: jax.Array, B: int, K: int) -> np.ndarray:
     """(B, K, 11) standard draws for :func:`_release_one`, from numpy's PCG64 seeded with the
     key's data: same key, same draws, on every backend. Drawn on the host because a jitted
-    threefry draw costs seconds of compile per batch shape on a CPU."""
-    rng = np.random.default_rng(np.asarray(jax.random.key_data(key), dtype=np.uint64).ravel())
-    return np.concatenate([rng.standard_normal((B, K, 10)), rng.random((B, K, 1))], axis=-1)
+    threefry draw costs seconds of compile per batch shape on a CPU.
+
+    ``key`` is one key () for the whole batch, or one key per placement (B,): then each row's
+    draws depend only on its own key, so a placement scores the same in any batch."""
+    data = np.asarray(jax.random.key_data(key), dtype=np.uint64)
+    if key.shape == ():
+        rng = np.random.default_rng(data.ravel())
+        return np.concatenate([rng.standard_normal((B, K, 10)), rng.random((B, K, 1))], axis=-1)
+    out = np.empty((B, K, 11))
+    for b in range(B):
+        rng = np.random.default_rng(data[b].ravel())
+        out[b, :, :10] = rng.standard_normal((K, 10))
+        out[b, :, 10:] = rng.random((K, 1))
+    return out
 
 
 # ---- labelling (one sample) ---------------------------------------------------------------------
@@ -722,7 +733,16 @@ def _run_mujoco(m, qpos: np.ndarray, qvel: np.ndarray, config: StabilityConfig):
 
 
 # ---- public entry -------------------------------------------------------------------------------
-def _as_key(key_or_seed: Any) -> jax.Array:
+def _as_key(key_or_seed: Any, B: int | None = None) -> jax.Array:
+    """One ``jax.random`` key (), or with ``B`` also a batch of B typed keys (B,) (one per placement)."""
+    if B is not None and isinstance(key_or_seed, jax.Array) and key_or_seed.ndim == 1:
+        if not jnp.issubdtype(key_or_seed.dtype, jax.dtypes.prng_key):
+            raise ValueError(f"a batch of keys must be typed jax.random keys of shape ({B},), "
+                             f"got dtype {key_or_seed.dtype}")
+        if key_or_seed.shape != (B,):
+            raise ValueError(f"a batch of keys must have one key per placement, shape ({B},); "
+                             f"got {key_or_seed.shape}")
+        return key_or_seed
     if isinstance(key_or_seed, (bool, np.bool_)):
         raise ValueError(f"key_or_seed must be an int seed or a jax.random key, got {key_or_seed!r}")
     if isinstance(key_or_seed, (int, np.integer)):
@@ -795,6 +815,8 @@ def score(model_xml_or_mjmodel: Any, placements: Placements, key_or_seed: Any,
       placements: :class:`Placements`: ``T_world_obj`` (B, 4, 4), ``expected_condition`` (B,),
         ``standing_axes_obj`` (M, 3), ``grasp_axis_obj`` (3,).
       key_or_seed: int seed or a ``jax.random`` key; same key, same release samples on both backends.
+        Or B typed keys (B,), one per placement: a placement's samples then depend only on its key,
+        so its score does not depend on which other placements share the call.
       config: :class:`StabilityConfig` (default: ``StabilityConfig()``).
       backend: ``"mjx"``, ``"mujoco"`` or None (:func:`default_backend`).
       body: name of the object's body in the model.
@@ -813,11 +835,11 @@ def score(model_xml_or_mjmodel: Any, placements: Placements, key_or_seed: Any,
     backend = default_backend() if backend is None else backend
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; choose one of {BACKENDS}")
-    key = _as_key(key_or_seed)
     m, geo_np, reach = _load_model(model_xml_or_mjmodel, body, config)
     geo = jax.tree_util.tree_map(jnp.asarray, geo_np)
     T, cond, axes, grasp_axis = _check_placements(placements, geo, config.seat_tol_m)
     B, K = T.shape[0], config.samples
+    key = _as_key(key_or_seed, B)
 
     # The small jitted kernels see B padded to a bucket (fewer compiled shapes); rows >= B are dropped.
     qpos, qvel, T_release, energy_height = (np.asarray(a)[:B] for a in jax.device_get(_release_batch(

@@ -33,6 +33,9 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--x64", action="store_true", help="float64 (default: JAX's float32)")
+    ap.add_argument("--stability", choices=["none", "mjx", "mujoco", "auto"], default="none",
+                    help="score each first plan's placement by physics (auto: the platform's default backend)")
+    ap.add_argument("--stability-samples", type=int, default=4, help="K release samples per placement")
     ap.add_argument("--json", default=None, help="write the numbers as JSON here")
     args = ap.parse_args()
     args.sequential = args.poses if args.sequential is None else args.sequential
@@ -57,12 +60,21 @@ def main() -> int:
 
     enable_compilation_cache()
     arm, spec, config = default_arm(), make_object(args.object).spec, PlannerConfig()
+    check = None
+    if args.stability != "none":
+        from jaxreorient.evaluate import StabilityCheck
+        from jaxreorient.stability import StabilityConfig
+        from sim.stability_model import STABILITY_BODY, stability_mjcf
+
+        check = StabilityCheck(model_xml=stability_mjcf(args.object), body=STABILITY_BODY,
+                               config=StabilityConfig(samples=args.stability_samples),
+                               backend=None if args.stability == "auto" else args.stability)
     _, _, T = start_poses(spec, args.poses, args.seed)
     key = jax.random.key(args.seed)
 
     def batch():
         return evaluate_poses(arm, spec, T, config, key, chunk_size=args.chunk, max_steps=args.max_steps,
-                              q_start=PANDA_HOME)
+                              q_start=PANDA_HOME, stability=check)
 
     t0 = time.perf_counter()
     res = batch()  # compiles
@@ -80,6 +92,8 @@ def main() -> int:
         "poses": args.poses, "chunk": args.chunk, "max_steps": args.max_steps,
         "first_run_s_with_compile": first_s, "batch_s": batch_s, "poses_per_s": args.poses / batch_s,
         "success_rate": float(res.success.mean()), "mean_steps": float(res.steps.mean()),
+        "stability": args.stability, "stability_samples": args.stability_samples if check else None,
+        "mean_stable_fraction": float(res.stable_fraction[res.stable_fraction >= 0].mean()) if check else None,
         "load_average_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
     }
 

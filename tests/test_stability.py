@@ -129,6 +129,25 @@ def test_same_key_same_result():
     assert not np.array_equal(a.T_world_obj_release, c.T_world_obj_release)
 
 
+@pytest.mark.parametrize("seed", SEEDS)
+def test_per_placement_keys_score_independently_of_the_batch(seed):
+    # One key per placement: each placement scores as it does alone with its key, so callers that
+    # chunk their placements (evaluate_poses) get results that do not depend on the chunking.
+    spec = make_object("drill").spec
+    T = [spec.resting_pose(0), _seated(spec, _rot("x", 40.0) @ spec.resting_rotation(0)),
+         _seated(spec, _rot("y", 20.0) @ spec.resting_rotation(0))]
+    keys = jax.random.split(jax.random.key(seed), len(T))
+    batch = _score("drill", T, [0, 0, 0], keys)
+    for b in range(len(T)):
+        alone = _score("drill", T[b : b + 1], [0], keys[b : b + 1])
+        np.testing.assert_array_equal(alone.T_world_obj_release[0], batch.T_world_obj_release[b])
+        np.testing.assert_allclose(alone.T_world_obj_final[0], batch.T_world_obj_final[b], atol=1e-9)
+        np.testing.assert_array_equal(alone.stable[0], batch.stable[b])
+    # Different keys, different samples.
+    other = _score("drill", T, [0, 0, 0], jax.random.split(jax.random.key(seed + 100), len(T)))
+    assert not np.any(np.all(other.T_world_obj_release == batch.T_world_obj_release, axis=(-2, -1)))
+
+
 def test_noise_model_is_used():
     spec = make_object("hammer").spec
     quiet = dataclasses.replace(CFG, noise=st.ReleaseNoise(0.0, 0.0, 0.0, 0.0, 0.0))
@@ -287,6 +306,8 @@ def _bad_cases():
         ("noise", dict(config=st.StabilityConfig(noise=st.ReleaseNoise(tilt_std_rad=float("nan")))), "tilt_std_rad"),
         ("backend", dict(backend="warp"), "unknown backend 'warp'"),
         ("key", dict(key_or_seed=1.5), "key_or_seed"),
+        ("keys_count", dict(key_or_seed=jax.random.split(jax.random.key(0), 3)), r"one key per placement, shape \(1,\)"),
+        ("keys_raw", dict(key_or_seed=np.zeros((1, 2), np.uint32)), "key_or_seed"),
         ("body", dict(body="box"), "no body named 'box'"),
         ("no_plane", dict(model=xml.replace('type="plane" size="0 0 0.05"', 'type="box" size="1 1 0.05"')), "plane"),
         ("xml", dict(model="<mujoco><bad"), "could not compile"),
