@@ -439,6 +439,21 @@ def _geodesic_np(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:
     return np.arctan2(0.5 * np.linalg.norm(v, axis=-1), cos)
 
 
+def _rigid_np(T: np.ndarray) -> np.ndarray:
+    """(..., 4, 4) with the rotation block replaced by its nearest rotation (SVD, float64).
+
+    The planner's predicted poses come back in the device dtype (float32, and on GPUs through
+    reduced-precision matmuls by default); re-projecting them before they seed the next step keeps
+    the rounding from compounding over steps into poses that are no longer rigid."""
+    T = np.array(T, np.float64)
+    U, _, Vt = np.linalg.svd(T[..., :3, :3])
+    d = np.where(np.linalg.det(U @ Vt) < 0, -1.0, 1.0)
+    U[..., :, 2] *= d[..., None]
+    T[..., :3, :3] = U @ Vt
+    T[..., 3, :] = (0.0, 0.0, 0.0, 1.0)
+    return T
+
+
 def _lowest_z(T_world_obj: np.ndarray, corners_obj: np.ndarray) -> np.ndarray:
     """(P, 4, 4) -> (P,) world height of the lowest bounding-box corner, metres."""
     return np.min(np.einsum("pj,cj->pc", T_world_obj[:, 2, :3], corners_obj), axis=1) + T_world_obj[:, 2, 3]
@@ -552,7 +567,7 @@ class _Evaluator:
             T_final, angle = _select(table.T_world_obj, table.angle, T0, found, level, axis, place=self.place)
             found = np.asarray(found)
             res = {"found": found, "level": np.asarray(level, np.int32), "axis": np.asarray(axis, np.int32),
-                   "angle": np.asarray(angle, np.float64), "T_final": np.asarray(T_final, np.float64),
+                   "angle": np.asarray(angle, np.float64), "T_final": _rigid_np(T_final),
                    "grasp_index": np.where(found, g, -1).astype(np.int32)}
             if not out:
                 out = res | {"A": np.asarray(A, np.float64), "failure": np.asarray(table.failure, np.int32)}
@@ -574,7 +589,7 @@ class _Evaluator:
         world motion planned for the seen one and releases it at the planned height."""
         if self.error_model is None:
             return T_pred  # seen == true: the prediction is the outcome
-        T_next = T_pred @ np.linalg.inv(T_seen) @ T_true
+        T_next = _rigid_np(T_pred @ np.linalg.inv(T_seen) @ T_true)
         T_next[:, 2, 3] += _lowest_z(T_pred, self.corners_obj) - _lowest_z(T_next, self.corners_obj)
         return T_next
 
