@@ -547,10 +547,12 @@ class _Evaluator:
         """Algorithm 1 for a chunk (C, 4, 4) of seen poses, grasp by grasp as
         :func:`~jaxreorient.planning.plan_reorientation_batch`: G_f first, then the alternatives
         around the handle for the poses still without a plan (stopping once every active one has one)."""
-        if self.sharding is None:
-            with jax.default_device(self.devices[0]):
-                return self._plan_on_devices(T_seen, pose_ids, step, active)
-        return self._plan_on_devices(T_seen, pose_ids, step, active)
+        # Full float32 matmuls: GPUs otherwise may use TF32 (about 1e-3 relative, millimetres of FK error).
+        with jax.default_matmul_precision("highest"):
+            if self.sharding is None:
+                with jax.default_device(self.devices[0]):
+                    return self._plan_on_devices(T_seen, pose_ids, step, active)
+            return self._plan_on_devices(T_seen, pose_ids, step, active)
 
     def _plan_on_devices(self, T_seen, pose_ids, step, active) -> dict[str, np.ndarray]:
         R_EN = np.swapaxes(T_seen[:, :3, :3], -1, -2) @ self.R_nominal
