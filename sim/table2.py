@@ -4,6 +4,12 @@ Case 1: the object stands on its support face at a random yaw; done when within 
 nominal pose. Case 2: the object lies in another resting pose of S (a random one, at a random yaw);
 done when it stands on its support face again (within 5 degrees). Objects whose S holds only the
 support face have no Case 2 start (n/a), as the clothes stand has no Case 1 in the paper.
+
+Success is the paper's: the object *ends* within 5 degrees of the goal, judged by the ground truth
+(as the experimenters judged the real objects), whatever the loop believed. Beside it, per object:
+``done_by_estimate`` (the loop itself ended with "done") and the two ways the two disagree,
+``success_not_done`` (at the goal, but the estimate did not recognise it) and ``done_not_success``
+(a false "done"), so that the loop's belief can be checked against the truth.
 """
 
 from __future__ import annotations
@@ -22,7 +28,7 @@ from sim.objects import OBJECT_NAMES
 from sim.scene import CameraConfig
 from sim.world import SimWorld
 
-__all__ = ["PAPER_TABLE2", "run_table2", "format_table2"]
+__all__ = ["PAPER_TABLE2", "format_table2", "run_table2", "summarise_object"]
 
 PAPER_TABLE2 = {  # success rate in % over 10 trials (None: not run in the paper)
     "juice_box": (60, 40), "chair": (60, 40), "clothes_stand": (None, 80), "drill": (80, 40), "hammer": (80, 40),
@@ -40,6 +46,29 @@ def _start(spec, case: int, rng: np.random.Generator):
     return spec.resting_pose(m, yaw=yaw)
 
 
+def summarise_object(results) -> dict:
+    """Per-object numbers of a list of :class:`jaxreorient.loop.EpisodeResult`: success rate (truth),
+    the rate the loop ended "done", the counts where the two disagree, the final outcomes and how
+    many executed plans were of each kind (:data:`jaxreorient.loop.PLAN_KINDS`)."""
+    results = list(results)
+    if not results:
+        raise ValueError("summarise_object needs at least one episode result")
+    n = len(results)
+    ok = np.array([bool(r.success) for r in results])
+    done = np.array([bool(r.done_by_estimate) for r in results])
+    outcomes: dict[str, int] = {}
+    kinds: dict[str, int] = {}
+    for r in results:
+        outcomes[r.steps[-1].outcome] = outcomes.get(r.steps[-1].outcome, 0) + 1
+        for s in r.steps:
+            if s.plan is not None:
+                kinds[s.plan.get("kind", "?")] = kinds.get(s.plan.get("kind", "?"), 0) + 1
+    return {"success": float(ok.mean()), "done_by_estimate": float(done.mean()),
+            "success_not_done": int((ok & ~done).sum()), "done_not_success": int((done & ~ok).sum()),
+            "mean_regrasps": float(np.mean([r.num_regrasps for r in results])), "trials": n,
+            "final_outcomes": outcomes, "plan_kinds": kinds}
+
+
 def run_table2(objects=OBJECT_NAMES, trials: int = 50, size: int = 640, yaw_step_deg: float = 10.0,
                max_steps: int = 6, seed: int = 0, json_out: str | None = None, progress: bool = True) -> dict:
     if trials < 1:
@@ -52,7 +81,7 @@ def run_table2(objects=OBJECT_NAMES, trials: int = 50, size: int = 640, yaw_step
     out = {"settings": {"trials": trials, "size_px": size, "yaw_step_deg": yaw_step_deg, "max_steps": max_steps,
                         "seed": seed}, "paper": PAPER_TABLE2}
     for case in (1, 2):
-        per_object, est_ms, plan_ms, steps_all, outcomes = {}, [], [], [], {}
+        per_object, est_ms, plan_ms, steps_all, outcomes, detail = {}, [], [], [], {}, {}
         for name in objects:
             db = get_database(name, camera, yaw_step_deg=yaw_step_deg, progress=progress)
             with SimWorld(name, camera=camera, seed=seed) as world:
@@ -63,23 +92,22 @@ def run_table2(objects=OBJECT_NAMES, trials: int = 50, size: int = 640, yaw_step
                 estimator = PoseEstimator(db)
                 goal = Goal.NOMINAL if case == 1 else Goal.SUPPORT_FACE
                 rng = np.random.default_rng([seed, case, OBJECT_NAMES.index(name)])
-                wins, steps = 0, []
+                results = []
                 for k in tqdm(range(trials), desc=f"case {case} {name}", disable=not progress, leave=False):
                     world.reset(_start(spec, case, rng))
                     world.settle()
                     res = run_episode(world, estimator, arm, spec,
                                       EpisodeConfig(goal=goal, max_steps=max_steps, seed=int(rng.integers(1 << 30))),
                                       q_home=PANDA_HOME)
-                    wins += int(res.success)
-                    steps.append(res.num_regrasps)
-                    outcomes.setdefault(name, {}).setdefault(res.steps[-1].outcome, 0)
-                    outcomes[name][res.steps[-1].outcome] += 1
+                    results.append(res)
                     for s in res.steps:
                         est_ms.append(s.timings_ms.get("estimate", np.nan))
                         if "plan" in s.timings_ms:
                             plan_ms.append(s.timings_ms["plan"])
-                per_object[name] = wins / trials
-                steps_all += steps
+                detail[name] = summarise_object(results)
+                per_object[name] = detail[name]["success"]
+                outcomes[name] = detail[name]["final_outcomes"]
+                steps_all += [r.num_regrasps for r in results]
         rates = [v for v in per_object.values() if v is not None]
         # Medians: the first call of each object pays for compiles, which a mean would fold in.
         out[f"case{case}"] = {
@@ -88,7 +116,9 @@ def run_table2(objects=OBJECT_NAMES, trials: int = 50, size: int = 640, yaw_step
             "mean_regrasps": float(np.mean(steps_all)) if steps_all else None,
             "ms_per_step_estimation": float(np.nanmedian(est_ms)) if est_ms else None,
             "ms_per_step_planning": float(np.median(plan_ms)) if plan_ms else None,
+            "ms_per_step_planning_p90": float(np.percentile(plan_ms, 90)) if plan_ms else None,
             "final_outcomes": outcomes,
+            "per_object_detail": detail,
         }
     if json_out:
         Path(json_out).parent.mkdir(parents=True, exist_ok=True)
@@ -114,4 +144,8 @@ def format_table2(res: dict) -> str:
             lines.append(f"{c}: mean re-grasps {r['mean_regrasps']:.2f}; per step (median): estimation "
                          f"{r['ms_per_step_estimation']:.1f} ms, planning {r['ms_per_step_planning'] or float('nan'):.1f} ms "
                          f"(the paper: about 45 ms for both)")
+        for name, d in r.get("per_object_detail", {}).items():
+            if d["success_not_done"] or d["done_not_success"]:
+                lines.append(f"  {name}: loop said done in {100 * d['done_by_estimate']:.0f}%; at the goal but not "
+                             f"recognised {d['success_not_done']}, false done {d['done_not_success']}")
     return "\n".join(lines)

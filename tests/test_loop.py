@@ -8,12 +8,22 @@ import subprocess
 import sys
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
-from jaxreorient.loop import EpisodeConfig, run_episode
-from jaxreorient.perception.estimator import PoseEstimator
-from sim import CameraConfig, SimWorld
+from jaxreorient.loop import (
+    EpisodeConfig,
+    Goal,
+    nearest_condition,
+    run_episode,
+    snap_to_rest,
+    stand_turns,
+)
+from jaxreorient.perception.estimator import EstimateResult, PoseEstimator
+from jaxreorient.perception.ransac import PoseStatus
+from sim import OBJECT_NAMES, CameraConfig, SimWorld, make_object
 from sim.arm import PANDA_HOME
 from sim.experiments import default_arm, get_database, pose_from_nominal
 
@@ -64,11 +74,144 @@ def test_step_limit_is_reported(drill_db, arm):
         assert res.steps[-1].outcome == "step_limit"
 
 
-def test_episode_config_is_validated():
-    with pytest.raises(ValueError, match="goal"):
-        EpisodeConfig(goal="upside_down")
-    with pytest.raises(ValueError, match="max_steps"):
-        EpisodeConfig(max_steps=0)
+@pytest.mark.parametrize("kwargs, match", [
+    ({"goal": "upside_down"}, "goal"),
+    ({"max_steps": 0}, "max_steps"),
+    ({"rest_snap_deg": -1.0}, "rest_snap_deg"),
+    ({"rest_snap_deg": float("nan")}, "rest_snap_deg"),
+    ({"rest_snap_deg": 45.0}, "rest_snap_deg"),
+    ({"reposition_step_deg": 0.5}, "reposition_step_deg"),
+    ({"reposition_step_deg": float("inf")}, "reposition_step_deg"),
+])
+def test_episode_config_is_validated(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        EpisodeConfig(**kwargs)
+
+
+# ---- resting-pose snap and the support-face turns (no physics, no vision) --------------------------
+
+def _tilted_about_centre(spec, T, rotvec):
+    """T turned by the world rotation ``rotvec`` (radians) about the bounding-box centre."""
+    R_d = Rotation.from_rotvec(rotvec).as_matrix()
+    c = T[:3, :3] @ (0.5 * spec.bbox_size) + T[:3, 3]
+    out = np.eye(4)
+    out[:3, :3] = R_d @ T[:3, :3]
+    out[:3, 3] = c - out[:3, :3] @ (0.5 * spec.bbox_size)
+    return out
+
+
+CONDITIONS = [(o, m) for o in OBJECT_NAMES for m in range(len(make_object(o).spec.standing_names))]
+
+
+@pytest.mark.parametrize("name, m", CONDITIONS)
+@pytest.mark.parametrize("tilt_deg, yaw", [(0.0, 0.3), (4.0, -2.0), (12.0, 2.9)])
+def test_snap_undoes_a_tilt_about_a_horizontal_axis(name, m, tilt_deg, yaw):
+    """A resting pose of S tilted about a horizontal axis through its box centre (and lifted a
+    little) snaps back onto exactly that resting pose (:meth:`ObjectSpec.resting_pose`, the reference)."""
+    spec = make_object(name).spec
+    T_rest = spec.resting_pose(m, yaw=yaw)
+    h = np.array([np.cos(yaw + 1.0), np.sin(yaw + 1.0), 0.0])
+    T = _tilted_about_centre(spec, T_rest, np.deg2rad(tilt_deg) * h)
+    T[2, 3] += 0.004
+    m_near, tilt = nearest_condition(spec, T[:3, :3])
+    assert m_near == m and np.degrees(tilt) == pytest.approx(tilt_deg, abs=1e-6)
+    np.testing.assert_allclose(snap_to_rest(spec, T, m), T_rest, atol=1e-9)
+
+
+@pytest.mark.parametrize("call, match", [
+    (lambda s: snap_to_rest(s, s.T_world_obj_nominal, 2), "out of range"),
+    (lambda s: snap_to_rest(s, np.full((4, 4), np.nan), 0), "finite"),
+    (lambda s: snap_to_rest(s, 2.0 * s.T_world_obj_nominal, 0), "not a rotation"),
+    (lambda s: nearest_condition(s, np.eye(4)), r"\(3, 3\)"),
+    (lambda s: stand_turns(s, np.diag([1.0, 1.0, -1.0]), 0.1), "not a rotation"),
+    (lambda s: stand_turns(s, np.eye(3), float("nan")), "tol_rad"),
+])
+def test_pose_helpers_refuse_bad_input(call, match):
+    with pytest.raises(ValueError, match=match):
+        call(make_object("hammer").spec)
+
+
+@pytest.mark.parametrize("name, m", CONDITIONS)
+@pytest.mark.parametrize("yaw", [0.0, 1.3, -2.4])
+def test_stand_turns_stand_the_object_on_its_support_face(name, m, yaw):
+    """Every turn returned ends with the support axis vertical (checked with scipy's rotations);
+    the object already on it needs none; half turns come both ways; pitch stays below 90 degrees."""
+    spec = make_object(name).spec
+    R = spec.resting_rotation(m, yaw=yaw)
+    turns = stand_turns(spec, R, np.deg2rad(5.0))
+    if m == 0:
+        assert turns == []
+        return
+    assert turns, "every condition of S here is one quarter or half turn about some object axis from the support face"
+    for axis, angle in turns:
+        R_final = R @ Rotation.from_rotvec(angle * np.eye(3)[axis]).as_matrix()
+        up = R_final @ spec.standing_axes_obj[0]
+        assert np.degrees(np.arccos(np.clip(up[2], -1, 1))) < 0.1
+        assert axis != 1 or abs(angle) < np.pi / 2
+    half = [a for _, a in turns if abs(a) > np.deg2rad(170)]
+    assert len(half) in (0, 2) and sum(np.sign(half)) == 0
+    assert [abs(a) for _, a in turns] == sorted(abs(a) for _, a in turns)
+
+
+# ---- the loop with an ideal estimator: planning decisions in isolation --------------------------
+
+class _TruthEstimator:
+    """Stands in for the vision: the true pose turned by a fixed error ``R_err`` (object frame)."""
+
+    def __init__(self, world, R_err=None):
+        self.world, self.R_err = world, np.eye(3) if R_err is None else np.asarray(R_err)
+        self.database = type("Db", (), {"R_cam_nominal": world.T_world_cam[:3, :3].T @ world.spec.T_world_obj_nominal[:3, :3]})
+
+    def estimate(self, rgb, K):
+        T = self.world.object_pose()
+        T[:3, :3] = T[:3, :3] @ self.R_err
+        return EstimateResult(T_cam_obj=np.linalg.inv(self.world.T_world_cam) @ T, ok=True, status=PoseStatus.OK,
+                              num_keypoints=0, num_matches=0, num_inliers=0, timings_ms={"total": 0.0})
+
+
+TINY = CameraConfig(width=64, height=64)
+
+
+@pytest.mark.parametrize("snap_deg, done", [(15.0, True), (0.0, False)])
+def test_a_standing_object_with_a_tilted_estimate_is_done_only_with_the_snap(snap_deg, done):
+    """An 8-degree estimation error about a horizontal axis is not a tilt to correct: the object
+    has settled on its support face. With the snap off, the loop believes it tilted."""
+    with SimWorld("chair", camera=TINY) as world:
+        world.reset(world.spec.resting_pose(0, yaw=0.4))
+        est = _TruthEstimator(world, Rotation.from_rotvec(np.deg2rad(8.0) * np.array([1.0, 0.0, 0.0])).as_matrix())
+        res = run_episode(world, est, default_arm(), world.spec,
+                          EpisodeConfig(goal=Goal.SUPPORT_FACE, max_steps=1, rest_snap_deg=snap_deg), q_home=PANDA_HOME)
+        assert res.success  # it stands, whatever the loop believes
+        assert res.done_by_estimate == done
+        assert res.steps[0].goal_err_est_deg == pytest.approx(0.0 if done else 8.0, abs=1e-6)
+        assert (res.steps[0].rest_condition == "upright") == done
+
+
+@pytest.mark.parametrize("goal", [Goal.SUPPORT_FACE, Goal.NOMINAL])
+def test_face_down_hammer_is_turned_then_flipped_when_no_single_regrasp_stands_it(goal):
+    """Look-ahead: from this heading no re-grasp flips the hammer (the arm cannot), so the loop first
+    turns it about the table normal to a heading from which one does, then flips it (Case 2); for
+    the nominal goal it then turns it to the nominal, and never turns it towards the nominal while
+    it still lies face down (that would undo the look-ahead's turns)."""
+    from jaxreorient.loop import _plan_stand
+
+    config = EpisodeConfig(goal=goal, max_steps=5)
+    arm = default_arm()
+    with SimWorld("hammer", camera=TINY, seed=3) as world:
+        world.reset(world.spec.resting_pose(1, yaw=0.0))
+        world.settle()
+        assert _plan_stand(arm, world.spec, world.object_pose(), jax.random.key(0), config, np.eye(4), PANDA_HOME) is None, \
+            "precondition: no single re-grasp stands the hammer up from this pose"
+        res = run_episode(world, _TruthEstimator(world), arm, world.spec, config, q_home=PANDA_HOME)
+        kinds = [s.plan["kind"] for s in res.steps if s.plan]
+        assert res.success and res.done_by_estimate, (res.reason, kinds)
+        # Turns about the normal, then the flip (a "stand", or Algorithm 1's own towards the nominal).
+        plans = [s.plan for s in res.steps if s.plan]
+        n_turns = next(i for i, k in enumerate(kinds) if k != "reposition")
+        assert n_turns >= 1 and all(p["axis"] == "yaw" for p in plans[:n_turns]), plans
+        assert plans[n_turns]["axis"] == "roll" and abs(plans[n_turns]["angle_deg"]) > 175, plans
+        assert kinds[n_turns] in ("stand", "towards_goal") and set(kinds[n_turns + 1:]) <= {"towards_goal"}, kinds
+        assert res.num_regrasps <= (3 if goal == Goal.SUPPORT_FACE else 4)
 
 
 def test_demo_command_writes_log_and_pictures(tmp_path):
@@ -139,3 +282,32 @@ def test_command_line_refuses_bad_input_with_a_message(argv, message, capsys):
     else:
         err = capsys.readouterr().err
     assert rc != 0 and message in err
+
+
+def _result(success: bool, outcome: str, kinds=("stand",)):
+    from jaxreorient.loop import EpisodeResult, StepRecord
+
+    def rec(i, out, kind):
+        return StepRecord(step=i, t_s=0.0, found=True, status="OK", T_world_obj_est=None, T_world_obj_true=None,
+                          est_err_deg=None, goal_err_est_deg=None, goal_err_true_deg=None, A_deg=None,
+                          plan=None if kind is None else {"kind": kind}, outcome=out, reason=None, timings_ms={})
+
+    steps = [rec(i, "executed", k) for i, k in enumerate(kinds)] + [rec(len(kinds), outcome, None)]
+    return EpisodeResult(success=success, reason="", steps=steps, final_goal_err_deg=None)
+
+
+@pytest.mark.parametrize("episodes, expected", [
+    ([(True, "done"), (True, "done")], {"success": 1.0, "done_by_estimate": 1.0, "success_not_done": 0, "done_not_success": 0}),
+    # At the goal but the loop gave up (the old chair rows), and a false "done".
+    ([(True, "no_plan"), (False, "done"), (False, "step_limit"), (True, "done")],
+     {"success": 0.5, "done_by_estimate": 0.5, "success_not_done": 1, "done_not_success": 1}),
+])
+def test_table2_summary_separates_truth_from_the_loops_belief(episodes, expected):
+    from sim.table2 import summarise_object
+
+    out = summarise_object([_result(s, o) for s, o in episodes])
+    assert {k: out[k] for k in expected} == expected
+    assert sum(out["final_outcomes"].values()) == len(episodes) == out["trials"]
+    assert out["plan_kinds"] == {"stand": len(episodes)} and out["mean_regrasps"] == 1.0
+    with pytest.raises(ValueError, match="at least one"):
+        summarise_object([])
