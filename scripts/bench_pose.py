@@ -1,9 +1,15 @@
 """Pose estimation speed, ours beside OpenCV in one process.
 
-    python scripts/bench_pose.py [--object drill] [--size 1024] [--frames 10] [--batches 1,64,1024] [--json OUT]
+    python scripts/bench_pose.py [--object drill] [--size 1024] [--frames 10] [--batches 1,64,1024]
+                                 [--one-core] [--baseline] [--json OUT]
 
 (a) Per frame on rendered images: ORB + matching + our jitted RANSAC-EPnP, against ORB + the same
     matching + ``cv2.solvePnPRansac`` (EPnP, 1000 iterations, 2.5 px, 0.95), both single-threaded.
+    Stage times (ORB, matching, RANSAC) are medians over the frames. ``--baseline`` also times, in
+    the same process on the same frames, the estimator as it was before the ROI crop, the JAX
+    matcher, the second attempt and the LM refinement (``EstimatorConfig(matcher="opencv",
+    roi="none", retry_min_inliers=0, ransac=RansacConfig())``). ``--one-core`` pins the process to one CPU core and every library to
+    one thread (set before JAX starts).
 (b) Batched RANSAC-EPnP over B sets of 500 synthetic correspondences (40% outliers, 1 px noise)
     in one call, against a loop of ``cv2.solvePnPRansac`` calls (OpenCV's threads on all cores).
 Runs on whatever JAX's default device is (GPU when present).
@@ -13,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 
 import numpy as np
@@ -40,8 +47,18 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=10)
     ap.add_argument("--batches", default="1,64,1024")
     ap.add_argument("--skip-frames", action="store_true", help="only the batched part (b)")
+    ap.add_argument("--one-core", action="store_true", help="pin to one CPU core, one thread per library")
+    ap.add_argument("--baseline", action="store_true", help="also time the estimator's earlier configuration")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
+    if args.one_core:
+        # Before JAX is imported: XLA reads its flags once.
+        core = sorted(os.sched_getaffinity(0))[0]
+        os.sched_setaffinity(0, {core})
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false"
+                                   " intra_op_parallelism_threads=1").strip()
+        for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+            os.environ[var] = "1"
 
     import cv2
     import jax
@@ -52,20 +69,21 @@ def main() -> None:
     from jaxreorient.perception.ransac import RansacConfig, ransac_epnp
 
     enable_compilation_cache()
-    out = {"device": str(jax.devices()[0]), "cv2_threads_default": cv2.getNumThreads()}
+    if args.one_core:
+        cv2.setNumThreads(1)
+    out = {"device": str(jax.devices()[0]), "cv2_threads_default": cv2.getNumThreads(), "one_core": args.one_core,
+           "cpu_affinity": sorted(os.sched_getaffinity(0)), "load_average_start": os.getloadavg()}
     rng = np.random.default_rng(0)
 
     if not args.skip_frames:
-        from jaxreorient.perception.estimator import PoseEstimator
+        from jaxreorient.perception.estimator import EstimatorConfig, PoseEstimator
         from sim.experiments import get_database
         from sim.scene import CameraConfig
         from sim.world import SimWorld
 
         cam = CameraConfig(width=args.size, height=args.size)
         db = get_database(args.object, cam, yaw_step_deg=args.yaw_step_deg)
-        est = PoseEstimator(db)
         cv2.setNumThreads(1)
-        ours, theirs, err_ours, err_cv = [], [], [], []
         with SimWorld(args.object, camera=cam) as world:
             frames = []
             for i in range(args.frames + 1):
@@ -74,26 +92,44 @@ def main() -> None:
                 world.set_object_pose(T)
                 f = world.render(depth=False, segmentation=False)
                 frames.append((f, np.linalg.inv(f.T_world_cam) @ T))
-        est.estimate(frames[0][0].rgb, frames[0][0].K)  # compile
-        for f, T_true in frames[1:]:
-            t0 = time.perf_counter()
-            r = est.estimate(f.rgb, f.K)
-            ours.append(time.perf_counter() - t0)
-            err_ours.append(np.degrees(float(geodesic_angle(r.R, T_true[:3, :3]))) if r.ok else np.nan)
-            # The same ORB + matching, then OpenCV's RANSAC-EPnP.
-            t0 = time.perf_counter()
-            px, obj, mask, *_ = est._correspondences(f.rgb)
-            ok, rvec, tvec, _ = cv2.solvePnPRansac(obj[mask], px[mask], f.K, None, iterationsCount=1000,
-                                                   reprojectionError=2.5, confidence=0.95, flags=cv2.SOLVEPNP_EPNP)
-            theirs.append(time.perf_counter() - t0)
-            err_cv.append(np.degrees(float(geodesic_angle(cv2.Rodrigues(rvec)[0], T_true[:3, :3]))) if ok else np.nan)
-        out["per_frame"] = {
-            "object": args.object, "size_px": args.size, "database_entries": len(db),
-            "ours_ms_median": 1e3 * float(np.median(ours)), "opencv_ms_median": 1e3 * float(np.median(theirs)),
-            "ratio_opencv_over_ours": float(np.median(theirs) / np.median(ours)),
-            "ours_err_deg_median": float(np.nanmedian(err_ours)), "opencv_err_deg_median": float(np.nanmedian(err_cv)),
-            "stage_ms_last_frame": r.timings_ms,
-        }
+
+        def run(est, with_opencv: bool):
+            est.estimate(frames[0][0].rgb, frames[0][0].K)  # compile
+            ours, theirs, err_ours, err_cv, stages = [], [], [], [], []
+            for f, T_true in frames[1:]:
+                t0 = time.perf_counter()
+                r = est.estimate(f.rgb, f.K)
+                ours.append(time.perf_counter() - t0)
+                stages.append([r.timings_ms[k] for k in ("orb", "match", "ransac")])
+                err_ours.append(np.degrees(float(geodesic_angle(r.R, T_true[:3, :3]))) if r.ok else np.nan)
+                if not with_opencv:
+                    continue
+                # The same ORB + matching, then OpenCV's RANSAC-EPnP.
+                t0 = time.perf_counter()
+                px, obj, mask, *_ = est._correspondences(f.rgb)
+                ok, rvec, tvec, _ = cv2.solvePnPRansac(obj[mask], px[mask], f.K, None, iterationsCount=1000,
+                                                       reprojectionError=2.5, confidence=0.95, flags=cv2.SOLVEPNP_EPNP)
+                theirs.append(time.perf_counter() - t0)
+                err_cv.append(np.degrees(float(geodesic_angle(cv2.Rodrigues(rvec)[0], T_true[:3, :3]))) if ok else np.nan)
+            res = {
+                "ours_ms_median": 1e3 * float(np.median(ours)),
+                "stage_ms_median": dict(zip(("orb", "match", "ransac"), np.median(stages, axis=0).round(3).tolist())),
+                "ours_err_deg_median": float(np.nanmedian(err_ours)), "ours_err_deg_max": float(np.nanmax(err_ours)),
+                "ours_failures": int(np.isnan(err_ours).sum()),
+            }
+            if with_opencv:
+                res.update({"opencv_ms_median": 1e3 * float(np.median(theirs)),
+                            "ratio_opencv_over_ours": float(np.median(theirs) / np.median(ours)),
+                            "opencv_err_deg_median": float(np.nanmedian(err_cv))})
+            return res
+
+        out["per_frame"] = {"object": args.object, "size_px": args.size, "frames": args.frames,
+                            "database_entries": len(db), **run(PoseEstimator(db), True)}
+        print("per frame:", out["per_frame"])
+        if args.baseline:
+            before = EstimatorConfig(matcher="opencv", roi="none", retry_min_inliers=0, ransac=RansacConfig())
+            out["per_frame_baseline_config"] = run(PoseEstimator(db, before), False)
+            print("per frame, earlier configuration:", out["per_frame_baseline_config"])
         cv2.setNumThreads(-1)
 
     cfg = RansacConfig()
@@ -121,6 +157,7 @@ def main() -> None:
                "opencv_calls_timed": n_cv}
         out["batched"].append(row)
         print(row)
+    out["load_average_end"] = os.getloadavg()
     print(json.dumps(out, indent=1))
     if args.json:
         with open(args.json, "w") as fh:

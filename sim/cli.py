@@ -157,8 +157,9 @@ def build_parser() -> argparse.ArgumentParser:
     db.add_argument("--out", required=True, help="database file (.npz)")
     db.add_argument("--size", type=int, default=1024, help="image size in pixels (square)")
     db.add_argument("--yaw-step-deg", type=float, default=5.0, help="yaw step between views, degrees (paper: 5)")
-    db.add_argument("--backproject", choices=("bbox", "depth"), default="bbox",
-                    help="bbox: Moller-Trumbore onto the bounding box (paper); depth: from the rendered depth")
+    db.add_argument("--backproject", choices=("bbox", "depth", "triangulate"), default="bbox",
+                    help="bbox: Moller-Trumbore onto the bounding box (paper); depth: from the rendered depth; "
+                         "triangulate: matched across neighbouring views and triangulated (no depth sensor)")
     db.add_argument("--features", type=int, default=1000, help="ORB features per image")
     db.set_defaults(func=_cmd_build_db)
 

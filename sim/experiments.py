@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -9,7 +10,8 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from jaxreorient.perception.database import Database, build_database
+from jaxreorient.perception.database import BACKPROJECT_METHODS, Database, build_database
+from jaxreorient.perception.triangulate import TriangulateConfig
 from sim.arm import default_arm  # noqa: F401  (re-exported)
 from sim.objects import pose_from_nominal  # noqa: F401  (re-exported)
 from sim.scene import CameraConfig
@@ -23,28 +25,42 @@ def cache_dir() -> Path:
     return Path(os.environ.get("JAXREORIENT_CACHE", Path.home() / ".cache" / "jaxreorient"))
 
 
-def database_path(object_name: str, size: int, yaw_step_deg: float, backproject: str, num_features: int) -> Path:
-    key = json.dumps([object_name, size, yaw_step_deg, backproject, num_features, 1])
-    digest = hashlib.sha1(key.encode()).hexdigest()[:10]
+def database_path(object_name: str, size: int, yaw_step_deg: float, backproject: str, num_features: int,
+                  triangulate: TriangulateConfig | None = None) -> Path:
+    """The cache file of a database: the key holds every build setting, the back-projection method
+    and, for ``"triangulate"``, its settings (a changed setting never loads a stale file)."""
+    # float(): 10 and 10.0 are one setting (json would spell them differently).
+    key = [object_name, int(size), float(yaw_step_deg), backproject, int(num_features), 1]
+    if backproject == "triangulate":
+        key.append(dataclasses.asdict(triangulate if triangulate is not None else TriangulateConfig()))
+    digest = hashlib.sha1(json.dumps(key, sort_keys=True).encode()).hexdigest()[:10]
     return cache_dir() / "db" / f"{object_name}-{size}px-{yaw_step_deg:g}deg-{backproject}-{digest}.npz"
 
 
 def get_database(object_name: str, camera: CameraConfig, yaw_step_deg: float = 5.0, backproject: str = "bbox",
                  num_features: int = 1000, path: str | os.PathLike | None = None, rebuild: bool = False,
-                 progress: bool = True) -> Database:
-    """Load the object's database from the cache, or render and build it (with a progress bar)."""
+                 progress: bool = True, triangulate: TriangulateConfig | None = None) -> Database:
+    """Load the object's database from the cache, or render and build it (with a progress bar).
+
+    ``backproject``: ``"bbox"`` (the paper's), ``"depth"`` or ``"triangulate"`` (no depth sensor;
+    ``triangulate`` holds its settings, the defaults when None)."""
     from jaxreorient.perception.features import OrbConfig
 
+    if backproject not in BACKPROJECT_METHODS:
+        raise ValueError(f"backproject must be one of {BACKPROJECT_METHODS}, got {backproject!r}")
+    tri = triangulate if triangulate is not None else TriangulateConfig()
     path = Path(path) if path is not None else database_path(object_name, camera.width, yaw_step_deg, backproject,
-                                                               num_features)
+                                                               num_features, tri)
     if path.exists() and not rebuild:
         return Database.load(path, expected_object=object_name)
     path.parent.mkdir(parents=True, exist_ok=True)
     with SimWorld(object_name, camera=camera) as world:
         poses = database_view_poses(world, yaw_step_deg=yaw_step_deg)
-        with tqdm(total=len(poses), desc=f"database {object_name}", disable=not progress, unit="view") as bar:
+        passes = 2 if backproject == "triangulate" else 1  # features, then triangulation
+        with tqdm(total=passes * len(poses), desc=f"database {object_name}", disable=not progress, unit="view") as bar:
             db = build_database(render_database_views(world, poses, depth=(backproject == "depth")), world.spec,
                                 world.K, backproject=backproject, orb=OrbConfig(num_features=num_features),
-                                params={"yaw_step_deg": yaw_step_deg, "image_px": camera.width}, progress=bar.update)
+                                triangulate=tri, params={"yaw_step_deg": yaw_step_deg, "image_px": camera.width},
+                                progress=bar.update)
     db.save(path)
     return db

@@ -3,12 +3,16 @@
 Protocol (paper VI-C): each object (all but the clothes stand) is put in its nominal pose and then
 turned to five known positions P1-P5, given as the expected (roll, pitch, yaw) from nominal; the
 estimator's (roll, pitch, yaw) of ``R_CN^T R_CE`` is compared with the expected values. Each trial
-adds sensor noise (pixel noise) and moves the object a little on the table. Both back-projection
-methods are evaluated from the same rendered training views.
+adds sensor noise (pixel noise) and moves the object a little on the table. Every back-projection
+method is evaluated on the same keypoints of the same rendered training views: ``depth`` (the
+rendered depth image), ``bbox`` (the paper's Möller–Trumbore onto the bounding box) and
+``triangulate`` (matched across neighbouring views and triangulated from the known poses; no
+depth sensor), and with the same test images.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -16,18 +20,20 @@ import numpy as np
 from tqdm import tqdm
 
 from jaxreorient.geometry import matrix_to_rpy
-from jaxreorient.perception.database import build_database, rebackproject_to_box
+from jaxreorient.perception.database import build_databases, rebackproject_to_box
 from jaxreorient.perception.estimator import PoseEstimator
+from jaxreorient.perception.triangulate import TriangulateConfig
 from sim.experiments import pose_from_nominal
 from sim.scene import CameraConfig
 from sim.views import database_view_poses, render_database_views
 from sim.world import SimWorld
 
-__all__ = ["POSITIONS_DEG", "PAPER_TABLE1", "run_table1"]
+__all__ = ["POSITIONS_DEG", "PAPER_TABLE1", "METHODS", "run_table1", "object_databases"]
 
 POSITIONS_DEG = {"P1": (0.0, 0.0, 22.5), "P2": (0.0, 0.0, 50.0), "P3": (0.0, 0.0, 75.5),
                  "P4": (30.0, 0.0, 30.0), "P5": (60.0, 0.0, 30.0)}
 TABLE1_OBJECTS = ("juice_box", "chair", "drill", "hammer", "watering_can")
+METHODS = ("bbox", "depth", "triangulate")
 # The paper's Table I: estimated (roll, pitch, yaw) per position, and the average absolute errors.
 PAPER_TABLE1 = {
     "juice_box": {"est": [(3.1, 5.3, 28.7), (1.5, 2.5, 53.3), (2.2, 3.5, 72.2), (24.3, 4.6, 36.7), (69.1, 6.3, 35.1)],
@@ -60,34 +66,59 @@ def _paper_mean(key: str, objects) -> float:
     return float(np.mean([np.mean(PAPER_TABLE1[o][key]) for o in objects if o in PAPER_TABLE1]))
 
 
+def object_databases(world: SimWorld, yaw_step_deg: float, methods=METHODS,
+                     triangulate: TriangulateConfig = TriangulateConfig(), progress: bool = True) -> dict:
+    """One database per method from one rendering pass: the depth database, then the same
+    keypoints back-projected onto the box and triangulated across views."""
+    poses = database_view_poses(world, yaw_step_deg=yaw_step_deg)
+    name = world.spec.name
+    built = ("depth", "triangulate") if "triangulate" in methods else ("depth",)
+    with tqdm(total=len(built) * len(poses), desc=f"{name}: databases", disable=not progress, unit="view") as bar:
+        dbs = build_databases(render_database_views(world, poses), world.spec, world.K, methods=built,
+                              triangulate=triangulate, progress=bar.update, params={"yaw_step_deg": yaw_step_deg})
+    # The paper's bounding-box points from the depth database's keypoints, as before.
+    dbs["bbox"] = rebackproject_to_box(dbs["depth"])
+    return {m: dbs[m] for m in methods}
+
+
 def run_table1(objects=TABLE1_OBJECTS, trials: int = 5, size: int = 1024, yaw_step_deg: float = 5.0,
                noise_px: float = 3.0, shift_m: float = 0.02, seed: int = 0, json_out: str | None = None,
-               progress: bool = True) -> dict:
-    """Run the protocol; returns (and optionally writes) the JSON-ready result."""
+               progress: bool = True, methods=METHODS, triangulate: TriangulateConfig = TriangulateConfig(),
+               databases=None) -> dict:
+    """Run the protocol; returns (and optionally writes) the JSON-ready result.
+
+    ``databases``: optional callable ``databases(world) -> {method: Database}`` replacing
+    :func:`object_databases` (e.g. to reuse databases built earlier)."""
     for o in objects:
         if o not in PAPER_TABLE1:
             raise ValueError(f"unknown Table I object {o!r}; choose from {', '.join(TABLE1_OBJECTS)}")
+    methods = tuple(methods)
+    if not methods or any(m not in METHODS for m in methods):
+        raise ValueError(f"methods must be a non-empty subset of {METHODS}, got {methods}")
     if trials < 1:
         raise ValueError(f"trials must be >= 1, got {trials}")
     camera = CameraConfig(width=size, height=size)
     rng = np.random.default_rng(seed)
     results: dict = {"methods": {}, "settings": {"trials": trials, "size_px": size, "yaw_step_deg": yaw_step_deg,
                                                 "noise_px": noise_px, "shift_m": shift_m, "seed": seed}}
-    errors = {m: {} for m in ("bbox", "depth")}
-    estimates = {m: {} for m in ("bbox", "depth")}
-    timings = {m: [] for m in ("bbox", "depth")}
+    if "triangulate" in methods:
+        results["settings"]["triangulate"] = dataclasses.asdict(triangulate)
+    errors = {m: {} for m in methods}
+    estimates = {m: {} for m in methods}
+    timings = {m: [] for m in methods}
+    db_sizes = {m: {} for m in methods}
     for name in objects:
         with SimWorld(name, camera=camera) as world:
-            poses = database_view_poses(world, yaw_step_deg=yaw_step_deg)
-            with tqdm(total=len(poses), desc=f"{name}: database", disable=not progress, unit="view") as bar:
-                db_depth = build_database(render_database_views(world, poses), world.spec, world.K, backproject="depth",
-                                          progress=bar.update, params={"yaw_step_deg": yaw_step_deg})
-            dbs = {"depth": db_depth, "bbox": rebackproject_to_box(db_depth)}
-            ests = {m: PoseEstimator(db) for m, db in dbs.items()}
-            R_CN = db_depth.R_cam_nominal
-            for m in dbs:
+            if databases is not None:
+                dbs = databases(world)
+            else:
+                dbs = object_databases(world, yaw_step_deg, methods, triangulate, progress)
+            ests = {m: PoseEstimator(dbs[m]) for m in methods}
+            R_CN = dbs[methods[0]].R_cam_nominal
+            for m in methods:
                 errors[m][name] = np.zeros((5, trials, 3))
                 estimates[m][name] = np.zeros((5, trials, 3))
+                db_sizes[m][name] = len(dbs[m])
             for p, (pname, rpy) in enumerate(tqdm(POSITIONS_DEG.items(), desc=f"{name}: positions",
                                                   disable=not progress, leave=False)):
                 for k in range(trials):
@@ -106,7 +137,7 @@ def run_table1(objects=TABLE1_OBJECTS, trials: int = 5, size: int = 1024, yaw_st
                             A_est = np.full(3, np.nan)
                         estimates[m][name][p, k] = A_est
                         errors[m][name][p, k] = np.abs(_wrap_deg(A_est - np.asarray(rpy)))
-    for m in ("bbox", "depth"):
+    for m in methods:
         rows = {}
         for name in objects:
             e = errors[m][name]
@@ -117,6 +148,10 @@ def run_table1(objects=TABLE1_OBJECTS, trials: int = 5, size: int = 1024, yaw_st
                 "mean_abs_err_rpy_deg_p1_p3": _nanmean(e[:3].reshape(-1, 3), axis=0).round(3).tolist(),
                 "mean_abs_err_rpy_deg_p4_p5": _nanmean(e[3:].reshape(-1, 3), axis=0).round(3).tolist(),
                 "found_rate": float(found.mean()),
+                "database_entries": int(db_sizes[m][name]),
+                # Per trial: one wrong pose dominates a mean over a few trials, so keep them all.
+                "max_abs_err_deg_per_trial": {pn: np.nan_to_num(e[p].max(axis=1), nan=180.0).round(2).tolist()
+                                              for p, pn in enumerate(POSITIONS_DEG)},
             }
         all_e = np.stack([errors[m][n] for n in objects])  # (O, 5, T, 3)
         results["methods"][m] = {
@@ -126,7 +161,7 @@ def run_table1(objects=TABLE1_OBJECTS, trials: int = 5, size: int = 1024, yaw_st
             "median_ms_per_frame": float(np.median(timings[m])),
             "objects": rows,
         }
-        results[m] = results["methods"][m]  # the issue's keys: results["bbox"], results["depth"]
+        results[m] = results["methods"][m]  # the issue's keys: results["bbox"], results["depth"], ...
     results["paper"] = {"mean_abs_err_deg_p1_p3": _paper_mean("p1_p3", objects),
                         "mean_abs_err_deg_p4_p5": _paper_mean("p4_p5", objects), "objects": PAPER_TABLE1}
     if json_out:
@@ -136,26 +171,30 @@ def run_table1(objects=TABLE1_OBJECTS, trials: int = 5, size: int = 1024, yaw_st
 
 
 def format_table1(results: dict) -> str:
-    """The paper's Table I layout, ours beside the paper's."""
-    lines = []
-    objects = list(results["methods"]["bbox"]["objects"])
-    lines.append("Average absolute error (roll, pitch, yaw) in degrees: P1->P3 | P4->P5")
-    lines.append(f"{'object':<14} {'paper P1-P3':>18} {'ours bbox':>18} {'ours depth':>18}   "
-                 f"{'paper P4-P5':>18} {'ours bbox':>18} {'ours depth':>18}")
+    """The paper's Table I layout, ours (one column per method) beside the paper's."""
+    methods = list(results["methods"])
+    objects = list(results["methods"][methods[0]]["objects"])
+    w = 18
 
     def f(v):
         return "(" + ", ".join(f"{x:4.1f}" for x in v) + ")"
 
+    lines = ["Average absolute error (roll, pitch, yaw) in degrees: P1->P3 | P4->P5"]
+    head = [f"{'paper':>{w}}"] + [f"{'ours ' + m:>{w}}" for m in methods]
+    lines.append(f"{'object':<14} " + " ".join(head) + "   " + " ".join(head))
     for o in objects:
-        b, d, p = results["methods"]["bbox"]["objects"][o], results["methods"]["depth"]["objects"][o], PAPER_TABLE1[o]
-        lines.append(f"{o:<14} {f(p['p1_p3']):>18} {f(b['mean_abs_err_rpy_deg_p1_p3']):>18} "
-                     f"{f(d['mean_abs_err_rpy_deg_p1_p3']):>18}   {f(p['p4_p5']):>18} "
-                     f"{f(b['mean_abs_err_rpy_deg_p4_p5']):>18} {f(d['mean_abs_err_rpy_deg_p4_p5']):>18}")
+        left = [f"{f(PAPER_TABLE1[o]['p1_p3']):>{w}}"] + [
+            f"{f(results['methods'][m]['objects'][o]['mean_abs_err_rpy_deg_p1_p3']):>{w}}" for m in methods]
+        right = [f"{f(PAPER_TABLE1[o]['p4_p5']):>{w}}"] + [
+            f"{f(results['methods'][m]['objects'][o]['mean_abs_err_rpy_deg_p4_p5']):>{w}}" for m in methods]
+        lines.append(f"{o:<14} " + " ".join(left) + "   " + " ".join(right))
     pa = results["paper"]
-    lines.append(f"{'mean':<14} {pa['mean_abs_err_deg_p1_p3']:>18.2f} {results['bbox']['mean_abs_err_deg_p1_p3']:>18.2f} "
-                 f"{results['depth']['mean_abs_err_deg_p1_p3']:>18.2f}   {pa['mean_abs_err_deg_p4_p5']:>18.2f} "
-                 f"{results['bbox']['mean_abs_err_deg_p4_p5']:>18.2f} {results['depth']['mean_abs_err_deg_p4_p5']:>18.2f}")
-    lines.append(f"found: bbox {results['bbox']['found_rate']:.0%}, depth {results['depth']['found_rate']:.0%}; "
-                 f"median time per frame: bbox {results['bbox']['median_ms_per_frame']:.1f} ms, "
-                 f"depth {results['depth']['median_ms_per_frame']:.1f} ms")
+    left = [f"{pa['mean_abs_err_deg_p1_p3']:>{w}.2f}"] + [f"{results['methods'][m]['mean_abs_err_deg_p1_p3']:>{w}.2f}"
+                                                           for m in methods]
+    right = [f"{pa['mean_abs_err_deg_p4_p5']:>{w}.2f}"] + [f"{results['methods'][m]['mean_abs_err_deg_p4_p5']:>{w}.2f}"
+                                                            for m in methods]
+    lines.append(f"{'mean':<14} " + " ".join(left) + "   " + " ".join(right))
+    lines.append("found: " + ", ".join(f"{m} {results['methods'][m]['found_rate']:.0%}" for m in methods)
+                 + "; median time per frame: "
+                 + ", ".join(f"{m} {results['methods'][m]['median_ms_per_frame']:.1f} ms" for m in methods))
     return "\n".join(lines)

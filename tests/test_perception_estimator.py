@@ -174,3 +174,113 @@ def test_full_database_matching_agrees_with_coarse_to_fine(databases):
             est = PoseEstimator(databases["watering_can"], cfg).estimate(img, frame.K)
             assert est.ok
             assert np.degrees(float(geodesic_angle(est.R, T_cam_obj[:3, :3]))) < 3.0
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_hamming_kernel_matches_opencv(seed):
+    import jax
+
+    from jaxreorient.perception.features import descriptor_words, hamming_distances
+
+    rng = np.random.default_rng(seed)
+    a = rng.integers(0, 256, (37, 32), np.uint8)
+    b = rng.integers(0, 256, (53, 32), np.uint8)
+    b[:5] = a[:5]  # some identical descriptors (distance 0)
+    d = np.asarray(jax.jit(hamming_distances)(descriptor_words(a), descriptor_words(b).T.copy()))
+    ref = np.array([[cv2.norm(x, y, cv2.NORM_HAMMING) for y in b] for x in a])
+    np.testing.assert_array_equal(d, ref)
+    with pytest.raises(ValueError, match=r"\(N, 32\) uint8"):
+        descriptor_words(np.zeros((3, 16), np.uint8))
+
+
+@pytest.mark.parametrize("name,condition,yaw", [("drill", 0, 0.9), ("hammer", 1, -2.0)])
+def test_texture_roi_holds_the_object_and_the_estimate_agrees_with_the_whole_image(databases, name, condition, yaw):
+    from jaxreorient.perception.features import detect_orb, texture_roi
+
+    rng = np.random.default_rng(7)
+    with SimWorld(name, camera=CAM) as world:
+        T = world.spec.resting_pose(condition, yaw=yaw)
+        world.set_object_pose(T)
+        frame = world.render(depth=False, segmentation=True)
+    img = _noisy(frame.rgb, rng)
+    gray = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+    box = texture_roi(gray, margin_px=40)
+    rows, cols = np.nonzero(frame.object_mask)
+    assert box is not None
+    assert box[0] <= cols.min() and box[1] <= rows.min() and box[2] > cols.max() and box[3] > rows.max()
+    assert (box[2] - box[0]) * (box[3] - box[1]) < 0.75 * gray.size  # object and arm base at 448 px
+    px, _ = detect_orb(gray, roi=box)
+    assert len(px) > 100 and np.all((px >= box[:2]) & (px < box[2:]))
+    T_cam_obj = np.linalg.inv(frame.T_world_cam) @ T
+    errs = []
+    for cfg in (EstimatorConfig(), EstimatorConfig(roi="none"), EstimatorConfig(roi="none", matcher="opencv")):
+        est = PoseEstimator(databases[name], cfg).estimate(img, frame.K)
+        assert est.ok
+        errs.append(np.degrees(float(geodesic_angle(est.R, T_cam_obj[:3, :3]))))
+    assert max(errs) < 3.0, errs
+    # Blank and bad images.
+    assert texture_roi(np.full((64, 64), 90, np.uint8)) is None
+    with pytest.raises(ValueError, match="uint8"):
+        texture_roi(np.zeros((64, 64), np.float32))
+    with pytest.raises(ValueError, match="roi"):
+        detect_orb(gray, roi=(10, 10, 5, 20))
+
+
+def test_jax_matcher_finds_the_opencv_matches(databases):
+    """Brute-force Hamming in JAX and OpenCV's matcher give the same correspondences (ties aside)."""
+    rng = np.random.default_rng(3)
+    with SimWorld("watering_can", camera=CAM) as world:
+        T = world.spec.resting_pose(0, yaw=2.2)
+        world.set_object_pose(T)
+        frame = world.render(depth=False, segmentation=False)
+    img = _noisy(frame.rgb, rng)
+    db = databases["watering_can"]
+    sets = []
+    for matcher in ("jax", "opencv"):
+        for match in (MatchConfig(), MatchConfig(method="bruteforce")):
+            est = PoseEstimator(db, EstimatorConfig(matcher=matcher, match=match, roi="none"))
+            _, desc, _, _ = est._detect(img)
+            q, d = est._match(desc)
+            sets.append({(int(a), int(b)) for a, b in zip(q, d)})
+    jax_set = sets[0]
+    for other in sets[2:]:  # OpenCV with FLANN LSH or brute-force votes
+        assert len(jax_set & other) >= 0.95 * max(len(jax_set), len(other))
+    with pytest.raises(ValueError, match="matcher"):
+        EstimatorConfig(matcher="faiss")
+    with pytest.raises(ValueError, match="roi must be"):
+        EstimatorConfig(roi="mask")
+
+
+def test_single_program_ransac_and_second_attempts(databases):
+    """``ransac_epnp(single_program=True)`` (the estimator's) equals the staged program; a forced
+    second attempt (more views, every descriptor voting) keeps a pose at least as well supported."""
+    import jax
+
+    from jaxreorient.perception.ransac import RansacConfig, ransac_epnp
+
+    rng = np.random.default_rng(5)
+    with SimWorld("drill", camera=CAM) as world:
+        T = world.spec.resting_pose(1, yaw=1.3)
+        world.set_object_pose(T)
+        frame = world.render(depth=False, segmentation=False)
+    img = _noisy(frame.rgb, rng)
+    T_cam_obj = np.linalg.inv(frame.T_world_cam) @ T
+    est = PoseEstimator(databases["drill"])
+    px, obj, mask, *_ = est._correspondences(img)
+    key = jax.random.key(3)
+    staged = ransac_epnp(obj, px, frame.K, key, RansacConfig(), mask=mask)
+    single = ransac_epnp(obj, px, frame.K, key, RansacConfig(), mask=mask, single_program=True)
+    np.testing.assert_allclose(np.asarray(single.R), np.asarray(staged.R), atol=1e-9)
+    np.testing.assert_allclose(np.asarray(single.t), np.asarray(staged.t), atol=1e-9)
+    np.testing.assert_array_equal(np.asarray(single.inliers), np.asarray(staged.inliers))
+    assert int(single.status) == int(staged.status) == 0
+    first = est.estimate(img, frame.K, key=key)
+    forced = PoseEstimator(databases["drill"], EstimatorConfig(retry_min_inliers=10**6)).estimate(img, frame.K, key=key)
+    assert first.ok and forced.ok and forced.num_inliers >= first.num_inliers
+    assert forced.timings_ms["match"] > 0 and set(forced.timings_ms) == {"orb", "match", "ransac", "total"}
+    for r in (first, forced):
+        assert np.degrees(float(geodesic_angle(r.R, T_cam_obj[:3, :3]))) < 3.0
+    with pytest.raises(ValueError, match="vote_stride"):
+        EstimatorConfig(vote_stride=0)
+    with pytest.raises(ValueError, match="retry_min_inliers"):
+        EstimatorConfig(retry_min_inliers=-1)

@@ -17,18 +17,21 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
+import cv2
 import jax.numpy as jnp
 import numpy as np
 
 from jaxreorient.perception.features import OrbConfig, detect_orb
 from jaxreorient.perception.raycast import backproject_depth, backproject_to_box
+from jaxreorient.perception.triangulate import TriangulateConfig, triangulate_view_keypoints
 from jaxreorient.spec import ObjectSpec
 
-__all__ = ["DatabaseView", "Database", "build_database", "rebackproject_to_box", "DATABASE_FORMAT", "DATABASE_VERSION"]
+__all__ = ["DatabaseView", "Database", "build_database", "build_databases", "rebackproject_to_box", "retriangulate", "DATABASE_FORMAT",
+           "DATABASE_VERSION", "BACKPROJECT_METHODS"]
 
 DATABASE_FORMAT = "jaxreorient.database"
 DATABASE_VERSION = 1
-BACKPROJECT_METHODS = ("bbox", "depth")
+BACKPROJECT_METHODS = ("bbox", "depth", "triangulate")
 
 _ARRAYS = {
     # name: (dtype, trailing shape)
@@ -86,7 +89,8 @@ class Database:
     image_size: tuple[int, int]
     """(width, height) of the training images, pixels."""
     backproject: str
-    """``"bbox"`` (paper: Möller–Trumbore onto the bounding box) or ``"depth"``."""
+    """``"bbox"`` (paper: Möller–Trumbore onto the bounding box), ``"depth"`` (the rendered depth)
+    or ``"triangulate"`` (matched across neighbouring views and triangulated; no depth sensor)."""
     params: dict[str, Any]
     """Build parameters (ORB settings, yaw step, ...), JSON-serialisable."""
 
@@ -209,6 +213,56 @@ def rebackproject_to_box(db: Database) -> Database:
     )
 
 
+def _box_points(points_px: np.ndarray, K: np.ndarray, T_cam_obj: np.ndarray, triangles, n_pad: int):
+    """Möller–Trumbore back-projection of (n, 2) pixels padded to ``n_pad`` rows (one compiled
+    program for every view); returns (n, 3) float32 points and (n,) bool hits."""
+    n = len(points_px)
+    padded = np.full((max(n, n_pad), 2), np.nan, np.float32)
+    padded[:n] = points_px
+    p, ok = backproject_to_box(jnp.asarray(padded), jnp.asarray(K), jnp.asarray(T_cam_obj), triangles)
+    return np.asarray(p)[:n].astype(np.float32), np.asarray(ok, bool)[:n]
+
+
+def _triangulated(points_px, descriptors, T_cam_obj_views, view_condition, K, spec: ObjectSpec,
+                  config: TriangulateConfig, n_pad: int, images=None, progress=None):
+    """Per view, (N_v, 3) float32 triangulated points and (N_v,) bool keep mask; keypoints that
+    cannot be triangulated are dropped or, with ``config.fallback == "bbox"``, projected onto the box."""
+    points, ok, _ = triangulate_view_keypoints(points_px, descriptors, T_cam_obj_views, view_condition, K,
+                                               spec.bbox_size, config, images=images, progress=progress)
+    if config.fallback == "bbox":
+        triangles = jnp.asarray(spec.bbox_triangles_obj())
+        for v in range(len(points)):
+            miss = ~ok[v]
+            if miss.any():
+                p_box, hit = _box_points(points_px[v][miss], K, T_cam_obj_views[v], triangles, n_pad)
+                points[v][miss] = p_box
+                ok[v][miss] = hit
+    return points, ok
+
+
+def retriangulate(db: Database, config: TriangulateConfig = TriangulateConfig(), progress=None) -> Database:
+    """The same keypoints and descriptors with 3-D points triangulated across neighbouring views
+    (:mod:`jaxreorient.perception.triangulate`) instead; entries that cannot be triangulated are
+    dropped (or back-projected onto the box, per ``config.fallback``). Without the view images the
+    matches are not refined to sub-pixel, so the points are less accurate than those of
+    ``build_database(..., backproject="triangulate")``; use :func:`build_databases` to get every
+    method from one rendering pass."""
+    V = len(db.T_cam_obj_views)
+    order = np.argsort(db.view_index, kind="stable")
+    starts = np.searchsorted(db.view_index[order], np.arange(V + 1))
+    entries = [order[starts[v]:starts[v + 1]] for v in range(V)]
+    n_pad = max(1, max(len(e) for e in entries))
+    points, ok = _triangulated([db.points_px[e] for e in entries], [db.descriptors[e] for e in entries],
+                               db.T_cam_obj_views, db.view_condition, db.K, db.spec, config, n_pad, progress=progress)
+    keep_idx = np.concatenate([e[k] for e, k in zip(entries, ok)]) if V else np.zeros(0, np.int64)
+    pts = np.concatenate([p[k] for p, k in zip(points, ok)]) if V else np.zeros((0, 3), np.float32)
+    return dataclasses.replace(
+        db, descriptors=db.descriptors[keep_idx], points_px=db.points_px[keep_idx], points_obj=pts.astype(np.float32),
+        view_index=db.view_index[keep_idx], backproject="triangulate",
+        params={**db.params, "derived_from": db.backproject, "triangulate": dataclasses.asdict(config)},
+    )
+
+
 def build_database(
     views: Iterable[DatabaseView],
     spec: ObjectSpec,
@@ -217,6 +271,7 @@ def build_database(
     nominal_view: int = 0,
     backproject: str = "bbox",
     orb: OrbConfig = OrbConfig(),
+    triangulate: TriangulateConfig = TriangulateConfig(),
     params: dict[str, Any] | None = None,
     progress: Any = None,
 ) -> Database:
@@ -224,26 +279,56 @@ def build_database(
 
     Args:
       views: the training views (any iterable; consumed once, so a generator that renders on
-        demand keeps memory flat).
+        demand keeps memory flat; ``"triangulate"`` keeps each view's grey image until the end).
       spec: the object.
       K: (3, 3) intrinsics of the views' camera.
       nominal_view: index of the view showing the nominal pose.
       backproject: ``"bbox"`` (Möller–Trumbore onto the 12 triangles of the bounding box, as in the
-        paper) or ``"depth"`` (the 3-D surface point from the view's depth image).
+        paper), ``"depth"`` (the 3-D surface point from the view's depth image) or
+        ``"triangulate"`` (each view's keypoints matched to its neighbouring views' under the
+        epipolar constraint of the known poses, refined to sub-pixel and triangulated; needs no depth).
       orb: ORB settings.
+      triangulate: matching and triangulation settings for ``backproject="triangulate"``.
       params: extra build parameters to record in the file.
-      progress: an optional callable ``progress(n)`` called after each view (e.g. ``tqdm.update``).
+      progress: an optional callable ``progress(n)`` called after each view (e.g. ``tqdm.update``);
+        with ``"triangulate"`` it is called twice per view (features, then triangulation).
 
     Returns:
-      The :class:`Database`; keypoints whose ray misses the box (or whose depth is invalid) are dropped.
+      The :class:`Database`; keypoints whose ray misses the box (or whose depth is invalid, or that
+      cannot be triangulated, unless ``triangulate.fallback == "bbox"``) are dropped.
     """
     if backproject not in BACKPROJECT_METHODS:
         raise ValueError(f"backproject must be one of {BACKPROJECT_METHODS}, got {backproject!r}")
+    return build_databases(views, spec, K, methods=(backproject,), nominal_view=nominal_view, orb=orb,
+                           triangulate=triangulate, params=params, progress=progress)[backproject]
+
+
+def build_databases(
+    views: Iterable[DatabaseView],
+    spec: ObjectSpec,
+    K: np.ndarray,
+    *,
+    methods=BACKPROJECT_METHODS,
+    nominal_view: int = 0,
+    orb: OrbConfig = OrbConfig(),
+    triangulate: TriangulateConfig = TriangulateConfig(),
+    params: dict[str, Any] | None = None,
+    progress: Any = None,
+) -> dict[str, Database]:
+    """:func:`build_database` for several back-projection methods from one pass over the views:
+    the same ORB keypoints and descriptors, one :class:`Database` per method in ``methods``."""
+    methods = tuple(methods)
+    if not methods or any(m not in BACKPROJECT_METHODS for m in methods) or len(set(methods)) != len(methods):
+        raise ValueError(f"methods must be distinct entries of {BACKPROJECT_METHODS}, got {methods!r}")
+    if not isinstance(triangulate, TriangulateConfig):
+        raise ValueError(f"triangulate must be a TriangulateConfig, got {type(triangulate).__name__}")
     K = np.asarray(K, np.float64)
     if K.shape != (3, 3) or not np.all(np.isfinite(K)):
         raise ValueError(f"K must be a finite (3, 3) matrix, got {K.shape}")
     triangles = jnp.asarray(spec.bbox_triangles_obj())
-    desc, px, pobj, vidx, poses, conds, yaws = [], [], [], [], [], [], []
+    n_pad = int(orb.num_features)
+    keypoints, descs, grays, poses, conds, yaws = [], [], [], [], [], []
+    per_method = {m: ([], []) for m in methods if m != "triangulate"}  # method: (points_obj, keep) per view
     size = None
     for v, view in enumerate(views):
         rgb = np.asarray(view.rgb)
@@ -255,22 +340,25 @@ def build_database(
         if T.shape != (4, 4) or not np.all(np.isfinite(T)):
             raise ValueError(f"view {v}: T_cam_obj must be a finite (4, 4) matrix")
         points_px, descriptors = detect_orb(rgb, orb, view.mask)
-        if len(points_px):
-            # Pad to one size so every view reuses the same compiled back-projection.
-            n = len(points_px)
-            padded = np.full((max(n, int(orb.num_features)), 2), np.nan, np.float32)
-            padded[:n] = points_px
-            if backproject == "bbox":
-                p, ok = backproject_to_box(jnp.asarray(padded), jnp.asarray(K), jnp.asarray(T), triangles)
-            else:
+        n = len(points_px)
+        for m, (pts, keep) in per_method.items():
+            p, ok = np.zeros((n, 3), np.float32), np.zeros(n, bool)
+            if n and m == "bbox":
+                p, ok = _box_points(points_px, K, T, triangles, n_pad)
+            elif n and m == "depth":
                 if view.depth is None:
                     raise ValueError(f"view {v} has no depth image, needed for backproject='depth'")
-                p, ok = backproject_depth(jnp.asarray(padded), jnp.asarray(view.depth), jnp.asarray(K), jnp.asarray(T))
-            p, ok = np.asarray(p)[:n], np.asarray(ok, bool)[:n]
-            desc.append(descriptors[ok])
-            px.append(points_px[ok])
-            pobj.append(p[ok].astype(np.float32))
-            vidx.append(np.full(int(ok.sum()), v, np.int32))
+                # Pad to one size so every view reuses the same compiled back-projection.
+                padded = np.full((max(n, n_pad), 2), np.nan, np.float32)
+                padded[:n] = points_px
+                pj, okj = backproject_depth(jnp.asarray(padded), jnp.asarray(view.depth), jnp.asarray(K), jnp.asarray(T))
+                p, ok = np.asarray(pj)[:n].astype(np.float32), np.asarray(okj, bool)[:n]
+            pts.append(p)
+            keep.append(ok)
+        if "triangulate" in methods and triangulate.refine:
+            grays.append(rgb if rgb.ndim == 2 else cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY))
+        keypoints.append(points_px)
+        descs.append(descriptors)
         poses.append(T)
         conds.append(int(view.condition))
         yaws.append(float(view.yaw))
@@ -278,14 +366,25 @@ def build_database(
             progress(1)
     if not poses:
         raise ValueError("build_database got no views")
+    poses_arr, conds_arr = np.stack(poses), np.asarray(conds, np.int32)
+    if "triangulate" in methods:
+        per_method["triangulate"] = _triangulated(keypoints, descs, poses_arr, conds_arr, K, spec, triangulate, n_pad,
+                                                  images=grays if triangulate.refine else None, progress=progress)
 
     def cat(parts, shape, dtype):
         return np.concatenate(parts).astype(dtype) if parts else np.zeros(shape, dtype)
 
-    return Database(
-        descriptors=cat(desc, (0, 32), np.uint8), points_px=cat(px, (0, 2), np.float32),
-        points_obj=cat(pobj, (0, 3), np.float32), view_index=cat(vidx, (0,), np.int32),
-        T_cam_obj_views=np.stack(poses), view_condition=np.asarray(conds, np.int32), view_yaw=np.asarray(yaws),
-        nominal_view=int(nominal_view), spec=spec, K=K, image_size=size, backproject=backproject,
-        params={**dataclasses.asdict(orb), **(params or {})},
-    )
+    out = {}
+    for m in methods:
+        pts, keep = per_method[m]
+        extra = {"triangulate": dataclasses.asdict(triangulate)} if m == "triangulate" else {}
+        out[m] = Database(
+            descriptors=cat([d[k] for d, k in zip(descs, keep)], (0, 32), np.uint8),
+            points_px=cat([q[k] for q, k in zip(keypoints, keep)], (0, 2), np.float32),
+            points_obj=cat([q[k] for q, k in zip(pts, keep)], (0, 3), np.float32),
+            view_index=cat([np.full(int(k.sum()), v, np.int32) for v, k in enumerate(keep)], (0,), np.int32),
+            T_cam_obj_views=poses_arr, view_condition=conds_arr, view_yaw=np.asarray(yaws),
+            nominal_view=int(nominal_view), spec=spec, K=K, image_size=size, backproject=m,
+            params={**dataclasses.asdict(orb), **extra, **(params or {})},
+        )
+    return out

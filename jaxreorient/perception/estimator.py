@@ -4,6 +4,7 @@ EPnP in RANSAC on the 2-D/3-D pairs. Host work (features, matching) in OpenCV, t
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 
 import cv2
@@ -12,8 +13,19 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxreorient.perception.database import Database
-from jaxreorient.perception.features import DescriptorIndex, MatchConfig, OrbConfig, detect_orb, match_descriptors
-from jaxreorient.perception.ransac import PoseStatus, RansacConfig, ransac_epnp
+from jaxreorient.perception.features import (
+    DescriptorIndex,
+    MatchConfig,
+    OrbConfig,
+    descriptor_words,
+    detect_orb,
+    hamming_distances,
+    match_descriptors,
+    texture_roi,
+)
+from jaxreorient.perception import ransac as _ransac_mod
+from jaxreorient.perception.epnp import check_intrinsics
+from jaxreorient.perception.ransac import PoseStatus, RansacConfig
 
 __all__ = ["EstimatorConfig", "EstimateResult", "PoseEstimator"]
 
@@ -26,8 +38,11 @@ class EstimatorConfig:
     """ORB on the test image."""
     match: MatchConfig = MatchConfig()
     """Descriptor matching (FLANN LSH by default)."""
-    ransac: RansacConfig = RansacConfig()
-    """EPnP-in-RANSAC (paper: 1000 iterations, 2.5 px, 0.95 confidence, 12 correspondences)."""
+    ransac: RansacConfig = RansacConfig(refits=0, refine=True, refine_iters=5)
+    """EPnP-in-RANSAC with the paper's settings (1000 iterations, 2.5 px, 0.95 confidence, 12
+    correspondences), then, beyond the paper, 5 Levenberg–Marquardt steps on the inliers instead of
+    an EPnP re-fit: as fast, and the median rotation error on 30 upright drill images at 1024 px
+    fell from 0.17 to 0.15 degrees. ``RansacConfig()`` is EPnP alone."""
     coarse_views: int = 2
     """Coarse-to-fine matching: vote for the ``coarse_views`` database views that share the most
     features with the image (against a per-view subsample of the database), then match the image
@@ -35,6 +50,32 @@ class EstimatorConfig:
     database at once, as the paper does (slower: every database descriptor is a candidate)."""
     coarse_per_view: int = 32
     """Descriptors per view in the coarse (voting) index."""
+    vote_stride: int = 2
+    """``matcher="jax"``: in the first attempt every ``vote_stride``-th image descriptor votes
+    (the fine stage matches them all), which halves the voting's cost; the second attempt
+    (``retry_*``) lets all vote, so the tilted views that need every vote get them."""
+    matcher: str = "jax"
+    """Coarse-to-fine matching on ``"jax"``: voting and per-view matching by exact brute-force
+    Hamming distance in one compiled JAX program (about 5 ms for 1000 queries, 108 views, on one
+    CPU core; on an accelerator it runs there); ``"opencv"``: voting with a :class:`DescriptorIndex`
+    (``match.method``, FLANN LSH by default, the paper's matcher) and per-view matching with
+    OpenCV's brute-force matcher (about 20 ms). Both apply the same ratio test per view; with
+    ``coarse_views=0`` matching is always the paper's (``match.method`` against the whole database)."""
+    roi: str = "texture"
+    """``"texture"``: ORB on the box around the image's textured region only
+    (:func:`jaxreorient.perception.features.texture_roi`; the object on an untextured table), and
+    on the whole image again when no pose is found that way; ``"none"``: the whole image."""
+    roi_margin_px: int = 40
+    """Pixels added around the textured region (ORB drops keypoints within 31 px of a crop's edge)."""
+    retry_min_inliers: int = 150
+    """Coarse-to-fine only: a pose with fewer inliers than this (a view unlike every database
+    view, e.g. the object tilted between two resting poses, as at Table I's P4/P5) is estimated
+    again with ``retry_coarse_views`` views matched, and the result with more inliers is kept;
+    0: never. Upright views of a 1024 px image have 400-700 inliers and never pay for it. On 40
+    P4/P5 images (five objects, 640 px) the mean error fell from 11.2 to 1.7 degrees with the
+    depth database and from 3.3 to 2.5 with the triangulated one."""
+    retry_coarse_views: int = 4
+    """Views matched in that second attempt."""
     max_correspondences: int = 1024
     """Correspondences are padded (or cut, keeping the best matches) to this many, so one
     compiled RANSAC serves every frame."""
@@ -42,6 +83,17 @@ class EstimatorConfig:
     """Seed of the RANSAC key when none is passed."""
 
     def __post_init__(self) -> None:
+        if self.matcher not in ("jax", "opencv"):
+            raise ValueError(f"matcher must be 'jax' or 'opencv', got {self.matcher!r}")
+        if self.roi not in ("texture", "none"):
+            raise ValueError(f"roi must be 'texture' or 'none', got {self.roi!r}")
+        if int(self.roi_margin_px) < 0:
+            raise ValueError(f"roi_margin_px must be >= 0, got {self.roi_margin_px!r}")
+        if int(self.vote_stride) < 1:
+            raise ValueError(f"vote_stride must be >= 1, got {self.vote_stride!r}")
+        if int(self.retry_min_inliers) < 0 or int(self.retry_coarse_views) < 1:
+            raise ValueError("retry_min_inliers must be >= 0 and retry_coarse_views >= 1, got "
+                             f"{self.retry_min_inliers!r}, {self.retry_coarse_views!r}")
         if int(self.coarse_views) < 0 or int(self.coarse_per_view) < 1:
             raise ValueError(f"coarse_views must be >= 0 and coarse_per_view >= 1, got {self.coarse_views}, {self.coarse_per_view}")
         if int(self.max_correspondences) < 12:
@@ -77,6 +129,57 @@ class EstimateResult:
         return self.T_cam_obj[:3, 3]
 
 
+def _min_two(key: jax.Array, big) -> tuple[jax.Array, jax.Array]:
+    """Smallest and second-smallest entry along axis 0 of packed ``distance * stride + index``
+    keys (M, Q) -> (Q,), (Q,); a reduction over the leading axis vectorises along Q."""
+    k1 = jnp.min(key, axis=0)
+    k2 = jnp.min(jnp.where(key == k1[None, :], big, key), axis=0)
+    return k1, k2
+
+
+@functools.partial(jax.jit, static_argnames=("top_views", "vote_stride"))
+def _coarse_to_fine(query_words_t, query_valid, coarse_words, coarse_view, view_words, view_valid, ratio, max_distance,
+                    *, top_views: int, vote_stride: int = 1):
+    """Coarse-to-fine matching of one image's descriptors against the database, in one program.
+
+    Args:
+      query_words_t: (8, Q) uint32 query descriptor words, transposed; query_valid: (Q,) bool.
+      coarse_words: (C, 8) words of the voting subsample; coarse_view: (C,) int32 their views.
+      view_words: (V, M, 8) every view's words, padded to M; view_valid: (V, M) bool.
+      ratio, max_distance: the ratio test and the largest Hamming distance (traced).
+
+    Returns:
+      ``view`` (Q,) int32 the view of each query's match (-1: none) and ``slot`` (Q,) int32 its
+      index among that view's entries.
+    """
+    V, M = view_valid.shape
+    C = coarse_words.shape[0]
+    big = jnp.int32(2**31 - 1)
+    # Pack (distance, index) into one int32 so a single min finds both (distance <= 256).
+    stride_c = 1 << max(1, (C - 1).bit_length())
+    stride_m = 1 << max(1, (M - 1).bit_length())
+    # Votes: the coarse entry nearest each query (every vote_stride-th), if close enough, votes for its view.
+    k = jnp.min(hamming_distances(coarse_words, query_words_t[:, ::vote_stride]) * stride_c
+                + jnp.arange(C, dtype=jnp.int32)[:, None], axis=0)
+    good = query_valid[::vote_stride] & ((k // stride_c) <= max_distance)
+    votes = jax.ops.segment_sum(good.astype(jnp.int32), coarse_view[k % stride_c], num_segments=V)
+    # The most-voted views, ties to the lower index (as a stable sort would); none without votes.
+    _, top = jax.lax.top_k(votes * V + (V - 1 - jnp.arange(V)), top_views)
+    top_ok = votes[top] > 0
+    # Fine: each top view's two nearest entries per query, the ratio test per view.
+    d = jax.vmap(lambda w: hamming_distances(w, query_words_t))(view_words[top])  # (T, M, Q)
+    key = jnp.where(view_valid[top][:, :, None], d * stride_m + jnp.arange(M, dtype=jnp.int32)[None, :, None], big)
+    k1, k2 = jax.vmap(_min_two, in_axes=(0, None))(key, big)  # (T, Q)
+    d1, d2 = k1 // stride_m, k2 // stride_m
+    ok = ((k1 < big) & (k2 < big) & (d1 <= max_distance) & (d1.astype(jnp.float32) < ratio * d2.astype(jnp.float32))
+          & query_valid[None, :] & top_ok[:, None])
+    d1 = jnp.where(ok, d1, 1 << 20)
+    t = jnp.argmin(d1, axis=0)  # the view with the closest accepted match; ties: the better-voted
+    q = jnp.arange(d1.shape[1])
+    found = d1[t, q] < (1 << 20)
+    return jnp.where(found, top[t], -1).astype(jnp.int32), (k1[t, q] % stride_m).astype(jnp.int32)
+
+
 class PoseEstimator:
     """Estimate an object's pose from images against one :class:`Database`."""
 
@@ -87,30 +190,53 @@ class PoseEstimator:
         cfg = self.config
         if cfg.coarse_views == 0:
             self.index = DescriptorIndex(database.descriptors, cfg.match)
-        else:
-            # Coarse index: an even subsample of every view; fine matching runs per view (exact Hamming).
-            V = len(database.T_cam_obj_views)
-            order = np.argsort(database.view_index, kind="stable")
-            starts = np.searchsorted(database.view_index[order], np.arange(V + 1))
-            self._view_entries = [order[starts[v]:starts[v + 1]] for v in range(V)]
-            picks = [e[np.linspace(0, len(e) - 1, min(len(e), cfg.coarse_per_view)).astype(int)] if len(e) else e
-                     for e in self._view_entries]
-            self._coarse_entries = np.concatenate(picks) if picks else np.zeros(0, np.int64)
+            return
+        # Coarse index: an even subsample of every view; fine matching runs per view (exact Hamming).
+        V = len(database.T_cam_obj_views)
+        order = np.argsort(database.view_index, kind="stable")
+        starts = np.searchsorted(database.view_index[order], np.arange(V + 1))
+        self._view_entries = [order[starts[v]:starts[v + 1]] for v in range(V)]
+        picks = [e[np.linspace(0, len(e) - 1, min(len(e), cfg.coarse_per_view)).astype(int)] if len(e) else e
+                 for e in self._view_entries]
+        self._coarse_entries = np.concatenate(picks) if picks else np.zeros(0, np.int64)
+        if cfg.matcher == "opencv":
             self.index = DescriptorIndex(database.descriptors[self._coarse_entries], cfg.match)
             self._bf = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=False)
+            return
+        # The database on the device once: coarse words, every view's words padded to M.
+        M = max(1, max((len(e) for e in self._view_entries), default=1))
+        words = np.zeros((V, M, 8), np.uint32)
+        valid = np.zeros((V, M), bool)
+        self._slot_entry = np.zeros((V, M), np.int64)
+        for v, e in enumerate(self._view_entries):
+            words[v, : len(e)] = descriptor_words(database.descriptors[e])
+            valid[v, : len(e)] = True
+            self._slot_entry[v, : len(e)] = e
+        self._view_words, self._view_valid = jnp.asarray(words), jnp.asarray(valid)
+        self._coarse_words = jnp.asarray(descriptor_words(database.descriptors[self._coarse_entries]))
+        self._coarse_view = jnp.asarray(database.view_index[self._coarse_entries].astype(np.int32))
+        self._top_views = min(int(cfg.coarse_views), V)
+        # Queries padded to one count so a single program serves every frame.
+        self._q_pad = max(1, int(cfg.orb.num_features))
 
-    def _match(self, desc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Query indices and database indices of the accepted matches."""
+    def _match(self, desc: np.ndarray, top_views: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Query indices and database indices of the accepted matches (``top_views``: views
+        matched in the fine stage; None: ``config.coarse_views``, and the first attempt's votes)."""
         cfg = self.config
         db = self.database
         if cfg.coarse_views == 0:
             return match_descriptors(self.index, desc, db.points_obj, cfg.match)
         if len(desc) == 0 or len(self._coarse_entries) == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        V = len(db.T_cam_obj_views)
+        stride = int(cfg.vote_stride) if top_views is None else 1
+        top_views = min(int(cfg.coarse_views if top_views is None else top_views), V)
+        if cfg.matcher == "jax":
+            return self._match_jax(desc, top_views, stride)
         nn, dist = self.index.knn(desc, 1)
         good = (nn[:, 0] >= 0) & (dist[:, 0] <= cfg.match.max_distance)
-        votes = np.bincount(db.view_index[self._coarse_entries[nn[good, 0]]], minlength=len(db.T_cam_obj_views))
-        top = np.argsort(-votes, kind="stable")[: cfg.coarse_views]
+        votes = np.bincount(db.view_index[self._coarse_entries[nn[good, 0]]], minlength=V)
+        top = np.argsort(-votes, kind="stable")[:top_views]
         top = top[votes[top] > 0]
         best_d = np.full(len(desc), np.inf)
         best_db = np.full(len(desc), -1, np.int64)
@@ -128,14 +254,41 @@ class PoseEstimator:
         q_idx = np.flatnonzero(best_db >= 0)
         return q_idx, best_db[q_idx]
 
-    def _correspondences(self, image: np.ndarray):
+    def _match_jax(self, desc: np.ndarray, top_views: int, vote_stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
         cfg = self.config
+        Q = len(desc)
+        q_pad = max(self._q_pad, Q)
+        words_t = np.zeros((8, q_pad), np.uint32)
+        words_t[:, :Q] = descriptor_words(desc).T
+        valid = np.zeros(q_pad, bool)
+        valid[:Q] = True
+        view, slot = _coarse_to_fine(words_t, valid, self._coarse_words, self._coarse_view, self._view_words,
+                                     self._view_valid, np.float32(cfg.match.ratio), np.int32(cfg.match.max_distance),
+                                     top_views=top_views, vote_stride=vote_stride)
+        view, slot = np.asarray(view)[:Q], np.asarray(slot)[:Q]
+        q_idx = np.flatnonzero(view >= 0)
+        return q_idx, self._slot_entry[view[q_idx], slot[q_idx]]
+
+    def _detect(self, image: np.ndarray, use_roi: bool = True):
+        """ORB keypoints (N, 2), descriptors (N, 32), whether a crop was used, and the time (ms)."""
         t0 = time.perf_counter()
-        points_px, desc = detect_orb(image, cfg.orb)
-        t1 = time.perf_counter()
-        q_idx, db_idx = self._match(desc)
-        t2 = time.perf_counter()
-        N = int(cfg.max_correspondences)
+        img = np.asarray(image)
+        if img.dtype != np.uint8 or img.ndim not in (2, 3) or (img.ndim == 3 and img.shape[2] != 3):
+            raise ValueError(f"image must be (H, W) or (H, W, 3) uint8, got {img.shape} {img.dtype}")
+        gray = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+        box = None
+        if use_roi and self.config.roi == "texture":
+            box = texture_roi(gray, margin_px=int(self.config.roi_margin_px))
+            if box is not None and (box[2] - box[0]) * (box[3] - box[1]) >= 0.8 * gray.size:
+                box = None  # nearly the whole image: no gain
+        points_px, desc = detect_orb(gray, self.config.orb, roi=box)
+        return points_px, desc, box is not None, 1e3 * (time.perf_counter() - t0)
+
+    def _pairs(self, points_px: np.ndarray, desc: np.ndarray, top_views: int | None = None):
+        """Matched 2-D/3-D pairs padded to ``max_correspondences``: px, obj, mask, count, time (ms)."""
+        t0 = time.perf_counter()
+        q_idx, db_idx = self._match(desc, top_views)
+        N = int(self.config.max_correspondences)
         if len(q_idx) > N:  # keep the N closest descriptor matches
             d = np.count_nonzero(np.unpackbits(desc[q_idx] ^ self.database.descriptors[db_idx], axis=1), axis=1)
             order = np.argsort(d, kind="stable")[:N]
@@ -147,7 +300,13 @@ class PoseEstimator:
         px[:M] = points_px[q_idx]
         obj[:M] = self.database.points_obj[db_idx]
         mask[:M] = True
-        return px, obj, mask, len(points_px), M, {"orb": 1e3 * (t1 - t0), "match": 1e3 * (t2 - t1)}
+        return px, obj, mask, M, 1e3 * (time.perf_counter() - t0)
+
+    def _correspondences(self, image: np.ndarray, use_roi: bool = True):
+        """px (N, 2), obj (N, 3), mask (N,), keypoints, matches, stage times (ms) of one image."""
+        points_px, desc, _, t_orb = self._detect(image, use_roi)
+        px, obj, mask, M, t_match = self._pairs(points_px, desc)
+        return px, obj, mask, len(points_px), M, {"orb": t_orb, "match": t_match}
 
     def _key(self, key):
         if key is None:
@@ -159,35 +318,98 @@ class PoseEstimator:
         """Estimate ``T_cam_obj`` from one (H, W, 3) uint8 image taken with intrinsics ``K`` (3, 3)."""
         return self.estimate_batch([image], K, key=key)[0]
 
+    def _ransac(self, frames, K, keys):
+        # The arrays are ours (shapes, dtypes, a finite K checked by the caller): the compiled
+        # single-program RANSAC directly, without ransac_epnp's validation and reshapes
+        # (a dozen small dispatches, about 1 ms a frame on a CPU).
+        dtype = jnp.result_type(float)
+        est = _ransac_mod._ransac_single_program(
+            jnp.asarray(np.stack([f["obj"] for f in frames]), dtype), jnp.asarray(np.stack([f["px"] for f in frames]), dtype),
+            jnp.asarray(K, dtype), keys, jnp.asarray(np.stack([f["mask"] for f in frames])), self.config.ransac)
+        return jax.tree_util.tree_map(np.array, est)  # writable copies (a second attempt fills rows in)
+
+    def _attempt(self, frames, idx, K, keys, est, redo):
+        """Re-estimate frames ``idx`` with ``redo(frame) -> frame`` and keep, per frame, the
+        attempt with more inliers (a failed pose counts as none)."""
+        if not idx:
+            return
+        new = [redo(frames[i]) for i in idx]
+        t0 = time.perf_counter()
+        est2 = self._ransac(new, K, keys[np.asarray(idx)])
+        t_ransac = 1e3 * (time.perf_counter() - t0) / len(idx)
+        for j, i in enumerate(idx):
+            old, n = frames[i], new[j]
+            for stage in ("orb", "match"):
+                n["times"][stage] = old["times"][stage] + n["times"].get(stage, 0.0)
+            n["times"]["ransac"] = old["times"]["ransac"] + t_ransac
+            better = bool(est2.ok[j]) and (not bool(est.ok[i]) or est2.num_inliers[j] > est.num_inliers[i])
+            if better:
+                frames[i] = n
+                for f in dataclasses.fields(est):
+                    getattr(est, f.name)[i] = getattr(est2, f.name)[j]
+            else:
+                old["times"] = n["times"]
+
     def estimate_batch(self, images, K: np.ndarray, key: jax.Array | None = None) -> list[EstimateResult]:
-        """Estimate poses from many images (one camera ``K``); RANSAC runs on all of them in one call."""
+        """Estimate poses from many images (one camera ``K``); RANSAC runs on all of them in one call.
+
+        Second attempts, for the frames that need them (their timings include every attempt):
+        with ``config.roi == "texture"`` a frame whose cropped features give no pose is estimated
+        again from the whole image; with coarse-to-fine matching a pose with fewer than
+        ``config.retry_min_inliers`` inliers is estimated again against ``retry_coarse_views`` views."""
+        cfg = self.config
         K = np.asarray(K, np.float64)
         if K.shape != (3, 3) or not np.all(np.isfinite(K)):
             raise ValueError(f"K must be a finite (3, 3) matrix, got shape {K.shape}")
+        check_intrinsics(K)  # positive focal lengths, last row [0, 0, 1]
         images = list(images)
         if not images:
             return []
         t_start = time.perf_counter()
-        corr = [self._correspondences(img) for img in images]
-        px = np.stack([c[0] for c in corr])
-        obj = np.stack([c[1] for c in corr])
-        mask = np.stack([c[2] for c in corr])
+        frames = []
+        for img in images:
+            points_px, desc, cropped, t_orb = self._detect(img)
+            px, obj, mask, M, t_match = self._pairs(points_px, desc)
+            frames.append({"points_px": points_px, "desc": desc, "cropped": cropped, "px": px, "obj": obj,
+                           "mask": mask, "matches": M, "times": {"orb": t_orb, "match": t_match}})
         keys = jax.random.split(self._key(key), len(images))
         t0 = time.perf_counter()
-        est = ransac_epnp(jnp.asarray(obj), jnp.asarray(px), jnp.asarray(K), keys, self.config.ransac, mask=jnp.asarray(mask))
-        est = jax.tree_util.tree_map(np.asarray, est)
+        est = self._ransac(frames, K, keys)
         t_ransac = 1e3 * (time.perf_counter() - t0) / len(images)
+        for f in frames:
+            f["times"]["ransac"] = t_ransac
+
+        def whole_image(i):
+            def redo(f):
+                points_px, desc, _, t_orb = self._detect(images[i], use_roi=False)
+                px, obj, mask, M, t_match = self._pairs(points_px, desc)
+                return {"points_px": points_px, "desc": desc, "cropped": False, "px": px, "obj": obj, "mask": mask,
+                        "matches": M, "times": {"orb": t_orb, "match": t_match}}
+            return redo
+
+        # The crop lost the object (or part of it): the whole image, as without a crop.
+        for i in [i for i, f in enumerate(frames) if f["cropped"] and not bool(est.ok[i])]:
+            self._attempt(frames, [i], K, keys, est, whole_image(i))
+
+        def more_views(f):
+            px, obj, mask, M, t_match = self._pairs(f["points_px"], f["desc"], cfg.retry_coarse_views)
+            return {**f, "px": px, "obj": obj, "mask": mask, "matches": M, "times": {"match": t_match}}
+
+        if cfg.coarse_views > 0 and cfg.retry_coarse_views > cfg.coarse_views and cfg.retry_min_inliers > 0:
+            weak = [i for i in range(len(frames)) if int(est.num_inliers[i]) < cfg.retry_min_inliers]
+            self._attempt(frames, weak, K, keys, est, more_views)
         total = 1e3 * (time.perf_counter() - t_start) / len(images)
         out = []
-        for i, c in enumerate(corr):
+        for i, f in enumerate(frames):
             ok = bool(est.ok[i])
             T = np.eye(4)
             if ok:
                 T[:3, :3] = est.R[i]
                 T[:3, 3] = est.t[i]
             out.append(EstimateResult(
-                T_cam_obj=T, ok=ok, status=PoseStatus(int(est.status[i])), num_keypoints=int(c[3]),
-                num_matches=int(c[4]), num_inliers=int(est.num_inliers[i]),
-                timings_ms={**c[5], "ransac": t_ransac, "total": total},
+                T_cam_obj=T, ok=ok, status=PoseStatus(int(est.status[i])), num_keypoints=len(f["points_px"]),
+                num_matches=int(f["matches"]), num_inliers=int(est.num_inliers[i]),
+                timings_ms={"orb": f["times"]["orb"], "match": f["times"]["match"], "ransac": f["times"]["ransac"],
+                            "total": total},
             ))
         return out

@@ -11,11 +11,15 @@ next view. :func:`match_descriptors` therefore compares the best neighbour with 
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import cv2
+import jax
+import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["OrbConfig", "MatchConfig", "detect_orb", "DescriptorIndex", "match_descriptors"]
+__all__ = ["OrbConfig", "MatchConfig", "detect_orb", "texture_roi", "DescriptorIndex", "match_descriptors",
+           "descriptor_words", "hamming_distances"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,6 +44,7 @@ class OrbConfig:
             raise ValueError(f"num_levels must be >= 1, got {self.num_levels!r}")
 
     def create(self) -> cv2.ORB:
+        """A new OpenCV ORB detector with these settings (:func:`detect_orb` keeps one per config)."""
         return cv2.ORB_create(
             nfeatures=int(self.num_features), scaleFactor=float(self.scale_factor), nlevels=int(self.num_levels),
             fastThreshold=int(self.fast_threshold),
@@ -81,12 +86,23 @@ class MatchConfig:
             raise ValueError(f"same_point_m must be >= 0, got {self.same_point_m!r}")
 
 
-def detect_orb(gray_or_rgb: np.ndarray, config: OrbConfig = OrbConfig(), mask: np.ndarray | None = None):
+@functools.lru_cache(maxsize=16)
+def _detector(config: OrbConfig) -> cv2.ORB:
+    # Creating the detector costs as much as a small crop's detection; configs are frozen, hashable.
+    return config.create()
+
+
+def detect_orb(gray_or_rgb: np.ndarray, config: OrbConfig = OrbConfig(), mask: np.ndarray | None = None,
+               roi: tuple[int, int, int, int] | None = None):
     """ORB on one image.
 
     Args:
       gray_or_rgb: (H, W) or (H, W, 3) uint8 image.
       mask: optional (H, W) bool; keypoints only where True.
+      roi: optional ``(x0, y0, x1, y1)`` pixel box (end exclusive): ORB runs on that crop only
+        (the pyramid of a crop is what makes it cheaper, unlike a mask) and the keypoints are
+        returned in full-image pixels. Keypoints within ORB's border (31 px) of the crop's edges
+        are lost, so leave a margin around the region of interest.
 
     Returns:
       ``points_px`` (N, 2) float32 keypoint centres (pixels, OpenCV convention) and
@@ -102,10 +118,92 @@ def detect_orb(gray_or_rgb: np.ndarray, config: OrbConfig = OrbConfig(), mask: n
         if mask.shape != gray.shape:
             raise ValueError(f"mask shape {mask.shape} differs from the image's {gray.shape}")
         m = mask.astype(np.uint8) * 255
-    kps, desc = config.create().detectAndCompute(gray, m)
+    offset = np.zeros(2, np.float32)
+    if roi is not None:
+        x0, y0, x1, y1 = (int(v) for v in roi)
+        H, W = gray.shape
+        if not (0 <= x0 < x1 <= W and 0 <= y0 < y1 <= H):
+            raise ValueError(f"roi {tuple(roi)} must satisfy 0 <= x0 < x1 <= {W} and 0 <= y0 < y1 <= {H}")
+        gray = gray[y0:y1, x0:x1]
+        m = None if m is None else m[y0:y1, x0:x1]
+        offset = np.array([x0, y0], np.float32)
+    kps, desc = _detector(config).detectAndCompute(gray, m)
     if desc is None or len(kps) == 0:
         return np.zeros((0, 2), np.float32), np.zeros((0, 32), np.uint8)
-    return np.array([k.pt for k in kps], np.float32), desc
+    return cv2.KeyPoint_convert(kps).reshape(-1, 2).astype(np.float32) + offset, desc
+
+
+def texture_roi(gray: np.ndarray, margin_px: int = 40, scale: int = 4, rel_threshold: float = 4.0,
+                min_threshold: float = 4.0) -> tuple[int, int, int, int] | None:
+    """The box around the image's textured region: where a textured object lies on an untextured
+    table (the ORB keypoints lie there anyway), found in about 0.5 ms on a 1024 x 1024 image.
+
+    High-pass energy ``|I - blur(I)|`` of the image shrunk ``scale`` times, averaged over 2 x 2
+    blocks, above ``max(min_threshold, rel_threshold x median)``; blocks grown by two, grouped in
+    connected components, and the box around the components that hold at least 30% of the
+    largest one's texture (a thin edge of an untextured thing, e.g. the arm's base, is left out
+    unless it touches the object). ``margin_px`` pixels are added on every side.
+
+    Args:
+      gray: (H, W) uint8 image.
+
+    Returns:
+      ``(x0, y0, x1, y1)`` (end exclusive) or None when nothing is textured.
+    """
+    g = np.asarray(gray)
+    if g.dtype != np.uint8 or g.ndim != 2:
+        raise ValueError(f"gray must be an (H, W) uint8 image, got {g.shape} {g.dtype}")
+    H, W = g.shape
+    b = 2 * scale
+    if H < 4 * b or W < 4 * b:
+        return None
+    small = cv2.resize(g, (W // scale, H // scale), interpolation=cv2.INTER_AREA)
+    energy = cv2.absdiff(small, cv2.blur(small, (5, 5)))
+    energy = cv2.resize(energy, (W // b, H // b), interpolation=cv2.INTER_AREA)
+    # The median of uint8 energies from their histogram (np.median sorts: 10x slower here).
+    cdf = np.cumsum(np.bincount(energy.ravel(), minlength=256))
+    median = float(np.searchsorted(cdf, (energy.size + 1) // 2))
+    threshold = max(float(min_threshold), float(rel_threshold) * median)
+    textured = (energy > threshold).astype(np.uint8)
+    if not textured.any():
+        return None
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(cv2.dilate(textured, np.ones((5, 5), np.uint8)),
+                                                           connectivity=8)
+    mass = np.bincount(labels.ravel(), weights=textured.ravel(), minlength=n)[1:]
+    keep = np.flatnonzero(mass >= 0.3 * mass.max()) + 1
+    x0 = int(stats[keep, cv2.CC_STAT_LEFT].min()) * b - margin_px
+    y0 = int(stats[keep, cv2.CC_STAT_TOP].min()) * b - margin_px
+    x1 = int((stats[keep, cv2.CC_STAT_LEFT] + stats[keep, cv2.CC_STAT_WIDTH]).max()) * b + margin_px
+    y1 = int((stats[keep, cv2.CC_STAT_TOP] + stats[keep, cv2.CC_STAT_HEIGHT]).max()) * b + margin_px
+    return max(0, x0), max(0, y0), min(W, x1), min(H, y1)
+
+
+def descriptor_words(descriptors: np.ndarray) -> np.ndarray:
+    """(N, 32) uint8 ORB descriptors -> (N, 8) uint32, the same 256 bits as words for the
+    popcount kernels (:func:`hamming_distances`)."""
+    d = np.ascontiguousarray(descriptors)
+    if d.dtype != np.uint8 or d.ndim != 2 or d.shape[1] != 32:
+        raise ValueError(f"descriptors must be (N, 32) uint8 ORB descriptors, got {d.shape} {d.dtype}")
+    return d.view(np.uint32).reshape(len(d), 8)
+
+
+def hamming_distances(words_a: jax.Array, words_b_t: jax.Array) -> jax.Array:
+    """Hamming distances between two sets of 256-bit descriptors (a JAX kernel, traceable).
+
+    Args:
+      words_a: (A, W) uint32 descriptor words (:func:`descriptor_words`).
+      words_b_t: (W, B) uint32, the other set's words *transposed* (each word's row contiguous).
+
+    Returns:
+      (A, B) int32 distances (bits). Written as a sum of W elementwise popcounts over rows of
+      ``words_b_t`` rather than a reduction over a word axis: XLA then fuses it into one loop
+      vectorised along B (about 0.35 ns a pair on one x86 core with AVX-512, against 6 ns for
+      OpenCV's brute-force matcher). Transposing inside the kernel instead costs 3-5x.
+    """
+    acc = jax.lax.population_count(words_a[:, 0, None] ^ words_b_t[0][None, :]).astype(jnp.int32)
+    for w in range(1, words_a.shape[1]):
+        acc = acc + jax.lax.population_count(words_a[:, w, None] ^ words_b_t[w][None, :]).astype(jnp.int32)
+    return acc
 
 
 class DescriptorIndex:

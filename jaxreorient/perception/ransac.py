@@ -394,6 +394,12 @@ def _ransac_flat(points_obj, points_px, K, keys, mask, cfg: RansacConfig) -> Pos
     return _finalize_batch(c, R1, t1, cfg.inlier_px, cfg.min_correspondences)
 
 
+# The same stages as one program: one dispatch instead of five (about 1 ms less per call on a CPU,
+# where dispatches dominate a single problem) at the price of its own compile. RansacConfig is a
+# pytree whose sizes are static, so it is an ordinary argument here.
+_ransac_single_program = jax.jit(_ransac_flat)
+
+
 # ----------------------------------------------------------------------------------------------
 # Public entry point.
 
@@ -419,7 +425,8 @@ def _as_keys(key, batch: tuple[int, ...]) -> jax.Array:
     raise ValueError(f"key must be a single key or have the batch shape {batch}, got key shape {typed.shape}")
 
 
-def ransac_epnp(points_obj, points_px, K, key, config: RansacConfig | None = None, mask=None) -> PoseEstimate:
+def ransac_epnp(points_obj, points_px, K, key, config: RansacConfig | None = None, mask=None, *,
+                single_program: bool = False) -> PoseEstimate:
     """Robust pose from 2-D/3-D correspondences: RANSAC over EPnP samples, EPnP on the inliers.
 
     Args:
@@ -430,6 +437,9 @@ def ransac_epnp(points_obj, points_px, K, key, config: RansacConfig | None = Non
       key: a ``jax.random.key`` (split across the batch) or keys of the batch shape.
       config: :class:`RansacConfig`; ``None`` for the paper's settings.
       mask: (..., N) bool, false for padding; ``None``: all true.
+      single_program: run RANSAC, the final fits and the status as one compiled program (one
+        dispatch: faster per call for few problems on a CPU; a separate compile per shape),
+        instead of stages shared with :func:`epnp`. The results are the same.
 
     Returns:
       :class:`PoseEstimate` with batch shape ``...``. Never raises inside the computation: too few
@@ -447,7 +457,8 @@ def ransac_epnp(points_obj, points_px, K, key, config: RansacConfig | None = Non
     keys = _as_keys(key, batch)
     dtype = _epnp_mod._float_dtype(points_obj, points_px, K)
     n = points_obj.shape[-2]
-    est = _ransac_flat(
+    run = _ransac_single_program if single_program else _ransac_flat
+    est = run(
         points_obj.astype(dtype).reshape(-1, n, 3),
         points_px.astype(dtype).reshape(-1, n, 2),
         K.astype(dtype),
