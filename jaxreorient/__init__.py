@@ -2,7 +2,8 @@
 
 The pipeline of the paper's Fig. 2, one module per stage: :mod:`jaxreorient.perception`
 (database, matching, EPnP/RANSAC), :mod:`jaxreorient.algorithm1` and :mod:`jaxreorient.planning`
-(Algorithm 1 with Generate and Evaluate), :mod:`jaxreorient.kinematics` (arm FK/IK from MJCF),
+(Algorithm 1 with Generate and Evaluate; :mod:`jaxreorient.grasp_search`, beyond the paper, searches
+grasps along the handle where G_f has no plan), :mod:`jaxreorient.kinematics` (arm FK/IK from MJCF),
 :mod:`jaxreorient.stability` (physics), :mod:`jaxreorient.loop` (the episode).
 """
 
@@ -17,6 +18,7 @@ from jaxreorient import geometry  # noqa: E402
 from jaxreorient.algorithm1 import SearchConfig, algorithm1_reference, reorientation_delta
 from jaxreorient.evaluate import ErrorModel, PoseEvaluation, evaluate_poses, initialize_distributed
 from jaxreorient.geometry import geodesic_angle, matrix_to_rpy, rpy_to_matrix
+from jaxreorient.grasp_search import GraspSearchConfig, GraspSearchResult, grasp_frame, search_grasp
 from jaxreorient.kinematics import Arm, IKConfig, IKResult
 from jaxreorient.perception import PoseEstimate, PoseStatus, RansacConfig, epnp, ransac_epnp
 from jaxreorient.planning import (
@@ -47,5 +49,6 @@ __all__ = [
     "Arm", "IKConfig", "IKResult",
     "PoseEstimate", "PoseStatus", "RansacConfig", "epnp", "ransac_epnp",
     "PlannerConfig", "PlanResult", "plan_reorientation", "plan_reorientation_batch", "plan_reorientation_reference",
+    "GraspSearchConfig", "GraspSearchResult", "grasp_frame", "search_grasp",
     "ObjectSpec", "Frame", "World", "stability", "__version__",
 ]

@@ -39,7 +39,7 @@ import numpy as np
 
 from jaxreorient.geometry import log_so3
 
-__all__ = ["Arm", "IKConfig", "IKResult"]
+__all__ = ["Arm", "IKConfig", "IKResult", "ik_sensitivity"]
 
 _HINGE, _SLIDE = 3, 2  # mujoco.mjtJoint.mjJNT_HINGE, mjJNT_SLIDE (checked in the tests)
 # Seed range (per side) for joints without limits: a full turn for hinges, metres for slides.
@@ -663,6 +663,26 @@ def _ik_one_jvp(primals, tangents):
     dq = jnp.where(ok, dq * free, 0.0)
     zeros = jnp.zeros_like(pos_err)
     return (q, ok, pos_err, rot_err), (dq, np.zeros(ok.shape, jax.dtypes.float0), zeros, zeros)
+
+
+def ik_sensitivity(arm: Arm, q: jax.Array, rot_weight) -> jax.Array:
+    """(n, 6) d q / d x of inverse kinematics at the solution q (n,), for one target.
+
+    ``x = (p, w)``: the target's translation and a base-frame rotation vector of its orientation
+    change (``dR R^T``). This is the derivative :meth:`Arm.ik` defines by the implicit function
+    theorem where it succeeds (minimum-norm joint motion with weights (1, 1, 1, rot_weight x 3),
+    joints at a limit held), as a matrix, for one q; where the target is out of reach it is the
+    Gauss-Newton approximation of how the nearest miss moves (:meth:`Arm.ik` reports 0 there).
+    Used by the grasp search (:mod:`jaxreorient.grasp_search`), which needs a derivative also at
+    waypoints that miss their target. Not differentiable itself (a stop-gradient is applied).
+    """
+    q = jax.lax.stop_gradient(q)
+    J = _jacobian_kernel(arm, q)
+    lo, hi = arm.q_limits[:, 0], arm.q_limits[:, 1]
+    eps = 1e-6 * (1.0 + jnp.abs(q))
+    free = (q > lo + eps) & (q < hi - eps)  # as in Arm.ik's derivative: joints at a limit stay there
+    wr = jnp.concatenate([jnp.ones(3, q.dtype), jnp.full(3, rot_weight, q.dtype)])
+    return free[:, None] * jnp.linalg.pinv(wr[:, None] * J * free[None, :]) * wr[None, :]
 
 
 @jax.jit

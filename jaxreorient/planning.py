@@ -17,6 +17,10 @@ below the table, and the lift needed to turn the object clear of the table is wi
 :func:`plan_reorientation` evaluates every (level, axis) candidate at once and selects with
 :func:`jaxreorient.algorithm1.select_plan`, i.e. exactly what the sequential loop picks;
 :func:`plan_reorientation_reference` runs the sequential loop with the same per-candidate kernel.
+
+Where G_f has no plan, the planner tries G_f turned about the handle (``alternative_grasps_deg``)
+and, if asked (``grasp_search``), searches grasps along and around the handle by gradients through
+the IK (:mod:`jaxreorient.grasp_search`); Algorithm 1's choice for G_f is never changed.
 """
 
 from __future__ import annotations
@@ -32,6 +36,7 @@ import numpy as np
 
 from jaxreorient.algorithm1 import AXES, SearchConfig, algorithm1_reference, num_levels, reorientation_delta, select_plan
 from jaxreorient.geometry import exp_so3, make_T
+from jaxreorient.grasp_search import GraspSearchConfig, _plan_from, _run_search, search_grasp
 from jaxreorient.kinematics import Arm, IKConfig, _fk_one
 from jaxreorient.spec import ObjectSpec
 
@@ -112,6 +117,10 @@ class PlannerConfig:
     """Beyond the paper: when no plan exists with G_f, the search is repeated with G_f turned about
     the handle's centre line by these angles (degrees; see :meth:`ObjectSpec.grasps_around_handle`),
     in order, and the first grasp with a plan wins. ``()`` is the paper's algorithm (G_f only)."""
+    grasp_search: GraspSearchConfig | None = None
+    """Beyond the paper: where neither G_f nor the discrete alternatives give a plan, search the
+    continuous grasps along and around the handle by gradients through the IK and accept one only
+    after the exact planner verified it (:mod:`jaxreorient.grasp_search`). None (the default): off."""
     static_levels: int | None = None
     """Halving levels evaluated at once (static: it sizes the compiled program). None: the fewest
     that cover |A| <= pi for this eps and halving, which change with them; a sweep over eps and
@@ -139,6 +148,8 @@ class PlannerConfig:
         if not all(np.isfinite(a) for a in self.alternative_grasps_deg):
             raise ValueError(f"alternative_grasps_deg must be finite, got {self.alternative_grasps_deg!r}")
         object.__setattr__(self, "alternative_grasps_deg", tuple(float(a) for a in self.alternative_grasps_deg))
+        if self.grasp_search is not None and not isinstance(self.grasp_search, GraspSearchConfig):
+            raise ValueError(f"grasp_search must be a GraspSearchConfig or None, got {type(self.grasp_search).__name__}")
 
     def grasps(self, spec: ObjectSpec) -> np.ndarray:
         """(G, 4, 4) the grasp frames tried in order: G_f, then the alternatives around the handle."""
@@ -188,12 +199,14 @@ class ObjectGeometry:
     """() radians."""
 
     @classmethod
-    def from_spec(cls, spec: ObjectSpec, dtype=None) -> "ObjectGeometry":
+    def from_spec(cls, spec: ObjectSpec, dtype=None, host: bool = False) -> "ObjectGeometry":
+        """The arrays of ``spec`` in ``dtype``: JAX arrays, or numpy ones with ``host`` (a jitted call
+        then moves them to the device in its C++ dispatch, much faster than ``jnp.asarray`` each)."""
         dtype = dtype or (jnp.float64 if jax.config.jax_enable_x64 else jnp.float32)
+        conv = (lambda x: np.asarray(x, dtype)) if host else (lambda x: jnp.asarray(x, dtype))
         return cls(
-            T_obj_grasp=jnp.asarray(spec.T_obj_grasp, dtype), bbox_size=jnp.asarray(spec.bbox_size, dtype),
-            standing_axes_obj=jnp.asarray(spec.standing_axes_obj, dtype),
-            standing_tol=jnp.asarray(spec.standing_tol_rad, dtype),
+            T_obj_grasp=conv(spec.T_obj_grasp), bbox_size=conv(spec.bbox_size),
+            standing_axes_obj=conv(spec.standing_axes_obj), standing_tol=conv(spec.standing_tol_rad),
         )
 
 
@@ -233,7 +246,12 @@ class Plan:
     T_obj_grasp: np.ndarray
     """(4, 4) the grasp frame the plan uses (G_f, or an alternative around the handle)."""
     grasp_index: int = 0
-    """0 for G_f, i > 0 for the i-th alternative of ``PlannerConfig.alternative_grasps_deg``."""
+    """0 for G_f, i > 0 for the i-th alternative of ``PlannerConfig.alternative_grasps_deg``, and one
+    past the alternatives for a grasp found by the continuous search (``PlannerConfig.grasp_search``)."""
+    grasp_params: np.ndarray | None = None
+    """(3,) (s metres, phi radians, tilt radians) of the grasp around the handle
+    (:func:`jaxreorient.grasp_search.grasp_frame`): (0, 0, 0) for G_f, (0, alternative, 0) for an
+    alternative, the search's optimum for a searched grasp."""
 
     @property
     def axis_name(self) -> str:
@@ -466,7 +484,15 @@ def _check_pose(T: np.ndarray, name: str) -> np.ndarray:
     return T
 
 
-def _inputs(arm, spec, T_world_obj, R_EN, T_world_base, q_start, config):
+@jax.jit
+def _rpy_of(R_EN):
+    """A (..., 3) of R_EN (..., 3, 3): one compiled call instead of some 40 dispatched operations."""
+    return reorientation_delta(jnp.eye(3, dtype=R_EN.dtype), R_EN)[1]
+
+
+def _inputs(arm, spec, T_world_obj, R_EN, T_world_base, q_start, config, host: bool = False):
+    """Validated inputs: config, T_world_obj, A (numpy), T_world_base, q_start and the traced
+    settings p, in the arm's dtype; JAX arrays, or numpy ones with ``host`` (see ObjectGeometry)."""
     if not isinstance(spec, ObjectSpec):
         raise ValueError(f"spec must be an ObjectSpec, got {type(spec).__name__}")
     if len(spec.standing_axes_obj) == 0:
@@ -484,12 +510,20 @@ def _inputs(arm, spec, T_world_obj, R_EN, T_world_base, q_start, config):
     if q_start.shape != (n,) or not np.all(np.isfinite(q_start)):
         raise ValueError(f"q_start must be {n} finite joint values, got {q_start.shape}")
     dtype = arm.T_joint_ee.dtype
-    A = np.asarray(reorientation_delta(jnp.eye(3, dtype=dtype), jnp.asarray(R_EN, dtype))[1])
-    p = {k: jnp.asarray(v, dtype) for k, v in config._traced().items()}
-    return config, jnp.asarray(T_world_obj, dtype), A, jnp.asarray(T_world_base, dtype), jnp.asarray(q_start, dtype), p
+    A = np.asarray(_rpy_of(np.asarray(R_EN, dtype)))
+    conv = (lambda x: np.asarray(x, dtype)) if host else (lambda x: jnp.asarray(x, dtype))
+    p = {k: conv(v) for k, v in config._traced().items()}
+    return config, conv(T_world_obj), A, conv(T_world_base), conv(q_start), p
 
 
-def _result(found, level, axis, table, A, config, grasp=None, grasp_index=0, table_gf=None) -> PlanResult:
+def _discrete_grasp_params(config: PlannerConfig) -> np.ndarray:
+    """(G, 3) (s, phi, tilt) of G_f and the discrete alternatives, in :func:`grasp_frame`'s terms."""
+    phis = np.deg2rad(np.asarray((0.0, *config.alternative_grasps_deg)))
+    return np.stack([np.zeros_like(phis), phis, np.zeros_like(phis)], axis=1)
+
+
+def _result(found, level, axis, table, A, config, grasp=None, grasp_index=0, table_gf=None,
+            search_reason=None) -> PlanResult:
     table = jax.tree_util.tree_map(np.asarray, table)
     table_gf = table if table_gf is None else jax.tree_util.tree_map(np.asarray, table_gf)
     phases = phase_names(config.rotation_steps)
@@ -497,7 +531,7 @@ def _result(found, level, axis, table, A, config, grasp=None, grasp_index=0, tab
         lv, ax = int(level), int(axis)
         plan = Plan(axis=ax, angle=float(table.angle[lv, ax]), level=lv, q_waypoints=table.q[lv, ax],
                     phases=phases, T_world_obj_waypoints=table.T_world_obj[lv, ax], T_obj_grasp=np.asarray(grasp),
-                    grasp_index=int(grasp_index))
+                    grasp_index=int(grasp_index), grasp_params=_discrete_grasp_params(config)[int(grasp_index)])
         return PlanResult(plan=plan, A=np.asarray(A), table=table_gf, reason=None)
     table = table_gf
     tried = table.failure != int(PlanFailure.SKIPPED)
@@ -508,7 +542,8 @@ def _result(found, level, axis, table, A, config, grasp=None, grasp_index=0, tab
         n_alt = len(config.alternative_grasps_deg)
         reason = ("no candidate plan is feasible down to eps; a new grasp frame is needed (failures seen with G_f: "
                   + ", ".join(failure_names(flags)) + ")"
-                  + (f"; none of the {n_alt} alternative grasps around the handle has a plan either" if n_alt else ""))
+                  + (f"; none of the {n_alt} alternative grasps around the handle has a plan either" if n_alt else "")
+                  + (f"; continuous grasp search: {search_reason}" if search_reason else ""))
     return PlanResult(plan=None, A=np.asarray(A), table=table, reason=reason)
 
 
@@ -535,22 +570,40 @@ def plan_reorientation(
       q_start: (n,) joint configuration the first IK is warm-started from.
 
     Returns:
-      :class:`PlanResult` with the chosen plan (or None and the reason) and the full candidate table.
+      :class:`PlanResult` with the chosen plan (or None and the reason) and the full candidate table
+      of G_f. Grasps are tried in order: G_f, the alternatives of ``config.alternative_grasps_deg``,
+      then (with ``config.grasp_search``, and only if some candidate ends standing in S) the
+      continuous search of :mod:`jaxreorient.grasp_search`; the first with a plan wins.
     """
-    config, T0, A, T_wb, q0, p = _inputs(arm, spec, T_world_obj, R_EN, T_world_base, q_start, config)
+    # Host (numpy) inputs: the jitted call moves them in its C++ dispatch; at one pose per call the
+    # Python-side conversions would otherwise cost about as much as the planning itself.
+    config, T0, A, T_wb, q0, p = _inputs(arm, spec, T_world_obj, R_EN, T_world_base, q_start, config, host=True)
     if T0.ndim != 2:
         raise ValueError(f"plan_reorientation takes one pose; use plan_reorientation_batch for {T0.shape[:-2]}")
-    geom = ObjectGeometry.from_spec(spec, T0.dtype)
+    if config.grasp_search is not None:
+        config.grasp_search.check_object(spec)  # before compiling anything
+    geom = ObjectGeometry.from_spec(spec, T0.dtype, host=True)
     grasps = config.grasps(spec)
+    static = config._static()
     table_gf = None
     for g, T_obj_grasp in enumerate(grasps):
-        geom_g = dataclasses.replace(geom, T_obj_grasp=jnp.asarray(T_obj_grasp, T0.dtype))
-        found, level, axis, table = _plan_one_jit(arm, geom_g, T_wb, T0, jnp.asarray(A), key, q0, p,
-                                                  static=config._static())
+        geom_g = dataclasses.replace(geom, T_obj_grasp=np.asarray(T_obj_grasp, T0.dtype))
+        found, level, axis, table = _plan_one_jit(arm, geom_g, T_wb, T0, A, key, q0, p, static=static)
         table_gf = table if table_gf is None else table_gf
         if bool(found):
             break
-    return _result(found, level, axis, table, A, config, grasp=T_obj_grasp, grasp_index=g, table_gf=table_gf)
+    search_reason = None
+    if not bool(found) and config.grasp_search is not None:
+        if _some_candidate_stands(table_gf.failure):
+            searched = search_grasp(arm, spec, T_world_obj, R_EN, key, config, T_world_base, q_start)
+            if searched.plan is not None:
+                return PlanResult(plan=searched.plan, A=np.asarray(A),
+                                  table=jax.tree_util.tree_map(np.asarray, table_gf), reason=None)
+            search_reason = searched.reason
+        else:
+            search_reason = "not run, as no candidate ends standing in S (which no grasp changes)"
+    return _result(found, level, axis, table, A, config, grasp=T_obj_grasp, grasp_index=g, table_gf=table_gf,
+                   search_reason=search_reason)
 
 
 @partial(jax.jit, static_argnames=("static",))
@@ -573,18 +626,26 @@ def plan_reorientation_batch(
     Returns numpy arrays: ``found`` (P,), ``level`` (P,), ``axis`` (P,), ``angle`` (P,) radians of the
     chosen plan (0 when none), ``A`` (P, 3), ``failure`` (P, L, 3) of G_f's candidates,
     ``T_world_obj_final`` (P, 4, 4) the predicted pose after the chosen plan (the input pose when
-    none), ``q`` (P, W, n) its waypoints, ``grasp_index`` (P,) the grasp used (-1 when none).
+    none), ``q`` (P, W, n) its waypoints, ``grasp_index`` (P,) the grasp used (-1 when none; one past
+    the alternatives for a grasp found by ``config.grasp_search``), ``grasp_params`` (P, 3) its
+    (s, phi, tilt) (zeros when none) and ``T_obj_grasp`` (P, 4, 4) its frame (G_f when none).
+    The continuous search runs, ``grasp_search.pose_chunk`` poses at a time, only for poses that
+    neither G_f nor an alternative can serve.
     """
     config, T0, A, T_wb, q0, p = _inputs(arm, spec, T_world_obj, R_EN, T_world_base, q_start, config)
     if T0.ndim != 3:
         raise ValueError(f"T_world_obj must have shape (P, 4, 4), got {T0.shape}")
+    if config.grasp_search is not None:
+        config.grasp_search.check_object(spec)  # before compiling anything
     geom = ObjectGeometry.from_spec(spec, T0.dtype)
     keys = jax.random.split(key, T0.shape[0])
     P = T0.shape[0]
     idx = np.arange(P)
     place = phase_names(config.rotation_steps).index("place")
     out = None
-    for g, T_obj_grasp in enumerate(config.grasps(spec)):
+    grasps = config.grasps(spec)
+    grasp_params = _discrete_grasp_params(config)
+    for g, T_obj_grasp in enumerate(grasps):
         geom_g = dataclasses.replace(geom, T_obj_grasp=jnp.asarray(T_obj_grasp, T0.dtype))
         found, level, axis, table = _plan_many(arm, geom_g, T_wb, T0, jnp.asarray(A), keys, q0, p,
                                                static=config._static())
@@ -594,16 +655,57 @@ def plan_reorientation_batch(
         res = {"found": found, "level": level, "axis": axis,
                "angle": np.where(found, np.asarray(table.angle)[idx, lv, ax], 0.0), "A": A,
                "failure": np.asarray(table.failure), "T_world_obj_final": T_final,
-               "q": np.asarray(table.q)[idx, lv, ax], "grasp_index": np.where(found, g, -1)}
+               "q": np.asarray(table.q)[idx, lv, ax], "grasp_index": np.where(found, g, -1),
+               "grasp_params": np.where(found[:, None], grasp_params[g], 0.0),
+               "T_obj_grasp": np.broadcast_to(np.asarray(T_obj_grasp), (P, 4, 4))}
         if out is None:
             out = res
         else:  # poses G_f could not serve take the first alternative grasp that can
-            take = ~out["found"] & found
-            for k in ("found", "level", "axis", "angle", "T_world_obj_final", "q", "grasp_index"):
-                out[k] = np.where(take.reshape(-1, *([1] * (out[k].ndim - 1))), res[k], out[k])
+            _take(out, res, ~out["found"] & found)
         if out["found"].all():
             break
+    if config.grasp_search is not None:
+        _search_batch(out, arm, spec, geom, T_wb, T0, A, keys, q0, p, config, len(grasps))
     return out
+
+
+_TAKEN = ("found", "level", "axis", "angle", "T_world_obj_final", "q", "grasp_index", "grasp_params", "T_obj_grasp")
+
+
+def _take(out: dict, res: dict, take: np.ndarray) -> None:
+    """Where ``take`` (P,), replace the chosen plan's entries of ``out`` by those of ``res``."""
+    for k in _TAKEN:
+        out[k] = np.where(take.reshape(-1, *([1] * (out[k].ndim - 1))), res[k], out[k])
+
+
+def _some_candidate_stands(failure) -> np.ndarray:
+    """(...,) whether some candidate of G_f's table(s) (..., L, 3) was tried and ends standing in S:
+    the one check no grasp changes, so without such a candidate no grasp can give a plan."""
+    f = np.asarray(failure)
+    ok = (f != int(PlanFailure.SKIPPED)) & ((f & int(PlanFailure.NOT_STANDING)) == 0)
+    return ok.reshape(*f.shape[:-2], -1).any(axis=-1)
+
+
+def _search_batch(out, arm, spec, geom, T_wb, T0, A, keys, q0, p, config, G: int) -> None:
+    """The continuous grasp search for the poses of ``out`` without a plan that have a candidate
+    standing in S (:func:`jaxreorient.grasp_search._run_search`); fills ``out`` in place."""
+    gs = config.grasp_search
+    todo = np.flatnonzero(~out["found"] & _some_candidate_stands(out["failure"]))
+    if todo.size == 0:
+        return
+    depth = jnp.asarray(spec.handle_depth_m, T0.dtype)
+    sp = {k: jnp.asarray(v, T0.dtype) for k, v in gs._traced().items()}
+    for k in _TAKEN:
+        out[k] = np.array(out[k])  # writable copies
+    results = _run_search(arm, geom, depth, T_wb, T0[todo], np.asarray(A)[todo], keys[todo], q0, p, sp, config, gs)
+    for i, one in zip(todo, results):
+        plan, _ = _plan_from(one, config, G)
+        if plan is None:
+            continue
+        for k, v in (("found", True), ("level", plan.level), ("axis", plan.axis), ("angle", plan.angle),
+                     ("T_world_obj_final", plan.T_world_obj_final), ("q", plan.q_waypoints), ("grasp_index", G),
+                     ("grasp_params", plan.grasp_params), ("T_obj_grasp", plan.T_obj_grasp)):
+            out[k][i] = v
 
 
 def plan_reorientation_reference(

@@ -1,16 +1,21 @@
 """Planner latency and throughput: the vectorised Algorithm 1 beside the sequential reference, in one process.
 
-    python scripts/bench_plan.py [--object drill] [--poses 64] [--batch 256] [--repeats 5] [--one-core] [--json OUT]
+    python scripts/bench_plan.py [--object drill] [--poses 64] [--batch 256] [--repeats 5] [--one-core]
+                                 [--search-poses 0] [--json OUT]
 
 (a) Latency of one pose (all axes x halving levels at once, after compile) vs the sequential
     reference loop (one jitted candidate at a time, as Algorithm 1 is written), median of repeats.
 (b) Throughput of ``plan_reorientation_batch`` on a batch of random poses (poses per second).
+(c) With ``--search-poses K``: latency of the continuous grasp search (``search_grasp``, default
+    ``GraspSearchConfig``) after compile, on K poses resting on a random face of S at a random yaw
+    and place of the workspace (the search runs whether or not G_f has a plan there).
 ``--one-core`` restricts XLA and the process to one CPU core (set before JAX starts).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -24,6 +29,7 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=256, help="batch size for the throughput run")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--one-core", action="store_true")
+    ap.add_argument("--search-poses", type=int, default=0, help="poses for the grasp-search latency (0: skip)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     if args.one_core:
@@ -89,6 +95,25 @@ def main() -> None:
         "batch": B, "batch_seconds": float(np.min(tb)), "poses_per_second": float(B / np.min(tb)),
         "found_rate": float(np.mean(out["found"])),
     }
+    if args.search_poses > 0:
+        from jaxreorient.grasp_search import GraspSearchConfig, search_grasp
+
+        scfg = dataclasses.replace(cfg, grasp_search=GraspSearchConfig())
+        resting = []
+        for _ in range(args.search_poses):
+            r, bearing = rng.uniform(0.30, 0.75), rng.uniform(-1.2, 1.2)
+            T = spec.resting_pose(int(rng.integers(len(spec.standing_names))), rng.uniform(-np.pi, np.pi),
+                                  xy=(r * np.cos(bearing), r * np.sin(bearing)))
+            resting.append((T, T[:3, :3].T @ spec.T_world_obj_nominal[:3, :3]))
+        search_grasp(arm, spec, resting[0][0], resting[0][1], key, scfg, q_start=PANDA_HOME)  # compile
+        ts, found = [], 0
+        for T, R in tqdm(resting, desc="grasp search"):
+            t0 = time.perf_counter()
+            out = search_grasp(arm, spec, T, R, key, scfg, q_start=PANDA_HOME)
+            ts.append(time.perf_counter() - t0)
+            found += out.plan is not None
+        res |= {"search_poses": len(resting), "search_latency_ms_median": 1e3 * float(np.median(ts)),
+                "search_found": found}
     print(json.dumps(res, indent=1))
     if args.json:
         with open(args.json, "w") as fh:
