@@ -516,8 +516,8 @@ def reachability_cost(
     solved warm-started from it instead (at a solution q_init the same cost, and the function the
     gradient differentiates). ``config`` is a :class:`~jaxreorient.planning.PlannerConfig` (its
     ``grasp_search``, or the default one)."""
-    config, gs, T0, _, T_wb, q0, p, geom, depth, sp = _prepare(arm, spec, T_world_obj, np.eye(3), config,
-                                                                T_world_base, q_start)
+    config, _, T0, _, T_wb, q0, p, geom, depth, sp = _prepare(arm, spec, T_world_obj, np.eye(3), config,
+                                                               T_world_base, q_start)
     if T0.ndim != 2:
         raise ValueError(f"reachability_cost takes one pose, got T_world_obj of shape {T0.shape}")
     if isinstance(axis, bool) or int(axis) != axis or axis not in (0, 1, 2):

@@ -84,8 +84,8 @@ def main() -> None:
     import jax
 
     from jaxreorient._jax_setup import enable_compilation_cache
-    from jaxreorient.planning import PlanFailure, PlannerConfig, plan_reorientation_batch
     from jaxreorient.grasp_search import GraspSearchConfig
+    from jaxreorient.planning import PlanFailure, PlannerConfig, plan_reorientation_batch
     from sim.arm import PANDA_HOME, default_arm
     from sim.objects import make_object
 

@@ -206,7 +206,7 @@ def test_search_finds_a_verified_plan_where_no_other_grasp_has_one(arm, chair, r
 
 
 def test_batch_search_keeps_g_f_plans_and_equals_single_pose_calls(arm, chair):
-    spec, T_rescue, R_rescue = chair
+    spec, T_rescue, _ = chair
     rpys = [(0, 0, 60), (0, 0, -120), (90, 0, 30), (60, 50, 10), (0, 0, 150), (170, 0, 10), (0, 0, 5)]
     T = [T_rescue] + [pose_from_nominal(spec, rpy) for rpy in rpys]
     T = np.stack(T)
