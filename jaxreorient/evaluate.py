@@ -48,6 +48,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxreorient import planning
 from jaxreorient.algorithm1 import SearchConfig, num_levels, reorientation_delta
+from jaxreorient.geometry import project_orthonormal_np
 from jaxreorient.kinematics import Arm
 from jaxreorient.planning import PlanFailure, PlannerConfig, failure_names
 from jaxreorient.spec import ObjectSpec
@@ -446,10 +447,7 @@ def _rigid_np(T: np.ndarray) -> np.ndarray:
     reduced-precision matmuls by default); re-projecting them before they seed the next step keeps
     the rounding from compounding over steps into poses that are no longer rigid."""
     T = np.array(T, np.float64)
-    U, _, Vt = np.linalg.svd(T[..., :3, :3])
-    d = np.where(np.linalg.det(U @ Vt) < 0, -1.0, 1.0)
-    U[..., :, 2] *= d[..., None]
-    T[..., :3, :3] = U @ Vt
+    T[..., :3, :3] = project_orthonormal_np(T[..., :3, :3])
     T[..., 3, :] = (0.0, 0.0, 0.0, 1.0)
     return T
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 __all__ = [
     "rot_x",
@@ -29,6 +30,7 @@ __all__ = [
     "invert_T",
     "transform_points",
     "project_orthonormal",
+    "project_orthonormal_np",
 ]
 
 
@@ -218,3 +220,11 @@ def project_orthonormal(M: jax.Array) -> jax.Array:
     d = jnp.where(d == 0, 1.0, d)
     D = jnp.ones((*M.shape[:-2], 3), M.dtype).at[..., 2].set(d)
     return U @ (D[..., :, None] * Vt)
+
+
+def project_orthonormal_np(M: np.ndarray) -> np.ndarray:
+    """Host (numpy, float64) twin of :func:`project_orthonormal`: the nearest rotation (det +1) to
+    each (..., 3, 3) matrix, by SVD. For host code that receives float32 device results."""
+    U, _, Vt = np.linalg.svd(np.asarray(M, np.float64))
+    U[..., :, 2] *= np.where(np.linalg.det(U @ Vt) < 0, -1.0, 1.0)[..., None]
+    return U @ Vt

@@ -52,6 +52,8 @@ from mcap.writer import Writer as _McapWriter
 from mcap_protobuf.decoder import DecoderFactory
 from mcap_protobuf.schema import register_schema
 
+from jaxreorient.geometry import project_orthonormal_np
+
 __all__ = [
     "FORMAT_VERSION",
     "EpisodeLogger",
@@ -128,8 +130,7 @@ def quat_xyzw_from_matrix(R: np.ndarray) -> np.ndarray:
     precision give the nearest rotation; then Shepperd's method, which divides by the largest of
     the four quaternion magnitudes and so stays accurate near 180 degrees.
     """
-    U, _, Vt = np.linalg.svd(np.asarray(R, dtype=np.float64))
-    R = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+    R = project_orthonormal_np(R)
     tr = np.trace(R)
     k = int(np.argmax([tr, R[0, 0], R[1, 1], R[2, 2]]))
     if k == 0:

@@ -125,3 +125,7 @@ def test_transforms_compose_and_invert():
     Rp = np.asarray(G.project_orthonormal(noisy))
     np.testing.assert_allclose(np.swapaxes(Rp, -1, -2) @ Rp, np.broadcast_to(np.eye(3), (4, 3, 3)), atol=1e-12)
     assert np.all(np.linalg.det(Rp) > 0)
+    # The host twin gives the same rotations, also for a reflection (det -1) in the batch.
+    noisy[0] = -noisy[0]
+    np.testing.assert_allclose(G.project_orthonormal_np(noisy), np.asarray(G.project_orthonormal(noisy)), atol=1e-12)
+    assert np.all(np.linalg.det(G.project_orthonormal_np(noisy)) > 0)
