@@ -3,13 +3,14 @@
 #
 #   scripts/gpu_benchmarks.sh OUT_DIR [part ...]
 #
-# Parts: plan, evaluate, evaluate_stability, stability, ik, pose (default: all but pose; pose
+# Parts: ik, stability, evaluate_stability, evaluate, plan, pose (default: all but pose, in that
+# order, most wanted first; pose
 # needs OpenCV). Wheels found in .whl/ (and .cvwhl/) are installed into /tmp/site first, for a
 # machine that has JAX and PyTorch but not MuJoCo or OpenCV (see docs/benchmarks.md).
 set -u
 out=${1:?usage: scripts/gpu_benchmarks.sh OUT_DIR [part ...]}
 shift
-parts=${*:-plan evaluate evaluate_stability stability ik}
+parts=${*:-ik stability evaluate_stability evaluate plan}
 mkdir -p "$out"
 for d in .whl .cvwhl; do
   if compgen -G "$d/*.whl" >/dev/null; then
@@ -21,6 +22,10 @@ export PYTHONPATH="$PWD:/tmp/site${PYTHONPATH:+:$PYTHONPATH}"
 export XLA_FLAGS="${XLA_FLAGS:---xla_gpu_triton_gemm_any=true}"
 # No display or EGL there; MuJoCo skips its renderers (the benchmarks here do not render).
 export MUJOCO_GL="${MUJOCO_GL:-disable}"
+# Logs are read after a timeout kill too: do not let Python hold them in its buffers.
+export PYTHONUNBUFFERED=1
+# Compiled programs survive between calls on a warm machine (out/ is git-ignored).
+export JAXREORIENT_JAX_CACHE="${JAXREORIENT_JAX_CACHE:-$PWD/out/jax_cache_gpu}"
 # Full float32 matmuls (XLA on GPUs otherwise may use TF32, about 1e-3 relative: millimetres of FK error).
 export JAX_DEFAULT_MATMUL_PRECISION="${JAX_DEFAULT_MATMUL_PRECISION:-highest}"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader 2>/dev/null
@@ -39,14 +44,14 @@ run() {  # run NAME LIMIT_S CMD...
 
 for p in $parts; do
   case $p in
-    plan) run plan 150 python3 scripts/bench_plan.py --poses 16 --batch 4096 --repeats 2 --json "$out/bench_plan_gpu.json" ;;
-    evaluate) run evaluate 150 python3 scripts/bench_evaluate.py --poses 10000 --chunk 2048 --sequential 16 \
+    plan) run plan 90 python3 scripts/bench_plan.py --poses 8 --batch 1024 --repeats 2 --json "$out/bench_plan_gpu.json" ;;
+    evaluate) run evaluate 120 python3 scripts/bench_evaluate.py --poses 10000 --chunk 2048 --sequential 16 \
       --json "$out/bench_evaluate_gpu.json" ;;
     evaluate_stability) run evaluate_stability 170 python3 scripts/bench_evaluate.py --poses 10000 --chunk 2048 \
       --sequential 0 --stability mjx --json "$out/bench_evaluate_stability_gpu.json" ;;
-    stability) run stability 130 python3 scripts/bench_stability.py --inputs out/bench_inputs --object juice_box \
+    stability) run stability 120 python3 scripts/bench_stability.py --inputs out/bench_inputs --object juice_box \
       --placements 32768 --samples 4 --repeats 2 --json "$out/bench_stability_gpu.json" ;;
-    ik) run ik 130 python3 scripts/bench_ik.py --device gpu --batches 1,100,1000,10000 --repeats 5 --budget-s 8 \
+    ik) run ik 100 python3 scripts/bench_ik.py --device gpu --batches 1,100,1000,10000 --repeats 5 --budget-s 8 \
       --json "$out/bench_ik_gpu.json" ;;
     pose) run pose 200 python3 scripts/bench_pose.py --skip-frames --batches 1,64,1024 --json "$out/bench_pose_gpu.json" ;;
     *) echo "unknown part $p" ;;
