@@ -29,6 +29,13 @@ predicted: contacts only dissipate energy, so a sample whose release energy (pot
 kinetic, as a centre-of-mass height) lies below the lowest centre-of-mass height of any resting
 pose in the expected condition (minus a margin) is labelled unstable. It never labels a sample
 stable; that takes physics.
+
+The same bound decides samples *in flight* (``StabilityConfig.energy_stop``): at every chunk end a
+moving sample whose energy has dropped below that height can never reach the expected condition
+(:data:`STATUS_ENERGY_OUT`), and one that lies inside the expected condition's cone with less
+energy than the lowest centre-of-mass height on the cone's rim can never leave it, so it ends
+standing as predicted (:data:`STATUS_ENERGY_IN`). Both backends stop rolling such samples, which
+spares the long tail of rocking and tumbling samples most of their steps.
 """
 
 from __future__ import annotations
@@ -58,6 +65,8 @@ __all__ = [
     "STATUS_PREFILTERED",
     "STATUS_NOT_SETTLED",
     "STATUS_DIVERGED",
+    "STATUS_ENERGY_IN",
+    "STATUS_ENERGY_OUT",
 ]
 
 BACKENDS = ("mjx", "mujoco")
@@ -70,6 +79,12 @@ STATUS_NOT_SETTLED = 2
 """Simulated for all T steps and still moving: labelled unstable."""
 STATUS_DIVERGED = 3
 """The simulation state became non-finite: labelled unstable."""
+STATUS_ENERGY_IN = 4
+"""Decided in flight: inside the cone of a condition of S with too little energy (potential plus
+kinetic) ever to cross its rim, so it ends resting in that condition, and is labelled by it
+(stable when it is the expected one). Its final pose is its state when decided."""
+STATUS_ENERGY_OUT = 5
+"""Decided in flight: too little energy left ever to reach the expected condition; labelled unstable."""
 
 # MuJoCo geom type codes (mjtGeom) the seating and energy bound handle in closed form.
 _GEOM_SPHERE, _GEOM_CAPSULE, _GEOM_ELLIPSOID, _GEOM_CYLINDER, _GEOM_BOX = 2, 3, 4, 5, 6
@@ -152,9 +167,16 @@ class StabilityConfig:
     """Speed of the body origin (m/s) below which, together with ``rest_ang_vel_radps``, a sample is at rest."""
     rest_ang_vel_radps: float = 0.05
     """Angular speed (rad/s) below which a sample is at rest."""
+    energy_stop: bool = _static(True)
+    """Decide moving samples at every chunk end by their energy (:data:`STATUS_ENERGY_IN`,
+    :data:`STATUS_ENERGY_OUT`) and stop rolling them."""
     prefilter_margin_m: float = 0.005
     """Slack (metres of centre-of-mass height) of the energy bound: covers contact penetration
     and solver error, so the pre-filter stays conservative."""
+    trap_margin_m: float = 0.001
+    """Slack (metres of centre-of-mass height) of the in-cone energy test (:data:`STATUS_ENERGY_IN`):
+    covers the energy stored in soft contacts (about 0.1 mm of penetration at rest here) and solver
+    error; the rim's barrier is 2-10 mm for the simulated objects."""
     noise: ReleaseNoise = dataclasses.field(default_factory=ReleaseNoise)
     """The release noise model."""
 
@@ -175,10 +197,10 @@ class StabilityConfig:
                 raise ValueError(f"StabilityConfig.{name} must be a finite number > 0, got {v!r}")
         if not (isinstance(self.standing_tol_rad, (int, float)) and 0 < self.standing_tol_rad < np.pi / 2):
             raise ValueError(f"StabilityConfig.standing_tol_rad must lie in (0, pi/2), got {self.standing_tol_rad!r}")
-        if not (isinstance(self.prefilter_margin_m, (int, float)) and math.isfinite(self.prefilter_margin_m)
-                and self.prefilter_margin_m >= 0):
-            raise ValueError(
-                f"StabilityConfig.prefilter_margin_m must be finite and >= 0, got {self.prefilter_margin_m!r}")
+        for name in ("prefilter_margin_m", "trap_margin_m"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"StabilityConfig.{name} must be finite and >= 0, got {v!r}")
         if not isinstance(self.noise, ReleaseNoise):
             raise ValueError(f"StabilityConfig.noise must be a ReleaseNoise, got {type(self.noise).__name__}")
         self.noise.validate()
@@ -383,21 +405,95 @@ def _seat_heights_one(T_world_obj: jax.Array, geo: _Body):
 _seat_heights = jax.jit(jax.vmap(_seat_heights_one, in_axes=(0, None)))
 
 
-def _min_com_height_in_cap(axis_obj: np.ndarray, tol_rad: float, geo: _Body, reach: float) -> float:
-    """Lower bound (metres) of the COM height over all up directions within ``tol_rad`` of
-    ``axis_obj`` (3,): a polar grid of the cap minus the Lipschitz bound of the grid's gaps."""
-    n_ring, n_az = 8, 48
+def _cap_directions(axis_obj: np.ndarray, polar: np.ndarray, n_az: int) -> np.ndarray:
+    """Unit directions (P * n_az, 3) at the polar angles ``polar`` (P,) (radians) from ``axis_obj``
+    (3,), ``n_az`` evenly spaced azimuths each."""
     a = np.asarray(axis_obj, np.float64) / np.linalg.norm(axis_obj)
     e1 = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
     e1 /= np.linalg.norm(e1)
     e2 = np.cross(a, e1)
-    polar = tol_rad * np.arange(n_ring + 1) / n_ring
     az = 2 * np.pi * np.arange(n_az) / n_az
     u = (np.cos(polar)[:, None, None] * a
          + np.sin(polar)[:, None, None] * (np.cos(az)[None, :, None] * e1 + np.sin(az)[None, :, None] * e2))
-    h = _com_heights(jnp.asarray(u.reshape(-1, 3)), geo)
+    return u.reshape(-1, 3)
+
+
+def _min_com_height_in_cap(axis_obj: np.ndarray, tol_rad: float, geo: _Body, reach: float) -> float:
+    """Lower bound (metres) of the COM height over all up directions within ``tol_rad`` of
+    ``axis_obj`` (3,): a polar grid of the cap minus the Lipschitz bound of the grid's gaps."""
+    n_ring, n_az = 8, 48
+    u = _cap_directions(axis_obj, tol_rad * np.arange(n_ring + 1) / n_ring, n_az)
+    h = _com_heights(jnp.asarray(u), geo)
     gap = tol_rad / (2 * n_ring) + np.sin(tol_rad) * np.pi / n_az  # farthest cap point from the grid
     return float(np.min(np.asarray(h))) - reach * gap
+
+
+def _min_com_height_on_rim(axis_obj: np.ndarray, tol_rad: float, geo: _Body, reach: float) -> float:
+    """Lower bound (metres) of the COM height over the up directions exactly ``tol_rad`` from
+    ``axis_obj`` (3,), the rim that a sample must cross to leave the cap: a fine azimuth grid minus
+    the Lipschitz bound of its gaps."""
+    n_az = 192
+    h = _com_heights(jnp.asarray(_cap_directions(axis_obj, np.array([tol_rad]), n_az)), geo)
+    return float(np.min(np.asarray(h))) - reach * np.sin(tol_rad) * np.pi / n_az
+
+
+def _state_energy(qpos, qvel, com_obj, I_obj, mass, gravity, xp=jnp):
+    """Energy and up direction of free-body states, for numpy (C backend) and jax (MJX) alike.
+
+    Args: ``qpos`` (N, 7) (position, quaternion wxyz), ``qvel`` (N, 6) (MuJoCo free joint: origin
+    velocity in the world, angular velocity in the body frame), ``com_obj`` (3,), ``I_obj`` (3, 3)
+    about the COM (kg m^2), ``mass`` (kg), ``gravity`` (m/s^2).
+
+    Returns the energy (potential + kinetic) as a COM height (N,) (metres above z = 0) and the
+    world up direction in the object frame ``up_obj`` (N, 3).
+    """
+    q = qpos[:, 3:7] / xp.linalg.norm(qpos[:, 3:7], axis=1, keepdims=True)
+    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    R = xp.stack([
+        xp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], axis=-1),
+        xp.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], axis=-1),
+        xp.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=-1),
+    ], axis=1)  # (N, 3, 3) R_world_obj
+    w_obj = qvel[:, 3:6]
+    v_com = qvel[:, :3] + xp.einsum("nij,nj->ni", R, xp.cross(w_obj, com_obj[None]))
+    kinetic = 0.5 * mass * xp.sum(v_com * v_com, axis=1) + 0.5 * xp.einsum("ni,ij,nj->n", w_obj, I_obj, w_obj)
+    z_com = qpos[:, 2] + R[:, 2] @ com_obj
+    return z_com + kinetic / (mass * gravity), R[:, 2]
+
+
+@functools.partial(jax.tree_util.register_dataclass)
+@dataclasses.dataclass(frozen=True)
+class _Decide:
+    """Per-sample in-flight decision inputs (one row per simulated sample; see :func:`_decide`)."""
+
+    h_out: Any  # (N,) energy height below which the expected condition is out of reach (-inf: off)
+    axes_obj: Any  # (M, 3) unit axes of the conditions of S
+    h_keep: Any  # (M,) energy height below which a sample inside a condition's cone never leaves it (-inf: off)
+    cos_tol: Any  # () cosine of the standing tolerance
+    com_obj: Any  # (3,)
+    I_obj: Any  # (3, 3)
+    mass: Any  # ()
+    gravity: Any  # ()
+
+    def rows(self, idx, xp=np):
+        return dataclasses.replace(self, h_out=xp.asarray(self.h_out[idx]))
+
+
+def _decide(qpos, qvel, v_max, w_max, lin, ang, dec: _Decide, xp=jnp):
+    """Outcome (N,) int8 of each sample at a chunk end: diverged, at rest, decided by energy, or
+    still moving (:data:`STATUS_NOT_SETTLED`). ``v_max``, ``w_max`` (N,): the largest origin and
+    angular speeds over the chunk; ``lin``, ``ang``: the rest tolerances."""
+    finite = _sane(qpos, xp) & _sane(qvel, xp)
+    rest = finite & (v_max < lin) & (w_max < ang)
+    safe_q = xp.where(finite[:, None], qpos, xp.asarray([0, 0, 0, 1, 0, 0, 0], qpos.dtype))
+    safe_v = xp.where(finite[:, None], qvel, xp.zeros((), qvel.dtype))
+    e_h, up_obj = _state_energy(safe_q, safe_v, dec.com_obj, dec.I_obj, dec.mass, dec.gravity, xp)
+    # Trapped in some condition's cone (they do not overlap): it ends resting there, labelled by it.
+    keep = finite & xp.any((up_obj @ dec.axes_obj.T >= dec.cos_tol) & (e_h[:, None] < dec.h_keep[None]), axis=1)
+    out = finite & (e_h < dec.h_out)
+    return xp.select([~finite, rest, keep, out],
+                     [STATUS_DIVERGED, STATUS_SETTLED, STATUS_ENERGY_IN, STATUS_ENERGY_OUT],
+                     STATUS_NOT_SETTLED).astype(xp.int8)
 
 
 def _quat_wxyz_from_R(R: jax.Array) -> jax.Array:
@@ -551,37 +647,37 @@ def _mjx_init(mx, qpos, qvel):
 
 
 @functools.partial(jax.jit, static_argnames=("chunk_steps", "n_chunks"))
-def _mjx_stage(mx, d, done, settle_step, diverged, chunk, rest_lin_vel, rest_ang_vel, min_active, *,
+def _mjx_stage(mx, d, outcome, settle_step, chunk, rest_lin_vel, rest_ang_vel, dec, min_active, *,
                chunk_steps: int, n_chunks: int):
     """Roll the batch ``d`` (N,) chunk by chunk from chunk index ``chunk`` () until every sample is
-    done (at rest or diverged), ``n_chunks`` chunks have run, or at most ``min_active`` () samples
-    are still active (the caller then compacts them into a smaller batch).
+    decided (:func:`_decide`), ``n_chunks`` chunks have run, or at most ``min_active`` () samples
+    are still moving (the caller then compacts them into a smaller batch).
 
-    ``done``, ``diverged`` (N,) bool and ``settle_step`` (N,) int32 (-1: not yet) carry over
-    between stages; returns them updated with ``d`` and the chunk index reached."""
-    n = done.shape[0]
+    ``outcome`` (N,) int8 (:data:`STATUS_NOT_SETTLED` while moving) and ``settle_step`` (N,) int32
+    (-1: not yet) carry over between stages; returns them updated with ``d`` and the chunk index."""
+    n = outcome.shape[0]
     step_chunk = jax.vmap(_mjx_chunk_one, in_axes=(None, 0, None))
 
     def cond(carry):
-        i, _, done, _, _ = carry
-        n_active = jnp.sum(~done)
+        i, _, outcome, _ = carry
+        n_active = jnp.sum(outcome == STATUS_NOT_SETTLED)
         return (i < n_chunks) & (n_active > 0) & (n_active > min_active)
 
     def body(carry):
-        i, d, done, settle_step, diverged = carry
+        i, d, outcome, settle_step = carry
+        moving = outcome == STATUS_NOT_SETTLED
         d_new, v_max, w_max = step_chunk(mx, d, chunk_steps)
-        finite = _sane(d_new.qpos) & _sane(d_new.qvel)
-        rest = finite & (v_max < rest_lin_vel) & (w_max < rest_ang_vel)
-        # Freeze finished samples, as the C backend stops rolling them: same semantics on both.
+        new = _decide(d_new.qpos, d_new.qvel, v_max, w_max, rest_lin_vel, rest_ang_vel, dec)
+        # Freeze decided samples, as the C backend stops rolling them: same semantics on both.
         d = jax.tree_util.tree_map(
-            lambda old, new: jnp.where(done.reshape((n,) + (1,) * (new.ndim - 1)), old, new), d, d_new
+            lambda old, nw: jnp.where(moving.reshape((n,) + (1,) * (nw.ndim - 1)), nw, old), d, d_new
         )
-        settle_step = jnp.where(~done & rest, (i + 1) * chunk_steps, settle_step)
-        diverged = diverged | (~done & ~finite)
-        return i + 1, d, done | rest | ~finite, settle_step, diverged
+        resting = (new == STATUS_SETTLED) | (new == STATUS_ENERGY_IN)
+        settle_step = jnp.where(moving & resting, (i + 1) * chunk_steps, settle_step)
+        return i + 1, d, jnp.where(moving, new, outcome), settle_step
 
-    chunk, d, done, settle_step, diverged = jax.lax.while_loop(cond, body, (chunk, d, done, settle_step, diverged))
-    return d, done, settle_step, diverged, chunk
+    chunk, d, outcome, settle_step = jax.lax.while_loop(cond, body, (chunk, d, outcome, settle_step))
+    return d, outcome, settle_step, chunk
 
 
 @functools.partial(jax.jit, static_argnames=("size",))
@@ -619,65 +715,64 @@ def _x64(enabled: bool):
     return experimental.enable_x64() if enabled else experimental.disable_x64()
 
 
-def _run_mjx(m, qpos: np.ndarray, qvel: np.ndarray, config: StabilityConfig):
-    """All N samples (``qpos`` (N, 7), ``qvel`` (N, 6)) in MJX batches padded to buckets; once at
-    most a quarter of a batch is still moving, the moving samples continue in a smaller batch, so
-    settled samples stop costing steps (as in the C backend) at the price of one compile per size."""
+def _run_mjx(m, qpos: np.ndarray, qvel: np.ndarray, dec: _Decide, config: StabilityConfig):
+    """All N samples (``qpos`` (N, 7), ``qvel`` (N, 6), decision inputs ``dec``) in MJX batches
+    padded to buckets; once at most a quarter of a batch is still moving, the moving samples
+    continue in a smaller batch, so decided samples stop costing steps (as in the C backend) at the
+    price of one compile per size. Returns final ``qpos`` (N, 7), ``outcome`` (N,) int8,
+    ``settle_step`` (N,), the steps run and the batch sizes."""
     from mujoco import mjx
 
     n = qpos.shape[0]
     n_chunks = config.steps // config.chunk_steps
     dtype = np.float64 if config.mjx_float64 else np.float32
     qpos_f = qpos.astype(np.float64).copy()
-    at_rest = np.zeros(n, bool)
+    outcome_out = np.full(n, STATUS_NOT_SETTLED, np.int8)
     settle_out = np.full(n, -1, np.int32)
-    diverged_out = np.zeros(n, bool)
     sizes = []
+    dec = dataclasses.replace(dec, **{f.name: np.asarray(getattr(dec, f.name), dtype) for f in dataclasses.fields(dec)})
     # MJX must trace with one float width throughout: pin x64 to the requested width.
     with _x64(config.mjx_float64):
         mx = mjx.put_model(m, impl="jax")
         size = _bucket(n, config.mjx_min_batch)
-        # rows: which sample each batch row holds; padding rows repeat sample 0 and start done.
+        # rows: which sample each batch row holds; padding rows repeat sample 0 and start decided.
         rows = np.concatenate([np.arange(n), np.zeros(size - n, np.int64)])
         d = _mjx_init(mx, jnp.asarray(qpos[rows].astype(dtype)), jnp.asarray(qvel[rows].astype(dtype)))
         real = np.arange(size) < n
-        done = jnp.asarray(~real)
+        outcome = jnp.asarray(np.where(real, STATUS_NOT_SETTLED, STATUS_SETTLED).astype(np.int8))
         settle_step = jnp.full(size, -1, jnp.int32)
-        diverged = jnp.zeros(size, bool)
         chunk = jnp.int32(0)
         lin, ang = dtype(config.rest_lin_vel_mps), dtype(config.rest_ang_vel_radps)
         while True:
             sizes.append(size)
             can_shrink = config.mjx_compact and size > config.mjx_min_batch
-            d, done, settle_step, diverged, chunk = _mjx_stage(
-                mx, d, done, settle_step, diverged, chunk, lin, ang, np.int32(size // 4 if can_shrink else 0),
-                chunk_steps=config.chunk_steps, n_chunks=n_chunks)
-            q_h, done_h, settle_h, div_h = (np.asarray(a) for a in jax.device_get(
-                (d.qpos, done, settle_step, diverged)))
-            # Record the real rows (finished rows are frozen, so rewriting them later is harmless).
+            d, outcome, settle_step, chunk = _mjx_stage(
+                mx, d, outcome, settle_step, chunk, lin, ang, dec.rows(rows, jnp),
+                np.int32(size // 4 if can_shrink else 0), chunk_steps=config.chunk_steps, n_chunks=n_chunks)
+            q_h, out_h, settle_h = (np.asarray(a) for a in jax.device_get((d.qpos, outcome, settle_step)))
+            # Record the real rows (decided rows are frozen, so rewriting them later is harmless).
             qpos_f[rows[real]] = q_h[real]
-            at_rest[rows[real]] = settle_h[real] >= 0
+            outcome_out[rows[real]] = out_h[real]
             settle_out[rows[real]] = settle_h[real]
-            diverged_out[rows[real]] = div_h[real]
-            active = np.flatnonzero(~done_h)
+            active = np.flatnonzero(real & (out_h == STATUS_NOT_SETTLED))
             if active.size == 0 or int(chunk) >= n_chunks:
                 break
             size = _bucket(active.size, config.mjx_min_batch)
             sel = np.concatenate([active, np.repeat(active[:1], size - active.size)])
             d = _mjx_gather(d, jnp.asarray(sel), size=size)
             rows = rows[sel]
-            real = np.arange(size) < active.size  # repeated rows start done: out of the loop
-            done = jnp.asarray(~real)
-            settle_step = jnp.asarray(np.where(real, settle_h[sel], -1).astype(np.int32))
-            diverged = jnp.asarray(div_h[sel] & real)
-    return qpos_f, at_rest, settle_out, diverged_out, int(chunk) * config.chunk_steps, tuple(sizes)
+            real = np.arange(size) < active.size  # repeated rows start decided: out of the loop
+            outcome = jnp.asarray(np.where(real, STATUS_NOT_SETTLED, STATUS_SETTLED).astype(np.int8))
+            settle_step = jnp.full(size, -1, jnp.int32)
+    return qpos_f, outcome_out, settle_out, int(chunk) * config.chunk_steps, tuple(sizes)
 
 
 # ---- backend: MuJoCo C rollout ------------------------------------------------------------------
-def _run_mujoco(m, qpos: np.ndarray, qvel: np.ndarray, config: StabilityConfig):
-    """All N samples (``qpos`` (N, 7), ``qvel`` (N, 6)) through ``mujoco.rollout`` on a thread
-    pool, one chunk of steps at a time, re-rolling only the samples still moving. Returns final
-    ``qpos`` (N, 7), ``at_rest``, ``settle_step``, ``diverged`` (N,), steps run and samples per chunk."""
+def _run_mujoco(m, qpos: np.ndarray, qvel: np.ndarray, dec: _Decide, config: StabilityConfig):
+    """All N samples (``qpos`` (N, 7), ``qvel`` (N, 6), decision inputs ``dec``) through
+    ``mujoco.rollout`` on a thread pool, one chunk of steps at a time, re-rolling only the samples
+    still moving. Returns final ``qpos`` (N, 7), ``outcome`` (N,) int8, ``settle_step`` (N,), steps
+    run and samples per chunk."""
     import mujoco
     from mujoco import rollout
 
@@ -701,8 +796,7 @@ def _run_mujoco(m, qpos: np.ndarray, qvel: np.ndarray, config: StabilityConfig):
         raise RuntimeError("unexpected mjSTATE_FULLPHYSICS layout in this MuJoCo version")
 
     qpos_f = qpos.astype(np.float64).copy()
-    at_rest = np.zeros(n, bool)
-    diverged = np.zeros(n, bool)
+    outcome = np.full(n, STATUS_NOT_SETTLED, np.int8)
     settle_step = np.full(n, -1, np.int32)
     active = np.arange(n)
     nthread = config.threads or os.cpu_count() or 1
@@ -721,15 +815,14 @@ def _run_mujoco(m, qpos: np.ndarray, qvel: np.ndarray, config: StabilityConfig):
             with np.errstate(invalid="ignore", over="ignore"):
                 v_max = np.linalg.norm(vel[:, :, :3], axis=2).max(axis=1)
                 w_max = np.linalg.norm(vel[:, :, 3:6], axis=2).max(axis=1)
-                finite = _sane(end[:, qpos_sl], np) & _sane(end[:, qvel_sl], np)
-                rest = finite & (v_max < config.rest_lin_vel_mps) & (w_max < config.rest_ang_vel_radps)
+                new = _decide(end[:, qpos_sl], end[:, qvel_sl], v_max, w_max, config.rest_lin_vel_mps,
+                              config.rest_ang_vel_radps, dec.rows(active), np)
             state[active] = end
             qpos_f[active] = end[:, qpos_sl]
-            at_rest[active] = rest
-            settle_step[active[rest]] = steps_run
-            diverged[active] = ~finite
-            active = active[~(rest | ~finite)]
-    return qpos_f, at_rest, settle_step, diverged, steps_run, tuple(sizes)
+            outcome[active] = new
+            settle_step[active[(new == STATUS_SETTLED) | (new == STATUS_ENERGY_IN)]] = steps_run
+            active = active[new == STATUS_NOT_SETTLED]
+    return qpos_f, outcome, settle_step, steps_run, tuple(sizes)
 
 
 # ---- public entry -------------------------------------------------------------------------------
@@ -845,32 +938,40 @@ def score(model_xml_or_mjmodel: Any, placements: Placements, key_or_seed: Any,
     qpos, qvel, T_release, energy_height = (np.asarray(a)[:B] for a in jax.device_get(_release_batch(
         jnp.asarray(_pad_rows(_standard_draws(key, B, K))), jnp.asarray(_pad_rows(T)), jnp.asarray(grasp_axis),
         config.noise, geo)))
+    need_cap = config.prefilter or config.energy_stop
+    h_cap = np.array([_min_com_height_in_cap(a, config.standing_tol_rad, geo, reach) for a in axes]) if need_cap \
+        else np.full(len(axes), -np.inf)
     if config.prefilter:
-        h_min = np.array([_min_com_height_in_cap(a, config.standing_tol_rad, geo, reach) for a in axes])
-        decided = energy_height < (h_min[cond] - config.prefilter_margin_m)[:, None]  # (B, K)
+        decided = energy_height < (h_cap[cond] - config.prefilter_margin_m)[:, None]  # (B, K)
     else:
         decided = np.zeros((B, K), bool)
 
     sim = np.flatnonzero(~decided.reshape(-1))
     qpos_final = np.asarray(qpos, np.float64).reshape(B * K, 7).copy()
-    at_rest = np.zeros(B * K, bool)
+    outcome = np.full(B * K, STATUS_NOT_SETTLED, np.int8)
     settle_step = np.full(B * K, -1, np.int32)
-    diverged = np.zeros(B * K, bool)
     steps_run, sizes = 0, ()
     if sim.size:
+        if config.energy_stop:
+            h_rim = np.array([_min_com_height_on_rim(a, config.standing_tol_rad, geo, reach) for a in axes])
+            h_out, h_keep = h_cap[np.repeat(cond, K)[sim]] - config.prefilter_margin_m, h_rim - config.trap_margin_m
+        else:
+            h_out, h_keep = np.full(sim.size, -np.inf), np.full(len(axes), -np.inf)
+        dec = _Decide(h_out=h_out, axes_obj=axes, h_keep=h_keep,
+                      cos_tol=np.float64(np.cos(config.standing_tol_rad)), com_obj=geo_np.com_obj,
+                      I_obj=geo_np.I_obj, mass=geo_np.mass, gravity=geo_np.gravity)
         run = _run_mjx if backend == "mjx" else _run_mujoco
-        q_s, rest_s, step_s, div_s, steps_run, sizes = run(
-            m, qpos.reshape(B * K, 7)[sim].astype(np.float64), qvel.reshape(B * K, 6)[sim].astype(np.float64), config
-        )
-        qpos_final[sim] = np.where(div_s[:, None], qpos_final[sim], q_s)
-        at_rest[sim], settle_step[sim], diverged[sim] = rest_s, step_s, div_s
+        q_s, out_s, step_s, steps_run, sizes = run(
+            m, qpos.reshape(B * K, 7)[sim].astype(np.float64), qvel.reshape(B * K, 6)[sim].astype(np.float64),
+            dec, config)
+        qpos_final[sim] = np.where((out_s == STATUS_DIVERGED)[:, None], qpos_final[sim], q_s)
+        outcome[sim], settle_step[sim] = out_s, step_s
+    at_rest = (outcome == STATUS_SETTLED) | (outcome == STATUS_ENERGY_IN)
 
     stable, final_condition, T_final = (np.asarray(a)[:B] for a in jax.device_get(_label_batch(
         jnp.asarray(_pad_rows(qpos_final.reshape(B, K, 7))), jnp.asarray(_pad_rows(at_rest.reshape(B, K))),
         jnp.asarray(_pad_rows(cond)), jnp.asarray(axes), config.standing_tol_rad)))
-    status = np.full(B * K, STATUS_NOT_SETTLED, np.int8)
-    status[at_rest] = STATUS_SETTLED
-    status[diverged] = STATUS_DIVERGED
+    status = outcome.copy()
     status[decided.reshape(-1)] = STATUS_PREFILTERED
     stable = np.asarray(stable, bool)
     return StabilityResult(

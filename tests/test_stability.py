@@ -62,7 +62,8 @@ def test_resting_faces_are_stable(seed):
     _check_finite(res, M, CFG.samples)
     np.testing.assert_array_equal(res.fraction, 1.0)
     np.testing.assert_array_equal(res.final_condition, np.repeat(np.arange(M)[:, None], CFG.samples, axis=1))
-    assert np.all(res.status == st.STATUS_SETTLED)
+    # At rest, or held in the expected cone by too little energy to leave it: stopped early either way.
+    assert np.all((res.status == st.STATUS_SETTLED) | (res.status == st.STATUS_ENERGY_IN))
     # Early termination: resting placements settle long before T.
     assert 0 < res.steps_run < CFG.steps
     assert np.all((res.settle_step > 0) & (res.settle_step <= res.steps_run))
@@ -116,6 +117,73 @@ def test_prefilter_is_conservative_and_only_a_shortcut(seed):
         assert fast.n_samples_simulated == (~decided).sum()
         assert fast.n_decided_analytically == decided.all(axis=1).sum()
         assert full.n_decided_analytically == 0 and np.all(full.status != st.STATUS_PREFILTERED)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_energy_stop_is_only_a_shortcut(seed):
+    """Deciding samples in flight by their energy gives the labels of rolling every sample until it
+    rests, and rolls far fewer sample-chunks. The full rollout runs 5x longer: at T a few slow
+    rockers are still moving (labelled unstable), yet they come to rest standing as the energy
+    bound says."""
+    rng = np.random.default_rng(200 + seed)
+    for name in ("juice_box", "drill"):
+        T, cond = _mixed_set(name, rng, 32)
+        fast = _score(name, T, cond, seed)
+        full = _score(name, T, cond, seed, dataclasses.replace(CFG, energy_stop=False, steps=5 * CFG.steps))
+        assert not np.isin(full.status, [st.STATUS_ENERGY_IN, st.STATUS_ENERGY_OUT]).any()
+        by_energy = np.isin(fast.status, [st.STATUS_ENERGY_IN, st.STATUS_ENERGY_OUT])
+        assert by_energy.mean() > 0.5, np.unique(fast.status, return_counts=True)
+        np.testing.assert_array_equal(fast.stable, full.stable, err_msg=name)
+        # Samples held in a cone end in that condition, as the full rollout finds.
+        held = (fast.status == st.STATUS_ENERGY_IN) & (full.status == st.STATUS_SETTLED)
+        assert held.sum() > 0
+        np.testing.assert_array_equal(fast.final_condition[held], full.final_condition[held])
+        assert sum(fast.batch_sizes) < 0.7 * sum(full.batch_sizes), (fast.batch_sizes, full.batch_sizes)
+        _check_finite(fast, len(cond), CFG.samples)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_state_energy_matches_mujoco(seed):
+    """Energy (as a COM height) and up direction of free-body states, numpy and jax, against
+    MuJoCo's own potential and kinetic energy (mjENBL_ENERGY) and body rotation."""
+    import mujoco
+
+    m, geo, _ = st._load_model(stability_mjcf("drill"), STABILITY_BODY, CFG)
+    m.opt.enableflags |= int(mujoco.mjtEnableBit.mjENBL_ENERGY)
+    d = mujoco.MjData(m)
+    rng = np.random.default_rng(seed)
+    n = 6
+    qpos = np.concatenate([rng.uniform(-0.5, 0.5, (n, 3)), Rotation.random(n, random_state=rng).as_quat()[:, [3, 0, 1, 2]]], 1)
+    qvel = rng.normal(0, 1.0, (n, 6))
+    want_e, want_up = np.zeros(n), np.zeros((n, 3))
+    for i in range(n):
+        d.qpos[:], d.qvel[:] = qpos[i], qvel[i]
+        mujoco.mj_forward(m, d)
+        want_e[i] = (d.energy[0] + d.energy[1]) / (geo.mass * geo.gravity)
+        want_up[i] = d.xmat[1].reshape(3, 3)[2]
+    for xp in (np, jax.numpy):
+        e, up = st._state_energy(xp.asarray(qpos), xp.asarray(qvel), xp.asarray(geo.com_obj), xp.asarray(geo.I_obj),
+                                 geo.mass, geo.gravity, xp)
+        np.testing.assert_allclose(np.asarray(e), want_e, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(up), want_up, atol=1e-6)
+
+
+def test_rim_bound_is_a_lower_bound():
+    """The rim's COM-height bound lies below the COM height of every rim direction (checked on a
+    much finer grid) and within 1 mm of their minimum; the cap's bound likewise."""
+    for name in ("juice_box", "hammer"):
+        spec = make_object(name).spec
+        m, geo_np, reach = st._load_model(stability_mjcf(name), STABILITY_BODY, CFG)
+        geo = jax.tree_util.tree_map(jax.numpy.asarray, geo_np)
+        tol = CFG.standing_tol_rad
+        for a in np.asarray(spec.standing_axes_obj):
+            rim = np.asarray(st._com_heights(jax.numpy.asarray(st._cap_directions(a, np.array([tol]), 4096)), geo))
+            bound = st._min_com_height_on_rim(a, tol, geo, reach)
+            assert bound <= rim.min() < bound + 1e-3
+            cap = np.asarray(st._com_heights(jax.numpy.asarray(
+                st._cap_directions(a, np.linspace(0, tol, 33), 1024)), geo))
+            assert st._min_com_height_in_cap(a, tol, geo, reach) <= cap.min()
+            assert rim.min() > cap.min() + 1e-3  # a real barrier: the rim is above the cap's floor
 
 
 def test_same_key_same_result():
@@ -242,12 +310,13 @@ def test_backends_agree_on_labels(seed):
     agree = (c.stable == j.stable).mean()
     assert agree >= 0.99, f"backends agree on {agree:.1%} of {c.stable.size} labels"
     # Where both settled with the same label, they settled in the same condition of S.
-    both = (c.status == st.STATUS_SETTLED) & (j.status == st.STATUS_SETTLED) & (c.stable == j.stable)
-    assert both.mean() > 0.9
+    resting = (st.STATUS_SETTLED, st.STATUS_ENERGY_IN)
+    both = np.isin(c.status, resting) & np.isin(j.status, resting) & (c.stable == j.stable)
+    assert both.mean() > 0.75  # the rest: decided unstable by energy (or not settled) on one side
     np.testing.assert_array_equal(c.final_condition[both], j.final_condition[both])
     # Early termination in both; MJX went on with only the moving samples in a smaller batch.
     assert c.batch_sizes[0] == 128 and list(c.batch_sizes) == sorted(c.batch_sizes, reverse=True)
-    assert j.batch_sizes == (128, 32), j.batch_sizes
+    assert j.batch_sizes[:2] == (128, 32), j.batch_sizes
     assert c.steps_run <= MJX_CFG.steps and j.steps_run <= MJX_CFG.steps
 
 
