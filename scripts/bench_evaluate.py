@@ -128,4 +128,9 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    rc = main()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    # Skip interpreter teardown: on the H100, with MJX programs loaded, the process sat for over
+    # 40 s after writing its results before exiting.
+    os._exit(rc)

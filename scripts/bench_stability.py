@@ -8,7 +8,9 @@ pre-filter can decide), half tilted at random by up to 60 degrees from a resting
 
     python scripts/bench_stability.py --placements 32768 --samples 4 --json out/bench_stability.json
 
-Prints placements/s of each backend, their ratio (MJX / C) and the label agreement. On a machine
+Prints placements/s of each backend, their ratio (MJX / C) and the label agreement. With
+``--plain`` it also times the plain peer the issue names: MuJoCo C ``rollout`` of every sample for
+all T steps in one call (no pre-filter, no early stop), on all cores, and prints MJX's ratio to it. On a machine
 without OpenCV (which ``sim`` needs for textures), export the model and spec first with
 ``--export-inputs DIR`` and pass ``--inputs DIR`` there: then only ``jaxreorient`` is imported.
 """
@@ -84,6 +86,45 @@ def mixed_placements(spec: ObjectSpec, n: int, seed: int) -> stability.Placement
     return stability.Placements.from_spec(spec, T, cond)
 
 
+def plain_rollout(xml: str, placements: stability.Placements, config: stability.StabilityConfig, seed: int = 0):
+    """The plain peer: the same release samples as :func:`stability.score`, every one rolled for all
+    T steps by MuJoCo C ``rollout`` on all cores (in chunks, so that the trajectories fit in memory;
+    nothing pre-filtered, nothing stopped early), then labelled by the same rule (at rest over the
+    last chunk, expected axis within the tolerance of vertical). Returns labels (B, K) and seconds."""
+    import jax.numpy as jnp
+    import mujoco
+    from mujoco import rollout
+
+    m, geo_np, _ = stability._load_model(xml, BODY, config)
+    geo = jax.tree_util.tree_map(jnp.asarray, geo_np)
+    T, cond, axes, g = stability._check_placements(placements, geo, config.seat_tol_m)
+    B, K = T.shape[0], config.samples
+    draws = stability._standard_draws(stability._as_key(seed, B), B, K)
+    qpos, qvel, _, _ = (np.asarray(a) for a in stability._release_batch(
+        jnp.asarray(draws), jnp.asarray(T), jnp.asarray(g), config.noise, geo))
+    spec = int(mujoco.mjtState.mjSTATE_FULLPHYSICS)
+    nstate = mujoco.mj_stateSize(m, spec)
+    q0 = mujoco.mj_stateSize(m, int(mujoco.mjtState.mjSTATE_TIME))
+    state = np.zeros((B * K, nstate))
+    state[:, q0:q0 + 7] = qpos.reshape(-1, 7)
+    state[:, q0 + 7:q0 + 13] = qvel.reshape(-1, 6)
+    nthread = config.threads or os.cpu_count() or 1
+    datas = [mujoco.MjData(m) for _ in range(nthread)]
+    t0 = time.perf_counter()
+    with rollout.Rollout(nthread=nthread) as pool:
+        for _ in range(config.steps // config.chunk_steps):
+            traj, _ = pool.rollout(m, datas, state, nstep=config.chunk_steps)
+            state = traj[:, -1]
+    seconds = time.perf_counter() - t0
+    vel = traj[:, :, q0 + 7:q0 + 13]
+    with np.errstate(invalid="ignore", over="ignore"):
+        rest = ((np.linalg.norm(vel[:, :, :3], axis=2).max(axis=1) < config.rest_lin_vel_mps)
+                & (np.linalg.norm(vel[:, :, 3:], axis=2).max(axis=1) < config.rest_ang_vel_radps))
+    stable, _, _ = stability._label_batch(jnp.asarray(state[:, q0:q0 + 7].reshape(B, K, 7)), jnp.asarray(rest.reshape(B, K)),
+                                          jnp.asarray(cond), jnp.asarray(axes), config.standing_tol_rad)
+    return np.asarray(stable), seconds
+
+
 def time_backend(xml, placements, config, backend, repeats):
     """Best wall time (s) of ``repeats`` calls after one warm-up call (which compiles MJX)."""
     t0 = time.perf_counter()
@@ -106,6 +147,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--threads", type=int, default=None, help="C rollout threads (default: all cores)")
     ap.add_argument("--no-prefilter", action="store_true")
+    ap.add_argument("--no-energy-stop", action="store_true", help="roll samples until at rest (or T)")
+    ap.add_argument("--plain", action="store_true", help="also time the plain C rollout of every sample for T steps")
     ap.add_argument("--json", default=None, help="write the results here")
     ap.add_argument("--inputs", default=None, help="read <object>.xml and <object>.spec.json from here, not sim")
     ap.add_argument("--export-inputs", default=None, help="write those two files here and exit")
@@ -122,7 +165,7 @@ def main(argv=None) -> dict:
         return {}
     placements = mixed_placements(spec, args.placements, seed=0)
     config = stability.StabilityConfig(samples=args.samples, steps=args.steps, threads=args.threads,
-                                       prefilter=not args.no_prefilter)
+                                       prefilter=not args.no_prefilter, energy_stop=not args.no_energy_stop)
     rows = {}
     for backend in ("mujoco", "mjx"):
         res, first, best = time_backend(xml, placements, config, backend, args.repeats)
@@ -137,15 +180,29 @@ def main(argv=None) -> dict:
         print(f"{backend:7s} {rows[backend]['placements_per_s']:12.1f} placements/s  ({best:.3f} s best of "
               f"{args.repeats}; first call {first:.2f} s; {res.n_samples_simulated} samples simulated, "
               f"{res.n_decided_analytically} placements decided analytically, steps run {res.steps_run})")
-    agree = float((rows["mujoco"].pop("_stable") == rows["mjx"].pop("_stable")).mean())
+    stable = {k: v.pop("_stable") for k, v in rows.items()}
+    agree = float((stable["mujoco"] == stable["mjx"]).mean())
     ratio = rows["mjx"]["placements_per_s"] / rows["mujoco"]["placements_per_s"]
     print(f"ratio MJX / C: {ratio:.2f}x   label agreement: {100 * agree:.2f}%   "
           f"(jax {jax.__version__} on {jax.default_backend()}, {os.cpu_count()} CPU cores)")
     out = dict(
         object=args.object, placements=args.placements, samples=args.samples, steps=args.steps,
-        prefilter=not args.no_prefilter, cpu_count=os.cpu_count(), jax_backend=jax.default_backend(),
-        jax_version=jax.__version__, ratio_mjx_over_c=ratio, label_agreement=agree, backends=rows,
+        prefilter=not args.no_prefilter, energy_stop=not args.no_energy_stop, cpu_count=os.cpu_count(),
+        jax_backend=jax.default_backend(), jax_version=jax.__version__, ratio_mjx_over_c=ratio,
+        label_agreement=agree, backends=rows,
     )
+    if args.plain:
+        stable["mujoco_plain"], sec = plain_rollout(xml, placements, config)
+        rows["mujoco_plain"] = dict(seconds=sec, placements_per_s=args.placements / sec, steps_run=args.steps,
+                                    samples_simulated=args.placements * args.samples,
+                                    device=rows["mujoco"]["device"])
+        print(f"plain C {rows['mujoco_plain']['placements_per_s']:12.1f} placements/s  ({sec:.3f} s, every sample "
+              f"{args.steps} steps)")
+        ratio_plain = rows["mjx"]["placements_per_s"] / rows["mujoco_plain"]["placements_per_s"]
+        agree_plain = float((stable["mujoco_plain"] == stable["mjx"]).mean())
+        print(f"ratio MJX / plain C rollout: {ratio_plain:.2f}x   label agreement with it: {100 * agree_plain:.2f}% "
+              f"(it labels samples still moving at T unstable)")
+        out |= dict(ratio_mjx_over_plain_c=ratio_plain, label_agreement_plain=agree_plain)
     if args.json:
         os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
         with open(args.json, "w") as f:

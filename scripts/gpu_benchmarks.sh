@@ -3,7 +3,7 @@
 #
 #   scripts/gpu_benchmarks.sh OUT_DIR [part ...]
 #
-# Parts: ik, stability, evaluate_stability, evaluate, plan, pose (default: all but pose, in that
+# Parts: ik, stability, evaluate_stability, evaluate, plan, evaluate_stability_big (chunks of 5000), pose (default: all but pose, in that
 # order, most wanted first; pose
 # needs OpenCV). Wheels found in .whl/ (and .cvwhl/) are installed into /tmp/site first, for a
 # machine that has JAX and PyTorch but not MuJoCo or OpenCV (see docs/benchmarks.md).
@@ -49,8 +49,10 @@ for p in $parts; do
       --json "$out/bench_evaluate_gpu.json" ;;
     evaluate_stability) run evaluate_stability 170 python3 scripts/bench_evaluate.py --poses 10000 --chunk 2048 \
       --sequential 0 --stability mjx --json "$out/bench_evaluate_stability_gpu.json" ;;
-    stability) run stability 120 python3 scripts/bench_stability.py --inputs out/bench_inputs --object juice_box \
-      --placements 32768 --samples 4 --repeats 2 --json "$out/bench_stability_gpu.json" ;;
+    stability) run stability 150 python3 scripts/bench_stability.py --inputs out/bench_inputs --object juice_box \
+      --placements 32768 --samples 4 --repeats 2 --plain --json "$out/bench_stability_gpu.json" ;;
+    evaluate_stability_big) run evaluate_stability_big 170 python3 scripts/bench_evaluate.py --poses 10000 --chunk 5000 \
+      --sequential 0 --stability mjx --json "$out/bench_evaluate_stability_big_gpu.json" ;;
     ik) run ik 100 python3 scripts/bench_ik.py --device gpu --batches 1,100,1000,10000 --repeats 5 --budget-s 8 \
       --json "$out/bench_ik_gpu.json" ;;
     pose) run pose 200 python3 scripts/bench_pose.py --skip-frames --batches 1,64,1024 --json "$out/bench_pose_gpu.json" ;;
