@@ -11,7 +11,10 @@
     roi="none", retry_min_inliers=0, ransac=RansacConfig())``). ``--one-core`` pins the process to one CPU core and every library to
     one thread (set before JAX starts).
 (b) Batched RANSAC-EPnP over B sets of 500 synthetic correspondences (40% outliers, 1 px noise)
-    in one call, against a loop of ``cv2.solvePnPRansac`` calls (OpenCV's threads on all cores).
+    in one call (for each ``RansacConfig.batch`` in ``--ransac-batch``, hypotheses per round),
+    against ``cv2.solvePnPRansac`` on every set: a plain loop on one thread (timed on up to 64
+    sets, extrapolated), and the same calls spread over all CPU cores by a thread pool (OpenCV
+    releases the GIL), timed on all B sets; ratios against both.
 Runs on whatever JAX's default device is (GPU when present).
 """
 
@@ -46,6 +49,7 @@ def main() -> None:
     ap.add_argument("--yaw-step-deg", type=float, default=10.0)
     ap.add_argument("--frames", type=int, default=10)
     ap.add_argument("--batches", default="1,64,1024")
+    ap.add_argument("--ransac-batch", default="32", help="RansacConfig.batch values to time (comma-separated)")
     ap.add_argument("--skip-frames", action="store_true", help="only the batched part (b)")
     ap.add_argument("--one-core", action="store_true", help="pin to one CPU core, one thread per library")
     ap.add_argument("--baseline", action="store_true", help="also time the estimator's earlier configuration")
@@ -132,27 +136,42 @@ def main() -> None:
             print("per frame, earlier configuration:", out["per_frame_baseline_config"])
         cv2.setNumThreads(-1)
 
-    cfg = RansacConfig()
+    from concurrent.futures import ThreadPoolExecutor
+
+    def cv_solve(b):
+        _, rvec, _, _ = cv2.solvePnPRansac(pts[b], px[b], K, None, iterationsCount=1000, reprojectionError=2.5,
+                                           confidence=0.95, flags=cv2.SOLVEPNP_EPNP)
+        return cv2.Rodrigues(rvec)[0]
+
+    n_workers = len(os.sched_getaffinity(0))
+    pool = ThreadPoolExecutor(n_workers)
     out["batched"] = []
     for B in (int(b) for b in args.batches.split(",")):
         pts, px, K, R, t = synthetic_sets(rng, B)
         keys = jax.random.split(jax.random.key(1), B)
         args_j = (jnp.asarray(pts, jnp.float32), jnp.asarray(px, jnp.float32), jnp.asarray(K, jnp.float32))
-        jax.block_until_ready(ransac_epnp(*args_j, keys, cfg))  # compile
-        t0 = time.perf_counter()
-        res = jax.block_until_ready(ransac_epnp(*args_j, keys, cfg))
-        t_ours = time.perf_counter() - t0
+        by_batch = {}
+        for hb in (int(x) for x in args.ransac_batch.split(",")):
+            cfg = RansacConfig(batch=hb)
+            jax.block_until_ready(ransac_epnp(*args_j, keys, cfg))  # compile
+            t0 = time.perf_counter()
+            res_hb = jax.block_until_ready(ransac_epnp(*args_j, keys, cfg))
+            by_batch[hb] = (time.perf_counter() - t0, res_hb)
+        best_hb = min(by_batch, key=lambda k: by_batch[k][0])
+        t_ours, res = by_batch[best_hb]
         n_cv = min(B, 64)
         t0 = time.perf_counter()
-        cv_R = []
-        for b in range(n_cv):
-            _, rvec, _, _ = cv2.solvePnPRansac(pts[b], px[b], K, None, iterationsCount=1000, reprojectionError=2.5,
-                                               confidence=0.95, flags=cv2.SOLVEPNP_EPNP)
-            cv_R.append(cv2.Rodrigues(rvec)[0])
+        cv_R = [cv_solve(b) for b in range(n_cv)]
         t_cv = (time.perf_counter() - t0) * B / n_cv  # extrapolated from n_cv calls
+        t0 = time.perf_counter()
+        cv_R_all = list(pool.map(cv_solve, range(B)))
+        t_cv_pool = time.perf_counter() - t0
         e_ours = np.degrees(np.asarray(geodesic_angle(np.asarray(res.R, np.float64), R)))
-        e_cv = np.degrees(np.asarray(geodesic_angle(np.stack(cv_R), R[:n_cv])))
-        row = {"B": B, "ours_s": t_ours, "opencv_loop_s": t_cv, "ratio": t_cv / t_ours,
+        e_cv = np.degrees(np.asarray(geodesic_angle(np.stack(cv_R_all), R)))
+        row = {"B": B, "ours_s": t_ours, "ransac_batch": best_hb,
+               "ours_s_by_ransac_batch": {str(k): v[0] for k, v in by_batch.items()},
+               "opencv_loop_s": t_cv, "ratio": t_cv / t_ours,
+               "opencv_pool_s": t_cv_pool, "opencv_pool_threads": n_workers, "ratio_pool": t_cv_pool / t_ours,
                "ours_err_deg_median": float(np.median(e_ours)), "opencv_err_deg_median": float(np.median(e_cv)),
                "opencv_calls_timed": n_cv}
         out["batched"].append(row)
