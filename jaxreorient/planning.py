@@ -293,7 +293,12 @@ class PlanResult:
         chosen = None
         if self.plan is not None:
             chosen = {"axis": self.plan.axis_name, "angle_deg": float(np.degrees(self.plan.angle)),
-                      "level": self.plan.level, "grasp_index": self.plan.grasp_index, "phases": list(self.plan.phases),
+                      "level": self.plan.level, "grasp_index": self.plan.grasp_index,
+                      "grasp_params": (None if self.plan.grasp_params is None
+                                       else dict(zip(("s_m", "phi_deg", "tilt_deg"),
+                                                     [float(self.plan.grasp_params[0]),
+                                                      *np.degrees(np.asarray(self.plan.grasp_params[1:])).tolist()]))),
+                      "phases": list(self.plan.phases),
                       "q_waypoints": np.asarray(self.plan.q_waypoints).tolist()}
         return {"A_deg": np.degrees(self.A).tolist(), "chosen": chosen, "candidates": cands, "reason": self.reason}
 

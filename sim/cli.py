@@ -50,6 +50,7 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     import numpy as np
 
     from jaxreorient.algorithm1 import SearchConfig
+    from jaxreorient.grasp_search import GraspSearchConfig
     from jaxreorient.planning import PlannerConfig, plan_reorientation
     from sim.arm import PANDA_HOME
     from sim.experiments import default_arm, pose_from_nominal
@@ -63,7 +64,8 @@ def _cmd_plan(args: argparse.Namespace) -> int:
         raise SystemExit(f"jaxreorient: --eps-deg must be positive, got {args.eps_deg}")
     if not 0 < args.halving < 1:
         raise SystemExit(f"jaxreorient: --halving must lie in (0, 1), got {args.halving}")
-    cfg = PlannerConfig(search=SearchConfig(eps_rad=float(np.deg2rad(args.eps_deg)), halving=args.halving))
+    cfg = PlannerConfig(search=SearchConfig(eps_rad=float(np.deg2rad(args.eps_deg)), halving=args.halving),
+                        grasp_search=GraspSearchConfig() if args.grasp_search else None)
     res = plan_reorientation(default_arm(), spec, T_world_obj, R_EN, jax.random.key(args.seed), cfg, q_start=PANDA_HOME)
     d = {"object": args.object, "rpy_deg": rpy, **res.to_dict()}
     if d["chosen"] is not None:
@@ -74,7 +76,12 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     for c in d["candidates"]:
         print(f"{c['level']:>5} {c['axis']:>6} {c['angle_deg']:>10.2f}  {str(c['feasible']):>8}  {c['reason'] or ''}")
     if d["chosen"]:
-        print(f"chosen: rotate {d['chosen']['angle_deg']:.2f} deg about {d['chosen']['axis']} (level {d['chosen']['level']})")
+        c = d["chosen"]
+        g = c["grasp_params"]
+        grasp = ("G_f" if c["grasp_index"] == 0 else
+                 f"grasp {c['grasp_index']}" + (f" (s = {g['s_m']:.3f} m, phi = {g['phi_deg']:.1f} deg, "
+                                                  f"tilt = {g['tilt_deg']:.1f} deg)" if g else ""))
+        print(f"chosen: rotate {c['angle_deg']:.2f} deg about {c['axis']} (level {c['level']}) with {grasp}")
     else:
         print(f"no plan: {d['reason']}")
     if args.json:
@@ -190,6 +197,8 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--eps-deg", type=float, default=5.0, help="Algorithm 1's epsilon, degrees")
     plan.add_argument("--halving", type=float, default=0.5, help="halving factor")
     plan.add_argument("--seed", type=int, default=0)
+    plan.add_argument("--grasp-search", action="store_true",
+                      help="where G_f and its alternatives have no plan, search grasps along and around the handle")
     plan.add_argument("--json", default=None, help="write the result as JSON here")
     plan.set_defaults(func=_cmd_plan)
 

@@ -9,6 +9,7 @@ planner programs test_planning.py compiles too (batch of 8, single pose)."""
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import jax
 import jax.numpy as jnp
@@ -295,3 +296,24 @@ def test_bad_input_is_refused_before_compiling(arm, chair, bad, match):
             reachability_cost(arm, spec, T, 0, 0.5, np.zeros(2), jax.random.key(0))
         elif bad == "frame_nan":
             grasp_frame(spec, np.nan, 0.0)
+
+
+def test_plan_cli_reports_a_searched_grasp(tmp_path, chair, rescued, capsys):
+    """``jaxreorient plan --grasp-search`` plans the rescued pose and names the grasp it found."""
+    from sim.cli import main
+
+    out = tmp_path / "plan.json"
+    rpy = ",".join(str(v) for v in RESCUE_RPY_DEG)
+    assert main(["plan", "chair", "--rpy-deg", rpy, "--grasp-search", "--json", str(out)]) == 0
+    d = json.loads(out.read_text())
+    c = d["chosen"]
+    assert c is not None and c["grasp_index"] == rescued.plan.grasp_index
+    assert (c["axis"], c["level"]) == (rescued.plan.axis_name, rescued.plan.level)
+    s, phi, tilt = rescued.plan.grasp_params
+    np.testing.assert_allclose([c["grasp_params"]["s_m"], c["grasp_params"]["phi_deg"], c["grasp_params"]["tilt_deg"]],
+                               [s, np.degrees(phi), np.degrees(tilt)], atol=1e-9)
+    assert "with grasp 4 (s = " in capsys.readouterr().out
+    # Without the flag the same pose has no plan, and the reason says why.
+    assert main(["plan", "chair", "--rpy-deg", rpy, "--json", str(out)]) == 0
+    d = json.loads(out.read_text())
+    assert d["chosen"] is None and "alternative grasps" in d["reason"]
