@@ -291,7 +291,8 @@ class PoseEvaluation:
     """(P,) int32 first plan's halving level (0: the full angle); -1 without one."""
     grasp_index: np.ndarray
     """(P,) int32 first plan's grasp: 0 for G_f, i > 0 for the i-th of
-    ``PlannerConfig.alternative_grasps_deg``; -1 without one."""
+    ``PlannerConfig.alternative_grasps_deg``, one past those for a grasp found by
+    ``PlannerConfig.grasp_search``; -1 without one."""
     A_rad: np.ndarray
     """(P, 3) roll, pitch, yaw of ``R_EN`` the planner saw at the start, radians."""
     failure: np.ndarray
@@ -577,7 +578,36 @@ class _Evaluator:
                     out[k] = np.where(take.reshape(-1, *([1] * (v.ndim - 1))), v, out[k])
             if np.all(out["found"] | ~active):
                 break
+        if self.config.grasp_search is not None:
+            self._search_grasps(out, T0, A, keys, active, T_wb, q0, p, geom, config)
         return out
+
+    def _search_grasps(self, out, T0, A, keys, active, T_wb, q0, p, geom, config) -> None:
+        """The continuous grasp search (``PlannerConfig.grasp_search``, as in
+        :func:`jaxreorient.planning.plan_reorientation_batch`) for the active poses that no discrete
+        grasp serves; fills ``out`` in place. Runs on the host's default device, pose by pose chunk."""
+        todo = np.flatnonzero(active & ~out["found"])
+        if todo.size == 0:
+            return
+        W = len(planning.phase_names(config.rotation_steps))
+        n = todo.size
+        sub = {"found": np.zeros(n, bool), "failure": out["failure"][todo], "level": np.full(n, -1, np.int32),
+               "axis": np.full(n, -1, np.int32), "angle": np.zeros(n), "T_world_obj_final": np.zeros((n, 4, 4)),
+               "q": np.zeros((n, W, self.arm.num_joints)), "grasp_index": np.full(n, -1, np.int32),
+               "grasp_params": np.zeros((n, 3)), "T_obj_grasp": np.zeros((n, 4, 4))}
+        T0_h, keys_h = jax.device_get(T0)[todo], jax.device_get(keys)[todo]
+        planning._search_batch(sub, self.arm, self.spec, geom, T_wb, jnp.asarray(T0_h), np.asarray(A)[todo],
+                               jnp.asarray(keys_h), q0, p, config, len(self.grasps))
+        hit = sub["found"]
+        rows = todo[hit]
+        for k in ("found", "level", "axis", "angle", "T_final", "grasp_index"):
+            out[k] = np.array(out[k])  # writable copies (some are views of device arrays)
+        out["found"][rows] = True
+        out["level"][rows] = sub["level"][hit]
+        out["axis"][rows] = sub["axis"][hit]
+        out["angle"][rows] = sub["angle"][hit]
+        out["T_final"][rows] = _rigid_np(sub["T_world_obj_final"][hit])
+        out["grasp_index"][rows] = sub["grasp_index"][hit]
 
     def _observe(self, T_true: np.ndarray, pose_ids: np.ndarray, step: int) -> np.ndarray:
         if self.error_model is None:

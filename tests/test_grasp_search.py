@@ -317,3 +317,22 @@ def test_plan_cli_reports_a_searched_grasp(tmp_path, chair, rescued, capsys):
     assert main(["plan", "chair", "--rpy-deg", rpy, "--json", str(out)]) == 0
     d = json.loads(out.read_text())
     assert d["chosen"] is None and "alternative grasps" in d["reason"]
+
+
+def test_evaluate_poses_runs_the_search_like_the_planner(arm, chair, rescued):
+    """``evaluate_poses`` with ``PlannerConfig.grasp_search`` plans the rescued pose's first step
+    with the searched grasp, as ``plan_reorientation`` does, and leaves a G_f pose as it was."""
+    from jaxreorient.evaluate import evaluate_poses
+
+    spec, T, _ = chair
+    T_easy = pose_from_nominal(spec, (0.0, 0.0, 60.0))
+    ev = evaluate_poses(arm, spec, np.stack([T, T_easy]), SEARCH, jax.random.key(0), max_steps=1, chunk_size=1,
+                        q_start=PANDA_HOME)
+    plain = evaluate_poses(arm, spec, np.stack([T, T_easy]), dataclasses.replace(SEARCH, grasp_search=None),
+                           jax.random.key(0), max_steps=1, chunk_size=1, q_start=PANDA_HOME)
+    assert not plain.found[0] and ev.found[0]
+    assert ev.grasp_index[0] == rescued.plan.grasp_index
+    assert (ev.axis[0], ev.level[0]) == (rescued.plan.axis, rescued.plan.level)
+    np.testing.assert_allclose(ev.angle_rad[0], rescued.plan.angle, atol=1e-6)
+    assert plain.found[1] and ev.grasp_index[1] == plain.grasp_index[1] == 0
+    np.testing.assert_array_equal(ev.steps[1], plain.steps[1])
