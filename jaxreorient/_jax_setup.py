@@ -1,8 +1,34 @@
-"""Process-wide JAX settings for the command line: a persistent compilation cache."""
+"""JAX settings: full float32 matmul precision at the public entry points, and (for the command
+line) a persistent compilation cache."""
 
 from __future__ import annotations
 
+import functools
 import os
+from typing import Callable, TypeVar
+
+F = TypeVar("F", bound=Callable)
+
+MATMUL_PRECISION = "highest"
+"""The matmul precision every public entry point traces under (``jax.default_matmul_precision``)."""
+
+
+def full_precision(fn: F) -> F:
+    """Run ``fn`` (a public entry point) under ``jax.default_matmul_precision("highest")``.
+
+    On GPUs XLA otherwise computes float32 matmuls in TF32 (about 1e-3 relative error: millimetres
+    of forward-kinematics error, rotations that drift off SO(3), poses that fail the planner's own
+    checks); on CPUs it changes nothing. The precision is part of JAX's trace context, so programs
+    compiled under it are cached apart from any the caller compiles at another precision.
+    """
+    import jax
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        with jax.default_matmul_precision(MATMUL_PRECISION):
+            return fn(*args, **kwargs)
+
+    return wrapper  # type: ignore[return-value]
 
 
 def enable_compilation_cache() -> None:

@@ -61,6 +61,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxreorient._jax_setup import full_precision
 from jaxreorient.geometry import exp_so3, log_so3
 from jaxreorient.kinematics import Arm, _fk_one, ik_sensitivity
 from jaxreorient.spec import ObjectSpec
@@ -492,6 +493,7 @@ def _prepare(arm, spec, T_world_obj, R_EN, config, T_world_base, q_start):
     return config, gs, T0, A, T_wb, q0, p, geom, depth, sp
 
 
+@full_precision
 def reachability_cost(
     arm: Arm,
     spec: ObjectSpec,
@@ -590,6 +592,7 @@ def _reason(one) -> str | None:
     return f"none of the {int(one['tried'].sum())} best grasps it found has a plan (checked by the exact planner)"
 
 
+@full_precision
 def search_grasp(
     arm: Arm,
     spec: ObjectSpec,

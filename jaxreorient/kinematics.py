@@ -37,6 +37,7 @@ class _LazyMujoco:
 mujoco = _LazyMujoco()
 import numpy as np
 
+from jaxreorient._jax_setup import full_precision
 from jaxreorient.geometry import log_so3
 
 __all__ = ["Arm", "IKConfig", "IKResult", "ik_sensitivity"]
@@ -665,6 +666,7 @@ def _ik_one_jvp(primals, tangents):
     return (q, ok, pos_err, rot_err), (dq, np.zeros(ok.shape, jax.dtypes.float0), zeros, zeros)
 
 
+@full_precision
 def ik_sensitivity(arm: Arm, q: jax.Array, rot_weight) -> jax.Array:
     """(n, 6) d q / d x of inverse kinematics at the solution q (n,), for one target.
 

@@ -34,6 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxreorient._jax_setup import full_precision
 from jaxreorient.algorithm1 import AXES, SearchConfig, algorithm1_reference, num_levels, reorientation_delta, select_plan
 from jaxreorient.geometry import exp_so3, make_T
 from jaxreorient.grasp_search import GraspSearchConfig, _plan_from, _run_search, search_grasp
@@ -552,6 +553,7 @@ def _result(found, level, axis, table, A, config, grasp=None, grasp_index=0, tab
     return PlanResult(plan=None, A=np.asarray(A), table=table, reason=reason)
 
 
+@full_precision
 def plan_reorientation(
     arm: Arm,
     spec: ObjectSpec,
@@ -616,6 +618,7 @@ def _plan_many(arm, geom, T_world_base, T_world_obj0, A, keys, q_start, p, stati
     return jax.vmap(lambda T, a, k: _plan_one(arm, geom, T_world_base, T, a, k, q_start, p, static))(T_world_obj0, A, keys)
 
 
+@full_precision
 def plan_reorientation_batch(
     arm: Arm,
     spec: ObjectSpec,
@@ -713,6 +716,7 @@ def _search_batch(out, arm, spec, geom, T_wb, T0, A, keys, q0, p, config, G: int
             out[k][i] = v
 
 
+@full_precision
 def plan_reorientation_reference(
     arm: Arm,
     spec: ObjectSpec,

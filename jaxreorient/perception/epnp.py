@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxreorient._jax_setup import full_precision
 from jaxreorient.geometry import exp_so3, project_orthonormal
 from jaxreorient.geometry import skew as skew_matrix
 
@@ -439,6 +440,7 @@ def _float_dtype(*arrays):
     return jnp.result_type(float, *[a.dtype for a in arrays])
 
 
+@full_precision
 def epnp(points_obj, points_px, K, weights=None) -> tuple[jax.Array, jax.Array]:
     """EPnP pose from 2-D/3-D correspondences (jit-compiled; one compile per shape).
 

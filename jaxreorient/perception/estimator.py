@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxreorient._jax_setup import full_precision
 from jaxreorient.perception.database import Database
 from jaxreorient.perception.features import (
     DescriptorIndex,
@@ -314,6 +315,7 @@ class PoseEstimator:
         self._calls += 1
         return key
 
+    @full_precision
     def estimate(self, image: np.ndarray, K: np.ndarray, key: jax.Array | None = None) -> EstimateResult:
         """Estimate ``T_cam_obj`` from one (H, W, 3) uint8 image taken with intrinsics ``K`` (3, 3)."""
         return self.estimate_batch([image], K, key=key)[0]
@@ -350,6 +352,7 @@ class PoseEstimator:
             else:
                 old["times"] = n["times"]
 
+    @full_precision
     def estimate_batch(self, images, K: np.ndarray, key: jax.Array | None = None) -> list[EstimateResult]:
         """Estimate poses from many images (one camera ``K``); RANSAC runs on all of them in one call.
 

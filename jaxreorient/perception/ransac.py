@@ -23,6 +23,7 @@ import numpy as np
 
 # ``jaxreorient.perception.epnp`` is also the name of a function the package exports.
 import jaxreorient.perception.epnp  # noqa: F401
+from jaxreorient._jax_setup import full_precision
 
 _epnp_mod = sys.modules["jaxreorient.perception.epnp"]
 
@@ -425,6 +426,7 @@ def _as_keys(key, batch: tuple[int, ...]) -> jax.Array:
     raise ValueError(f"key must be a single key or have the batch shape {batch}, got key shape {typed.shape}")
 
 
+@full_precision
 def ransac_epnp(points_obj, points_px, K, key, config: RansacConfig | None = None, mask=None, *,
                 single_program: bool = False) -> PoseEstimate:
     """Robust pose from 2-D/3-D correspondences: RANSAC over EPnP samples, EPnP on the inliers.
