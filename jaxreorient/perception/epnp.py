@@ -198,7 +198,7 @@ def _gauss_newton_betas(betas, dv, rho, pair_w, beta_w):
     return jax.lax.fori_loop(0, _GAUSS_NEWTON_STEPS, step, betas)
 
 
-def _layout(planar, P, xy, w, W, c0, axes, scales, points_px, K):
+def _layout(planar, P, xy, w, W, c0, axes, scales, points_px, K, two_betas_only: bool = False):
     """Candidate poses of one control-point layout: four control points (general) or, when
     ``planar`` (a traced bool), the paper's three in the plane of the two main axes.
 
@@ -206,7 +206,12 @@ def _layout(planar, P, xy, w, W, c0, axes, scales, points_px, K):
     barycentric weight everywhere, and a penalty on its three columns keeps it out of the four
     smallest eigenvectors, which are then exactly those of the planar 2N x 9 problem.
 
-    Returns (4, 3, 3) rotations, (4, 3) translations and (4,) weighted mean pixel errors.
+    ``two_betas_only`` (static): only the two-beta solution (OpenCV's approx_2), for minimal
+    5-point samples, whose null space is exactly two-dimensional, so the other approximations
+    (which use eigenvectors outside it) add cost and no accuracy.
+
+    Returns (A, 3, 3) rotations, (A, 3) translations and (A,) weighted mean pixel errors, one per
+    beta approximation (A = 4, or 1 with ``two_betas_only``).
     """
     dtype = P.dtype
     pair_w = jnp.where(planar, jnp.asarray(_PLANAR_PAIRS, dtype), 1.0)
@@ -233,7 +238,12 @@ def _layout(planar, P, xy, w, W, c0, axes, scales, points_px, K):
     dots = jnp.einsum("apd,bpd->pab", dv, dv)  # (6, 4, 4)
     L = dots[:, _MONO_A, _MONO_B] * _MONO_FACTOR * pair_w[:, None]  # (6, 10)
 
-    betas0 = _initial_betas(L, rho, dv[0], pair_w, beta_w)
+    if two_betas_only:
+        b0, b1 = _betas_two(_solve_ls(jnp.stack([L[:, 0], L[:, 1], L[:, 2]], axis=-1), rho))
+        zero = jnp.zeros((), dtype)
+        betas0 = jnp.stack([b0, b1, zero, zero])[None]
+    else:
+        betas0 = _initial_betas(L, rho, dv[0], pair_w, beta_w)
     refine_betas = jax.vmap(_gauss_newton_betas, in_axes=(0, None, None, None, None))
     betas = refine_betas(betas0, dv, rho, pair_w, beta_w)
     W_safe = jnp.where(W > 0, W, 1.0)
@@ -257,11 +267,12 @@ def _layout(planar, P, xy, w, W, c0, axes, scales, points_px, K):
 _SAMPLE_PLANAR_RATIO = 1e-2
 
 
-def _epnp_single(points_obj, points_px, K, weights, both_layouts: bool = True):
+def _epnp_single(points_obj, points_px, K, weights, both_layouts: bool = True, two_betas_only: bool = False):
     """One EPnP problem. (N, 3), (N, 2), (3, 3), (N,) -> R (3, 3), t (3,), mean pixel error ().
 
     ``both_layouts`` (static): solve the general and the planar layout and keep the lower error;
-    otherwise (RANSAC's minimal samples, half the cost) pick the layout by the points' flatness."""
+    otherwise (RANSAC's minimal samples, half the cost) pick the layout by the points' flatness.
+    ``two_betas_only`` (static): see :func:`_layout` (RANSAC's 5-point samples)."""
     dtype = points_obj.dtype
     finite = (
         jnp.all(jnp.isfinite(points_obj), -1) & jnp.all(jnp.isfinite(points_px), -1) & jnp.isfinite(weights)
@@ -292,7 +303,7 @@ def _epnp_single(points_obj, points_px, K, weights, both_layouts: bool = True):
         Rs, ts, errs = Rs.reshape(-1, 3, 3), ts.reshape(-1, 3), errs.reshape(-1)
     else:
         planar = jnp.sqrt(jnp.maximum(evals[2], 0.0)) <= _SAMPLE_PLANAR_RATIO * scales[0]
-        Rs, ts, errs = _layout(planar, P, xy, w, W, c0, axes, scales, uv, K)
+        Rs, ts, errs = _layout(planar, P, xy, w, W, c0, axes, scales, uv, K, two_betas_only)
     ok = jnp.isfinite(errs) & jnp.all(jnp.isfinite(Rs), (-2, -1)) & jnp.all(jnp.isfinite(ts), -1)
     errs = jnp.where(ok, errs, jnp.inf)
     onehot = jnp.arange(errs.shape[0]) == jnp.argmin(errs)

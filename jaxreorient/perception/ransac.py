@@ -250,7 +250,9 @@ def _consensus_single(points_obj, points_px, K, key, mask, cfg: RansacConfig) ->
     order = jnp.argsort(~valid, stable=True).astype(jnp.int32)  # valid slots first
     max_rounds = -(-cfg.max_iters // cfg.batch)
     ones = jnp.ones((s,), dtype)
-    solve = jax.vmap(functools.partial(_epnp_mod._epnp_single, both_layouts=False), in_axes=(0, 0, None, 0))
+    # 5-point samples have an exactly two-dimensional null space: the two-beta solution alone.
+    solve = jax.vmap(functools.partial(_epnp_mod._epnp_single, both_layouts=False, two_betas_only=s == 5),
+                     in_axes=(0, 0, None, 0))
     score = jax.vmap(_inliers, in_axes=(None, None, None, None, 0, 0, None))
     # All draws up front: one PRNG call outside the loop compiles far faster than one per round.
     u_all = jax.random.uniform(key, (max_rounds, cfg.batch, s), dtype)
