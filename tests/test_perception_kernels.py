@@ -155,6 +155,32 @@ def test_epnp_random_poses_hypothesis(rotvec, centre, n, seed):
     assert_pose_close(R, t, R_cv, t_cv, "ours vs OpenCV")
 
 
+@pytest.mark.parametrize("planar", [False, True])
+@pytest.mark.parametrize("seed", range(3))
+def test_minimal_sample_two_beta_epnp_recovers_the_pose(seed, planar):
+    """RANSAC's 5-point hypotheses solve only EPnP's two-beta system: on noise-free samples it
+    gives the true pose, as OpenCV's EPnP does on the same five points (non-planar; OpenCV's EPnP
+    has no planar case), and as our full solve with every approximation does."""
+    import sys
+
+    import jax.numpy as jnp
+
+    solve = jax.jit(sys.modules["jaxreorient.perception.epnp"]._epnp_single,
+                    static_argnames=("both_layouts", "two_betas_only"))
+    rng = np.random.default_rng(300 + seed)
+    for _ in range(8):
+        sc = make_scene(rng, 5, planar=planar)
+        args = (jnp.asarray(sc["P"]), jnp.asarray(sc["uv"]), jnp.asarray(K), jnp.ones(5))
+        R2, t2, _ = solve(*args, both_layouts=False, two_betas_only=True)
+        assert_pose_close(R2, t2, sc["R"], sc["t"], "two-beta vs truth")
+        R4, t4, _ = solve(*args, both_layouts=False)
+        assert_pose_close(R2, t2, R4, t4, "two-beta vs every approximation")
+        if not planar:
+            ok, rvec, tvec = cv2.solvePnP(sc["P"], sc["uv"], K, None, flags=cv2.SOLVEPNP_EPNP)
+            assert ok
+            assert_pose_close(R2, t2, *cv_pose(rvec, tvec), "two-beta vs OpenCV EPnP")
+
+
 @pytest.mark.parametrize("seed", range(4))
 def test_epnp_planar_box_face(seed):
     """Coplanar points (one face of the box): the planar layout must solve them exactly. OpenCV's
