@@ -17,7 +17,8 @@ Two backends, one API and one set of semantics:
 
 Both backends receive the same release states (computed here in JAX), use the same solver
 settings (:class:`StabilityConfig`), freeze a sample at the first chunk end at which it has been
-at rest for the whole chunk, and label it with the same function; only the physics differ.
+at rest for the whole chunk (or its energy decides it, below), and label it with the same
+function; only the physics differ.
 
 The rollout model holds only the object, a free body whose frame is the object frame, and the
 table as a plane at z = 0 (``sim.stability_model.stability_mjcf`` builds one for the simulated
@@ -241,10 +242,12 @@ class StabilityResult:
     fraction: np.ndarray
     """(B,) float64: fraction of the K samples that ended standing as predicted."""
     stable: np.ndarray
-    """(B, K) bool: sample ended at rest with the expected axis within tolerance of world z."""
+    """(B, K) bool: sample ended at rest (or held in the expected cone by its energy,
+    :data:`STATUS_ENERGY_IN`) with the expected axis within tolerance of world z."""
     final_condition: np.ndarray
     """(B, K) int32: the condition of S whose axis is closest to world z at rest, if within
-    tolerance; -1 otherwise (moving, diverged, pre-filtered, or in no condition of S)."""
+    tolerance; -1 otherwise (moving, diverged, pre-filtered, decided by :data:`STATUS_ENERGY_OUT`,
+    or in no condition of S)."""
     status: np.ndarray
     """(B, K) int8: one of the ``STATUS_*`` codes."""
     T_world_obj_release: np.ndarray
