@@ -43,6 +43,16 @@ def _noisy(rgb: np.ndarray, rng: np.random.Generator, sigma: float = 3.0) -> np.
     return np.clip(rgb.astype(np.float64) + rng.normal(0, sigma, rgb.shape), 0, 255).astype(np.uint8)
 
 
+def _resting_view(name: str, condition: int, yaw: float, rng: np.random.Generator, segmentation: bool = False):
+    """The object resting in ``condition`` at ``yaw`` (radians), rendered by ``CAM`` with sensor
+    noise: (noisy (H, W, 3) uint8 image, the rendered frame, true ``T_cam_obj`` (4, 4))."""
+    with SimWorld(name, camera=CAM) as world:
+        T = world.spec.resting_pose(condition, yaw=yaw)
+        world.set_object_pose(T)
+        frame = world.render(depth=False, segmentation=segmentation)
+    return _noisy(frame.rgb, rng), frame, np.linalg.inv(frame.T_world_cam) @ T
+
+
 @pytest.mark.parametrize("name", OBJECT_NAMES)
 def test_nominal_pose_within_3_degrees_for_every_object(databases, bbox_databases, name):
     rng = np.random.default_rng(1)
@@ -162,18 +172,12 @@ def test_blank_image_and_bad_input(databases):
 
 def test_full_database_matching_agrees_with_coarse_to_fine(databases):
     """The paper's way (match against every database descriptor) and ours find the same pose."""
-    rng = np.random.default_rng(4)
-    with SimWorld("watering_can", camera=CAM) as world:
-        T = world.spec.resting_pose(0, yaw=0.6)
-        world.set_object_pose(T)
-        frame = world.render(depth=False, segmentation=False)
-        img = _noisy(frame.rgb, rng)
-        T_cam_obj = np.linalg.inv(frame.T_world_cam) @ T
-        for cfg in (EstimatorConfig(coarse_views=0), EstimatorConfig(coarse_views=3),
-                    EstimatorConfig(coarse_views=0, match=MatchConfig(method="bruteforce"))):
-            est = PoseEstimator(databases["watering_can"], cfg).estimate(img, frame.K)
-            assert est.ok
-            assert np.degrees(float(geodesic_angle(est.R, T_cam_obj[:3, :3]))) < 3.0
+    img, frame, T_cam_obj = _resting_view("watering_can", 0, 0.6, np.random.default_rng(4))
+    for cfg in (EstimatorConfig(coarse_views=0), EstimatorConfig(coarse_views=3),
+                EstimatorConfig(coarse_views=0, match=MatchConfig(method="bruteforce"))):
+        est = PoseEstimator(databases["watering_can"], cfg).estimate(img, frame.K)
+        assert est.ok
+        assert np.degrees(float(geodesic_angle(est.R, T_cam_obj[:3, :3]))) < 3.0
 
 
 @pytest.mark.parametrize("seed", [0, 1])
@@ -197,12 +201,7 @@ def test_hamming_kernel_matches_opencv(seed):
 def test_texture_roi_holds_the_object_and_the_estimate_agrees_with_the_whole_image(databases, name, condition, yaw):
     from jaxreorient.perception.features import detect_orb, texture_roi
 
-    rng = np.random.default_rng(7)
-    with SimWorld(name, camera=CAM) as world:
-        T = world.spec.resting_pose(condition, yaw=yaw)
-        world.set_object_pose(T)
-        frame = world.render(depth=False, segmentation=True)
-    img = _noisy(frame.rgb, rng)
+    img, frame, T_cam_obj = _resting_view(name, condition, yaw, np.random.default_rng(7), segmentation=True)
     gray = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
     box = texture_roi(gray, margin_px=40)
     rows, cols = np.nonzero(frame.object_mask)
@@ -211,7 +210,6 @@ def test_texture_roi_holds_the_object_and_the_estimate_agrees_with_the_whole_ima
     assert (box[2] - box[0]) * (box[3] - box[1]) < 0.75 * gray.size  # object and arm base at 448 px
     px, _ = detect_orb(gray, roi=box)
     assert len(px) > 100 and np.all((px >= box[:2]) & (px < box[2:]))
-    T_cam_obj = np.linalg.inv(frame.T_world_cam) @ T
     errs = []
     for cfg in (EstimatorConfig(), EstimatorConfig(roi="none"), EstimatorConfig(roi="none", matcher="opencv")):
         est = PoseEstimator(databases[name], cfg).estimate(img, frame.K)
@@ -228,12 +226,7 @@ def test_texture_roi_holds_the_object_and_the_estimate_agrees_with_the_whole_ima
 
 def test_jax_matcher_finds_the_opencv_matches(databases):
     """Brute-force Hamming in JAX and OpenCV's matcher give the same correspondences (ties aside)."""
-    rng = np.random.default_rng(3)
-    with SimWorld("watering_can", camera=CAM) as world:
-        T = world.spec.resting_pose(0, yaw=2.2)
-        world.set_object_pose(T)
-        frame = world.render(depth=False, segmentation=False)
-    img = _noisy(frame.rgb, rng)
+    img, _, _ = _resting_view("watering_can", 0, 2.2, np.random.default_rng(3))
     db = databases["watering_can"]
     sets = []
     for matcher in ("jax", "opencv"):
@@ -258,13 +251,7 @@ def test_single_program_ransac_and_second_attempts(databases):
 
     from jaxreorient.perception.ransac import RansacConfig, ransac_epnp
 
-    rng = np.random.default_rng(5)
-    with SimWorld("drill", camera=CAM) as world:
-        T = world.spec.resting_pose(1, yaw=1.3)
-        world.set_object_pose(T)
-        frame = world.render(depth=False, segmentation=False)
-    img = _noisy(frame.rgb, rng)
-    T_cam_obj = np.linalg.inv(frame.T_world_cam) @ T
+    img, frame, T_cam_obj = _resting_view("drill", 1, 1.3, np.random.default_rng(5))
     est = PoseEstimator(databases["drill"])
     px, obj, mask, *_ = est._correspondences(img)
     key = jax.random.key(3)
