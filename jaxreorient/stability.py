@@ -46,7 +46,7 @@ import dataclasses
 import functools
 import math
 import os
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -771,6 +771,31 @@ def _run_mjx(m, qpos: np.ndarray, qvel: np.ndarray, dec: _Decide, config: Stabil
 
 
 # ---- backend: MuJoCo C rollout ------------------------------------------------------------------
+def _rollout_states(m, qpos: np.ndarray, qvel: np.ndarray):
+    """``mujoco.rollout`` initial states (N, nstate) (mjSTATE_FULLPHYSICS) from ``qpos`` (N, 7) and
+    ``qvel`` (N, 6), and the slices of qpos and qvel in a state row."""
+    import mujoco
+
+    spec = int(mujoco.mjtState.mjSTATE_FULLPHYSICS)
+    d = mujoco.MjData(m)
+    nstate = mujoco.mj_stateSize(m, spec)
+    template = np.zeros(nstate)
+    mujoco.mj_getState(m, d, template, spec)
+    qpos_sl = slice(mujoco.mj_stateSize(m, int(mujoco.mjtState.mjSTATE_TIME)),
+                    mujoco.mj_stateSize(m, int(mujoco.mjtState.mjSTATE_TIME | mujoco.mjtState.mjSTATE_QPOS)))
+    qvel_sl = slice(qpos_sl.stop, qpos_sl.stop + m.nv)
+    state = np.repeat(template[None], qpos.shape[0], axis=0)
+    state[:, qpos_sl] = qpos
+    state[:, qvel_sl] = qvel
+    # The slices follow mjtState's documented order; check them once through MuJoCo's own getter.
+    d.qpos[:], d.qvel[:] = qpos[0], qvel[0]
+    check = np.zeros(nstate)
+    mujoco.mj_getState(m, d, check, spec)
+    if not np.array_equal(check, state[0]):
+        raise RuntimeError("unexpected mjSTATE_FULLPHYSICS layout in this MuJoCo version")
+    return state, qpos_sl, qvel_sl
+
+
 def _run_mujoco(m, qpos: np.ndarray, qvel: np.ndarray, dec: _Decide, config: StabilityConfig):
     """All N samples (``qpos`` (N, 7), ``qvel`` (N, 6), decision inputs ``dec``) through
     ``mujoco.rollout`` on a thread pool, one chunk of steps at a time, re-rolling only the samples
@@ -780,24 +805,7 @@ def _run_mujoco(m, qpos: np.ndarray, qvel: np.ndarray, dec: _Decide, config: Sta
     from mujoco import rollout
 
     n = qpos.shape[0]
-    spec = int(mujoco.mjtState.mjSTATE_FULLPHYSICS)
-    d = mujoco.MjData(m)
-    nstate = mujoco.mj_stateSize(m, spec)
-    template = np.zeros(nstate)
-    mujoco.mj_getState(m, d, template, spec)
-    qpos_sl = slice(mujoco.mj_stateSize(m, int(mujoco.mjtState.mjSTATE_TIME)),
-                    mujoco.mj_stateSize(m, int(mujoco.mjtState.mjSTATE_TIME | mujoco.mjtState.mjSTATE_QPOS)))
-    qvel_sl = slice(qpos_sl.stop, qpos_sl.stop + m.nv)
-    state = np.repeat(template[None], n, axis=0)
-    state[:, qpos_sl] = qpos
-    state[:, qvel_sl] = qvel
-    # The slices follow mjtState's documented order; check them once through MuJoCo's own getter.
-    d.qpos[:], d.qvel[:] = qpos[0], qvel[0]
-    check = np.zeros(nstate)
-    mujoco.mj_getState(m, d, check, spec)
-    if not np.array_equal(check, state[0]):
-        raise RuntimeError("unexpected mjSTATE_FULLPHYSICS layout in this MuJoCo version")
-
+    state, qpos_sl, qvel_sl = _rollout_states(m, qpos, qvel)
     qpos_f = qpos.astype(np.float64).copy()
     outcome = np.full(n, STATUS_NOT_SETTLED, np.int8)
     settle_step = np.full(n, -1, np.int32)
@@ -900,6 +908,38 @@ def _check_placements(placements: Placements, geo: _Body, seat_tol_m: float):
     return T, cond.astype(np.int32), axes, g / np.linalg.norm(g)
 
 
+class _Released(NamedTuple):
+    """The model, the validated placements and their release samples (see :func:`_release`)."""
+
+    m: Any  # mujoco.MjModel with the config's solver settings
+    geo_np: _Body  # host arrays
+    geo: _Body  # device arrays
+    reach: float  # metres, farthest body point from the COM
+    T: np.ndarray  # (B, 4, 4) placements
+    cond: np.ndarray  # (B,) int32 expected conditions
+    axes: np.ndarray  # (M, 3) unit axes of S
+    qpos: np.ndarray  # (B, K, 7)
+    qvel: np.ndarray  # (B, K, 6)
+    T_release: np.ndarray  # (B, K, 4, 4)
+    energy_height: np.ndarray  # (B, K) metres
+
+
+def _release(model_xml_or_mjmodel: Any, placements: Placements, key_or_seed: Any, config: StabilityConfig,
+             body: str) -> _Released:
+    """Load the model, validate the placements and draw the K release samples of each: the part of
+    :func:`score` before physics (also the benchmark's plain-rollout peer starts here)."""
+    m, geo_np, reach = _load_model(model_xml_or_mjmodel, body, config)
+    geo = jax.tree_util.tree_map(jnp.asarray, geo_np)
+    T, cond, axes, grasp_axis = _check_placements(placements, geo, config.seat_tol_m)
+    B, K = T.shape[0], config.samples
+    key = _as_key(key_or_seed, B)
+    # The small jitted kernels see B padded to a bucket (fewer compiled shapes); rows >= B are dropped.
+    qpos, qvel, T_release, energy_height = (np.asarray(a)[:B] for a in jax.device_get(_release_batch(
+        jnp.asarray(_pad_rows(_standard_draws(key, B, K))), jnp.asarray(_pad_rows(T)), jnp.asarray(grasp_axis),
+        config.noise, geo)))
+    return _Released(m, geo_np, geo, reach, T, cond, axes, qpos, qvel, T_release, energy_height)
+
+
 def score(model_xml_or_mjmodel: Any, placements: Placements, key_or_seed: Any,
           config: StabilityConfig | None = None, backend: str | None = None, *,
           body: str = "object") -> StabilityResult:
@@ -931,16 +971,10 @@ def score(model_xml_or_mjmodel: Any, placements: Placements, key_or_seed: Any,
     backend = default_backend() if backend is None else backend
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; choose one of {BACKENDS}")
-    m, geo_np, reach = _load_model(model_xml_or_mjmodel, body, config)
-    geo = jax.tree_util.tree_map(jnp.asarray, geo_np)
-    T, cond, axes, grasp_axis = _check_placements(placements, geo, config.seat_tol_m)
+    r = _release(model_xml_or_mjmodel, placements, key_or_seed, config, body)
+    m, geo_np, geo, reach, T, cond, axes = r.m, r.geo_np, r.geo, r.reach, r.T, r.cond, r.axes
+    qpos, qvel, T_release, energy_height = r.qpos, r.qvel, r.T_release, r.energy_height
     B, K = T.shape[0], config.samples
-    key = _as_key(key_or_seed, B)
-
-    # The small jitted kernels see B padded to a bucket (fewer compiled shapes); rows >= B are dropped.
-    qpos, qvel, T_release, energy_height = (np.asarray(a)[:B] for a in jax.device_get(_release_batch(
-        jnp.asarray(_pad_rows(_standard_draws(key, B, K))), jnp.asarray(_pad_rows(T)), jnp.asarray(grasp_axis),
-        config.noise, geo)))
     need_cap = config.prefilter or config.energy_stop
     h_cap = np.array([_min_com_height_in_cap(a, config.standing_tol_rad, geo, reach) for a in axes]) if need_cap \
         else np.full(len(axes), -np.inf)

@@ -95,33 +95,23 @@ def plain_rollout(xml: str, placements: stability.Placements, config: stability.
     import mujoco
     from mujoco import rollout
 
-    m, geo_np, _ = stability._load_model(xml, BODY, config)
-    geo = jax.tree_util.tree_map(jnp.asarray, geo_np)
-    T, cond, axes, g = stability._check_placements(placements, geo, config.seat_tol_m)
-    B, K = T.shape[0], config.samples
-    draws = stability._standard_draws(stability._as_key(seed, B), B, K)
-    qpos, qvel, _, _ = (np.asarray(a) for a in stability._release_batch(
-        jnp.asarray(draws), jnp.asarray(T), jnp.asarray(g), config.noise, geo))
-    spec = int(mujoco.mjtState.mjSTATE_FULLPHYSICS)
-    nstate = mujoco.mj_stateSize(m, spec)
-    q0 = mujoco.mj_stateSize(m, int(mujoco.mjtState.mjSTATE_TIME))
-    state = np.zeros((B * K, nstate))
-    state[:, q0:q0 + 7] = qpos.reshape(-1, 7)
-    state[:, q0 + 7:q0 + 13] = qvel.reshape(-1, 6)
+    r = stability._release(xml, placements, seed, config, BODY)
+    B, K = r.T.shape[0], config.samples
+    state, qpos_sl, qvel_sl = stability._rollout_states(r.m, r.qpos.reshape(-1, 7), r.qvel.reshape(-1, 6))
     nthread = config.threads or os.cpu_count() or 1
-    datas = [mujoco.MjData(m) for _ in range(nthread)]
+    datas = [mujoco.MjData(r.m) for _ in range(nthread)]
     t0 = time.perf_counter()
     with rollout.Rollout(nthread=nthread) as pool:
         for _ in range(config.steps // config.chunk_steps):
-            traj, _ = pool.rollout(m, datas, state, nstep=config.chunk_steps)
+            traj, _ = pool.rollout(r.m, datas, state, nstep=config.chunk_steps)
             state = traj[:, -1]
     seconds = time.perf_counter() - t0
-    vel = traj[:, :, q0 + 7:q0 + 13]
+    vel = traj[:, :, qvel_sl]
     with np.errstate(invalid="ignore", over="ignore"):
         rest = ((np.linalg.norm(vel[:, :, :3], axis=2).max(axis=1) < config.rest_lin_vel_mps)
                 & (np.linalg.norm(vel[:, :, 3:], axis=2).max(axis=1) < config.rest_ang_vel_radps))
-    stable, _, _ = stability._label_batch(jnp.asarray(state[:, q0:q0 + 7].reshape(B, K, 7)), jnp.asarray(rest.reshape(B, K)),
-                                          jnp.asarray(cond), jnp.asarray(axes), config.standing_tol_rad)
+    stable, _, _ = stability._label_batch(jnp.asarray(state[:, qpos_sl].reshape(B, K, 7)), jnp.asarray(rest.reshape(B, K)),
+                                          jnp.asarray(r.cond), jnp.asarray(r.axes), config.standing_tol_rad)
     return np.asarray(stable), seconds
 
 
