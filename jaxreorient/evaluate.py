@@ -589,25 +589,19 @@ class _Evaluator:
         todo = np.flatnonzero(active & ~out["found"])
         if todo.size == 0:
             return
-        W = len(planning.phase_names(config.rotation_steps))
-        n = todo.size
-        sub = {"found": np.zeros(n, bool), "failure": out["failure"][todo], "level": np.full(n, -1, np.int32),
-               "axis": np.full(n, -1, np.int32), "angle": np.zeros(n), "T_world_obj_final": np.zeros((n, 4, 4)),
-               "q": np.zeros((n, W, self.arm.num_joints)), "grasp_index": np.full(n, -1, np.int32),
-               "grasp_params": np.zeros((n, 3)), "T_obj_grasp": np.zeros((n, 4, 4))}
         T0_h, keys_h = jax.device_get(T0)[todo], jax.device_get(keys)[todo]
-        planning._search_batch(sub, self.arm, self.spec, geom, T_wb, jnp.asarray(T0_h), np.asarray(A)[todo],
-                               jnp.asarray(keys_h), q0, p, config, len(self.grasps))
-        hit = sub["found"]
-        rows = todo[hit]
+        plans = planning._search_plans(self.arm, self.spec, geom, T_wb, jnp.asarray(T0_h), np.asarray(A)[todo],
+                                       jnp.asarray(keys_h), q0, p, config, len(self.grasps),
+                                       np.zeros(todo.size, bool), out["failure"][todo])
+        if not plans:
+            return
         for k in ("found", "level", "axis", "angle", "T_final", "grasp_index"):
             out[k] = np.array(out[k])  # writable copies (some are views of device arrays)
-        out["found"][rows] = True
-        out["level"][rows] = sub["level"][hit]
-        out["axis"][rows] = sub["axis"][hit]
-        out["angle"][rows] = sub["angle"][hit]
-        out["T_final"][rows] = _rigid_np(sub["T_world_obj_final"][hit])
-        out["grasp_index"][rows] = sub["grasp_index"][hit]
+        for j, plan in plans.items():
+            i = todo[j]
+            out["found"][i], out["level"][i], out["axis"][i] = True, plan.level, plan.axis
+            out["angle"][i], out["grasp_index"][i] = plan.angle, plan.grasp_index
+            out["T_final"][i] = _rigid_np(plan.T_world_obj_final[None])[0]
 
     def _observe(self, T_true: np.ndarray, pose_ids: np.ndarray, step: int) -> np.ndarray:
         if self.error_model is None:

@@ -694,29 +694,40 @@ def _some_candidate_stands(failure) -> np.ndarray:
     return ok.reshape(*f.shape[:-2], -1).any(axis=-1)
 
 
-def _search_batch(out, arm, spec, geom, T_wb, T0, A, keys, q0, p, config, G: int) -> None:
-    """The continuous grasp search for the poses of ``out`` without a plan that have a candidate
-    standing in S (:func:`jaxreorient.grasp_search._run_search`); fills ``out`` in place."""
+def _search_plans(arm, spec, geom, T_wb, T0, A, keys, q0, p, config, G: int, found, failure) -> dict[int, "Plan"]:
+    """The continuous grasp search for the poses of ``T0`` (P, 4, 4) not ``found`` (P,) whose G_f
+    table ``failure`` (P, L, 3) has a candidate standing in S
+    (:func:`jaxreorient.grasp_search._run_search`): the verified plans, by pose index."""
     gs = config.grasp_search
-    todo = np.flatnonzero(~out["found"] & _some_candidate_stands(out["failure"]))
+    todo = np.flatnonzero(~np.asarray(found) & _some_candidate_stands(failure))
     if todo.size == 0:
-        return
+        return {}
     depth = jnp.asarray(spec.handle_depth_m, T0.dtype)
     sp = {k: jnp.asarray(v, T0.dtype) for k, v in gs._traced().items()}
-    for k in _TAKEN:
-        out[k] = np.array(out[k])  # writable copies
     results = _run_search(arm, geom, depth, T_wb, T0[todo], np.asarray(A)[todo], keys[todo], q0, p, sp, config, gs)
+    plans = {}
     for i, one in zip(todo, results):
         plan, _ = _plan_from(one, config, G)
-        if plan is None:
-            continue
+        if plan is not None:
+            plans[int(i)] = plan
+    return plans
+
+
+def _search_batch(out, arm, spec, geom, T_wb, T0, A, keys, q0, p, config, G: int) -> None:
+    """:func:`_search_plans` for the batch result ``out`` of :func:`plan_reorientation_batch`;
+    fills ``out`` in place."""
+    plans = _search_plans(arm, spec, geom, T_wb, T0, A, keys, q0, p, config, G, out["found"], out["failure"])
+    if not plans:
+        return
+    for k in _TAKEN:
+        out[k] = np.array(out[k])  # writable copies
+    for i, plan in plans.items():
         for k, v in (("found", True), ("level", plan.level), ("axis", plan.axis), ("angle", plan.angle),
                      ("T_world_obj_final", plan.T_world_obj_final), ("q", plan.q_waypoints), ("grasp_index", G),
                      ("grasp_params", plan.grasp_params), ("T_obj_grasp", plan.T_obj_grasp)):
             out[k][i] = v
 
 
-@full_precision
 def plan_reorientation_reference(
     arm: Arm,
     spec: ObjectSpec,
