@@ -138,9 +138,10 @@ def main() -> None:
 
     from concurrent.futures import ThreadPoolExecutor
 
-    def cv_solve(b):
-        _, rvec, _, _ = cv2.solvePnPRansac(pts[b], px[b], K, None, iterationsCount=1000, reprojectionError=2.5,
-                                           confidence=0.95, flags=cv2.SOLVEPNP_EPNP)
+    def cv_solve(points_obj, points_px, K):
+        """``cv2.solvePnPRansac`` with the paper's settings on one set -> R (3, 3)."""
+        _, rvec, _, _ = cv2.solvePnPRansac(points_obj, points_px, K, None, iterationsCount=1000,
+                                           reprojectionError=2.5, confidence=0.95, flags=cv2.SOLVEPNP_EPNP)
         return cv2.Rodrigues(rvec)[0]
 
     n_workers = len(os.sched_getaffinity(0))
@@ -161,10 +162,10 @@ def main() -> None:
         t_ours, res = by_batch[best_hb]
         n_cv = min(B, 64)
         t0 = time.perf_counter()
-        cv_R = [cv_solve(b) for b in range(n_cv)]
+        cv_R = [cv_solve(pts[b], px[b], K) for b in range(n_cv)]
         t_cv = (time.perf_counter() - t0) * B / n_cv  # extrapolated from n_cv calls
         t0 = time.perf_counter()
-        cv_R_all = list(pool.map(cv_solve, range(B)))
+        cv_R_all = list(pool.map(cv_solve, pts, px, [K] * B))
         t_cv_pool = time.perf_counter() - t0
         e_ours = np.degrees(np.asarray(geodesic_angle(np.asarray(res.R, np.float64), R)))
         e_cv = np.degrees(np.asarray(geodesic_angle(np.stack(cv_R_all), R)))
