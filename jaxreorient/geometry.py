@@ -222,6 +222,18 @@ def project_orthonormal(M: jax.Array) -> jax.Array:
     return U @ (D[..., :, None] * Vt)
 
 
+def exp_so3_np(omega: np.ndarray) -> np.ndarray:
+    """Host (numpy, float64) twin of :func:`exp_so3` for one rotation vector: Rodrigues' formula,
+    ``omega`` (3,) = unit axis * angle (radians) -> (3, 3)."""
+    omega = np.asarray(omega, np.float64)
+    theta = float(np.linalg.norm(omega))
+    if theta < 1e-12:
+        return np.eye(3)
+    k = omega / theta
+    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + np.sin(theta) * K + (1.0 - np.cos(theta)) * K @ K
+
+
 def project_orthonormal_np(M: np.ndarray) -> np.ndarray:
     """Host (numpy, float64) twin of :func:`project_orthonormal`: the nearest rotation (det +1) to
     each (..., 3, 3) matrix, by SVD. For host code that receives float32 device results."""

@@ -24,7 +24,7 @@ import jax
 import numpy as np
 
 from jaxreorient.algorithm1 import AXES, reorientation_delta
-from jaxreorient.geometry import geodesic_angle
+from jaxreorient.geometry import exp_so3_np, geodesic_angle
 from jaxreorient.kinematics import Arm
 from jaxreorient.perception.estimator import PoseEstimator
 from jaxreorient.planning import PlannerConfig, PlanResult, plan_reorientation
@@ -219,14 +219,6 @@ def _check_R(R_world_obj) -> np.ndarray:
     if err > 1e-5 or np.linalg.det(R) <= 0:
         raise ValueError(f"R_world_obj is not a rotation (orthonormality error {err:.2e}, det {np.linalg.det(R):.3g})")
     return R
-
-
-def _axis_rotation(axis: int, angle: float) -> np.ndarray:
-    """(3, 3) rotation by ``angle`` (radians) about object axis ``axis`` (0 x, 1 y, 2 z)."""
-    e = np.zeros(3)
-    e[axis] = 1.0
-    K = np.array([[0.0, -e[2], e[1]], [e[2], 0.0, -e[0]], [-e[1], e[0], 0.0]])
-    return np.eye(3) + np.sin(angle) * K + (1.0 - np.cos(angle)) * K @ K
 
 
 _HALF_TURN = np.pi - 1e-3
@@ -449,7 +441,7 @@ def _plan_turn(arm, spec, T_world_obj, axis: int, angle: float, key, config: Epi
     planner = config.planner
     search = dataclasses.replace(planner.search, eps_rad=0.5 * (1.0 + planner.search.halving) * abs(angle))
     planner = dataclasses.replace(planner, search=search, static_levels=planner.levels)
-    return plan_reorientation(arm, spec, T_world_obj, _axis_rotation(axis, angle), key, planner,
+    return plan_reorientation(arm, spec, T_world_obj, exp_so3_np(angle * np.eye(3)[axis]), key, planner,
                               T_world_base=T_world_base, q_start=q_home)
 
 

@@ -31,20 +31,11 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import jax  # noqa: E402
 
 from jaxreorient import stability  # noqa: E402
+from jaxreorient.geometry import exp_so3_np  # noqa: E402
 from jaxreorient._jax_setup import enable_compilation_cache  # noqa: E402
 from jaxreorient.spec import ObjectSpec  # noqa: E402
 
 BODY = "object"  # sim.stability_model.STABILITY_BODY (not imported: see --inputs)
-
-
-def _rotvec_to_matrix(v: np.ndarray) -> np.ndarray:
-    """Rodrigues' formula, (3,) axis * angle (radians) -> (3, 3)."""
-    theta = np.linalg.norm(v)
-    if theta < 1e-12:
-        return np.eye(3)
-    k = v / theta
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(theta) * K + (1 - np.cos(theta)) * K @ K
 
 
 def load_inputs(name: str, inputs: str | None) -> tuple[str, ObjectSpec]:
@@ -77,7 +68,7 @@ def mixed_placements(spec: ObjectSpec, n: int, seed: int) -> stability.Placement
             T[i] = spec.resting_pose((cond[i] + 1) % M, yaw=yaw)
         else:
             axis = np.r_[rng.normal(size=2), 0.0]
-            tilt = _rotvec_to_matrix(axis / np.linalg.norm(axis) * np.deg2rad(rng.uniform(0, 60)))
+            tilt = exp_so3_np(axis / np.linalg.norm(axis) * np.deg2rad(rng.uniform(0, 60)))
             R = tilt @ spec.resting_rotation(cond[i], yaw=yaw)
             T[i] = np.eye(4)
             T[i, :3, :3] = R
