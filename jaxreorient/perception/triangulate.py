@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxreorient.geometry import invert_T
+from jaxreorient.perception.epnp import _normalise
 from jaxreorient.perception.features import descriptor_words, hamming_distances
 
 __all__ = [
@@ -144,13 +145,6 @@ jax.tree_util.register_dataclass(
 # Kernels for one point.
 
 
-def _normalised(points_px: jax.Array, K: jax.Array) -> jax.Array:
-    """(..., 2) pixels -> (..., 2) normalised image coordinates ``K^-1 [u, v, 1]``."""
-    y = (points_px[..., 1] - K[1, 2]) / K[1, 1]
-    x = (points_px[..., 0] - K[0, 2] - K[0, 1] * y) / K[0, 0]
-    return jnp.stack([x, y], axis=-1)
-
-
 def _dlt(xy_n: jax.Array, w: jax.Array, P: jax.Array) -> jax.Array:
     """Homogeneous linear triangulation of one point (a kernel: vmap it).
 
@@ -208,7 +202,7 @@ def _triangulate_single(uv, mask, K, P, centres, max_reproj_px, min_angle):
     """
     V = uv.shape[0]
     dtype = uv.dtype
-    xy_n = _normalised(uv, K)
+    xy_n = _normalise(uv, K)
     valid = mask & jnp.all(jnp.isfinite(uv), axis=-1)
     uv = jnp.where(valid[:, None], uv, 0.0)
     xy_n = jnp.where(valid[:, None], xy_n, 0.0)
