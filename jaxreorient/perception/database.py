@@ -213,13 +213,20 @@ def rebackproject_to_box(db: Database) -> Database:
     )
 
 
-def _box_points(points_px: np.ndarray, K: np.ndarray, T_cam_obj: np.ndarray, triangles, n_pad: int):
-    """Möller–Trumbore back-projection of (n, 2) pixels padded to ``n_pad`` rows (one compiled
-    program for every view); returns (n, 3) float32 points and (n,) bool hits."""
+def _padded_px(points_px: np.ndarray, n_pad: int) -> jnp.ndarray:
+    """(n, 2) pixels padded with NaN rows to at least ``n_pad`` (one compiled back-projection for
+    every view; NaN rows come back as misses)."""
     n = len(points_px)
     padded = np.full((max(n, n_pad), 2), np.nan, np.float32)
     padded[:n] = points_px
-    p, ok = backproject_to_box(jnp.asarray(padded), jnp.asarray(K), jnp.asarray(T_cam_obj), triangles)
+    return jnp.asarray(padded)
+
+
+def _box_points(points_px: np.ndarray, K: np.ndarray, T_cam_obj: np.ndarray, triangles, n_pad: int):
+    """Möller–Trumbore back-projection of (n, 2) pixels padded to ``n_pad`` rows; returns (n, 3)
+    float32 points and (n,) bool hits."""
+    n = len(points_px)
+    p, ok = backproject_to_box(_padded_px(points_px, n_pad), jnp.asarray(K), jnp.asarray(T_cam_obj), triangles)
     return np.asarray(p)[:n].astype(np.float32), np.asarray(ok, bool)[:n]
 
 
@@ -348,10 +355,8 @@ def build_databases(
             elif n and m == "depth":
                 if view.depth is None:
                     raise ValueError(f"view {v} has no depth image, needed for backproject='depth'")
-                # Pad to one size so every view reuses the same compiled back-projection.
-                padded = np.full((max(n, n_pad), 2), np.nan, np.float32)
-                padded[:n] = points_px
-                pj, okj = backproject_depth(jnp.asarray(padded), jnp.asarray(view.depth), jnp.asarray(K), jnp.asarray(T))
+                pj, okj = backproject_depth(_padded_px(points_px, n_pad), jnp.asarray(view.depth), jnp.asarray(K),
+                                            jnp.asarray(T))
                 p, ok = np.asarray(pj)[:n].astype(np.float32), np.asarray(okj, bool)[:n]
             pts.append(p)
             keep.append(ok)
