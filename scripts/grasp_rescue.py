@@ -85,7 +85,7 @@ def main() -> None:
 
     from jaxreorient._jax_setup import enable_compilation_cache
     from jaxreorient.grasp_search import GraspSearchConfig
-    from jaxreorient.planning import PlanFailure, PlannerConfig, plan_reorientation_batch
+    from jaxreorient.planning import PlannerConfig, _some_candidate_stands, plan_reorientation_batch
     from sim.arm import PANDA_HOME, default_arm
     from sim.objects import make_object
 
@@ -120,16 +120,15 @@ def main() -> None:
             for k in ("level", "axis", "angle"):
                 assert np.array_equal(ours[k][kept], base[k][kept]), f"G_f's chosen {k} changed"
             planless = ~base["found"]
-            f = base["failure"]
-            stands = ((f != int(PlanFailure.SKIPPED)) & ((f & int(PlanFailure.NOT_STANDING)) == 0)).reshape(len(f), -1)
+            stands = _some_candidate_stands(base["failure"])  # (P,): some candidate ends standing in S
             discrete = planless & ours["found"] & (ours["grasp_index"] < G)
             searched = planless & ours["found"] & (ours["grasp_index"] == G)
             left = planless & ~ours["found"]
             rows[name] = {
                 "poses": args.poses, "planned_with_G_f": int(base["found"].sum()), "planless_with_G_f": int(planless.sum()),
                 "rescued_by_alternatives": int(discrete.sum()), "rescued_by_search": int(searched.sum()),
-                "searchable_after_alternatives": int((planless & ~discrete & stands.any(axis=1)).sum()),
-                "still_planless": int(left.sum()), "still_planless_searchable": int((left & stands.any(axis=1)).sum()),
+                "searchable_after_alternatives": int((planless & ~discrete & stands).sum()),
+                "still_planless": int(left.sum()), "still_planless_searchable": int((left & stands).sum()),
                 "rescued_by_grasp": np.bincount(ours["grasp_index"][planless & ours["found"]], minlength=G + 1).tolist(),
                 "search_grasp_params": ours["grasp_params"][searched].round(4).tolist(),
                 "offset_range_m": list(gs.offset_range_m), "planner_seconds": round(seconds, 2),
