@@ -226,6 +226,8 @@ def exp_so3_np(omega: np.ndarray) -> np.ndarray:
     """Host (numpy, float64) twin of :func:`exp_so3` for one rotation vector: Rodrigues' formula,
     ``omega`` (3,) = unit axis * angle (radians) -> (3, 3)."""
     omega = np.asarray(omega, np.float64)
+    if omega.shape != (3,) or not np.all(np.isfinite(omega)):
+        raise ValueError(f"omega must be a finite (3,) rotation vector, got {omega!r}")
     theta = float(np.linalg.norm(omega))
     if theta < 1e-12:
         return np.eye(3)

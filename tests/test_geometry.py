@@ -109,6 +109,9 @@ def test_exp_log_match_scipy(seed):
     np.testing.assert_allclose(np.asarray(G.exp_so3(w)), Rotation.from_rotvec(w).as_matrix(), atol=1e-12)
     # The host twin, one rotation vector at a time.
     np.testing.assert_allclose(np.stack([G.exp_so3_np(v) for v in w]), Rotation.from_rotvec(w).as_matrix(), atol=1e-12)
+    for bad in (np.zeros(2), np.array([0.0, np.nan, 1.0])):
+        with pytest.raises(ValueError, match="finite \\(3,\\) rotation vector"):
+            G.exp_so3_np(bad)
     R = Rotation.from_rotvec(w).as_matrix()
     back = np.array(G.log_so3(R))
     np.testing.assert_allclose(Rotation.from_rotvec(back).as_matrix(), R, atol=1e-8)
