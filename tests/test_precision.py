@@ -60,6 +60,7 @@ def test_kinematics_is_precision_immune_or_traces_at_highest(arm):
 
 
 def test_pose_entry_points_trace_at_highest():
+    before = jax.config.jax_default_matmul_precision
     rng = np.random.default_rng(0)
     P = rng.uniform(-0.1, 0.1, (40, 3))
     K = np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]])
@@ -68,7 +69,7 @@ def test_pose_entry_points_trace_at_highest():
     _assert_highest(lambda p, x: epnp(p, x, K)[0], P, uv)
     _assert_highest(lambda p, x, k: ransac_epnp(p, x, K, k, RansacConfig(max_iters=64)).R, P, uv, jax.random.key(0))
     # Outside the entry points the caller's setting is left alone.
-    assert jax.config.jax_default_matmul_precision is None
+    assert jax.config.jax_default_matmul_precision == before
 
 
 def test_planner_runs_under_highest(arm, monkeypatch):
