@@ -728,6 +728,7 @@ def _search_batch(out, arm, spec, geom, T_wb, T0, A, keys, q0, p, config, G: int
             out[k][i] = v
 
 
+@full_precision
 def plan_reorientation_reference(
     arm: Arm,
     spec: ObjectSpec,
