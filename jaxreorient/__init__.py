@@ -20,7 +20,7 @@ from jaxreorient.evaluate import ErrorModel, PoseEvaluation, evaluate_poses, ini
 from jaxreorient.geometry import geodesic_angle, matrix_to_rpy, rpy_to_matrix
 from jaxreorient.grasp_search import GraspSearchConfig, GraspSearchResult, grasp_frame, search_grasp
 from jaxreorient.kinematics import Arm, IKConfig, IKResult
-from jaxreorient.perception import PoseEstimate, PoseStatus, RansacConfig, epnp, ransac_epnp
+from jaxreorient.perception import PoseEstimate, PoseStatus, RansacConfig, epnp, p3p, ransac_epnp
 from jaxreorient.planning import (
     PlannerConfig,
     PlanResult,
@@ -47,7 +47,7 @@ __all__ = [
     "SearchConfig", "algorithm1_reference", "reorientation_delta",
     "ErrorModel", "PoseEvaluation", "evaluate_poses", "initialize_distributed",
     "Arm", "IKConfig", "IKResult",
-    "PoseEstimate", "PoseStatus", "RansacConfig", "epnp", "ransac_epnp",
+    "PoseEstimate", "PoseStatus", "RansacConfig", "epnp", "p3p", "ransac_epnp",
     "PlannerConfig", "PlanResult", "plan_reorientation", "plan_reorientation_batch", "plan_reorientation_reference",
     "GraspSearchConfig", "GraspSearchResult", "grasp_frame", "search_grasp",
     "ObjectSpec", "Frame", "World", "stability", "__version__",

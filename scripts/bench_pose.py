@@ -50,6 +50,7 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=10)
     ap.add_argument("--batches", default="1,64,1024")
     ap.add_argument("--ransac-batch", default="32", help="RansacConfig.batch values to time (comma-separated)")
+    ap.add_argument("--solvers", default="epnp,p3p", help="RansacConfig.minimal_solver values to time")
     ap.add_argument("--skip-frames", action="store_true", help="only the batched part (b)")
     ap.add_argument("--one-core", action="store_true", help="pin to one CPU core, one thread per library")
     ap.add_argument("--baseline", action="store_true", help="also time the estimator's earlier configuration")
@@ -138,45 +139,70 @@ def main() -> None:
 
     from concurrent.futures import ThreadPoolExecutor
 
-    def cv_solve(points_obj, points_px, K):
+    from jaxreorient.perception import ransac as ransac_mod
+
+    cv_flags = {"epnp": cv2.SOLVEPNP_EPNP, "p3p": cv2.SOLVEPNP_P3P}
+
+    def cv_solve(points_obj, points_px, K, flag):
         """``cv2.solvePnPRansac`` with the paper's settings on one set -> R (3, 3)."""
         _, rvec, _, _ = cv2.solvePnPRansac(points_obj, points_px, K, None, iterationsCount=1000,
-                                           reprojectionError=2.5, confidence=0.95, flags=cv2.SOLVEPNP_EPNP)
+                                           reprojectionError=2.5, confidence=0.95, flags=flag)
         return cv2.Rodrigues(rvec)[0]
+
+    def consensus_only(args_j, keys, cfg):
+        """The hypothesis loop alone (no final fits), as ransac_epnp runs it."""
+        P, uv, K = args_j
+        return ransac_mod._consensus_batch(
+            P, uv, K, keys, jnp.ones(P.shape[:2], bool), cfg.inlier_px, cfg.confidence, cfg.min_correspondences,
+            max_iters=cfg.max_iters, minimal_solver=cfg.minimal_solver, sample_size=cfg.sample_size, batch=cfg.batch)
+
+    def timed(fn, repeats=3):
+        jax.block_until_ready(fn())  # compile
+        best, res = np.inf, None
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            res = jax.block_until_ready(fn())
+            best = min(best, time.perf_counter() - t0)
+        return best, res
 
     n_workers = len(os.sched_getaffinity(0))
     pool = ThreadPoolExecutor(n_workers)
+    solvers = args.solvers.split(",")
     out["batched"] = []
     for B in (int(b) for b in args.batches.split(",")):
         pts, px, K, R, t = synthetic_sets(rng, B)
         keys = jax.random.split(jax.random.key(1), B)
         args_j = (jnp.asarray(pts, jnp.float32), jnp.asarray(px, jnp.float32), jnp.asarray(K, jnp.float32))
-        by_batch = {}
-        for hb in (int(x) for x in args.ransac_batch.split(",")):
-            cfg = RansacConfig(batch=hb)
-            jax.block_until_ready(ransac_epnp(*args_j, keys, cfg))  # compile
+        row = {"B": B, "opencv_pool_threads": n_workers, "opencv": {}, "ours": {}}
+        for name, flag in cv_flags.items():
+            n_cv = min(B, 64)
             t0 = time.perf_counter()
-            res_hb = jax.block_until_ready(ransac_epnp(*args_j, keys, cfg))
-            by_batch[hb] = (time.perf_counter() - t0, res_hb)
-        best_hb = min(by_batch, key=lambda k: by_batch[k][0])
-        t_ours, res = by_batch[best_hb]
-        n_cv = min(B, 64)
-        t0 = time.perf_counter()
-        cv_R = [cv_solve(pts[b], px[b], K) for b in range(n_cv)]
-        t_cv = (time.perf_counter() - t0) * B / n_cv  # extrapolated from n_cv calls
-        t0 = time.perf_counter()
-        cv_R_all = list(pool.map(cv_solve, pts, px, [K] * B))
-        t_cv_pool = time.perf_counter() - t0
-        e_ours = np.degrees(np.asarray(geodesic_angle(np.asarray(res.R, np.float64), R)))
-        e_cv = np.degrees(np.asarray(geodesic_angle(np.stack(cv_R_all), R)))
-        row = {"B": B, "ours_s": t_ours, "ransac_batch": best_hb,
-               "ours_s_by_ransac_batch": {str(k): v[0] for k, v in by_batch.items()},
-               "opencv_loop_s": t_cv, "ratio": t_cv / t_ours,
-               "opencv_pool_s": t_cv_pool, "opencv_pool_threads": n_workers, "ratio_pool": t_cv_pool / t_ours,
-               "ours_err_deg_median": float(np.median(e_ours)), "opencv_err_deg_median": float(np.median(e_cv)),
-               "opencv_calls_timed": n_cv}
+            [cv_solve(pts[b], px[b], K, flag) for b in range(n_cv)]
+            t_loop = (time.perf_counter() - t0) * B / n_cv  # extrapolated from n_cv calls
+            t0 = time.perf_counter()
+            cv_R_all = list(pool.map(cv_solve, pts, px, [K] * B, [flag] * B))
+            t_pool = time.perf_counter() - t0
+            e_cv = np.degrees(np.asarray(geodesic_angle(np.stack(cv_R_all), R)))
+            row["opencv"][name] = {"loop_s": t_loop, "loop_calls_timed": n_cv, "pool_s": t_pool,
+                                   "err_deg_median": float(np.median(e_cv))}
+        for solver in solvers:
+            by_batch = {}
+            for hb in (int(x) for x in args.ransac_batch.split(",")):
+                cfg = RansacConfig(batch=hb, minimal_solver=solver)
+                by_batch[hb] = timed(lambda: ransac_epnp(*args_j, keys, cfg))
+            best_hb = min(by_batch, key=lambda k: by_batch[k][0])
+            t_ours, res = by_batch[best_hb]
+            cfg = RansacConfig(batch=best_hb, minimal_solver=solver)
+            t_consensus, _ = timed(lambda: consensus_only(args_j, keys, cfg))
+            e_ours = np.degrees(np.asarray(geodesic_angle(np.asarray(res.R, np.float64), R)))
+            row["ours"][solver] = {
+                "s": t_ours, "ransac_batch": best_hb, "s_by_ransac_batch": {str(k): v[0] for k, v in by_batch.items()},
+                "consensus_s": t_consensus, "err_deg_median": float(np.median(e_ours)),
+                "hypotheses_mean": float(np.mean(res.num_hypotheses)), "hypotheses_max": int(np.max(res.num_hypotheses)),
+                "ratio_opencv_loop": {k: v["loop_s"] / t_ours for k, v in row["opencv"].items()},
+                "ratio_opencv_pool": {k: v["pool_s"] / t_ours for k, v in row["opencv"].items()}}
         out["batched"].append(row)
-        print(row)
+        print(json.dumps(row))
     out["load_average_end"] = os.getloadavg()
     print(json.dumps(out, indent=1))
     if args.json:

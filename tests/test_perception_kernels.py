@@ -32,6 +32,7 @@ from jaxreorient.perception import (
     backproject_depth,
     backproject_to_box,
     epnp,
+    p3p,
     ransac_epnp,
     ray_triangle,
     refine_pose,
@@ -216,10 +217,11 @@ def _stack(scenes, key, shape=(B_SEEDS,)):
     return np.stack([s[key] for s in scenes]).reshape(*shape, *scenes[0][key].shape)
 
 
-def test_ransac_noise_free_with_outliers_matches_opencv():
+@pytest.mark.parametrize("solver", ["epnp", "p3p"])
+def test_ransac_noise_free_with_outliers_matches_opencv(solver):
     """100 noise-free scenes with 30% outliers, every fourth on one box face (coplanar), as a
-    (4, 25) batch: exact poses and exactly the true inliers; OpenCV agrees where its EPnP has no
-    planar blind spot (the non-planar scenes)."""
+    (4, 25) batch: exact poses and exactly the true inliers, with either minimal solver; OpenCV
+    agrees where its EPnP has no planar blind spot (the non-planar scenes)."""
     rng = np.random.default_rng(200)
     scenes = [
         make_scene(rng, int(rng.integers(40, NPAD + 1)), planar=i % 4 == 0, outlier_frac=0.3) for i in range(B_SEEDS)
@@ -227,7 +229,7 @@ def test_ransac_noise_free_with_outliers_matches_opencv():
     shape = (4, 25)
     est = ransac_epnp(
         _stack(scenes, "P_pad", shape), _stack(scenes, "uv_pad", shape), K, jax.random.key(0),
-        mask=_stack(scenes, "mask", shape),
+        RansacConfig(minimal_solver=solver), mask=_stack(scenes, "mask", shape),
     )
     assert est.R.shape == (*shape, 3, 3) and est.status.shape == shape
     assert np.all(np.asarray(est.ok))
@@ -242,6 +244,89 @@ def test_ransac_noise_free_with_outliers_matches_opencv():
             assert_pose_close(R[i], t[i], R_cv, t_cv, f"ours vs OpenCV, scene {i}")
     assert np.all(np.asarray(est.num_inliers).ravel() == _stack(scenes, "inlier_pad").sum(-1))
     assert np.all(np.asarray(est.rms_px) < 1e-6)
+
+
+# ---------------------------------------------------------------------------------------------
+# P3P (Lambda Twist) against OpenCV's solveP3P.
+
+
+def _triples(rng, n):
+    """``n`` noise-free triples of points in a box seen by ``K``: (n, 3, 3), (n, 3, 2), R, t."""
+    scenes = [make_scene(rng, 3) for _ in range(n)]
+    return (np.stack([s["P"] for s in scenes]), np.stack([s["uv"] for s in scenes]),
+            np.stack([s["R"] for s in scenes]), np.stack([s["t"] for s in scenes]))
+
+
+def _matches(R, t, valid, R_ref, t_ref):
+    """Whether one valid slot of ours is (R_ref, t_ref) within the pose tolerances."""
+    e_R = rot_err_deg(R, np.broadcast_to(R_ref, R.shape))
+    e_t = np.abs(t - t_ref).max(-1)
+    return bool(np.any(valid & (e_R <= ROT_TOL_DEG) & (e_t <= T_TOL_M)))
+
+
+@pytest.mark.parametrize("batch_shape", [(), (3, 40)])
+def test_p3p_noise_free_matches_opencv_and_truth(batch_shape):
+    """Every solution of ``cv2.solveP3P`` (Gao's method) is one of ours and the true pose always
+    is; we find as many solutions as OpenCV (a double root at the edge may split or merge, so 1 in
+    100 triples may differ in count)."""
+    rng = np.random.default_rng(40 + len(batch_shape))
+    n = int(np.prod(batch_shape))
+    P, uv, R_true, t_true = _triples(rng, n)
+    R, t, valid = p3p(P.reshape(*batch_shape, 3, 3), uv.reshape(*batch_shape, 3, 2), K)
+    assert R.shape == (*batch_shape, 4, 3, 3) and t.shape == (*batch_shape, 4, 3) and valid.shape == (*batch_shape, 4)
+    R, t, valid = np.asarray(R).reshape(n, 4, 3, 3), np.asarray(t).reshape(n, 4, 3), np.asarray(valid).reshape(n, 4)
+    count_differs = 0
+    for i in range(n):
+        assert _matches(R[i], t[i], valid[i], R_true[i], t_true[i]), f"truth not found, triple {i}"
+        n_cv, rvecs, tvecs = cv2.solveP3P(P[i], uv[i], K, None, flags=cv2.SOLVEPNP_P3P)
+        for rv, tv in zip(rvecs, tvecs):
+            assert _matches(R[i], t[i], valid[i], *cv_pose(rv, tv)), f"OpenCV solution missing, triple {i}"
+        count_differs += int(valid[i].sum() != n_cv)
+        good = valid[i]
+        np.testing.assert_allclose(np.linalg.det(R[i][good]), 1.0, atol=1e-9)
+    assert count_differs <= max(1, n // 100), count_differs
+
+
+@given(
+    rotvec=st.tuples(*[st.floats(-np.pi, np.pi)] * 3),
+    centre=st.tuples(st.floats(-0.15, 0.15), st.floats(-0.15, 0.15), st.floats(0.5, 2.0)),
+    seed=st.integers(0, 2**31 - 1),
+)
+def test_p3p_random_poses_hypothesis(rotvec, centre, seed):
+    s = make_scene(np.random.default_rng(seed), 3, R=Rotation.from_rotvec(rotvec).as_matrix(),
+                   t_centre=np.array(centre))
+    R, t, valid = p3p(s["P"], s["uv"], K)
+    assert _matches(np.asarray(R), np.asarray(t), np.asarray(valid), s["R"], s["t"])
+
+
+def test_p3p_float32_recovers_the_pose_in_nearly_every_triple():
+    """In float32 (the GPU's precision) the true pose is among the solutions, to within half a
+    pixel on all three points, in at least 99.5% of 2000 random triples."""
+    rng = np.random.default_rng(77)
+    P, uv, R_true, t_true = _triples(rng, 2000)
+    R, t, valid = p3p(P.astype(np.float32), uv.astype(np.float32), K.astype(np.float32))
+    assert R.dtype == np.float32
+    R, t, valid = np.asarray(R, np.float64), np.asarray(t, np.float64), np.asarray(valid)
+    X = np.einsum("bkij,bnj->bkni", R, P) + t[:, :, None]
+    px = X[..., :2] / np.maximum(X[..., 2:], 1e-9) * K[0, 0] + K[0, 2]
+    err = np.where(valid, np.abs(px - uv[:, None]).max((-2, -1)), np.inf).min(-1)
+    assert np.mean(err < 0.5) >= 0.995, np.mean(err < 0.5)
+
+
+def test_p3p_bad_input_has_no_valid_solution_and_no_nan():
+    rng = np.random.default_rng(3)
+    s = make_scene(rng, 3)
+    P, uv = np.stack([s["P"]] * 4), np.stack([s["uv"]] * 4)
+    P[0] = np.array([0.0, 0.0, 0.0]) + np.linspace(0, 1, 3)[:, None] * np.array([0.1, 0.2, 0.05])  # collinear
+    P[1] = 0.1  # coincident
+    P[2, 1, 0] = np.nan
+    uv[3, 2, 1] = np.inf
+    R, t, valid = p3p(P, uv, K)
+    assert not np.any(np.asarray(valid))
+    assert np.all(np.isfinite(np.asarray(R))) and np.all(np.isfinite(np.asarray(t)))
+    for bad in ((P[:, :2], uv[:, :2]), (P, uv[:, :, :1]), (P[..., :2], uv)):
+        with pytest.raises(ValueError):
+            p3p(*bad, K)
 
 
 def _hundred_seeds():
@@ -262,12 +347,12 @@ def test_ransac_hundred_seeds_noisy_no_worse_than_opencv():
     err_cv = np.array([float(rot_err_deg(cv_ransac(s)[0], s["R"])) for s in scenes])
     rows = [("OpenCV solvePnPRansac (EPnP)", err_cv)]
     consensus = sys.modules["jaxreorient.perception.ransac"]._consensus_batch
-    for refine in (False, True):
+    for solver, refine in (("epnp", False), ("epnp", True), ("p3p", False)):
         est = ransac_epnp(
-            _stack(scenes, "P_pad"), _stack(scenes, "uv_pad"), K, jax.random.key(0), RansacConfig(refine=refine),
-            mask=_stack(scenes, "mask"),
+            _stack(scenes, "P_pad"), _stack(scenes, "uv_pad"), K, jax.random.key(0),
+            RansacConfig(refine=refine, minimal_solver=solver), mask=_stack(scenes, "mask"),
         )
-        if not refine:
+        if solver == "epnp" and not refine:
             compiled = consensus._cache_size()
         assert np.all(np.asarray(est.ok))
         err = rot_err_deg(est.R, R_true)
@@ -275,9 +360,10 @@ def test_ransac_hundred_seeds_noisy_no_worse_than_opencv():
         assert (got & true_inl).sum() / true_inl.sum() > 0.93  # 2.5 px keeps 95.6% of 1 px noise
         assert (got & ~true_inl).sum() / got.sum() < 0.01
         assert not np.any(got & ~_stack(scenes, "mask"))
-        rows.append((f"ours, refine={refine}", err))
-        assert np.median(err) <= np.median(err_cv), (refine, np.median(err), np.median(err_cv))
-    assert consensus._cache_size() == compiled  # refinement settings don't recompile the loop
+        rows.append((f"ours, {solver}, refine={refine}", err))
+        assert np.median(err) <= np.median(err_cv), (solver, refine, np.median(err), np.median(err_cv))
+        if solver == "epnp":
+            assert consensus._cache_size() == compiled  # refinement settings don't recompile the loop
     print("\nrotation error over 100 seeds (deg): median / 90th percentile / max")
     for name, e in rows:
         print(f"  {name:32s} {np.median(e):.4f} / {np.percentile(e, 90):.4f} / {e.max():.4f}")
@@ -320,7 +406,8 @@ def _bad_case(name, rng):
 _BAD = ["too_few", "none", "collinear", "coincident", "nan_point", "inf_pixel", "no_consensus"]
 
 
-def test_ransac_bad_input_in_a_batch_is_a_status_and_problems_are_independent():
+@pytest.mark.parametrize("solver", ["epnp", "p3p"])
+def test_ransac_bad_input_in_a_batch_is_a_status_and_problems_are_independent(solver):
     """Fewer than 12 correspondences, collinear or coincident points, NaN/inf and no consensus in
     one batch with good problems: each bad one gets its status and finite outputs, the good
     ones are unaffected, and a problem's result does not depend on its batch position."""
@@ -332,7 +419,7 @@ def test_ransac_bad_input_in_a_batch_is_a_status_and_problems_are_independent():
     uv = np.stack([b[1] for b in bad] + [g["uv_pad"] for g in [clean] + good])
     mask = np.stack([b[2] for b in bad] + [g["mask"] for g in [clean] + good])
     keys = jax.random.split(jax.random.key(5), B_SEEDS)
-    cfg = RansacConfig()
+    cfg = RansacConfig(minimal_solver=solver)
     est = ransac_epnp(P, uv, K, keys, cfg, mask=mask)
     status, nb = np.asarray(est.status), len(bad)
     np.testing.assert_array_equal(status[:nb], [b[3] for b in bad])
@@ -400,11 +487,13 @@ def test_pose_estimate_and_config_are_pytrees_and_config_validates():
     assert jax.tree_util.tree_structure(cfg) != jax.tree_util.tree_structure(RansacConfig(batch=8))
     bad_configs = (
         dict(inlier_px=-1.0), dict(confidence=1.0), dict(max_iters=0), dict(sample_size=3), dict(batch=2.5),
-        dict(refits=-1), dict(refine=1), dict(min_correspondences=3),
+        dict(refits=-1), dict(refine=1), dict(min_correspondences=3), dict(minimal_solver="P3P"),
+        dict(minimal_solver="p3p", sample_size=3),
     )
     for bad in bad_configs:
         with pytest.raises(ValueError):
             RansacConfig(**bad)
+    assert RansacConfig().sample_size == 5 and RansacConfig(minimal_solver="p3p").sample_size == 4
 
 
 @pytest.mark.parametrize(
@@ -603,6 +692,8 @@ _FLOAT32_SCRIPT = textwrap.dedent(
     est = ransac_epnp(P, uv, K, jax.random.key(0), mask=mask)
     assert bool(est.ok) and rot_err(est.R) < 0.5, (PoseStatus(int(est.status)), rot_err(est.R))
     assert est.R.shape == (3, 3) and est.inliers.shape == (128,)  # the unbatched path
+    est3 = ransac_epnp(P, uv, K, jax.random.key(0), RansacConfig(minimal_solver="p3p"), mask=mask)
+    assert bool(est3.ok) and rot_err(est3.R) < 0.5, (PoseStatus(int(est3.status)), rot_err(est3.R))
     few = np.arange(128) < 60  # 20 inliers among 60: w^5 = 0.004 needs ~3400 hypotheses
     greedy = ransac_epnp(P, uv, K, jax.random.key(1), RansacConfig(confidence=1 - 1e-6), mask=few)
     assert int(greedy.num_hypotheses) == 1000 and bool(greedy.ok), greedy  # capped at max_iters

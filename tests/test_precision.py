@@ -16,6 +16,7 @@ import pytest
 from jaxreorient import planning
 from jaxreorient.kinematics import ik_sensitivity
 from jaxreorient.perception.epnp import epnp
+from jaxreorient.perception.p3p import p3p
 from jaxreorient.perception.ransac import RansacConfig, ransac_epnp
 from sim.arm import PANDA_HOME, default_arm
 from sim.objects import make_object, pose_from_nominal
@@ -68,6 +69,9 @@ def test_pose_entry_points_trace_at_highest():
     uv = cam[:, :2] / cam[:, 2:] * 600.0 + [320, 240]
     _assert_highest(lambda p, x: epnp(p, x, K)[0], P, uv)
     _assert_highest(lambda p, x, k: ransac_epnp(p, x, K, k, RansacConfig(max_iters=64)).R, P, uv, jax.random.key(0))
+    _assert_highest(lambda p, x: p3p(p, x, K)[0], P[:3], uv[:3])
+    _assert_highest(lambda p, x, k: ransac_epnp(p, x, K, k, RansacConfig(max_iters=64, minimal_solver="p3p")).R,
+                    P, uv, jax.random.key(0))
     # Outside the entry points the caller's setting is left alone.
     assert jax.config.jax_default_matmul_precision == before
 

@@ -21,11 +21,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-# ``jaxreorient.perception.epnp`` is also the name of a function the package exports.
+# ``jaxreorient.perception.epnp`` and ``.p3p`` are also names of functions the package exports.
 import jaxreorient.perception.epnp  # noqa: F401
+import jaxreorient.perception.p3p  # noqa: F401
 from jaxreorient._jax_setup import full_precision
+from jaxreorient.geometry import project_orthonormal
 
 _epnp_mod = sys.modules["jaxreorient.perception.epnp"]
+_p3p_mod = sys.modules["jaxreorient.perception.p3p"]
 
 __all__ = ["PoseStatus", "PoseEstimate", "RansacConfig", "ransac_epnp"]
 
@@ -66,11 +69,19 @@ class RansacConfig:
     inlier ratio so far."""
     min_correspondences: int = 12
     """Traced. Fewest valid correspondences accepted, and fewest inliers for ``ok``."""
-    sample_size: int = 5
-    """Static. Correspondences per hypothesis, >= 4. 5, as OpenCV's EPnP-in-RANSAC: on 100 scenes
-    (1 px noise, 30-50% outliers) 6-point samples were no more accurate but drew 1.7x the
-    hypotheses (0.95 confidence at 50% inliers: 190 vs 95); 5 points still determine EPnP
-    through its two-beta approximation (10 rows of M, a 2-D null space)."""
+    minimal_solver: str = "epnp"
+    """Static. How a sample becomes a hypothesis: ``"epnp"`` (the paper's EPnP), or ``"p3p"``
+    (:func:`jaxreorient.perception.p3p.p3p`, Lambda Twist on the sample's first three points; the
+    others choose among its up to four poses, as OpenCV's ``SOLVEPNP_P3P`` in RANSAC does). P3P is
+    pure arithmetic, several times cheaper per hypothesis on an accelerator, and its 4-point
+    samples need fewer hypotheses (0.95 confidence at 50% inliers: 47 vs 95). The fit on the
+    consensus set is EPnP either way."""
+    sample_size: int | None = None
+    """Static. Correspondences per hypothesis; ``None``: 5 for ``"epnp"``, 4 for ``"p3p"``. EPnP
+    needs >= 4 and P3P >= 4 (three to solve, the rest to choose). 5 for EPnP, as OpenCV's
+    EPnP-in-RANSAC: on 100 scenes (1 px noise, 30-50% outliers) 6-point samples were no more
+    accurate but drew 1.7x the hypotheses (0.95 confidence at 50% inliers: 190 vs 95); 5 points
+    still determine EPnP through its two-beta approximation (10 rows of M, a 2-D null space)."""
     batch: int = 32
     """Static. Hypotheses drawn and scored in parallel per round; the stopping rule is checked
     between rounds, so up to ``batch - 1`` more hypotheses than needed may be drawn. Small
@@ -87,6 +98,10 @@ class RansacConfig:
     """Static. Levenberg–Marquardt iterations when ``refine``."""
 
     def __post_init__(self) -> None:
+        if self.minimal_solver not in ("epnp", "p3p"):
+            raise ValueError(f'RansacConfig.minimal_solver must be "epnp" or "p3p", got {self.minimal_solver!r}')
+        if self.sample_size is None:
+            object.__setattr__(self, "sample_size", 5 if self.minimal_solver == "epnp" else 4)
         for name in ("max_iters", "sample_size", "batch", "refits", "refine_iters"):
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool):
@@ -94,7 +109,9 @@ class RansacConfig:
         if self.max_iters < 1:
             raise ValueError(f"RansacConfig.max_iters must be >= 1, got {self.max_iters}")
         if self.sample_size < 4:
-            raise ValueError(f"RansacConfig.sample_size must be >= 4 (EPnP), got {self.sample_size}")
+            raise ValueError(
+                f"RansacConfig.sample_size must be >= 4 ({self.minimal_solver}), got {self.sample_size}"
+            )
         if self.batch < 1:
             raise ValueError(f"RansacConfig.batch must be >= 1, got {self.batch}")
         if self.refine_iters < 0 or self.refits < 0:
@@ -120,7 +137,7 @@ class RansacConfig:
 jax.tree_util.register_dataclass(
     RansacConfig,
     data_fields=["inlier_px", "confidence", "min_correspondences"],
-    meta_fields=["max_iters", "sample_size", "batch", "refits", "refine", "refine_iters"],
+    meta_fields=["max_iters", "minimal_solver", "sample_size", "batch", "refits", "refine", "refine_iters"],
 )
 
 
@@ -224,6 +241,22 @@ def _inliers(P, uv, K, valid, R, t, inlier_px):
     return valid & (err <= inlier_px) & (z > 0)
 
 
+def _p3p_hypothesis(P_s, uv_s, K, ones):
+    """A hypothesis from one sample by P3P: (s, 3), (s, 2) -> R, t, ok. Lambda Twist on the first
+    three points; the lowest summed pixel error over the other ``s - 3`` picks among its poses."""
+    Rs, ts, valid = _p3p_mod._p3p_px_single(P_s[:3], uv_s[:3], K)
+    err = jax.vmap(lambda R, t: jnp.sum(_epnp_mod._pixel_errors(P_s[3:], uv_s[3:], R, t, K)[0]))(Rs, ts)
+    err = jnp.where(valid, err, jnp.inf)
+    best = jnp.argmin(err)
+    return Rs[best], ts[best], valid[best]
+
+
+def _epnp_hypothesis(P_s, uv_s, K, ones, two_betas_only: bool):
+    """A hypothesis from one sample by EPnP (one control-point layout): R, t, ok."""
+    R, t, err = _epnp_mod._epnp_single(P_s, uv_s, K, ones, both_layouts=False, two_betas_only=two_betas_only)
+    return R, t, err < jnp.finfo(err.dtype).max
+
+
 def _consensus_single(points_obj, points_px, K, key, mask, cfg: RansacConfig) -> _Consensus:
     """Input checks and the RANSAC loop for one problem."""
     dtype = points_obj.dtype
@@ -250,9 +283,11 @@ def _consensus_single(points_obj, points_px, K, key, mask, cfg: RansacConfig) ->
     order = jnp.argsort(~valid, stable=True).astype(jnp.int32)  # valid slots first
     max_rounds = -(-cfg.max_iters // cfg.batch)
     ones = jnp.ones((s,), dtype)
-    # 5-point samples have an exactly two-dimensional null space: the two-beta solution alone.
-    solve = jax.vmap(functools.partial(_epnp_mod._epnp_single, both_layouts=False, two_betas_only=s == 5),
-                     in_axes=(0, 0, None, 0))
+    if cfg.minimal_solver == "p3p":
+        solve = jax.vmap(_p3p_hypothesis, in_axes=(0, 0, None, 0))
+    else:
+        # 5-point samples have an exactly two-dimensional null space: the two-beta solution alone.
+        solve = jax.vmap(functools.partial(_epnp_hypothesis, two_betas_only=s == 5), in_axes=(0, 0, None, 0))
     score = jax.vmap(_inliers, in_axes=(None, None, None, None, 0, 0, None))
     # All draws up front: one PRNG call outside the loop compiles far faster than one per round.
     u_all = jax.random.uniform(key, (max_rounds, cfg.batch, s), dtype)
@@ -265,11 +300,12 @@ def _consensus_single(points_obj, points_px, K, key, mask, cfg: RansacConfig) ->
         rnd, best_count, best_inl, best_R, best_t, _ = state
         u = jax.lax.dynamic_index_in_dim(u_all, rnd, keepdims=False)
         rows = order[jnp.clip(jax.vmap(_sample_distinct, in_axes=(0, None))(u, n_valid), 0, n_slots - 1)]
-        Rs, ts, _ = solve(P[rows], uv[rows], K, jnp.broadcast_to(ones, rows.shape))  # (batch, ...)
+        Rs, ts, solved = solve(P[rows], uv[rows], K, jnp.broadcast_to(ones, rows.shape))  # (batch, ...)
         inl = score(P, uv, K, valid, Rs, ts, inlier_px)  # (batch, N)
         counts = jnp.sum(inl, axis=-1, dtype=jnp.int32)
         drawn = rnd * cfg.batch + jnp.arange(cfg.batch)
-        counts = jnp.where(drawn < cfg.max_iters, counts, -1)  # hypotheses past max_iters don't count
+        # Hypotheses past max_iters, or from samples the solver could not solve, don't count.
+        counts = jnp.where((drawn < cfg.max_iters) & solved, counts, -1)
         b = jnp.argmax(counts)  # ties: the earliest, as a sequential RANSAC would keep
         better = counts[b] > best_count
         best_count = jnp.where(better, counts[b], best_count)
@@ -291,6 +327,9 @@ def _consensus_single(points_obj, points_px, K, key, mask, cfg: RansacConfig) ->
         jnp.where(too_few | degenerate, 0.0, float(cfg.max_iters)).astype(dtype),
     )
     rnd, best_count, best_inl, best_R, best_t, _ = jax.lax.while_loop(cond, body, init)
+    if cfg.minimal_solver == "p3p":
+        # P3P's R = Y X^-1 is orthonormal only to rounding; the best hypothesis may be returned.
+        best_R = project_orthonormal(best_R)
     return _Consensus(
         P=P,
         uv=uv,
@@ -342,12 +381,14 @@ def _finalize_single(c: _Consensus, R1, t1, inlier_px, min_correspondences) -> P
 # ``refine_pose`` cores, so each compiles once per shape and is shared (compiles dominate on CPU).
 
 
-@functools.partial(jax.jit, static_argnames=("max_iters", "sample_size", "batch"))
+@functools.partial(jax.jit, static_argnames=("max_iters", "minimal_solver", "sample_size", "batch"))
 def _consensus_batch(
-    points_obj, points_px, K, keys, mask, inlier_px, confidence, min_correspondences, *, max_iters, sample_size, batch
+    points_obj, points_px, K, keys, mask, inlier_px, confidence, min_correspondences, *, max_iters, minimal_solver,
+    sample_size, batch
 ):
     cfg = RansacConfig(
         max_iters=max_iters,
+        minimal_solver=minimal_solver,
         inlier_px=inlier_px,
         confidence=confidence,
         min_correspondences=min_correspondences,
@@ -382,6 +423,7 @@ def _ransac_flat(points_obj, points_px, K, keys, mask, cfg: RansacConfig) -> Pos
         cfg.confidence,
         cfg.min_correspondences,
         max_iters=cfg.max_iters,
+        minimal_solver=cfg.minimal_solver,
         sample_size=cfg.sample_size,
         batch=cfg.batch,
     )
