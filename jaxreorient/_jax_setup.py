@@ -1,5 +1,5 @@
-"""JAX settings: full float32 matmul precision at the public entry points, and (for the command
-line) a persistent compilation cache."""
+"""JAX settings: full float32 matmul precision at the public entry points, short loops unrolled on
+accelerators, and (for the command line) a persistent compilation cache."""
 
 from __future__ import annotations
 
@@ -29,6 +29,23 @@ def full_precision(fn: F) -> F:
             return fn(*args, **kwargs)
 
     return wrapper  # type: ignore[return-value]
+
+
+UNROLL_SMALL_LOOPS: bool | None = None
+"""Whether kernels unroll their short fixed-length loops (a few Gauss–Newton steps, the pivots of
+a 6 x 6 solve); ``None``: on accelerators only. There every iteration of a compiled loop costs
+kernel launches and a read of the loop predicate by the host (about 10 us), which dominated the
+latency of batched RANSAC; on a CPU a loop costs little and unrolling lengthens compiles. The
+results are the same either way. Read at trace time: set it before the first call."""
+
+
+def unroll_small_loops() -> bool:
+    """:data:`UNROLL_SMALL_LOOPS`, or whether JAX's default backend is not the CPU."""
+    if UNROLL_SMALL_LOOPS is not None:
+        return UNROLL_SMALL_LOOPS
+    import jax
+
+    return jax.default_backend() != "cpu"
 
 
 def enable_compilation_cache() -> None:

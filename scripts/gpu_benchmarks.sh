@@ -55,7 +55,8 @@ for p in $parts; do
       --sequential 0 --stability mjx --json "$out/bench_evaluate_stability_big_gpu.json" ;;
     ik) run ik 100 python3 scripts/bench_ik.py --device gpu --batches 1,100,1000,10000 --repeats 5 --budget-s 8 \
       --json "$out/bench_ik_gpu.json" ;;
-    pose) run pose 200 python3 scripts/bench_pose.py --skip-frames --batches 1,64,1024 --ransac-batch 32,128,512 --json "$out/bench_pose_gpu.json" ;;
+    pose) run pose 300 python3 scripts/bench_pose.py --skip-frames --batches 1,64,1024 --ransac-batch 32,64 \
+      --solvers epnp,p3p --json "$out/bench_pose_gpu.json" ;;
     *) echo "unknown part $p" ;;
   esac
 done

@@ -182,6 +182,30 @@ def test_minimal_sample_two_beta_epnp_recovers_the_pose(seed, planar):
             assert_pose_close(R2, t2, *cv_pose(rvec, tvec), "two-beta vs OpenCV EPnP")
 
 
+def test_unrolled_loops_give_the_same_poses(monkeypatch):
+    """On accelerators EPnP's Gauss–Newton and pivot loops and LM's steps are unrolled (a loop
+    iteration there costs a host round trip); forced here on the CPU, the programs have no loop
+    and the poses are those of the rolled loops."""
+    import sys
+
+    from jaxreorient import _jax_setup
+
+    epnp_mod = sys.modules["jaxreorient.perception.epnp"]
+    s = make_scene(np.random.default_rng(21), 40, noise_px=1.0)
+    args = (s["P_pad"], s["uv_pad"], K, epnp_weights(s))
+    results = {}
+    for unroll in (False, True):
+        monkeypatch.setattr(_jax_setup, "UNROLL_SMALL_LOOPS", unroll)
+        solve = jax.jit(lambda P, uv, K_, w: epnp_mod._epnp_single(P, uv, K_, w))  # a fresh trace each time
+        refine = jax.jit(lambda R, t, P, uv, K_, w: epnp_mod._refine_single(R, t, P, uv, K_, w, 5))
+        for fn, a in ((solve, args), (refine, (s["R"], s["t"], *args))):
+            assert ("stablehlo.while" in fn.lower(*a).as_text()) != unroll
+        R, t, _ = solve(*args)
+        results[unroll] = (R, t, *refine(R, t, *args))
+    for a, b in zip(results[False], results[True]):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-12)
+
+
 @pytest.mark.parametrize("seed", range(4))
 def test_epnp_planar_box_face(seed):
     """Coplanar points (one face of the box): the planar layout must solve them exactly. OpenCV's

@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxreorient import _jax_setup
 from jaxreorient._jax_setup import full_precision
 from jaxreorient.geometry import exp_so3, project_orthonormal
 from jaxreorient.geometry import skew as skew_matrix
@@ -51,7 +52,8 @@ def _tiny(dtype) -> float:
 def _spd_solve(A: jax.Array, b: jax.Array) -> jax.Array:
     """Solve ``A x = b`` for a small symmetric positive-definite (n, n) ``A`` (Gauss–Jordan, no
     pivoting, which SPD matrices do not need). A ``fori_loop`` over pivots keeps the compiled
-    program tiny, unlike LAPACK's ``solve`` or an unrolled factorisation; non-positive pivots are
+    program tiny on a CPU, unlike LAPACK's ``solve`` or an unrolled factorisation (unrolled on
+    accelerators: :func:`jaxreorient._jax_setup.unroll_small_loops`); non-positive pivots are
     clamped so the result stays finite."""
     n = A.shape[-1]
     tiny = _tiny(A.dtype)
@@ -65,7 +67,7 @@ def _spd_solve(A: jax.Array, b: jax.Array) -> jax.Array:
         col = jax.lax.dynamic_index_in_dim(Ab, k, axis=1, keepdims=False)
         return jnp.where((rows == k)[:, None], row[None, :], Ab - col[:, None] * row[None, :])
 
-    return jax.lax.fori_loop(0, n, eliminate, Ab)[:, n]
+    return jax.lax.fori_loop(0, n, eliminate, Ab, unroll=_jax_setup.unroll_small_loops())[:, n]
 
 
 def _solve_ls(A: jax.Array, b: jax.Array) -> jax.Array:
@@ -195,7 +197,7 @@ def _gauss_newton_betas(betas, dv, rho, pair_w, beta_w):
         J = 2.0 * jnp.einsum("kpd,pd->pk", dv, diff) * pair_w[:, None] * beta_w
         return b + _solve_ls(J, r) * beta_w
 
-    return jax.lax.fori_loop(0, _GAUSS_NEWTON_STEPS, step, betas)
+    return jax.lax.fori_loop(0, _GAUSS_NEWTON_STEPS, step, betas, unroll=_jax_setup.unroll_small_loops())
 
 
 def _layout(planar, P, xy, w, W, c0, axes, scales, points_px, K, two_betas_only: bool = False):
@@ -375,7 +377,7 @@ def _refine_single(R, t, points_obj, points_px, K, weights, iters: int):
         return jnp.where(accept, R1, R0), jnp.where(accept, t1, t0), lam, jnp.where(accept, c1, c0)
 
     state = (R, t, jnp.asarray(1e-3, dtype), residuals(R, t)[1])
-    R, t, _, _ = jax.lax.fori_loop(0, iters, step, state)
+    R, t, _, _ = jax.lax.fori_loop(0, iters, step, state, unroll=_jax_setup.unroll_small_loops() and iters <= 16)
     return project_orthonormal(R), t
 
 

@@ -1,12 +1,13 @@
 """RANSAC around EPnP (paper Sec. IV-B), with hypotheses generated and scored in parallel.
 
-Each round draws ``batch`` minimal samples, solves EPnP for all of them at once (vmap) and scores
-every hypothesis against all correspondences; rounds run in a ``lax.while_loop`` that stops by
-the standard confidence rule or at ``max_iters`` hypotheses. EPnP on the consensus set (weights =
-inlier mask), ``refits`` re-fits on the re-scored inliers and an optional Levenberg–Marquardt
-refinement follow. Many problems (padded to one N with a mask) run in one call, vmapped; note
-that a batch runs as many rounds as its slowest problem needs. Failure is data: a
-:class:`PoseStatus` code and ``ok`` mask, finite outputs always.
+Each round draws ``batch`` minimal samples, solves them all at once (vmap; EPnP as the paper,
+or Lambda Twist P3P with ``minimal_solver="p3p"``) and scores every hypothesis against all
+correspondences; rounds run in a ``lax.while_loop`` that stops by the standard confidence rule
+or at ``max_iters`` hypotheses. EPnP on the consensus set (weights = inlier mask), ``refits``
+re-fits on the re-scored inliers and an optional Levenberg–Marquardt refinement follow. Many
+problems (padded to one N with a mask) run in one call, vmapped; note that a batch runs as many
+rounds as its slowest problem needs. Failure is data: a :class:`PoseStatus` code and ``ok``
+mask, finite outputs always.
 """
 
 from __future__ import annotations
