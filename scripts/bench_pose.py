@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import time
 
 import numpy as np
@@ -51,6 +52,7 @@ def main() -> None:
     ap.add_argument("--batches", default="1,64,1024")
     ap.add_argument("--ransac-batch", default="32", help="RansacConfig.batch values to time (comma-separated)")
     ap.add_argument("--solvers", default="epnp,p3p", help="RansacConfig.minimal_solver values to time")
+    ap.add_argument("--stages", action="store_true", help="(b): also time each stage of ransac_epnp alone")
     ap.add_argument("--skip-frames", action="store_true", help="only the batched part (b)")
     ap.add_argument("--one-core", action="store_true", help="pin to one CPU core, one thread per library")
     ap.add_argument("--baseline", action="store_true", help="also time the estimator's earlier configuration")
@@ -76,7 +78,7 @@ def main() -> None:
     enable_compilation_cache()
     if args.one_core:
         cv2.setNumThreads(1)
-    out = {"device": str(jax.devices()[0]), "cv2_threads_default": cv2.getNumThreads(), "one_core": args.one_core,
+    out = {"argv": sys.argv[1:], "device": str(jax.devices()[0]), "cv2_threads_default": cv2.getNumThreads(), "one_core": args.one_core,
            "cpu_affinity": sorted(os.sched_getaffinity(0)), "load_average_start": os.getloadavg()}
     rng = np.random.default_rng(0)
 
@@ -156,6 +158,22 @@ def main() -> None:
             P, uv, K, keys, jnp.ones(P.shape[:2], bool), cfg.inlier_px, cfg.confidence, cfg.min_correspondences,
             max_iters=cfg.max_iters, minimal_solver=cfg.minimal_solver, sample_size=cfg.sample_size, batch=cfg.batch)
 
+    def stage_times(args_j, keys, cfg):
+        """Seconds per stage of ``ransac_epnp`` (the steps of ``ransac._ransac_flat``, each timed to
+        completion): the hypothesis loop, the EPnP fit on its inliers, each re-fit, the status."""
+        P, uv, K = args_j
+        epnp_mod = sys.modules["jaxreorient.perception.epnp"]
+        t = {}
+        t["consensus"], c = timed(lambda: consensus_only(args_j, keys, cfg))
+        w = c.best_inliers.astype(P.dtype)
+        t["fit"], (R1, t1, _) = timed(lambda: epnp_mod._epnp_batch(c.P, c.uv, K, w))
+        for i in range(cfg.refits):
+            t[f"rescore_{i}"], w = timed(lambda: ransac_mod._rescore_batch(c.P, c.uv, K, c.valid, R1, t1,
+                                                                           cfg.inlier_px))
+            t[f"refit_{i}"], (R1, t1, _) = timed(lambda: epnp_mod._epnp_batch(c.P, c.uv, K, w.astype(P.dtype)))
+        t["finalize"], _ = timed(lambda: ransac_mod._finalize_batch(c, R1, t1, cfg.inlier_px, cfg.min_correspondences))
+        return t
+
     def timed(fn, repeats=3):
         jax.block_until_ready(fn())  # compile
         best, res = np.inf, None
@@ -194,10 +212,13 @@ def main() -> None:
             t_ours, res = by_batch[best_hb]
             cfg = RansacConfig(batch=best_hb, minimal_solver=solver)
             t_consensus, _ = timed(lambda: consensus_only(args_j, keys, cfg))
+            t_single, _ = timed(lambda: ransac_epnp(*args_j, keys, cfg, single_program=True))
+            stages = stage_times(args_j, keys, cfg) if args.stages else None
             e_ours = np.degrees(np.asarray(geodesic_angle(np.asarray(res.R, np.float64), R)))
             row["ours"][solver] = {
                 "s": t_ours, "ransac_batch": best_hb, "s_by_ransac_batch": {str(k): v[0] for k, v in by_batch.items()},
-                "consensus_s": t_consensus, "err_deg_median": float(np.median(e_ours)),
+                "consensus_s": t_consensus, "single_program_s": t_single, "stages_s": stages,
+                "err_deg_median": float(np.median(e_ours)),
                 "hypotheses_mean": float(np.mean(res.num_hypotheses)), "hypotheses_max": int(np.max(res.num_hypotheses)),
                 "ratio_opencv_loop": {k: v["loop_s"] / t_ours for k, v in row["opencv"].items()},
                 "ratio_opencv_pool": {k: v["pool_s"] / t_ours for k, v in row["opencv"].items()}}

@@ -134,3 +134,19 @@ def test_transforms_compose_and_invert():
     noisy[0] = -noisy[0]
     np.testing.assert_allclose(G.project_orthonormal_np(noisy), np.asarray(G.project_orthonormal(noisy)), atol=1e-12)
     assert np.all(np.linalg.det(G.project_orthonormal_np(noisy)) > 0)
+
+
+@pytest.mark.parametrize("shape", [(), (500,), (5, 40)])
+def test_project_orthonormal_is_the_svd_kabsch_solution(shape):
+    """Horn's quaternion route against numpy's SVD with the reflection correction on arbitrary
+    matrices (half of them with det < 0), in float64 and float32; always a proper rotation."""
+    rng = np.random.default_rng(len(shape))
+    M = rng.normal(size=(*shape, 3, 3))
+    ref = G.project_orthonormal_np(M)
+    np.testing.assert_allclose(np.asarray(G.project_orthonormal(M)), ref, atol=1e-10)
+    R32 = np.asarray(G.project_orthonormal(M.astype(np.float32)), np.float64)
+    assert np.quantile(np.abs(R32 - ref), 0.99) < 1e-5
+    np.testing.assert_allclose(np.swapaxes(R32, -1, -2) @ R32, np.broadcast_to(np.eye(3), R32.shape), atol=1e-5)
+    assert np.all(np.linalg.det(R32) > 0)
+    zero = np.asarray(G.project_orthonormal(np.zeros((3, 3))))  # no preferred rotation: still one
+    np.testing.assert_allclose(zero.T @ zero, np.eye(3), atol=1e-12)
