@@ -1,5 +1,6 @@
-"""JAX settings: full float32 matmul precision at the public entry points, short loops unrolled on
-accelerators, and (for the command line) a persistent compilation cache."""
+"""JAX settings: full float32 matmul precision at the public entry points, kernel forms chosen for
+accelerators (short loops unrolled, small products fused), and (for the command line) a persistent
+compilation cache."""
 
 from __future__ import annotations
 
@@ -43,6 +44,23 @@ def unroll_small_loops() -> bool:
     """:data:`UNROLL_SMALL_LOOPS`, or whether JAX's default backend is not the CPU."""
     if UNROLL_SMALL_LOOPS is not None:
         return UNROLL_SMALL_LOOPS
+    import jax
+
+    return jax.default_backend() != "cpu"
+
+
+FUSED_SMALL_PRODUCTS: bool | None = None
+"""Whether kernels write their 3-vector dot products and thin (N, 3) x (3, 3) products as
+elementwise products and sums rather than ``dot_general``; ``None``: on accelerators only. On a
+GPU XLA fuses those with their neighbours, while a batched matmul this small is a separate cuBLAS
+call; on a CPU the matmul form is faster (batched P3P RANSAC: 0.40 against 0.78 s for 256 sets on
+this project's 2-core machine). Read at trace time."""
+
+
+def fused_small_products() -> bool:
+    """:data:`FUSED_SMALL_PRODUCTS`, or whether JAX's default backend is not the CPU."""
+    if FUSED_SMALL_PRODUCTS is not None:
+        return FUSED_SMALL_PRODUCTS
     import jax
 
     return jax.default_backend() != "cpu"

@@ -56,7 +56,7 @@ for p in $parts; do
     ik) run ik 100 python3 scripts/bench_ik.py --device gpu --batches 1,100,1000,10000 --repeats 5 --budget-s 8 \
       --json "$out/bench_ik_gpu.json" ;;
     pose) run pose 300 python3 scripts/bench_pose.py --skip-frames --batches 1,64,1024 --ransac-batch 32,64 \
-      --solvers epnp,p3p --json "$out/bench_pose_gpu.json" ;;
+      --solvers epnp,p3p --stages --json "$out/bench_pose_gpu.json" ;;
     *) echo "unknown part $p" ;;
   esac
 done

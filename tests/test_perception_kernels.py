@@ -182,28 +182,35 @@ def test_minimal_sample_two_beta_epnp_recovers_the_pose(seed, planar):
             assert_pose_close(R2, t2, *cv_pose(rvec, tvec), "two-beta vs OpenCV EPnP")
 
 
-def test_unrolled_loops_give_the_same_poses(monkeypatch):
-    """On accelerators EPnP's Gauss–Newton and pivot loops and LM's steps are unrolled (a loop
-    iteration there costs a host round trip); forced here on the CPU, the programs have no loop
-    and the poses are those of the rolled loops."""
+def test_accelerator_kernel_forms_give_the_same_poses(monkeypatch):
+    """On accelerators EPnP's Gauss–Newton, pivot and LM loops are unrolled (a loop iteration
+    there costs a host round trip) and P3P's and the projection's small products are written as
+    fusible products and sums. Forced here on the CPU: the programs have no loop, P3P no matmul,
+    and the poses are those of the CPU forms."""
     import sys
 
     from jaxreorient import _jax_setup
 
     epnp_mod = sys.modules["jaxreorient.perception.epnp"]
+    p3p_mod = sys.modules["jaxreorient.perception.p3p"]
     s = make_scene(np.random.default_rng(21), 40, noise_px=1.0)
     args = (s["P_pad"], s["uv_pad"], K, epnp_weights(s))
+    tri = (s["P"][:3], s["uv"][:3], K)
     results = {}
-    for unroll in (False, True):
-        monkeypatch.setattr(_jax_setup, "UNROLL_SMALL_LOOPS", unroll)
-        solve = jax.jit(lambda P, uv, K_, w: epnp_mod._epnp_single(P, uv, K_, w))  # a fresh trace each time
+    for accel in (False, True):
+        monkeypatch.setattr(_jax_setup, "UNROLL_SMALL_LOOPS", accel)
+        monkeypatch.setattr(_jax_setup, "FUSED_SMALL_PRODUCTS", accel)
+        # Fresh functions, so nothing comes from the jit cache of the other form.
+        solve = jax.jit(lambda P, uv, K_, w: epnp_mod._epnp_single(P, uv, K_, w))
         refine = jax.jit(lambda R, t, P, uv, K_, w: epnp_mod._refine_single(R, t, P, uv, K_, w, 5))
+        solve3 = jax.jit(lambda P, uv, K_: p3p_mod._p3p_px_single(P, uv, K_))
         for fn, a in ((solve, args), (refine, (s["R"], s["t"], *args))):
-            assert ("stablehlo.while" in fn.lower(*a).as_text()) != unroll
+            assert ("stablehlo.while" in fn.lower(*a).as_text()) != accel
+        assert ("dot_general" in str(jax.make_jaxpr(solve3)(*tri))) != accel
         R, t, _ = solve(*args)
-        results[unroll] = (R, t, *refine(R, t, *args))
+        results[accel] = (R, t, *refine(R, t, *args), *solve3(*tri))
     for a, b in zip(results[False], results[True]):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-12)
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-10)
 
 
 @pytest.mark.parametrize("seed", range(4))

@@ -100,7 +100,12 @@ def _project(points_obj: jax.Array, R: jax.Array, t: jax.Array, K: jax.Array):
     """Pinhole projection of (N, 3) points; returns (N, 2) pixels and (N,) camera depths. Depths
     below a tiny positive floor are clamped for the division, so points behind the camera land
     far away (large error) instead of producing inf."""
-    X_cam = points_obj @ R.T + t
+    if _jax_setup.fused_small_products():
+        # RANSAC scores thousands of hypotheses at once; on a GPU a batched matmul this thin is a
+        # separate cuBLAS call that XLA cannot fuse with the division and distance that follow.
+        X_cam = jnp.sum(points_obj[:, None, :] * R[None, :, :], axis=-1) + t
+    else:
+        X_cam = points_obj @ R.T + t
     z = X_cam[:, 2]
     z_safe = jnp.maximum(z, _tiny(z.dtype))
     x, y = X_cam[:, 0] / z_safe, X_cam[:, 1] / z_safe

@@ -23,6 +23,7 @@ import sys
 import jax
 import jax.numpy as jnp
 
+from jaxreorient import _jax_setup
 from jaxreorient._jax_setup import full_precision
 # ``jaxreorient.perception.epnp`` is also the name of a function the package exports.
 import jaxreorient.perception.epnp  # noqa: F401
@@ -38,6 +39,28 @@ def _safe_div(a, b):
     """a / b with b = 0 (or subnormal) replaced by a tiny number of the same sign: finite."""
     tiny = jnp.asarray(_epnp_mod._tiny(jnp.result_type(a, b)), jnp.result_type(a, b))
     return a / jnp.where(jnp.abs(b) > tiny, b, jnp.where(b < 0, -tiny, tiny))
+
+
+def _vdot(a, b):
+    """Dot product over the last axis: products and sums on accelerators (no ``dot_general``, so
+    XLA fuses it with its neighbours; :func:`jaxreorient._jax_setup.fused_small_products`)."""
+    if _jax_setup.fused_small_products():
+        return jnp.sum(a * b, axis=-1)
+    return jnp.einsum("...i,...i->...", a, b)
+
+
+def _matmul3(A, B):
+    """(..., 3, 3) @ (..., 3, 3), in the form :func:`_vdot` chooses."""
+    if _jax_setup.fused_small_products():
+        return jnp.sum(A[..., :, :, None] * B[..., None, :, :], axis=-2)
+    return A @ B
+
+
+def _matvec(M, v):
+    """(..., 3, 3) @ (..., 3), in the form :func:`_vdot` chooses."""
+    if _jax_setup.fused_small_products():
+        return jnp.sum(M * v[..., None, :], axis=-1)
+    return jnp.einsum("...ij,...j->...i", M, v)
 
 
 def _det3(M):
@@ -90,15 +113,15 @@ def _refine_depths(lam, y, a):
 
     def step(_, lam):
         d = [lam[i] * y[i] - lam[j] * y[j] for i, j in pairs]  # (3,) each
-        r = jnp.stack([jnp.dot(dk, dk) for dk in d]) - jnp.stack(a)
+        r = jnp.stack([_vdot(dk, dk) for dk in d]) - jnp.stack(a)
         zero = jnp.zeros_like(lam[0])
         # d r_ij / d l_i = 2 y_i . d_ij, d r_ij / d l_j = -2 y_j . d_ij.
         J = 2.0 * jnp.stack([
-            jnp.stack([jnp.dot(y[0], d[0]), -jnp.dot(y[1], d[0]), zero]),
-            jnp.stack([jnp.dot(y[0], d[1]), zero, -jnp.dot(y[2], d[1])]),
-            jnp.stack([zero, jnp.dot(y[1], d[2]), -jnp.dot(y[2], d[2])]),
+            jnp.stack([_vdot(y[0], d[0]), -_vdot(y[1], d[0]), zero]),
+            jnp.stack([_vdot(y[0], d[1]), zero, -_vdot(y[2], d[1])]),
+            jnp.stack([zero, _vdot(y[1], d[2]), -_vdot(y[2], d[2])]),
         ])
-        delta = _cofactor3(J).T @ r  # adj(J) r; divided by det(J) below
+        delta = _matvec(jnp.swapaxes(_cofactor3(J), -1, -2), r)  # adj(J) r; divided by det(J) below
         new = lam - _safe_div(delta, _det3(J))
         return jnp.where(jnp.all(jnp.isfinite(new)), new, lam)
 
@@ -114,7 +137,7 @@ def _p3p_single(points_obj, bearings):
     y = bearings
     dX12, dX13, dX23 = X0 - X1, X0 - X2, X1 - X2
     a12, a13, a23 = jnp.sum(dX12 * dX12), jnp.sum(dX13 * dX13), jnp.sum(dX23 * dX23)
-    b12, b13, b23 = jnp.dot(y[0], y[1]), jnp.dot(y[0], y[2]), jnp.dot(y[1], y[2])
+    b12, b13, b23 = _vdot(y[0], y[1]), _vdot(y[0], y[2]), _vdot(y[1], y[2])
     zero = jnp.zeros((), dtype)
 
     # Homogeneous forms lam^T D lam = 0 from pairs of the constraints (a23 * eq12 - a12 * eq23 and
@@ -186,8 +209,9 @@ def _p3p_single(points_obj, bearings):
     def pose(lam):
         v1 = lam[0] * y[0] - lam[1] * y[1]
         v2 = lam[0] * y[0] - lam[2] * y[2]
-        R = jnp.stack([v1, v2, jnp.cross(v1, v2)], axis=-1) @ X_inv
-        return R, lam[0] * y[0] - R @ X0
+        Y = jnp.stack([v1, v2, jnp.cross(v1, v2)], axis=-1)
+        R = _matmul3(Y, X_inv)
+        return R, lam[0] * y[0] - _matvec(R, X0)
 
     Rs, ts = jax.vmap(pose)(lams)
     finite = jnp.all(jnp.isfinite(Rs), axis=(-2, -1)) & jnp.all(jnp.isfinite(ts), axis=-1)
