@@ -1,6 +1,7 @@
 """Pose estimation speed, ours beside OpenCV in one process.
 
     python scripts/bench_pose.py [--object drill] [--size 1024] [--frames 10] [--batches 1,64,1024]
+                                 [--ransac-batch 32] [--solvers epnp,p3p] [--stages] [--skip-frames]
                                  [--one-core] [--baseline] [--json OUT]
 
 (a) Per frame on rendered images: ORB + matching + our jitted RANSAC-EPnP, against ORB + the same
@@ -11,10 +12,13 @@
     roi="none", retry_min_inliers=0, ransac=RansacConfig())``). ``--one-core`` pins the process to one CPU core and every library to
     one thread (set before JAX starts).
 (b) Batched RANSAC-EPnP over B sets of 500 synthetic correspondences (40% outliers, 1 px noise)
-    in one call (for each ``RansacConfig.batch`` in ``--ransac-batch``, hypotheses per round),
-    against ``cv2.solvePnPRansac`` on every set: a plain loop on one thread (timed on up to 64
-    sets, extrapolated), and the same calls spread over all CPU cores by a thread pool (OpenCV
-    releases the GIL), timed on all B sets; ratios against both.
+    in one call (for each ``RansacConfig.minimal_solver`` in ``--solvers`` and each
+    ``RansacConfig.batch`` in ``--ransac-batch``, hypotheses per round), against
+    ``cv2.solvePnPRansac`` on every set with ``SOLVEPNP_EPNP`` (the paper's) and ``SOLVEPNP_P3P``:
+    a plain loop on one thread (timed on up to 64 sets, extrapolated), and the same calls spread
+    over all CPU cores by a thread pool (OpenCV releases the GIL), timed on all B sets; ratios
+    against each. Ours is also timed as one program (``single_program=True``), the hypothesis
+    loop alone, and, with ``--stages``, every stage alone.
 Runs on whatever JAX's default device is (GPU when present).
 """
 
@@ -78,7 +82,9 @@ def main() -> None:
     enable_compilation_cache()
     if args.one_core:
         cv2.setNumThreads(1)
-    out = {"argv": sys.argv[1:], "device": str(jax.devices()[0]), "cv2_threads_default": cv2.getNumThreads(), "one_core": args.one_core,
+    # The command line as run, the output file by name only (no path of the machine in the record).
+    argv = [os.path.basename(a) if a == args.json else a for a in sys.argv[1:]]
+    out = {"argv": argv, "device": str(jax.devices()[0]), "cv2_threads_default": cv2.getNumThreads(), "one_core": args.one_core,
            "cpu_affinity": sorted(os.sched_getaffinity(0)), "load_average_start": os.getloadavg()}
     rng = np.random.default_rng(0)
 

@@ -74,9 +74,11 @@ class RansacConfig:
     """Static. How a sample becomes a hypothesis: ``"epnp"`` (the paper's EPnP), or ``"p3p"``
     (:func:`jaxreorient.perception.p3p.p3p`, Lambda Twist on the sample's first three points; the
     others choose among its up to four poses, as OpenCV's ``SOLVEPNP_P3P`` in RANSAC does). P3P is
-    pure arithmetic, several times cheaper per hypothesis on an accelerator, and its 4-point
-    samples need fewer hypotheses (0.95 confidence at 50% inliers: 47 vs 95). The fit on the
-    consensus set is EPnP either way."""
+    pure arithmetic and its 4-point samples need fewer hypotheses (0.95 confidence at 50% inliers:
+    47 vs 95): for 1,024 sets of 500 on an H100 the hypothesis loop took 3.6 against 23.9 ms, the
+    whole call 7.3 against 27.6 ms, at the same median error (``docs/benchmarks.md``); on a CPU
+    2.8x faster batched. The fit on the consensus set is EPnP either way; EPnP stays the default,
+    as the paper's."""
     sample_size: int | None = None
     """Static. Correspondences per hypothesis; ``None``: 5 for ``"epnp"``, 4 for ``"p3p"``. EPnP
     needs >= 4 and P3P >= 4 (three to solve, the rest to choose). 5 for EPnP, as OpenCV's
