@@ -162,7 +162,7 @@ def main() -> None:
         P, uv, K = args_j
         return ransac_mod._consensus_batch(
             P, uv, K, keys, jnp.ones(P.shape[:2], bool), cfg.inlier_px, cfg.confidence, cfg.min_correspondences,
-            max_iters=cfg.max_iters, minimal_solver=cfg.minimal_solver, sample_size=cfg.sample_size, batch=cfg.batch)
+            max_iters=cfg.max_iters, minimal_solver=cfg.minimal_solver, sample_size=cfg.samples, batch=cfg.batch)
 
     def stage_times(args_j, keys, cfg):
         """Seconds per stage of ``ransac_epnp`` (the steps of ``ransac._ransac_flat``, each timed to

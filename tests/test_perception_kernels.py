@@ -10,6 +10,7 @@ Print the accuracy table with ``python -m pytest tests/test_perception_kernels.p
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import subprocess
 import sys
@@ -21,7 +22,7 @@ import mujoco
 import numpy as np
 import pytest
 import scipy.ndimage
-from hypothesis import given
+from hypothesis import assume, given
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
@@ -315,7 +316,7 @@ def test_p3p_noise_free_matches_opencv_and_truth(batch_shape):
         count_differs += int(valid[i].sum() != n_cv)
         good = valid[i]
         np.testing.assert_allclose(np.linalg.det(R[i][good]), 1.0, atol=1e-9)
-    assert count_differs <= max(1, n // 100), count_differs
+    assert count_differs <= n // 100, count_differs
 
 
 @given(
@@ -326,22 +327,29 @@ def test_p3p_noise_free_matches_opencv_and_truth(batch_shape):
 def test_p3p_random_poses_hypothesis(rotvec, centre, seed):
     s = make_scene(np.random.default_rng(seed), 3, R=Rotation.from_rotvec(rotvec).as_matrix(),
                    t_centre=np.array(centre))
+    d1, d2 = s["P"][1] - s["P"][0], s["P"][2] - s["P"][0]
+    # Nearly collinear triples determine no pose (the solver reports them invalid).
+    assume(np.linalg.norm(np.cross(d1, d2)) > 0.05 * np.linalg.norm(d1) * np.linalg.norm(d2))
     R, t, valid = p3p(s["P"], s["uv"], K)
     assert _matches(np.asarray(R), np.asarray(t), np.asarray(valid), s["R"], s["t"])
 
 
 def test_p3p_float32_recovers_the_pose_in_nearly_every_triple():
-    """In float32 (the GPU's precision) the true pose is among the solutions, to within half a
-    pixel on all three points, in at least 99.5% of 2000 random triples."""
+    """In float32 (the GPU's precision) the true pose is among the solutions, to 0.05 degrees and
+    0.1 mm, in at least 98.5% of 2000 random triples (the rest are ill-conditioned: points nearly
+    collinear, or seen almost edge-on); every valid solution is orthonormal to 1e5 float32 eps."""
     rng = np.random.default_rng(77)
     P, uv, R_true, t_true = _triples(rng, 2000)
     R, t, valid = p3p(P.astype(np.float32), uv.astype(np.float32), K.astype(np.float32))
     assert R.dtype == np.float32
     R, t, valid = np.asarray(R, np.float64), np.asarray(t, np.float64), np.asarray(valid)
-    X = np.einsum("bkij,bnj->bkni", R, P) + t[:, :, None]
-    px = X[..., :2] / np.maximum(X[..., 2:], 1e-9) * K[0, 0] + K[0, 2]
-    err = np.where(valid, np.abs(px - uv[:, None]).max((-2, -1)), np.inf).min(-1)
-    assert np.mean(err < 0.5) >= 0.995, np.mean(err < 0.5)
+    e_R = rot_err_deg(R, np.broadcast_to(R_true[:, None], R.shape))
+    e_t = np.abs(t - t_true[:, None]).max(-1)
+    found = np.any(valid & (e_R <= 0.05) & (e_t <= 1e-4), axis=-1)
+    assert found.mean() >= 0.985, found.mean()
+    RtR = np.swapaxes(R, -1, -2) @ R
+    assert np.all(np.abs(RtR - np.eye(3))[valid] < 1e5 * np.finfo(np.float32).eps)
+    assert np.all(np.linalg.det(R[valid]) > 0)
 
 
 def test_p3p_bad_input_has_no_valid_solution_and_no_nan():
@@ -349,6 +357,7 @@ def test_p3p_bad_input_has_no_valid_solution_and_no_nan():
     s = make_scene(rng, 3)
     P, uv = np.stack([s["P"]] * 4), np.stack([s["uv"]] * 4)
     P[0] = np.array([0.0, 0.0, 0.0]) + np.linspace(0, 1, 3)[:, None] * np.array([0.1, 0.2, 0.05])  # collinear
+    P[0, 2] += 1e-12  # and not exactly: the ill-conditioned solve must not pass for a pose
     P[1] = 0.1  # coincident
     P[2, 1, 0] = np.nan
     uv[3, 2, 1] = np.inf
@@ -524,7 +533,9 @@ def test_pose_estimate_and_config_are_pytrees_and_config_validates():
     for bad in bad_configs:
         with pytest.raises(ValueError):
             RansacConfig(**bad)
-    assert RansacConfig().sample_size == 5 and RansacConfig(minimal_solver="p3p").sample_size == 4
+    assert RansacConfig().samples == 5 and RansacConfig(minimal_solver="p3p").samples == 4
+    assert dataclasses.replace(RansacConfig(minimal_solver="p3p"), minimal_solver="epnp").samples == 5
+    assert RansacConfig(minimal_solver="p3p", sample_size=6).samples == 6
 
 
 @pytest.mark.parametrize(

@@ -33,6 +33,9 @@ _epnp_mod = sys.modules["jaxreorient.perception.epnp"]
 __all__ = ["p3p"]
 
 _REFINE_STEPS = 5
+# R = Y X^-1 is a rotation only to rounding; beyond this many eps off orthonormal it is garbage
+# from an ill-conditioned triple, not a pose.
+_ORTHONORMAL_TOL = 1e5
 
 
 def _safe_div(a, b):
@@ -107,13 +110,20 @@ def _refine_depths(lam, y, a):
     """Newton steps on the three constraints ``|l_i y_i - l_j y_j|^2 = a_ij`` (pairs 12, 13, 23)
     for the depths ``lam`` (3,), unit rays ``y`` (3, 3) rows. The residuals are formed from the
     difference vectors, not from ``l_i^2 + l_j^2 - 2 b_ij l_i l_j``, whose cancellation (rays a
-    few degrees apart: ``b_ij`` near 1) costs float32 most of its digits; non-finite steps are
-    skipped."""
+    few degrees apart: ``b_ij`` near 1) costs float32 most of its digits. A step is kept only if
+    it lowers the squared residual (near a singular Jacobian a step can be huge yet finite)."""
     pairs = ((0, 1), (0, 2), (1, 2))
 
-    def step(_, lam):
+    def residuals(lam):
         d = [lam[i] * y[i] - lam[j] * y[j] for i, j in pairs]  # (3,) each
-        r = jnp.stack([_vdot(dk, dk) for dk in d]) - jnp.stack(a)
+        return d, jnp.stack([_vdot(dk, dk) for dk in d]) - jnp.stack(a)
+
+    def cost(r):
+        c = jnp.sum(r * r)
+        return jnp.where(jnp.isfinite(c), c, jnp.inf)
+
+    def step(_, lam):
+        d, r = residuals(lam)
         zero = jnp.zeros_like(lam[0])
         # d r_ij / d l_i = 2 y_i . d_ij, d r_ij / d l_j = -2 y_j . d_ij.
         J = 2.0 * jnp.stack([
@@ -123,7 +133,8 @@ def _refine_depths(lam, y, a):
         ])
         delta = _matvec(jnp.swapaxes(_cofactor3(J), -1, -2), r)  # adj(J) r; divided by det(J) below
         new = lam - _safe_div(delta, _det3(J))
-        return jnp.where(jnp.all(jnp.isfinite(new)), new, lam)
+        better = jnp.all(jnp.isfinite(new)) & (cost(residuals(new)[1]) <= cost(r))
+        return jnp.where(better, new, lam)
 
     return jax.lax.fori_loop(0, _REFINE_STEPS, step, lam, unroll=True)
 
@@ -214,8 +225,15 @@ def _p3p_single(points_obj, bearings):
         return R, lam[0] * y[0] - _matvec(R, X0)
 
     Rs, ts = jax.vmap(pose)(lams)
+    eps = jnp.finfo(dtype).eps
+    # det_X = |dX12 x dX13|^2 = a12 a13 sin^2(angle at X0): nearly collinear points (sin^2 below
+    # 1e3 eps: 0.6 deg in float32) determine no pose, and their R = Y X^-1 is huge.
+    determined = det_X > 1e3 * eps * a12 * a13
+    RtR = jnp.sum(Rs[:, :, :, None] * Rs[:, :, None, :], axis=1)  # (4, 3, 3) R^T R
+    orthonormal = jnp.max(jnp.abs(RtR - jnp.eye(3, dtype=dtype)), axis=(-2, -1)) < _ORTHONORMAL_TOL * eps
     finite = jnp.all(jnp.isfinite(Rs), axis=(-2, -1)) & jnp.all(jnp.isfinite(ts), axis=-1)
-    valid = valid & finite & (det_X != 0) & jnp.all(jnp.isfinite(lams), axis=-1)
+    in_front = jnp.all(lams > 0, axis=-1)  # checked again: refinement moves the depths
+    valid = valid & finite & determined & orthonormal & in_front
     Rs = jnp.where(valid[:, None, None], Rs, jnp.eye(3, dtype=dtype))
     ts = jnp.where(valid[:, None], ts, 0.0)
     return Rs, ts, valid
@@ -230,8 +248,9 @@ def _bearings(points_px, K):
 
 def _p3p_px_single(points_obj, points_px, K):
     """One triple from pixels: (3, 3), (3, 2), (3, 3) -> R (4, 3, 3), t (4, 3), valid (4,)."""
-    finite = jnp.all(jnp.isfinite(points_obj)) & jnp.all(jnp.isfinite(points_px))
+    finite = jnp.all(jnp.isfinite(points_obj)) & jnp.all(jnp.isfinite(points_px)) & jnp.all(jnp.isfinite(K))
     P = jnp.where(finite, points_obj, 0.0)
+    K = jnp.where(jnp.isfinite(K), K, jnp.eye(3, dtype=K.dtype))
     Rs, ts, valid = _p3p_single(P, _bearings(jnp.where(finite, points_px, 0.0), K))
     return Rs, ts, valid & finite
 

@@ -100,21 +100,28 @@ class RansacConfig:
     refine_iters: int = 10
     """Static. Levenberg–Marquardt iterations when ``refine``."""
 
+    @property
+    def samples(self) -> int:
+        """Correspondences per hypothesis: ``sample_size``, or the solver's default when it is
+        None (resolved when read, so ``dataclasses.replace(cfg, minimal_solver=...)`` keeps it)."""
+        if self.sample_size is not None:
+            return int(self.sample_size)
+        return 5 if self.minimal_solver == "epnp" else 4
+
     def __post_init__(self) -> None:
         if self.minimal_solver not in ("epnp", "p3p"):
             raise ValueError(f'RansacConfig.minimal_solver must be "epnp" or "p3p", got {self.minimal_solver!r}')
-        if self.sample_size is None:
-            object.__setattr__(self, "sample_size", 5 if self.minimal_solver == "epnp" else 4)
-        for name in ("max_iters", "sample_size", "batch", "refits", "refine_iters"):
+        if self.sample_size is not None and (not isinstance(self.sample_size, (int, np.integer))
+                                             or isinstance(self.sample_size, bool)):
+            raise ValueError(f"RansacConfig.sample_size is static and must be an int or None, got {self.sample_size!r}")
+        for name in ("max_iters", "batch", "refits", "refine_iters"):
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool):
                 raise ValueError(f"RansacConfig.{name} is static and must be an int, got {v!r}")
         if self.max_iters < 1:
             raise ValueError(f"RansacConfig.max_iters must be >= 1, got {self.max_iters}")
-        if self.sample_size < 4:
-            raise ValueError(
-                f"RansacConfig.sample_size must be >= 4 ({self.minimal_solver}), got {self.sample_size}"
-            )
+        if self.samples < 4:
+            raise ValueError(f"RansacConfig.sample_size must be >= 4 ({self.minimal_solver}), got {self.sample_size}")
         if self.batch < 1:
             raise ValueError(f"RansacConfig.batch must be >= 1, got {self.batch}")
         if self.refine_iters < 0 or self.refits < 0:
@@ -264,7 +271,7 @@ def _consensus_single(points_obj, points_px, K, key, mask, cfg: RansacConfig) ->
     """Input checks and the RANSAC loop for one problem."""
     dtype = points_obj.dtype
     n_slots = points_obj.shape[0]
-    s = cfg.sample_size
+    s = cfg.samples
     finite_rows = jnp.all(jnp.isfinite(points_obj), -1) & jnp.all(jnp.isfinite(points_px), -1)
     K_finite = jnp.all(jnp.isfinite(K))
     non_finite = jnp.any(mask & ~finite_rows) | ~K_finite
@@ -427,7 +434,7 @@ def _ransac_flat(points_obj, points_px, K, keys, mask, cfg: RansacConfig) -> Pos
         cfg.min_correspondences,
         max_iters=cfg.max_iters,
         minimal_solver=cfg.minimal_solver,
-        sample_size=cfg.sample_size,
+        sample_size=cfg.samples,
         batch=cfg.batch,
     )
     K_used = c.K[0]  # shared K; sanitised (identity if non-finite, then the status says so)
@@ -476,7 +483,7 @@ def _as_keys(key, batch: tuple[int, ...]) -> jax.Array:
 @full_precision
 def ransac_epnp(points_obj, points_px, K, key, config: RansacConfig | None = None, mask=None, *,
                 single_program: bool = False) -> PoseEstimate:
-    """Robust pose from 2-D/3-D correspondences: RANSAC over EPnP samples, EPnP on the inliers.
+    """Robust pose from 2-D/3-D correspondences: RANSAC over EPnP (or P3P) hypotheses, EPnP on the inliers.
 
     Args:
       points_obj: (..., N, 3) metres, object frame. Leading dimensions are independent problems
