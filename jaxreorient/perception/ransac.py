@@ -75,8 +75,8 @@ class RansacConfig:
     (:func:`jaxreorient.perception.p3p.p3p`, Lambda Twist on the sample's first three points; the
     others choose among its up to four poses, as OpenCV's ``SOLVEPNP_P3P`` in RANSAC does). P3P is
     pure arithmetic and its 4-point samples need fewer hypotheses (0.95 confidence at 50% inliers:
-    47 vs 95): for 1,024 sets of 500 on an H100 the hypothesis loop took 3.6 against 23.9 ms, the
-    whole call 7.3 against 27.6 ms, at the same median error (``docs/benchmarks.md``); on a CPU
+    47 vs 95): for 1,024 sets of 500 on an H100 the hypothesis loop took 4.5 against 24.4 ms, the
+    whole call 8.1 against 29.0 ms, at the same median error (``docs/benchmarks.md``); on a CPU
     2.8x faster batched. The fit on the consensus set is EPnP either way; EPnP stays the default,
     as the paper's."""
     sample_size: int | None = None
