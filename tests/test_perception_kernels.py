@@ -336,7 +336,7 @@ def test_p3p_random_poses_hypothesis(rotvec, centre, seed):
 
 def test_p3p_float32_recovers_the_pose_in_nearly_every_triple():
     """In float32 (the GPU's precision) the true pose is among the solutions, to 0.05 degrees and
-    0.1 mm, in at least 98.5% of 2000 random triples (the rest are ill-conditioned: points nearly
+    0.1 mm, in at least 99% of 2000 random triples (the rest are ill-conditioned: points nearly
     collinear, or seen almost edge-on); every valid solution is orthonormal to 1e5 float32 eps."""
     rng = np.random.default_rng(77)
     P, uv, R_true, t_true = _triples(rng, 2000)
@@ -346,7 +346,7 @@ def test_p3p_float32_recovers_the_pose_in_nearly_every_triple():
     e_R = rot_err_deg(R, np.broadcast_to(R_true[:, None], R.shape))
     e_t = np.abs(t - t_true[:, None]).max(-1)
     found = np.any(valid & (e_R <= 0.05) & (e_t <= 1e-4), axis=-1)
-    assert found.mean() >= 0.985, found.mean()
+    assert found.mean() >= 0.99, found.mean()  # 0.996 here
     RtR = np.swapaxes(R, -1, -2) @ R
     assert np.all(np.abs(RtR - np.eye(3))[valid] < 1e5 * np.finfo(np.float32).eps)
     assert np.all(np.linalg.det(R[valid]) > 0)

@@ -110,17 +110,15 @@ def _refine_depths(lam, y, a):
     """Newton steps on the three constraints ``|l_i y_i - l_j y_j|^2 = a_ij`` (pairs 12, 13, 23)
     for the depths ``lam`` (3,), unit rays ``y`` (3, 3) rows. The residuals are formed from the
     difference vectors, not from ``l_i^2 + l_j^2 - 2 b_ij l_i l_j``, whose cancellation (rays a
-    few degrees apart: ``b_ij`` near 1) costs float32 most of its digits. A step is kept only if
-    it lowers the squared residual (near a singular Jacobian a step can be huge yet finite)."""
+    few degrees apart: ``b_ij`` near 1) costs float32 most of its digits. Non-finite steps are
+    skipped. Steps are not required to lower the residual: from a rough float32 start that held
+    Newton back and lost the true pose in 0.6% more of 20,000 random triples; a step that ends
+    far off (near a singular Jacobian) gives depths or a rotation the caller's checks reject."""
     pairs = ((0, 1), (0, 2), (1, 2))
 
     def residuals(lam):
         d = [lam[i] * y[i] - lam[j] * y[j] for i, j in pairs]  # (3,) each
         return d, jnp.stack([_vdot(dk, dk) for dk in d]) - jnp.stack(a)
-
-    def cost(r):
-        c = jnp.sum(r * r)
-        return jnp.where(jnp.isfinite(c), c, jnp.inf)
 
     def step(_, lam):
         d, r = residuals(lam)
@@ -133,8 +131,7 @@ def _refine_depths(lam, y, a):
         ])
         delta = _matvec(jnp.swapaxes(_cofactor3(J), -1, -2), r)  # adj(J) r; divided by det(J) below
         new = lam - _safe_div(delta, _det3(J))
-        better = jnp.all(jnp.isfinite(new)) & (cost(residuals(new)[1]) <= cost(r))
-        return jnp.where(better, new, lam)
+        return jnp.where(jnp.all(jnp.isfinite(new)), new, lam)
 
     return jax.lax.fori_loop(0, _REFINE_STEPS, step, lam, unroll=True)
 
