@@ -253,8 +253,10 @@ def _inliers(P, uv, K, valid, R, t, inlier_px):
 
 def _p3p_hypothesis(P_s, uv_s, K, ones):
     """A hypothesis from one sample by P3P: (s, 3), (s, 2) -> R, t, ok. Lambda Twist on the first
-    three points; the lowest summed pixel error over the other ``s - 3`` picks among its poses."""
-    Rs, ts, valid = _p3p_mod._p3p_px_single(P_s[:3], uv_s[:3], K)
+    three points; the lowest summed pixel error over the other ``s - 3`` picks among its poses.
+    The sample comes from the consensus loop's sanitised points and ``K`` (finite), so the public
+    kernel's finiteness checks are not repeated per hypothesis."""
+    Rs, ts, valid = _p3p_mod._p3p_single(P_s[:3], _p3p_mod._bearings(uv_s[:3], K))
     err = jax.vmap(lambda R, t: jnp.sum(_epnp_mod._pixel_errors(P_s[3:], uv_s[3:], R, t, K)[0]))(Rs, ts)
     err = jnp.where(valid, err, jnp.inf)
     best = jnp.argmin(err)
