@@ -1,13 +1,18 @@
 """Rotations and rigid transforms in JAX.
 
-Conventions (DESIGN.md):
+Conventions (``docs/design.md``):
 
 * ``T_a_b`` (..., 4, 4) maps points in frame b to frame a; ``R_a_b`` (..., 3, 3) likewise.
 * Roll, pitch, yaw: ``R = Rz(yaw) @ Ry(pitch) @ Rx(roll)``, the intrinsic Z-Y'-X'' sequence
   (scipy ``Rotation.from_euler("ZYX", [yaw, pitch, roll])``). Angles in radians, ordered
   ``(roll, pitch, yaw)`` in arrays.
-* Every function accepts arbitrary leading batch dimensions and is NaN-free in value and
+* Quaternions are ``wxyz`` (MuJoCo's order), and the name says so.
+* Every JAX function accepts arbitrary leading batch dimensions and is NaN-free in value and
   gradient at its singular points (zero angle, gimbal lock) by the double-``where`` pattern.
+
+The host-side validators :func:`check_rotation` and :func:`check_rigid` are the library's one
+check of user-given rotations and poses: every public entry point calls them outside jit, and
+they raise ``ValueError`` naming the argument.
 """
 
 from __future__ import annotations
@@ -27,6 +32,10 @@ __all__ = [
     "log_so3",
     "skew",
     "make_T",
+    "quat_wxyz_from_matrix",
+    "matrix_from_quat_wxyz",
+    "check_rotation",
+    "check_rigid",
     "invert_T",
     "transform_points",
     "project_orthonormal",
@@ -261,3 +270,113 @@ def project_orthonormal_np(M: np.ndarray) -> np.ndarray:
     U, _, Vt = np.linalg.svd(np.asarray(M, np.float64))
     U[..., :, 2] *= np.where(np.linalg.det(U @ Vt) < 0, -1.0, 1.0)[..., None]
     return U @ Vt
+
+
+def quat_wxyz_from_matrix(R, xp=jnp):
+    """Unit quaternion ``(w, x, y, z)`` with ``w >= 0`` of rotations ``R`` (..., 3, 3) -> (..., 4).
+
+    Shepperd's method: of the four candidate forms, the one dividing by the largest quaternion
+    magnitude, so it stays accurate near 180 degrees. ``xp`` is ``jax.numpy`` (traceable) or
+    ``numpy`` (host code, float64)."""
+    R = xp.asarray(R)
+    r00, r01, r02 = R[..., 0, 0], R[..., 0, 1], R[..., 0, 2]
+    r10, r11, r12 = R[..., 1, 0], R[..., 1, 1], R[..., 1, 2]
+    r20, r21, r22 = R[..., 2, 0], R[..., 2, 1], R[..., 2, 2]
+    tr = r00 + r11 + r22
+    cands = xp.stack([
+        xp.stack([1.0 + tr, r21 - r12, r02 - r20, r10 - r01], -1),
+        xp.stack([r21 - r12, 1.0 + r00 - r11 - r22, r01 + r10, r02 + r20], -1),
+        xp.stack([r02 - r20, r01 + r10, 1.0 - r00 + r11 - r22, r12 + r21], -1),
+        xp.stack([r10 - r01, r02 + r20, r12 + r21, 1.0 - r00 - r11 + r22], -1),
+    ], -2)  # (..., 4 candidates, 4)
+    k = xp.argmax(xp.stack([tr, r00, r11, r22], -1), axis=-1)
+    q = xp.take_along_axis(cands, k[..., None, None], axis=-2)[..., 0, :]
+    q = q / xp.linalg.norm(q, axis=-1, keepdims=True)
+    return xp.where(q[..., :1] < 0, -q, q)
+
+
+def matrix_from_quat_wxyz(quat_wxyz, xp=jnp):
+    """Rotations (..., 3, 3) of quaternions ``(w, x, y, z)`` (..., 4), normalised here (a zero
+    quaternion gives the identity, so the function is NaN-free). ``xp`` as in
+    :func:`quat_wxyz_from_matrix`."""
+    q = xp.asarray(quat_wxyz)
+    n = xp.linalg.norm(q, axis=-1, keepdims=True)
+    ok = n > 1e-12
+    identity = xp.asarray([1.0, 0.0, 0.0, 0.0], dtype=q.dtype)
+    q = xp.where(ok, q / xp.where(ok, n, 1.0), identity)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return xp.stack([
+        xp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+        xp.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+        xp.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+    ], -2)
+
+
+ROTATION_ATOL = 1e-5
+"""Default tolerance of :func:`check_rotation` on ``|R^T R - I|``: loose enough for rotations that
+come from float32 solves (estimates, plans), tight enough to refuse a scaled or sheared matrix."""
+
+
+def check_rotation(R, name: str, *, batch: bool = False, atol: float = ROTATION_ATOL) -> np.ndarray:
+    """``R`` as float64 rotation(s), or a ``ValueError`` naming ``name`` and what is wrong.
+
+    Args:
+      R: (3, 3), or (..., 3, 3) with ``batch``.
+      name: the argument's name, as the caller's user knows it.
+      atol: largest accepted ``|R^T R - I|`` entry; the determinant must be positive.
+    """
+    R = np.asarray(R, dtype=np.float64) if _numeric(R) else None
+    if R is None:
+        raise ValueError(f"{name} must be a (3, 3) rotation matrix of numbers")
+    if (R.shape[-2:] != (3, 3) or R.ndim < 2) if batch else R.shape != (3, 3):
+        raise ValueError(f"{name} must have shape {'(..., 3, 3)' if batch else '(3, 3)'}, got {R.shape}")
+    bad = ~np.all(np.isfinite(R), axis=(-2, -1))
+    if np.any(bad):
+        where = f" at {np.argwhere(bad)[:5].tolist()}" if R.ndim > 2 else ""
+        raise ValueError(f"{name} contains NaN or inf{where}")
+    if R.size:
+        err = np.abs(np.swapaxes(R, -1, -2) @ R - np.eye(3)).max(axis=(-2, -1))
+        det = np.linalg.det(R)
+        wrong = (err > atol) | (det <= 0)
+        if np.any(wrong):
+            i = tuple(int(j) for j in np.argwhere(wrong)[0]) if R.ndim > 2 else ()
+            where = f" at {list(i)}" if i else ""
+            raise ValueError(f"{name} is not a rotation matrix{where} (|R^T R - I| = {float(err[i]):.2e}, "
+                             f"det {float(det[i]):.3g}; a rotation has |R^T R - I| <= {atol:g} and det +1)")
+    return R
+
+
+def check_rigid(T, name: str, *, batch: bool = False, atol: float = ROTATION_ATOL) -> np.ndarray:
+    """``T`` as float64 rigid transform(s) (rotation block with det +1, last row ``0 0 0 1``), or a
+    ``ValueError`` naming ``name`` and what is wrong.
+
+    Args:
+      T: (4, 4), or (..., 4, 4) with ``batch``.
+      name: the argument's name.
+      atol: as in :func:`check_rotation`, also the tolerance on the last row.
+    """
+    T = np.asarray(T, dtype=np.float64) if _numeric(T) else None
+    if T is None:
+        raise ValueError(f"{name} must be a (4, 4) rigid transform of numbers")
+    if (T.shape[-2:] != (4, 4) or T.ndim < 2) if batch else T.shape != (4, 4):
+        raise ValueError(f"{name} must have shape {'(..., 4, 4)' if batch else '(4, 4)'}, got {T.shape}")
+    bad = ~np.all(np.isfinite(T), axis=(-2, -1))
+    if np.any(bad):
+        where = f" at {np.argwhere(bad)[:5].tolist()}" if T.ndim > 2 else ""
+        raise ValueError(f"{name} contains NaN or inf{where}")
+    if T.size:
+        row_err = np.abs(T[..., 3, :] - np.array([0.0, 0.0, 0.0, 1.0])).max(axis=-1)
+        if np.any(row_err > atol):
+            i = tuple(int(j) for j in np.argwhere(row_err > atol)[0])
+            raise ValueError(f"{name} is not rigid{' at ' + str(list(i)) if i else ''}: its last row is "
+                             f"{T[i + (3,)].tolist()}, expected [0, 0, 0, 1]")
+    check_rotation(T[..., :3, :3], f"{name}[..., :3, :3]" if batch else f"{name}[:3, :3]", batch=True, atol=atol)
+    return T
+
+
+def _numeric(x) -> bool:
+    try:
+        a = np.asarray(x)
+    except (TypeError, ValueError):
+        return False
+    return a.dtype.kind in "biuf"
