@@ -16,7 +16,7 @@ if _sys.platform.startswith("linux"):
 
 from jaxreorient import geometry  # noqa: E402
 from jaxreorient.algorithm1 import SearchConfig, algorithm1_reference, reorientation_delta
-from jaxreorient.evaluate import ErrorModel, PoseEvaluation, evaluate_poses, initialize_distributed
+from jaxreorient.evaluation import ErrorModel, PoseEvaluation, evaluate_poses, initialize_distributed
 from jaxreorient.geometry import geodesic_angle, matrix_to_rpy, rpy_to_matrix
 from jaxreorient.grasp_search import GraspSearchConfig, GraspSearchResult, grasp_frame, search_grasp
 from jaxreorient.kinematics import Arm, IKConfig, IKResult

@@ -3,7 +3,7 @@
     python scripts/bench_evaluate.py [--object drill] [--poses 24] [--chunk 8] [--max-steps 3]
                                      [--sequential N] [--repeats 1] [--x64] [--json OUT]
 
-(a) Poses per second through :func:`jaxreorient.evaluate.evaluate_poses`: every start pose
+(a) Poses per second through :func:`jaxreorient.evaluation.evaluate_poses`: every start pose
     (half upright, half arbitrary, as ``jaxreorient sweep`` draws them) iterated with Algorithm 1
     to the nominal pose (or no plan, or ``--max-steps``), in chunks sharded over all local
     devices. Timed after a warm-up run that compiles; best of ``--repeats``.
@@ -50,7 +50,7 @@ def main() -> int:
     import numpy as np
 
     from jaxreorient._jax_setup import enable_compilation_cache
-    from jaxreorient.evaluate import evaluate_poses, pose_key
+    from jaxreorient.evaluation import evaluate_poses, pose_key
     from jaxreorient.geometry import geodesic_angle
     from jaxreorient.planning import PlannerConfig, plan_reorientation
     from sim.arm import PANDA_HOME
@@ -62,7 +62,7 @@ def main() -> int:
     arm, spec, config = default_arm(), make_object(args.object).spec, PlannerConfig()
     check = None
     if args.stability != "none":
-        from jaxreorient.evaluate import StabilityCheck
+        from jaxreorient.evaluation import StabilityCheck
         from jaxreorient.stability import StabilityConfig
         from sim.stability_model import STABILITY_BODY, stability_mjcf
 

@@ -23,7 +23,7 @@ import pytest
 
 from jaxreorient import planning
 from jaxreorient.algorithm1 import SearchConfig
-from jaxreorient.evaluate import (
+from jaxreorient.evaluation import (
     ErrorModel,
     Outcome,
     StabilityCheck,
@@ -56,7 +56,7 @@ _FOUR_DEVICES = textwrap.dedent(
     from jaxreorient._jax_setup import enable_compilation_cache
     enable_compilation_cache()
     import numpy as np
-    from jaxreorient.evaluate import evaluate_poses
+    from jaxreorient.evaluation import evaluate_poses
     from sim.arm import PANDA_HOME
     from sim.experiments import default_arm
     from sim.objects import make_object
@@ -233,8 +233,6 @@ def test_error_model_fit_and_draws():
     fit = ErrorModel.from_errors(e)
     np.testing.assert_allclose(fit.rot_std_deg, [1.0, 2.0, 4.0], rtol=0.03)
     assert ErrorModel.from_errors(np.abs(e)) == fit  # signed or absolute errors: the same RMS
-    paper = ErrorModel.paper_table1()
-    assert all(3.0 < s < 8.0 for s in paper.rot_std_deg) and paper.trans_std_mm == (0.0, 0.0, 0.0)
     # Draws: only yaw, with the given spread, independent per pose, repeatable per key.
     model = ErrorModel(rot_std_deg=(0.0, 0.0, 3.0), trans_std_mm=2.0)
     T = np.repeat(np.eye(4)[None], 4000, axis=0)
@@ -256,13 +254,23 @@ def test_error_model_fit_and_draws():
 def test_error_model_from_json(tmp_path):
     (tmp_path / "e.json").write_text(json.dumps({"errors_deg": [[1, -2, 3], [-1, 2, -3]]}))
     assert ErrorModel.from_json(tmp_path / "e.json").rot_std_deg == (1.0, 2.0, 3.0)
-    table1 = {"methods": {"bbox": {"objects": {"drill": {"mean_abs_err_rpy_deg_p1_p3": [2.0, 2.0, 2.0],
-                                                          "mean_abs_err_rpy_deg_p4_p5": [4.0, 2.0, 0.0]}}}}}
-    (tmp_path / "t1.json").write_text(json.dumps(table1))
-    np.testing.assert_allclose(ErrorModel.from_json(tmp_path / "t1.json").rot_std_deg, np.sqrt(np.pi / 2) * np.array([3, 2, 1]))
+    # Half-normal fit of mean absolute errors: E|e| = std * sqrt(2 / pi).
+    rng = np.random.default_rng(1)
+    e = rng.normal(0.0, [1.0, 2.0, 4.0], size=(20000, 3))
+    fit = ErrorModel.from_mean_abs_errors(np.abs(e).mean(axis=0, keepdims=True))
+    np.testing.assert_allclose(fit.rot_std_deg, [1.0, 2.0, 4.0], rtol=0.03)
+    np.testing.assert_allclose(ErrorModel.from_mean_abs_errors([[2.0, 2.0, 2.0], [4.0, 2.0, 0.0]]).rot_std_deg,
+                               np.sqrt(np.pi / 2) * np.array([3, 2, 1]))
+    with pytest.raises(ValueError, match="mean_abs_errors_deg"):
+        ErrorModel.from_mean_abs_errors([[1.0, -2.0, 3.0]])
     (tmp_path / "bad.json").write_text(json.dumps({"rows": []}))
     with pytest.raises(ValueError, match="errors_deg"):
         ErrorModel.from_json(tmp_path / "bad.json")
+    (tmp_path / "junk.json").write_bytes(b"\x89\x00garbage")
+    with pytest.raises(ValueError, match="junk.json: not a JSON file"):
+        ErrorModel.from_json(tmp_path / "junk.json")
+    with pytest.raises(ValueError, match="missing.json: cannot read"):
+        ErrorModel.from_json(tmp_path / "missing.json")
 
 
 def test_pose_errors_change_the_outcome_deterministically(arm, spec, poses, result):

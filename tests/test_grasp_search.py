@@ -322,7 +322,7 @@ def test_plan_cli_reports_a_searched_grasp(tmp_path, chair, rescued, capsys):
 def test_evaluate_poses_runs_the_search_like_the_planner(arm, chair, rescued):
     """``evaluate_poses`` with ``PlannerConfig.grasp_search`` plans the rescued pose's first step
     with the searched grasp, as ``plan_reorientation`` does, and leaves a G_f pose as it was."""
-    from jaxreorient.evaluate import evaluate_poses
+    from jaxreorient.evaluation import evaluate_poses
 
     spec, T, _ = chair
     T_easy = pose_from_nominal(spec, (0.0, 0.0, 60.0))

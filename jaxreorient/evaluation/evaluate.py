@@ -51,11 +51,11 @@ from jaxreorient.algorithm1 import SearchConfig, num_levels, reorientation_delta
 from jaxreorient.geometry import project_orthonormal_np
 from jaxreorient.kinematics import Arm
 from jaxreorient.planning import PlanFailure, PlannerConfig, failure_names
+from jaxreorient.evaluation.error_model import ErrorModel
 from jaxreorient.spec import ObjectSpec
 
 __all__ = [
     "Outcome",
-    "ErrorModel",
     "StabilityCheck",
     "PoseEvaluation",
     "default_chunk_size",
@@ -81,8 +81,9 @@ def default_chunk_size(devices: Sequence[jax.Device] | None = None) -> int:
     per_device = 1 if devices[0].platform == "cpu" else ACCELERATOR_CHUNK_PER_DEVICE
     return per_device * len(devices)
 
-# Streams of ``key``: each kind of randomness draws from its own branch.
-_PLAN_STREAM, _NOISE_STREAM, _STABILITY_STREAM = 0, 1, 2
+# Streams of ``key``: each kind of randomness draws from its own branch (observation noise: 1,
+# error_model.NOISE_STREAM).
+_PLAN_STREAM, _STABILITY_STREAM = 0, 2
 
 
 class Outcome(enum.IntEnum):
@@ -94,140 +95,6 @@ class Outcome(enum.IntEnum):
     """Algorithm 1 found no plan down to eps (a new grasp frame is needed)."""
     STEP_LIMIT = 2
     """``max_steps`` re-grasps were spent first."""
-
-
-# ------------------------------------------------------------------------------------------------
-# Pose-estimation error model
-# ------------------------------------------------------------------------------------------------
-
-# The paper's Table I: expected and estimated (roll, pitch, yaw) in degrees, five objects x five
-# positions. The differences are per-measurement estimation errors.
-_TABLE1_EXPECTED_DEG = [(0.0, 0.0, 22.5), (0.0, 0.0, 50.0), (0.0, 0.0, 75.5), (30.0, 0.0, 30.0), (60.0, 0.0, 30.0)]
-_TABLE1_ESTIMATED_DEG = {
-    "juice_box": [(3.1, 5.3, 28.7), (1.5, 2.5, 53.3), (2.2, 3.5, 72.2), (24.3, 4.6, 36.7), (69.1, 6.3, 35.1)],
-    "chair": [(6.2, 3.2, 23.1), (3.2, 4.6, 55.7), (3.6, 5.1, 71.8), (22.6, 5.3, 38.5), (67.1, 4.7, 37.2)],
-    "drill": [(6.1, 3.3, 31.0), (3.2, 0.3, 44.5), (5.6, 0.8, 78.0), (36.5, 3.5, 33.4), (53.4, 1.8, 21.6)],
-    "hammer": [(4.3, 6.1, 31.1), (2.6, 0.8, 47.6), (4.2, 3.9, 69.2), (38.5, 6.7, 25.7), (53.2, 5.1, 22.6)],
-    "watering_can": [(7.2, 4.2, 33.6), (2.4, 5.4, 56.7), (3.5, 4.3, 81.1), (34.5, 2.3, 37.3), (66.4, 2.1, 36.4)],
-}
-
-
-def _triple(value: Any, name: str) -> tuple[float, float, float]:
-    v = np.broadcast_to(np.asarray(value, np.float64), (3,)) if np.ndim(value) == 0 else np.asarray(value, np.float64)
-    if v.shape != (3,) or not np.all(np.isfinite(v)) or np.any(v < 0):
-        raise ValueError(f"ErrorModel.{name} must be one or three finite numbers >= 0, got {value!r}")
-    return tuple(float(x) for x in v)
-
-
-@dataclasses.dataclass(frozen=True)
-class ErrorModel:
-    """Zero-mean Gaussian pose-estimation error applied to what the planner sees.
-
-    The seen pose is ``R_seen = R_true @ rpy_to_matrix(d_rpy)`` (an error of the object's own
-    roll, pitch, yaw, the quantities of the paper's Table I) and ``t_seen = t_true + d_t``
-    (world frame), with ``d_rpy ~ N(0, rot_std)`` and ``d_t ~ N(0, trans_std)`` per axis.
-    """
-
-    rot_std_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    """Standard deviation of the roll, pitch, yaw error about the object's axes, degrees."""
-    trans_std_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    """Standard deviation of the position error along world x, y, z, millimetres."""
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "rot_std_deg", _triple(self.rot_std_deg, "rot_std_deg"))
-        object.__setattr__(self, "trans_std_mm", _triple(self.trans_std_mm, "trans_std_mm"))
-
-    @classmethod
-    def from_errors(cls, errors_deg: Any, translation_errors_mm: Any = None) -> "ErrorModel":
-        """Fit the standard deviations to measured errors: the root mean square per axis (the
-        maximum-likelihood std of a zero-mean Gaussian; signed or absolute errors give the same).
-
-        Args:
-          errors_deg: (N, 3) roll, pitch, yaw errors of N estimates, degrees.
-          translation_errors_mm: optional (M, 3) position errors along world x, y, z, millimetres.
-        """
-        e = np.asarray(errors_deg, np.float64)
-        if e.ndim != 2 or e.shape[1] != 3 or e.shape[0] < 1 or not np.all(np.isfinite(e)):
-            raise ValueError(f"errors_deg must be a finite (N, 3) array with N >= 1, got shape {e.shape}")
-        trans = (0.0, 0.0, 0.0)
-        if translation_errors_mm is not None:
-            t = np.asarray(translation_errors_mm, np.float64)
-            if t.ndim != 2 or t.shape[1] != 3 or t.shape[0] < 1 or not np.all(np.isfinite(t)):
-                raise ValueError(f"translation_errors_mm must be a finite (M, 3) array with M >= 1, got shape {t.shape}")
-            trans = tuple(np.sqrt(np.mean(t**2, axis=0)))
-        return cls(rot_std_deg=tuple(np.sqrt(np.mean(e**2, axis=0))), trans_std_mm=trans)
-
-    @classmethod
-    def paper_table1(cls, objects: Sequence[str] | None = None) -> "ErrorModel":
-        """Fitted to the paper's Table I (estimated minus expected roll, pitch, yaw; all five
-        measured objects, or those named). The paper reports no position errors: zero."""
-        names = list(_TABLE1_ESTIMATED_DEG) if objects is None else list(objects)
-        unknown = [n for n in names if n not in _TABLE1_ESTIMATED_DEG]
-        if unknown or not names:
-            raise ValueError(f"Table I measures {sorted(_TABLE1_ESTIMATED_DEG)}; got {names!r}")
-        errors = [np.subtract(est, exp) for n in names for est, exp in zip(_TABLE1_ESTIMATED_DEG[n], _TABLE1_EXPECTED_DEG)]
-        return cls.from_errors(np.stack(errors))
-
-    @classmethod
-    def from_json(cls, path: str | os.PathLike, method: str = "bbox") -> "ErrorModel":
-        """Fit to a JSON file: either ``{"errors_deg": [[roll, pitch, yaw], ...]}`` (optionally with
-        ``"translation_errors_mm"``), fitted by :meth:`from_errors`, or the Table I results that
-        ``jaxreorient table1 --json`` writes, whose per-object mean absolute errors (positions
-        P1-P3 and P4-P5, back-projection ``method``) give ``std = sqrt(pi / 2) * mean|error|``
-        per axis (the mean of a half-normal is ``std * sqrt(2 / pi)``)."""
-        with open(path) as f:
-            d = json.load(f)
-        if not isinstance(d, dict):
-            raise ValueError(f"{path}: expected a JSON object, got {type(d).__name__}")
-        if "errors_deg" in d:
-            return cls.from_errors(d["errors_deg"], d.get("translation_errors_mm"))
-        if "methods" in d:
-            try:
-                rows = d["methods"][method]["objects"]
-                means = [r[k] for r in rows.values() for k in ("mean_abs_err_rpy_deg_p1_p3", "mean_abs_err_rpy_deg_p4_p5")]
-            except (KeyError, TypeError, AttributeError) as exc:
-                raise ValueError(f"{path}: not a Table I result with method {method!r} ({exc!r})") from None
-            m = np.asarray(means, np.float64)
-            if m.ndim != 2 or m.shape[1] != 3 or not np.all(np.isfinite(m)):
-                raise ValueError(f"{path}: mean absolute errors must be finite (roll, pitch, yaw) triples")
-            return cls(rot_std_deg=tuple(np.sqrt(np.pi / 2) * m.mean(axis=0)))
-        raise ValueError(f"{path}: expected a key 'errors_deg' or a Table I result ('methods'), found {sorted(d)}")
-
-    @property
-    def is_zero(self) -> bool:
-        return not any(self.rot_std_deg) and not any(self.trans_std_mm)
-
-    def observe(self, T_world_obj: np.ndarray, key: jax.Array, pose_ids: np.ndarray, step: int) -> np.ndarray:
-        """What the planner sees at ``step``: (P, 4, 4) true poses -> (P, 4, 4) perturbed poses.
-
-        ``key`` is :func:`evaluate_poses`'s key; draws depend only on it, the pose ids (P,) and the step.
-        """
-        z = np.asarray(_standard_normals(jax.random.fold_in(key, _NOISE_STREAM), jnp.int32(step),
-                                         jnp.asarray(pose_ids, jnp.int32)), np.float64)  # (P, 6)
-        d_rpy = np.deg2rad(np.asarray(self.rot_std_deg)) * z[:, :3]
-        d_t = 1e-3 * np.asarray(self.trans_std_mm) * z[:, 3:]
-        T = np.array(T_world_obj, np.float64, copy=True)
-        T[:, :3, :3] = T[:, :3, :3] @ _rpy_to_matrix_np(d_rpy)
-        T[:, :3, 3] += d_t
-        return T
-
-
-def _rpy_to_matrix_np(rpy: np.ndarray) -> np.ndarray:
-    """(..., 3) roll, pitch, yaw -> (..., 3, 3) ``Rz Ry Rx`` in float64 on the host (as
-    :func:`jaxreorient.geometry.rpy_to_matrix`, but independent of JAX's x64 setting)."""
-    (cr, cp, cy), (sr, sp, sy) = np.moveaxis(np.cos(rpy), -1, 0), np.moveaxis(np.sin(rpy), -1, 0)
-    return np.stack([
-        np.stack([cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr], -1),
-        np.stack([sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr], -1),
-        np.stack([-sp, cp * sr, cp * cr], -1),
-    ], -2)
-
-
-@jax.jit
-def _standard_normals(key, step, pose_ids):
-    """(P, 6) float32 standard normals, one independent stream per (step, pose id)."""
-    k_step = jax.random.fold_in(key, step)
-    return jax.vmap(lambda i: jax.random.normal(jax.random.fold_in(k_step, i), (6,), jnp.float32))(pose_ids)
 
 
 # ------------------------------------------------------------------------------------------------
