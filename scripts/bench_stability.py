@@ -31,6 +31,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import jax  # noqa: E402
 
 from jaxreorient import stability  # noqa: E402
+from jaxreorient.stability.c_backend import rollout_states  # noqa: E402
+from jaxreorient.stability.release import label_states, release_states  # noqa: E402
 from jaxreorient.geometry import exp_so3_np  # noqa: E402
 from jaxreorient._jax_setup import enable_compilation_cache  # noqa: E402
 from jaxreorient.spec import ObjectSpec  # noqa: E402
@@ -86,9 +88,9 @@ def plain_rollout(xml: str, placements: stability.Placements, config: stability.
     import mujoco
     from mujoco import rollout
 
-    r = stability._release(xml, placements, seed, config, BODY)
+    r = release_states(xml, placements, seed, config, BODY)
     B, K = r.T.shape[0], config.samples
-    state, qpos_sl, qvel_sl = stability._rollout_states(r.m, r.qpos.reshape(-1, 7), r.qvel.reshape(-1, 6))
+    state, qpos_sl, qvel_sl = rollout_states(r.m, r.qpos.reshape(-1, 7), r.qvel.reshape(-1, 6))
     nthread = config.threads or os.cpu_count() or 1
     datas = [mujoco.MjData(r.m) for _ in range(nthread)]
     t0 = time.perf_counter()
@@ -101,8 +103,8 @@ def plain_rollout(xml: str, placements: stability.Placements, config: stability.
     with np.errstate(invalid="ignore", over="ignore"):
         rest = ((np.linalg.norm(vel[:, :, :3], axis=2).max(axis=1) < config.rest_lin_vel_mps)
                 & (np.linalg.norm(vel[:, :, 3:], axis=2).max(axis=1) < config.rest_ang_vel_radps))
-    stable, _, _ = stability._label_batch(jnp.asarray(state[:, qpos_sl].reshape(B, K, 7)), jnp.asarray(rest.reshape(B, K)),
-                                          jnp.asarray(r.cond), jnp.asarray(r.axes), config.standing_tol_rad)
+    stable, _, _ = label_states(jnp.asarray(state[:, qpos_sl].reshape(B, K, 7)), jnp.asarray(rest.reshape(B, K)),
+                                jnp.asarray(r.cond), jnp.asarray(r.axes), config.standing_tol_rad)
     return np.asarray(stable), seconds
 
 

@@ -15,8 +15,12 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from jaxreorient import stability as st
+from jaxreorient.stability import bounds
+from jaxreorient.stability.model import load_model
 from sim.objects import make_object
 from sim.stability_model import STABILITY_BODY, stability_mjcf
+
+Status = st.StabilityStatus
 
 SEEDS = [0, 1, 2]
 # Small but long enough for a 45 degree tilt to fall and settle (1.6 s at 4 ms).
@@ -63,7 +67,7 @@ def test_resting_faces_are_stable(seed):
     np.testing.assert_array_equal(res.fraction, 1.0)
     np.testing.assert_array_equal(res.final_condition, np.repeat(np.arange(M)[:, None], CFG.samples, axis=1))
     # At rest, or held in the expected cone by too little energy to leave it: stopped early either way.
-    assert np.all((res.status == st.STATUS_SETTLED) | (res.status == st.STATUS_ENERGY_IN))
+    assert np.all((res.status == Status.SETTLED) | (res.status == Status.ENERGY_IN))
     # Early termination: resting placements settle long before T.
     assert 0 < res.steps_run < CFG.steps
     assert np.all((res.settle_step > 0) & (res.settle_step <= res.steps_run))
@@ -108,7 +112,7 @@ def test_prefilter_is_conservative_and_only_a_shortcut(seed):
         cond = np.concatenate([rng.integers(0, M, 24), (np.arange(M) + 1) % M])
         fast = _score(name, T, cond, seed)
         full = _score(name, T, cond, seed, dataclasses.replace(CFG, prefilter=False))
-        decided = fast.status == st.STATUS_PREFILTERED
+        decided = fast.status == Status.PREFILTERED
         assert decided.any() and not decided.all()
         assert not full.stable[decided].any()  # physics agrees with every analytic decision
         # Same release states, same deterministic physics for the rest.
@@ -116,7 +120,7 @@ def test_prefilter_is_conservative_and_only_a_shortcut(seed):
         np.testing.assert_array_equal(fast.stable, full.stable)
         assert fast.n_samples_simulated == (~decided).sum()
         assert fast.n_decided_analytically == decided.all(axis=1).sum()
-        assert full.n_decided_analytically == 0 and np.all(full.status != st.STATUS_PREFILTERED)
+        assert full.n_decided_analytically == 0 and np.all(full.status != Status.PREFILTERED)
 
 
 @pytest.mark.parametrize("seed", SEEDS)
@@ -130,12 +134,12 @@ def test_energy_stop_is_only_a_shortcut(seed):
         T, cond = _mixed_set(name, rng, 32)
         fast = _score(name, T, cond, seed)
         full = _score(name, T, cond, seed, dataclasses.replace(CFG, energy_stop=False, steps=5 * CFG.steps))
-        assert not np.isin(full.status, [st.STATUS_ENERGY_IN, st.STATUS_ENERGY_OUT]).any()
-        by_energy = np.isin(fast.status, [st.STATUS_ENERGY_IN, st.STATUS_ENERGY_OUT])
+        assert not np.isin(full.status, [Status.ENERGY_IN, Status.ENERGY_OUT]).any()
+        by_energy = np.isin(fast.status, [Status.ENERGY_IN, Status.ENERGY_OUT])
         assert by_energy.mean() > 0.5, np.unique(fast.status, return_counts=True)
         np.testing.assert_array_equal(fast.stable, full.stable, err_msg=name)
         # Samples held in a cone end in that condition, as the full rollout finds.
-        held = (fast.status == st.STATUS_ENERGY_IN) & (full.status == st.STATUS_SETTLED)
+        held = (fast.status == Status.ENERGY_IN) & (full.status == Status.SETTLED)
         assert held.sum() > 0
         np.testing.assert_array_equal(fast.final_condition[held], full.final_condition[held])
         assert sum(fast.batch_sizes) < 0.7 * sum(full.batch_sizes), (fast.batch_sizes, full.batch_sizes)
@@ -148,7 +152,7 @@ def test_state_energy_matches_mujoco(seed):
     MuJoCo's own potential and kinetic energy (mjENBL_ENERGY) and body rotation."""
     import mujoco
 
-    m, geo, _ = st._load_model(stability_mjcf("drill"), STABILITY_BODY, CFG)
+    m, geo, _ = load_model(stability_mjcf("drill"), STABILITY_BODY, CFG)
     m.opt.enableflags |= int(mujoco.mjtEnableBit.mjENBL_ENERGY)
     d = mujoco.MjData(m)
     rng = np.random.default_rng(seed)
@@ -162,8 +166,8 @@ def test_state_energy_matches_mujoco(seed):
         want_e[i] = (d.energy[0] + d.energy[1]) / (geo.mass * geo.gravity)
         want_up[i] = d.xmat[1].reshape(3, 3)[2]
     for xp in (np, jax.numpy):
-        e, up = st._state_energy(xp.asarray(qpos), xp.asarray(qvel), xp.asarray(geo.com_obj), xp.asarray(geo.I_obj),
-                                 geo.mass, geo.gravity, xp)
+        e, up = bounds.state_energy(xp.asarray(qpos), xp.asarray(qvel), xp.asarray(geo.com_obj),
+                                    xp.asarray(geo.I_obj), geo.mass, geo.gravity, xp)
         np.testing.assert_allclose(np.asarray(e), want_e, rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose(np.asarray(up), want_up, atol=1e-6)
 
@@ -173,16 +177,17 @@ def test_rim_bound_is_a_lower_bound():
     much finer grid) and within 1 mm of their minimum; the cap's bound likewise."""
     for name in ("juice_box", "hammer"):
         spec = make_object(name).spec
-        m, geo_np, reach = st._load_model(stability_mjcf(name), STABILITY_BODY, CFG)
+        m, geo_np, reach = load_model(stability_mjcf(name), STABILITY_BODY, CFG)
         geo = jax.tree_util.tree_map(jax.numpy.asarray, geo_np)
         tol = CFG.standing_tol_rad
         for a in np.asarray(spec.standing_axes_obj):
-            rim = np.asarray(st._com_heights(jax.numpy.asarray(st._cap_directions(a, np.array([tol]), 4096)), geo))
-            bound = st._min_com_height_on_rim(a, tol, geo, reach)
+            rim = np.asarray(bounds.com_heights(
+                jax.numpy.asarray(bounds.cap_directions(a, np.array([tol]), 4096)), geo))
+            bound = bounds.min_com_height_on_rim(a, tol, geo, reach)
             assert bound <= rim.min() < bound + 1e-3
-            cap = np.asarray(st._com_heights(jax.numpy.asarray(
-                st._cap_directions(a, np.linspace(0, tol, 33), 1024)), geo))
-            assert st._min_com_height_in_cap(a, tol, geo, reach) <= cap.min()
+            cap = np.asarray(bounds.com_heights(jax.numpy.asarray(
+                bounds.cap_directions(a, np.linspace(0, tol, 33), 1024)), geo))
+            assert bounds.min_com_height_in_cap(a, tol, geo, reach) <= cap.min()
             assert rim.min() > cap.min() + 1e-3  # a real barrier: the rim is above the cap's floor
 
 
@@ -261,7 +266,7 @@ def test_divergence_is_labelled_unstable_never_nan():
     wild = dataclasses.replace(CFG, noise=st.ReleaseNoise(lin_vel_std_mps=1e12, ang_vel_std_radps=1e12))
     res = _score("juice_box", [spec.resting_pose(0)], [0], 0, wild)
     _check_finite(res, 1, CFG.samples)
-    assert np.all(res.status == st.STATUS_DIVERGED) and not res.stable.any()
+    assert np.all(res.status == Status.DIVERGED) and not res.stable.any()
     assert np.all(res.final_condition == -1)
 
 
@@ -310,7 +315,7 @@ def test_backends_agree_on_labels(seed):
     agree = (c.stable == j.stable).mean()
     assert agree >= 0.99, f"backends agree on {agree:.1%} of {c.stable.size} labels"
     # Where both settled with the same label, they settled in the same condition of S.
-    resting = (st.STATUS_SETTLED, st.STATUS_ENERGY_IN)
+    resting = (Status.SETTLED, Status.ENERGY_IN)
     both = np.isin(c.status, resting) & np.isin(j.status, resting) & (c.stable == j.stable)
     assert both.mean() > 0.75  # the rest: decided unstable by energy (or not settled) on one side
     np.testing.assert_array_equal(c.final_condition[both], j.final_condition[both])
@@ -326,7 +331,7 @@ def test_mjx_early_termination_and_divergence():
     wild = dataclasses.replace(MJX_CFG, noise=st.ReleaseNoise(lin_vel_std_mps=1e12, ang_vel_std_radps=1e12))
     res = _score(MJX_OBJECT, T, cond, 0, wild, "mjx")
     _check_finite(res, len(cond), MJX_CFG.samples)
-    assert np.all(res.status == st.STATUS_DIVERGED) and not res.stable.any()
+    assert np.all(res.status == Status.DIVERGED) and not res.stable.any()
     assert res.steps_run == MJX_CFG.chunk_steps  # every sample finished (diverged) in the first chunk
     # Resting faces only: every sample settles and the while loop stops early.
     spec = make_object(MJX_OBJECT).spec
@@ -358,10 +363,10 @@ def _bad_cases():
         ("shape", dict(placements=P(T_world_obj=T[:, :3])), r"shape \(B, 4, 4\)"),
         ("empty", dict(placements=P(T_world_obj=np.zeros((0, 4, 4)), expected_condition=np.zeros(0, int))),
          r"B >= 1"),
-        ("scaled", dict(placements=P(T_world_obj=scaled)), "rigid"),
-        ("mirrored", dict(placements=P(T_world_obj=mirrored)), "rigid"),
-        ("bottom_row", dict(placements=P(T_world_obj=bottom)), "rigid"),
-        ("nan", dict(placements=P(T_world_obj=nan)), "NaN"),
+        ("scaled", dict(placements=P(T_world_obj=scaled)), r"T_world_obj\[\.\.\., :3, :3\] is not a rotation"),
+        ("mirrored", dict(placements=P(T_world_obj=mirrored)), r"T_world_obj\[\.\.\., :3, :3\] is not a rotation"),
+        ("bottom_row", dict(placements=P(T_world_obj=bottom)), "T_world_obj is not rigid"),
+        ("nan", dict(placements=P(T_world_obj=nan)), "T_world_obj contains NaN"),
         ("off_table", dict(placements=P(T_world_obj=lifted)), "rest on the table"),
         ("cond_range", dict(placements=P(expected_condition=np.array([3]))), r"0\.\.2"),
         ("cond_shape", dict(placements=P(expected_condition=np.array([0, 1]))), r"shape \(B,\)"),
@@ -409,6 +414,12 @@ def test_model_object_is_not_modified():
     res = st.score(m, st.Placements.from_spec(spec, spec.resting_pose(0)[None], np.array([0])), 0, CFG, "mujoco")
     assert res.fraction[0] == 1.0
     assert (m.opt.timestep, m.opt.iterations, int(m.opt.disableflags)) == before
+
+
+def test_status_codes():
+    """``StabilityResult.status`` holds these int8 values (the former ``STATUS_*`` integers)."""
+    assert [(s.name, int(s)) for s in Status] == [
+        ("SETTLED", 0), ("PREFILTERED", 1), ("NOT_SETTLED", 2), ("DIVERGED", 3), ("ENERGY_IN", 4), ("ENERGY_OUT", 5)]
 
 
 def test_stability_mjcf():
