@@ -18,15 +18,18 @@ from jaxreorient import geometry  # noqa: E402
 from jaxreorient.algorithm1 import SearchConfig, algorithm1_reference, reorientation_delta
 from jaxreorient.evaluation import ErrorModel, PoseEvaluation, evaluate_poses, initialize_distributed
 from jaxreorient.geometry import geodesic_angle, matrix_to_rpy, rpy_to_matrix
-from jaxreorient.grasp_search import GraspSearchConfig, GraspSearchResult, grasp_frame, search_grasp
 from jaxreorient.kinematics import Arm, IKConfig, IKResult
 from jaxreorient.perception import PoseEstimate, PoseStatus, RansacConfig, epnp, p3p, ransac_epnp
 from jaxreorient.planning import (
+    GraspSearchConfig,
+    GraspSearchResult,
     PlannerConfig,
     PlanResult,
+    grasp_frame,
     plan_reorientation,
     plan_reorientation_batch,
     plan_reorientation_reference,
+    search_grasp,
 )
 from jaxreorient.spec import ObjectSpec
 from jaxreorient.world import Frame, World

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable, Sequence
-from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -37,6 +36,7 @@ __all__ = [
     "reorientation_delta",
     "num_levels",
     "candidate_angles",
+    "halving_ladder",
     "select_plan",
     "algorithm1_reference",
 ]
@@ -112,14 +112,26 @@ def candidate_angles(A: jax.Array, config: SearchConfig) -> tuple[jax.Array, jax
     return _candidate_angles(jnp.asarray(A), config.eps_rad, config.halving, config.max_levels)
 
 
-@partial(jax.jit, static_argnums=3)
-def _candidate_angles(A: jax.Array, eps: jax.Array, halving: jax.Array, max_levels: int):
+def halving_ladder(A: jax.Array, eps: jax.Array, halving: jax.Array, levels: int) -> tuple[jax.Array, jax.Array]:
+    """The loop's halving ladder, traceable (the planner's kernels call it inside their programs).
+
+    Args:
+      A: (3,) roll, pitch, yaw, radians.
+      eps, halving: () the stopping angle (radians) and the factor; traced.
+      levels: static number of levels L.
+
+    Returns:
+      ``angles`` (L, 3) and ``valid`` (L, 3), as :func:`candidate_angles`.
+    """
     factor = jnp.asarray(halving, A.dtype)
     # Repeated multiplication, as the loop does it, so both see bit-identical angles.
-    _, angles = jax.lax.scan(lambda a, _: (a * factor, a), A, None, length=max_levels)
+    _, angles = jax.lax.scan(lambda a, _: (a * factor, a), A, None, length=levels)
     level_runs = jnp.max(jnp.abs(angles), axis=1) > eps
     valid = level_runs[:, None] & (jnp.abs(angles) >= eps)
     return angles, valid
+
+
+_candidate_angles = jax.jit(halving_ladder, static_argnums=3)
 
 
 def select_plan(feasible: jax.Array, valid: jax.Array, axis_order: Sequence[int]) -> tuple[jax.Array, jax.Array, jax.Array]:

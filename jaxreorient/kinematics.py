@@ -38,9 +38,9 @@ mujoco = _LazyMujoco()
 import numpy as np
 
 from jaxreorient._jax_setup import full_precision
-from jaxreorient.geometry import log_so3
+from jaxreorient.geometry import log_so3, make_T
 
-__all__ = ["Arm", "IKConfig", "IKResult", "ik_sensitivity"]
+__all__ = ["Arm", "IKConfig", "IKResult", "fk_frames", "ik_sensitivity"]
 
 _HINGE, _SLIDE = 3, 2  # mujoco.mjtJoint.mjJNT_HINGE, mjJNT_SLIDE (checked in the tests)
 # Seed range (per side) for joints without limits: a full turn for hinges, metres for slides.
@@ -439,8 +439,8 @@ def _joint_unroll() -> int | bool:
     return jax.default_backend() != "cpu"
 
 
-def _fk_one(arm: Arm, q: jax.Array):
-    """Site pose and joint frames for one q (n,).
+def fk_frames(arm: Arm, q: jax.Array):
+    """Site pose and joint frames for one q (n,): the FK kernel of one configuration (vmap it).
 
     Returns:
       R_base_ee (3, 3), p_base_ee (3,), z_base_joint (n, 3) joint axes and p_base_joint (n, 3)
@@ -468,7 +468,7 @@ def _fk_one(arm: Arm, q: jax.Array):
 
 
 def _jacobian_from_frames(arm: Arm, p_ee, z_joint, p_joint) -> jax.Array:
-    """(6, n) geometric Jacobian from the frames of :func:`_fk_one`."""
+    """(6, n) geometric Jacobian from the frames of :func:`fk_frames`."""
     lin_hinge = _cross(z_joint, p_ee - p_joint)
     slide = arm.is_slide[:, None]
     lin = jnp.where(slide, z_joint, lin_hinge)
@@ -476,18 +476,13 @@ def _jacobian_from_frames(arm: Arm, p_ee, z_joint, p_joint) -> jax.Array:
     return jnp.concatenate([lin, ang], axis=-1).T
 
 
-def _make_T(R, p):
-    bottom = jnp.array([[0.0, 0.0, 0.0, 1.0]], R.dtype)
-    return jnp.concatenate([jnp.concatenate([R, p[:, None]], axis=1), bottom], axis=0)
-
-
 def _fk_kernel(arm: Arm, q):
-    R, p, _, _ = _fk_one(arm, q)
-    return _make_T(R, p)
+    R, p, _, _ = fk_frames(arm, q)
+    return make_T(R, p)
 
 
 def _jacobian_kernel(arm: Arm, q):
-    _, p, z, pj = _fk_one(arm, q)
+    _, p, z, pj = fk_frames(arm, q)
     return _jacobian_from_frames(arm, p, z, pj)
 
 
@@ -510,7 +505,7 @@ def _batched(fn, arm: Arm, q, batch):
 def _residual(arm: Arm, q, R_target, p_target):
     """Pose error of one q: e (6,) = (p_target - p_ee, log(R_target R_ee^T)) in the base frame,
     and the Jacobian (6, n)."""
-    R, p, z, pj = _fk_one(arm, q)
+    R, p, z, pj = fk_frames(arm, q)
     e_pos = p_target - p
     e_rot = log_so3(_mm(R_target, R.T))
     return jnp.concatenate([e_pos, e_rot]), _jacobian_from_frames(arm, p, z, pj)

@@ -49,14 +49,13 @@ def main() -> int:
         jax.config.update("jax_enable_x64", True)
     import numpy as np
 
+    from experiments.sweep import start_poses
     from jaxreorient._jax_setup import enable_compilation_cache
     from jaxreorient.evaluation import evaluate_poses, pose_key
     from jaxreorient.geometry import geodesic_angle
     from jaxreorient.planning import PlannerConfig, plan_reorientation
-    from sim.arm import PANDA_HOME
-    from sim.experiments import default_arm
+    from sim.arm import PANDA_HOME, default_arm
     from sim.objects import make_object
-    from sim.sweep import start_poses
 
     enable_compilation_cache()
     arm, spec, config = default_arm(), make_object(args.object).spec, PlannerConfig()
@@ -105,8 +104,7 @@ def main() -> int:
             for step in range(args.max_steps + 1):
                 if float(geodesic_angle(Ti[:3, :3], R_nom)) < config.search.eps_rad or step == args.max_steps:
                     break
-                r = plan_reorientation(arm, spec, Ti, Ti[:3, :3].T @ R_nom, pose_key(key, i, step), config,
-                                       q_start=PANDA_HOME)
+                r = plan_reorientation(arm, spec, Ti, pose_key(key, i, step), config, q_start=PANDA_HOME)
                 if r.plan is None:
                     break
                 Ti, steps = r.plan.T_world_obj_final, steps + 1

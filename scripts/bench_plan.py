@@ -57,34 +57,33 @@ def main() -> None:
         else:
             rpy = rng.uniform([-180, -90, -180], [180, 90, 180])
         T = pose_from_nominal(spec, rpy)
-        return T, T[:3, :3].T @ spec.T_world_obj_nominal[:3, :3]
+        return T
 
     poses = [random_pose() for _ in range(args.poses)]
     key = jax.random.key(0)
-    plan_reorientation(arm, spec, poses[0][0], poses[0][1], key, cfg, q_start=PANDA_HOME)  # compile
-    plan_reorientation_reference(arm, spec, poses[0][0], poses[0][1], key, cfg, q_start=PANDA_HOME)
+    plan_reorientation(arm, spec, poses[0], key, cfg, q_start=PANDA_HOME)  # compile
+    plan_reorientation_reference(arm, spec, poses[0], key, cfg, q_start=PANDA_HOME)
     lat_vec, lat_ref, agree = [], [], 0
-    for T, R in tqdm(poses, desc="latency"):
+    for T in tqdm(poses, desc="latency"):
         tv = []
         for _ in range(args.repeats):
             t0 = time.perf_counter()
-            res = plan_reorientation(arm, spec, T, R, key, cfg, q_start=PANDA_HOME)
+            res = plan_reorientation(arm, spec, T, key, cfg, q_start=PANDA_HOME)
             tv.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
-        ref = plan_reorientation_reference(arm, spec, T, R, key, cfg, q_start=PANDA_HOME)
+        ref = plan_reorientation_reference(arm, spec, T, key, cfg, q_start=PANDA_HOME)
         lat_ref.append(time.perf_counter() - t0)
         lat_vec.append(min(tv))
         agree += int((res.plan is None and ref is None) or
                      (res.plan is not None and ref is not None and (res.plan.axis, res.plan.angle) == ref))
     B = args.batch
     batch = [random_pose() for _ in range(B)]
-    Tb = np.stack([b[0] for b in batch])
-    Rb = np.stack([b[1] for b in batch])
-    plan_reorientation_batch(arm, spec, Tb, Rb, key, cfg, q_start=PANDA_HOME)  # compile
+    Tb = np.stack(batch)
+    plan_reorientation_batch(arm, spec, Tb, key, cfg, q_start=PANDA_HOME)  # compile
     tb = []
     for _ in range(args.repeats):
         t0 = time.perf_counter()
-        out = plan_reorientation_batch(arm, spec, Tb, Rb, key, cfg, q_start=PANDA_HOME)
+        out = plan_reorientation_batch(arm, spec, Tb, key, cfg, q_start=PANDA_HOME)
         tb.append(time.perf_counter() - t0)
     res = {
         "device": str(jax.devices()[0]), "one_core": bool(args.one_core), "object": args.object,
@@ -96,7 +95,7 @@ def main() -> None:
         "found_rate": float(np.mean(out["found"])),
     }
     if args.search_poses > 0:
-        from jaxreorient.grasp_search import GraspSearchConfig, search_grasp
+        from jaxreorient.planning import GraspSearchConfig, search_grasp
 
         scfg = dataclasses.replace(cfg, grasp_search=GraspSearchConfig())
         resting = []
@@ -104,12 +103,12 @@ def main() -> None:
             r, bearing = rng.uniform(0.30, 0.75), rng.uniform(-1.2, 1.2)
             T = spec.resting_pose(int(rng.integers(len(spec.standing_names))), rng.uniform(-np.pi, np.pi),
                                   xy=(r * np.cos(bearing), r * np.sin(bearing)))
-            resting.append((T, T[:3, :3].T @ spec.T_world_obj_nominal[:3, :3]))
-        search_grasp(arm, spec, resting[0][0], resting[0][1], key, scfg, q_start=PANDA_HOME)  # compile
+            resting.append(T)
+        search_grasp(arm, spec, resting[0], key, scfg, q_start=PANDA_HOME)  # compile
         ts, found = [], 0
-        for T, R in tqdm(resting, desc="grasp search"):
+        for T in tqdm(resting, desc="grasp search"):
             t0 = time.perf_counter()
-            out = search_grasp(arm, spec, T, R, key, scfg, q_start=PANDA_HOME)
+            out = search_grasp(arm, spec, T, key, scfg, q_start=PANDA_HOME)
             ts.append(time.perf_counter() - t0)
             found += out.plan is not None
         res |= {"search_poses": len(resting), "search_latency_ms_median": 1e3 * float(np.median(ts)),

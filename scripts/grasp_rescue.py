@@ -39,7 +39,7 @@ FINGER_HALF_WIDTH_M = 0.01
 
 def offset_range(obj) -> tuple[float, float]:
     """(lo, hi) offsets along G_f's x axis (metres) that keep the fingers on the handle geom."""
-    from jaxreorient.grasp_search import object_offset_range
+    from jaxreorient.planning import object_offset_range
 
     geom = next(g for g in obj.geoms if g.name == HANDLE_GEOM[obj.name])
     x_grasp = obj.spec.T_obj_grasp[0, 3]
@@ -61,9 +61,7 @@ def poses(spec, family: str, n: int, rng: np.random.Generator):
             cond = int(rng.integers(len(spec.standing_names)))
             r, bearing = rng.uniform(0.30, 0.75), rng.uniform(-1.2, 1.2)
             T.append(spec.resting_pose(cond, rng.uniform(-np.pi, np.pi), xy=(r * np.cos(bearing), r * np.sin(bearing))))
-    T = np.stack(T)
-    R_EN = np.swapaxes(T[:, :3, :3], -1, -2) @ spec.T_world_obj_nominal[:3, :3]
-    return T, R_EN
+    return np.stack(T)
 
 
 def main() -> None:
@@ -84,8 +82,9 @@ def main() -> None:
     import jax
 
     from jaxreorient._jax_setup import enable_compilation_cache
-    from jaxreorient.grasp_search import GraspSearchConfig
-    from jaxreorient.planning import PlannerConfig, _some_candidate_stands, plan_reorientation_batch
+    from jaxreorient.planning import GraspSearchConfig
+    from jaxreorient.planning import PlannerConfig, plan_reorientation_batch
+    from jaxreorient.planning.kernel import some_candidate_stands
     from sim.arm import PANDA_HOME, default_arm
     from sim.objects import make_object
 
@@ -109,18 +108,18 @@ def main() -> None:
             spec = obj.spec
             gs = GraspSearchConfig(offset_range_m=offset_range(obj), **sizes)
             ours_cfg = cfg if args.no_search else dataclasses.replace(cfg, grasp_search=gs)
-            T, R = poses(spec, family, args.poses, rng)
+            T = poses(spec, family, args.poses, rng)
             key = jax.random.key(args.seed)
-            base = plan_reorientation_batch(arm, spec, T, R, key, paper, q_start=PANDA_HOME)
+            base = plan_reorientation_batch(arm, spec, T, key, paper, q_start=PANDA_HOME)
             t0 = time.perf_counter()
-            ours = plan_reorientation_batch(arm, spec, T, R, key, ours_cfg, q_start=PANDA_HOME)
+            ours = plan_reorientation_batch(arm, spec, T, key, ours_cfg, q_start=PANDA_HOME)
             seconds = time.perf_counter() - t0
             kept = base["found"]
             assert np.all(ours["grasp_index"][kept] == 0), "a pose G_f plans must keep G_f"
             for k in ("level", "axis", "angle"):
                 assert np.array_equal(ours[k][kept], base[k][kept]), f"G_f's chosen {k} changed"
             planless = ~base["found"]
-            stands = _some_candidate_stands(base["failure"])  # (P,): some candidate ends standing in S
+            stands = some_candidate_stands(base["failure"])  # (P,): some candidate ends standing in S
             discrete = planless & ours["found"] & (ours["grasp_index"] < G)
             searched = planless & ours["found"] & (ours["grasp_index"] == G)
             left = planless & ~ours["found"]

@@ -35,9 +35,8 @@ from jaxreorient.evaluation import (
 )
 from jaxreorient.geometry import geodesic_angle
 from jaxreorient.planning import PlanFailure, PlannerConfig, plan_reorientation
-from sim.arm import PANDA_HOME
-from sim.experiments import default_arm, pose_from_nominal
-from sim.objects import make_object
+from sim.arm import PANDA_HOME, default_arm
+from sim.objects import make_object, pose_from_nominal
 
 # Upright yaw offsets (one and more steps), arbitrary ones, already nominal, just beyond eps, and
 # one out of the arm's reach (no plan with any grasp). 7 poses: chunks of 8 and of 4 are padded.
@@ -57,8 +56,7 @@ _FOUR_DEVICES = textwrap.dedent(
     enable_compilation_cache()
     import numpy as np
     from jaxreorient.evaluation import evaluate_poses
-    from sim.arm import PANDA_HOME
-    from sim.experiments import default_arm
+    from sim.arm import PANDA_HOME, default_arm
     from sim.objects import make_object
     assert jax.local_device_count() == 4, jax.devices()
     T = np.load(sys.argv[1])
@@ -146,7 +144,7 @@ def _sequential(arm, spec, T0, pose_id, key, config, max_steps):
             break
         if step == max_steps:
             break
-        res = plan_reorientation(arm, spec, T, T[:3, :3].T @ R_nom, pose_key(key, pose_id, step), config, q_start=PANDA_HOME)
+        res = plan_reorientation(arm, spec, T, pose_key(key, pose_id, step), config, q_start=PANDA_HOME)
         if step == 0:
             first = res
         if res.plan is None:
@@ -210,7 +208,7 @@ def test_a_sweep_over_eps_and_halving_compiles_once(arm, spec, poses, result):
     # Without a common static level count, settings would need programs of different sizes.
     assert PlannerConfig(search=SearchConfig(eps_rad=np.deg2rad(1.0), halving=0.75, max_levels=24)).levels != levels
     T = poses[[5, 6]]  # 7 deg from nominal; out of reach at 60 deg
-    before = planning._plan_many._cache_size()
+    before = planning.kernel.plan_many._cache_size()
     for e in eps:
         for h in halving:
             cfg = sweep_config(_no_alternative_grasps(), e, h, levels)
@@ -222,7 +220,7 @@ def test_a_sweep_over_eps_and_halving_compiles_once(arm, spec, poses, result):
             # The traced eps and halving set how many levels the loop visits before it gives up.
             visited = np.any(res.failure_table[1] != int(PlanFailure.SKIPPED), axis=1).sum()
             assert visited == num_levels(np.max(np.abs(res.A_rad[1])), e, h) and not res.found[1]
-    assert planning._plan_many._cache_size() == before, "a traced eps/halving setting recompiled the planner"
+    assert planning.kernel.plan_many._cache_size() == before, "a traced eps/halving setting recompiled the planner"
     with pytest.raises(ValueError, match="static_levels must be an integer >= 8"):
         PlannerConfig(search=SearchConfig(halving=0.6), static_levels=6)
 
@@ -348,13 +346,13 @@ def test_bad_input_is_refused_before_compiling(arm, spec, poses, bad, match):
         config = SearchConfig()
     elif bad == "q_start":
         kw["q_start"] = np.zeros(6)
-    before = planning._plan_many._cache_size()
+    before = planning.kernel.plan_many._cache_size()
     with pytest.raises(ValueError, match=match):
         if bad == "chunk_index":
             evaluate_chunks(arm, spec, T, config, key, chunks=[5], **kw)
         else:
             evaluate_poses(arm, spec, T, config, key, **kw)
-    assert planning._plan_many._cache_size() == before
+    assert planning.kernel.plan_many._cache_size() == before
 
 
 def test_four_devices_equal_one_device(result, four_device_run):

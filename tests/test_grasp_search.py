@@ -19,7 +19,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from jaxreorient.geometry import exp_so3
-from jaxreorient.grasp_search import (
+from jaxreorient.planning import (
     GraspSearchConfig,
     grasp_frame,
     object_offset_range,
@@ -46,13 +46,13 @@ def arm():
 def chair():
     spec = make_object("chair").spec
     T = pose_from_nominal(spec, RESCUE_RPY_DEG)
-    return spec, T, T[:3, :3].T @ spec.T_world_obj_nominal[:3, :3]
+    return spec, T
 
 
 @pytest.fixture(scope="module")
 def rescued(arm, chair):
-    spec, T, R_EN = chair
-    return plan_reorientation(arm, spec, T, R_EN, jax.random.key(0), SEARCH, q_start=PANDA_HOME)
+    spec, T = chair
+    return plan_reorientation(arm, spec, T, jax.random.key(0), SEARCH, q_start=PANDA_HOME)
 
 
 def _mujoco_fk(q: np.ndarray) -> np.ndarray:
@@ -170,8 +170,8 @@ def test_reachability_cost_gradient_matches_finite_differences(arm, case):
 
 
 def test_search_finds_a_verified_plan_where_no_other_grasp_has_one(arm, chair, rescued):
-    spec, T, R_EN = chair
-    plain = plan_reorientation(arm, spec, T, R_EN, jax.random.key(0), q_start=PANDA_HOME)
+    spec, T = chair
+    plain = plan_reorientation(arm, spec, T, jax.random.key(0), q_start=PANDA_HOME)
     assert plain.plan is None and "alternative grasps" in plain.reason
     plan = rescued.plan
     assert plan is not None, rescued.reason
@@ -198,7 +198,7 @@ def test_search_finds_a_verified_plan_where_no_other_grasp_has_one(arm, chair, r
     up = plan.T_world_obj_final[:3, :3] @ spec.standing_axes_obj.T
     assert up[2].max() >= np.cos(spec.standing_tol_rad)
     # The exact planner alone, given that grasp as G_f, plans the same re-grasp.
-    again = plan_reorientation(arm, dataclasses.replace(spec, T_obj_grasp=plan.T_obj_grasp), T, R_EN, jax.random.key(0),
+    again = plan_reorientation(arm, dataclasses.replace(spec, T_obj_grasp=plan.T_obj_grasp), T, jax.random.key(0),
                                dataclasses.replace(SEARCH, alternative_grasps_deg=(), grasp_search=None),
                                q_start=PANDA_HOME)
     assert again.plan is not None and (again.plan.axis, again.plan.angle, again.plan.level) == (
@@ -207,14 +207,13 @@ def test_search_finds_a_verified_plan_where_no_other_grasp_has_one(arm, chair, r
 
 
 def test_batch_search_keeps_g_f_plans_and_equals_single_pose_calls(arm, chair):
-    spec, T_rescue, _ = chair
+    spec, T_rescue = chair
     rpys = [(0, 0, 60), (0, 0, -120), (90, 0, 30), (60, 50, 10), (0, 0, 150), (170, 0, 10), (0, 0, 5)]
     T = [T_rescue] + [pose_from_nominal(spec, rpy) for rpy in rpys]
     T = np.stack(T)
-    R_EN = np.swapaxes(T[:, :3, :3], 1, 2) @ spec.T_world_obj_nominal[:3, :3]
     key = jax.random.key(0)
-    plain = plan_reorientation_batch(arm, spec, T, R_EN, key, q_start=PANDA_HOME)
-    ours = plan_reorientation_batch(arm, spec, T, R_EN, key, SEARCH, q_start=PANDA_HOME)
+    plain = plan_reorientation_batch(arm, spec, T, key, q_start=PANDA_HOME)
+    ours = plan_reorientation_batch(arm, spec, T, key, SEARCH, q_start=PANDA_HOME)
     kept = plain["found"]
     for k in ("found", "level", "axis", "angle", "grasp_index", "grasp_params", "T_obj_grasp", "q"):
         np.testing.assert_array_equal(ours[k][kept], plain[k][kept], err_msg=k)
@@ -223,7 +222,7 @@ def test_batch_search_keeps_g_f_plans_and_equals_single_pose_calls(arm, chair):
     np.testing.assert_array_equal(plain["grasp_params"][kept & (plain["grasp_index"] == 0)], 0.0)
     keys = jax.random.split(key, len(T))
     for i in range(len(T)):
-        single = plan_reorientation(arm, spec, T[i], R_EN[i], keys[i], SEARCH, q_start=PANDA_HOME)
+        single = plan_reorientation(arm, spec, T[i], keys[i], SEARCH, q_start=PANDA_HOME)
         assert (single.plan is not None) == bool(ours["found"][i]), i
         if single.plan is not None:
             assert (single.plan.axis, single.plan.angle, single.plan.grasp_index) == (
@@ -232,8 +231,8 @@ def test_batch_search_keeps_g_f_plans_and_equals_single_pose_calls(arm, chair):
 
 
 def test_search_grasp_reports_its_starts_and_why_it_fails(arm, chair):
-    spec, T, R_EN = chair
-    res = search_grasp(arm, spec, T, R_EN, jax.random.key(0), SEARCH, q_start=PANDA_HOME)
+    spec, T = chair
+    res = search_grasp(arm, spec, T, jax.random.key(0), SEARCH, q_start=PANDA_HOME)
     gs = SEARCH.grasp_search
     st = res.starts
     P = gs.num_starts * gs.max_candidates
@@ -246,7 +245,7 @@ def test_search_grasp_reports_its_starts_and_why_it_fails(arm, chair):
     assert res.plan is not None and res.reason is None
     # A pose whose every candidate ends off S: no grasp can help, and the search says so.
     T_off = pose_from_nominal(spec, (40, 30, 0))
-    none = search_grasp(arm, spec, T_off, T_off[:3, :3].T @ spec.T_world_obj_nominal[:3, :3], jax.random.key(0),
+    none = search_grasp(arm, spec, T_off, jax.random.key(0),
                         SEARCH, q_start=PANDA_HOME)
     assert none.plan is None and "standing in S" in none.reason and not none.starts["live"].any()
 
@@ -269,7 +268,7 @@ def test_search_grasp_reports_its_starts_and_why_it_fails(arm, chair):
     ],
 )
 def test_bad_input_is_refused_before_compiling(arm, chair, bad, match):
-    spec, T, R_EN = chair
+    spec, T = chair
     with pytest.raises(ValueError, match=match):
         if bad == "steps":
             GraspSearchConfig(steps=0)
@@ -289,7 +288,7 @@ def test_bad_input_is_refused_before_compiling(arm, chair, bad, match):
             PlannerConfig(grasp_search={"steps": 10})
         elif bad == "off_the_box":
             cfg = PlannerConfig(grasp_search=GraspSearchConfig(offset_range_m=(-0.5, 0.5)))
-            plan_reorientation(arm, spec, T, R_EN, jax.random.key(0), cfg)
+            plan_reorientation(arm, spec, T, jax.random.key(0), cfg)
         elif bad == "axis":
             reachability_cost(arm, spec, T, 3, 0.5, np.zeros(3), jax.random.key(0))
         elif bad == "grasp_params":
@@ -300,7 +299,7 @@ def test_bad_input_is_refused_before_compiling(arm, chair, bad, match):
 
 def test_plan_cli_reports_a_searched_grasp(tmp_path, chair, rescued, capsys):
     """``jaxreorient plan --grasp-search`` plans the rescued pose and names the grasp it found."""
-    from sim.cli import main
+    from experiments.cli import main
 
     out = tmp_path / "plan.json"
     rpy = ",".join(str(v) for v in RESCUE_RPY_DEG)
@@ -324,7 +323,7 @@ def test_evaluate_poses_runs_the_search_like_the_planner(arm, chair, rescued):
     with the searched grasp, as ``plan_reorientation`` does, and leaves a G_f pose as it was."""
     from jaxreorient.evaluation import evaluate_poses
 
-    spec, T, _ = chair
+    spec, T = chair
     T_easy = pose_from_nominal(spec, (0.0, 0.0, 60.0))
     ev = evaluate_poses(arm, spec, np.stack([T, T_easy]), SEARCH, jax.random.key(0), max_steps=1, chunk_size=1,
                         q_start=PANDA_HOME)

@@ -24,8 +24,9 @@ from jaxreorient.loop import (
 from jaxreorient.perception.estimator import EstimateResult, PoseEstimator
 from jaxreorient.perception.ransac import PoseStatus
 from sim import OBJECT_NAMES, CameraConfig, SimWorld, make_object
-from sim.arm import PANDA_HOME
-from sim.experiments import default_arm, get_database, pose_from_nominal
+from experiments.common import get_database
+from sim.arm import PANDA_HOME, default_arm
+from sim.objects import pose_from_nominal
 
 CAM = CameraConfig(width=448, height=448)
 
@@ -120,10 +121,10 @@ def test_snap_undoes_a_tilt_about_a_horizontal_axis(name, m, tilt_deg, yaw):
 
 @pytest.mark.parametrize("call, match", [
     (lambda s: snap_to_rest(s, s.T_world_obj_nominal, 2), "out of range"),
-    (lambda s: snap_to_rest(s, np.full((4, 4), np.nan), 0), "finite"),
-    (lambda s: snap_to_rest(s, 2.0 * s.T_world_obj_nominal, 0), "not a rotation"),
-    (lambda s: nearest_condition(s, np.eye(4)), r"\(3, 3\)"),
-    (lambda s: stand_turns(s, np.diag([1.0, 1.0, -1.0]), 0.1), "not a rotation"),
+    (lambda s: snap_to_rest(s, np.full((4, 4), np.nan), 0), "T_world_obj contains NaN or inf"),
+    (lambda s: snap_to_rest(s, 2.0 * s.T_world_obj_nominal, 0), "T_world_obj is not rigid"),
+    (lambda s: nearest_condition(s, np.eye(4)), r"R_world_obj must have shape \(3, 3\)"),
+    (lambda s: stand_turns(s, np.diag([1.0, 1.0, -1.0]), 0.1), "R_world_obj is not a rotation"),
     (lambda s: stand_turns(s, np.eye(3), float("nan")), "tol_rad"),
 ])
 def test_pose_helpers_refuse_bad_input(call, match):
@@ -193,7 +194,7 @@ def test_face_down_hammer_is_turned_then_flipped_when_no_single_regrasp_stands_i
     turns it about the table normal to a heading from which one does, then flips it (Case 2); for
     the nominal goal it then turns it to the nominal, and never turns it towards the nominal while
     it still lies face down (that would undo the look-ahead's turns)."""
-    from jaxreorient.loop import _plan_stand
+    from jaxreorient.loop.policy import _plan_stand
 
     config = EpisodeConfig(goal=goal, max_steps=5)
     arm = default_arm()
@@ -218,7 +219,7 @@ def test_demo_command_writes_log_and_pictures(tmp_path):
     """README's main job, small: the console script runs a whole episode and writes its outputs."""
     env = dict(os.environ, JAXREORIENT_CACHE=str(tmp_path / "cache"))
     out = tmp_path / "demo"
-    cmd = [sys.executable, "-m", "sim.cli", "demo", "--size", "384", "--yaw-step-deg", "30", "--out", str(out),
+    cmd = [sys.executable, "-m", "experiments.cli", "demo", "--size", "384", "--yaw-step-deg", "30", "--out", str(out),
            "--yaw-deg", "70"]
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=Path(__file__).resolve().parents[1],
                           timeout=900)
@@ -272,7 +273,7 @@ def test_object_that_slips_and_falls_ends_the_episode_cleanly(drill_db, arm):
     ],
 )
 def test_command_line_refuses_bad_input_with_a_message(argv, message, capsys):
-    from sim.cli import main
+    from experiments.cli import main
 
     try:
         rc = main(argv)
@@ -303,7 +304,7 @@ def _result(success: bool, outcome: str, kinds=("stand",)):
      {"success": 0.5, "done_by_estimate": 0.5, "success_not_done": 1, "done_not_success": 1}),
 ])
 def test_table2_summary_separates_truth_from_the_loops_belief(episodes, expected):
-    from sim.table2 import summarise_object
+    from experiments.table2 import summarise_object
 
     out = summarise_object([_result(s, o) for s, o in episodes])
     assert {k: out[k] for k in expected} == expected

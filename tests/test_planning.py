@@ -28,7 +28,8 @@ def arm():
 
 
 def _pose_from_nominal(spec: ObjectSpec, rpy_deg, xy=(0.52, 0.0)):
-    """Object turned by rpy (object axes) from the nominal, lowest bbox corner on the table; and R_EN."""
+    """Object turned by rpy (object axes) from the nominal, lowest bbox corner on the table; and R_EN
+    (eq. 2, what the planner derives from the pose and the nominal goal)."""
     R_nom = spec.T_world_obj_nominal[:3, :3]
     R = R_nom @ np.asarray(rpy_to_matrix(np.deg2rad(np.asarray(rpy_deg, float))))
     T = np.eye(4)
@@ -41,8 +42,9 @@ def _pose_from_nominal(spec: ObjectSpec, rpy_deg, xy=(0.52, 0.0)):
 def test_upright_object_off_by_yaw_gets_a_yaw_only_plan(arm):
     spec = make_object("drill").spec
     T, R_EN = _pose_from_nominal(spec, (0, 0, 60))
-    res = plan_reorientation(arm, spec, T, R_EN, jax.random.key(0), q_start=PANDA_HOME)
+    res = plan_reorientation(arm, spec, T, jax.random.key(0), q_start=PANDA_HOME)
     assert res.plan is not None, res.reason
+    np.testing.assert_allclose(np.asarray(rpy_to_matrix(res.A)), R_EN, atol=1e-6)  # the planner's own eq. 2
     assert res.plan.axis_name == "yaw"
     np.testing.assert_allclose(np.degrees(res.plan.angle), -60.0, atol=1e-6)
     # The predicted outcome is the nominal orientation, resting on the table.
@@ -65,7 +67,7 @@ def test_upright_object_off_by_yaw_gets_a_yaw_only_plan(arm):
 def test_object_out_of_reach_has_no_plan_and_says_why(arm):
     spec = make_object("drill").spec
     T, R_EN = _pose_from_nominal(spec, (0, 0, 60), xy=(1.35, 0.0))
-    res = plan_reorientation(arm, spec, T, R_EN, jax.random.key(0), q_start=PANDA_HOME)
+    res = plan_reorientation(arm, spec, T, jax.random.key(0), q_start=PANDA_HOME)
     assert res.plan is None
     assert "new grasp frame" in res.reason and "ik_failed" in res.reason
     tried = res.table.failure != int(PlanFailure.SKIPPED)
@@ -76,7 +78,7 @@ def test_object_out_of_reach_has_no_plan_and_says_why(arm):
 def test_nothing_to_do_within_eps(arm):
     spec = make_object("hammer").spec
     T, R_EN = _pose_from_nominal(spec, (0, 0, 2))
-    res = plan_reorientation(arm, spec, T, R_EN, jax.random.key(0), q_start=PANDA_HOME)
+    res = plan_reorientation(arm, spec, T, jax.random.key(0), q_start=PANDA_HOME)
     assert res.plan is None and "within eps" in res.reason
 
 
@@ -88,15 +90,14 @@ def test_vectorised_plans_equal_the_sequential_reference(arm):
     ]
     poses = [_pose_from_nominal(spec, rpy) for rpy in rpys]
     T = np.stack([p[0] for p in poses])
-    R_EN = np.stack([p[1] for p in poses])
     key = jax.random.key(3)
-    batch = plan_reorientation_batch(arm, spec, T, R_EN, key, q_start=PANDA_HOME)
+    batch = plan_reorientation_batch(arm, spec, T, key, q_start=PANDA_HOME)
     keys = jax.random.split(key, len(poses))
     for i in range(len(poses)):
-        expected = plan_reorientation_reference(arm, spec, T[i], R_EN[i], keys[i], q_start=PANDA_HOME)
+        expected = plan_reorientation_reference(arm, spec, T[i], keys[i], q_start=PANDA_HOME)
         got = (int(batch["axis"][i]), float(batch["angle"][i])) if batch["found"][i] else None
         assert got == expected, f"pose {rpys[i]}: vectorised {got} vs sequential {expected}"
-        single = plan_reorientation(arm, spec, T[i], R_EN[i], keys[i], q_start=PANDA_HOME)
+        single = plan_reorientation(arm, spec, T[i], keys[i], q_start=PANDA_HOME)
         assert (single.plan is None) == (expected is None)
         if expected is not None:
             assert (single.plan.axis, single.plan.angle) == expected
@@ -106,7 +107,9 @@ def test_vectorised_plans_equal_the_sequential_reference(arm):
 @pytest.mark.parametrize(
     "bad, match",
     [
-        ("rotation", "not a rotation matrix"),
+        ("rotation", "R_world_obj_goal is not a rotation matrix"),
+        ("goal_batch", r"one goal per pose"),
+        ("key", "key must be one jax.random key"),
         ("nan", "NaN"),
         ("eps", "eps must be positive"),
         ("halving", r"halving factor must lie in \(0, 1\)"),
@@ -119,10 +122,14 @@ def test_bad_input_is_refused_before_compiling(arm, bad, match):
     T, R_EN = _pose_from_nominal(spec, (0, 0, 30))
     with pytest.raises(ValueError, match=match):
         if bad == "rotation":
-            plan_reorientation(arm, spec, T, 1.1 * R_EN, jax.random.key(0))
+            plan_reorientation(arm, spec, T, jax.random.key(0), R_world_obj_goal=1.1 * spec.T_world_obj_nominal[:3, :3])
+        elif bad == "goal_batch":
+            plan_reorientation_batch(arm, spec, np.stack([T, T]), jax.random.key(0), R_world_obj_goal=np.stack([R_EN] * 3))
+        elif bad == "key":
+            plan_reorientation(arm, spec, T, R_EN, PlannerConfig())
         elif bad == "nan":
             T[0, 3] = np.nan
-            plan_reorientation(arm, spec, T, R_EN, jax.random.key(0))
+            plan_reorientation(arm, spec, T, jax.random.key(0))
         elif bad == "eps":
             PlannerConfig(search=SearchConfig(eps_rad=0.0))
         elif bad == "halving":
@@ -131,4 +138,4 @@ def test_bad_input_is_refused_before_compiling(arm, bad, match):
             ObjectSpec(name="x", bbox_size=spec.bbox_size, T_obj_grasp=spec.T_obj_grasp, standing_axes_obj=np.zeros((0, 3)),
                        standing_names=(), T_world_obj_nominal=spec.T_world_obj_nominal)
         elif bad == "batch":
-            plan_reorientation(arm, spec, T[None], R_EN[None], jax.random.key(0))
+            plan_reorientation(arm, spec, T[None], jax.random.key(0))

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from jaxreorient import planning
+from jaxreorient.planning import planner
 from jaxreorient.kinematics import ik_sensitivity
 from jaxreorient.perception.epnp import epnp
 from jaxreorient.perception.p3p import p3p
@@ -78,15 +79,14 @@ def test_pose_entry_points_trace_at_highest():
 
 def test_planner_runs_under_highest(arm, monkeypatch):
     seen = []
-    inputs = planning._inputs
+    inputs = planner.prepare_inputs
 
     def spy(*a, **k):
         seen.append(jax.config.jax_default_matmul_precision)
         return inputs(*a, **k)
 
-    monkeypatch.setattr(planning, "_inputs", spy)
+    monkeypatch.setattr(planner, "prepare_inputs", spy)
     spec = make_object("drill").spec
     T = pose_from_nominal(spec, (0.0, 0.0, 40.0))
-    R_EN = T[:3, :3].T @ spec.T_world_obj_nominal[:3, :3]
-    planning.plan_reorientation_reference(arm, spec, T, R_EN, jax.random.key(0), q_start=PANDA_HOME)
+    planning.plan_reorientation_reference(arm, spec, T, jax.random.key(0), q_start=PANDA_HOME)
     assert seen == ["highest"]

@@ -34,11 +34,9 @@ from __future__ import annotations
 
 import dataclasses
 import enum
-import json
 import math
 import os
 from collections.abc import Iterable, Iterator, Sequence
-from functools import partial
 from typing import Any
 
 import jax
@@ -46,11 +44,12 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from jaxreorient import planning
-from jaxreorient.algorithm1 import SearchConfig, num_levels, reorientation_delta
-from jaxreorient.geometry import project_orthonormal_np
+from jaxreorient.algorithm1 import SearchConfig, num_levels
+from jaxreorient.geometry import check_rigid, project_orthonormal_np
 from jaxreorient.kinematics import Arm
 from jaxreorient.planning import PlanFailure, PlannerConfig, failure_names
+from jaxreorient.planning.cascade import run_cascade
+from jaxreorient.planning.inputs import prepare_inputs
 from jaxreorient.evaluation.error_model import ErrorModel
 from jaxreorient.spec import ObjectSpec
 
@@ -325,15 +324,6 @@ def _lowest_z(T_world_obj: np.ndarray, corners_obj: np.ndarray) -> np.ndarray:
     return np.min(np.einsum("pj,cj->pc", T_world_obj[:, 2, :3], corners_obj), axis=1) + T_world_obj[:, 2, 3]
 
 
-@partial(jax.jit, static_argnames=("place",))
-def _select(T_world_obj_table, angle_table, T_world_obj0, found, level, axis, place):
-    """The chosen candidate's predicted outcome (P, 4, 4) and angle (P,) out of the full tables."""
-    lv, ax = jnp.maximum(level, 0), jnp.maximum(axis, 0)
-    T_sel = jax.vmap(lambda t, l, a: t[l, a, place])(T_world_obj_table, lv, ax)
-    angle = jax.vmap(lambda t, l, a: t[l, a])(angle_table, lv, ax)
-    return jnp.where(found[:, None, None], T_sel, T_world_obj0), jnp.where(found, angle, 0.0)
-
-
 def _first_failures(table: np.ndarray, found: np.ndarray, level: np.ndarray, axis: np.ndarray,
                     axis_order: tuple[int, ...]) -> np.ndarray:
     """(P, L, 3) flags -> (P,) OR of the candidates the sequential loop tried before its choice."""
@@ -361,10 +351,7 @@ class _Evaluator:
         T = np.asarray(T_world_obj, np.float64)
         if T.ndim != 3 or T.shape[1:] != (4, 4) or T.shape[0] < 1:
             raise ValueError(f"T_world_obj must have shape (P, 4, 4) with P >= 1, got {T.shape}")
-        bad = np.flatnonzero(~np.all(np.isfinite(T), axis=(1, 2)))
-        if bad.size:
-            raise ValueError(f"T_world_obj contains NaN or inf at poses {bad[:10].tolist()}")
-        planning._check_pose(T, "T_world_obj")
+        check_rigid(T, "T_world_obj", batch=True)
         if not (isinstance(key, jax.Array) and ((jnp.issubdtype(key.dtype, jax.dtypes.prng_key) and key.shape == ())
                                                 or (key.dtype == jnp.uint32 and key.shape == (2,)))):
             raise ValueError(f"key must be one jax.random key, got {key!r}")
@@ -392,15 +379,17 @@ class _Evaluator:
         self.T_world_base, self.q_start, self.stability = T_world_base, q_start, stability
         self.R_nominal = spec.T_world_obj_nominal[:3, :3]
         self.corners_obj = spec.bbox_corners_obj()
-        self.place = planning.phase_names(config.rotation_steps).index("place")
-        self.grasps = config.grasps(spec)  # (G, 4, 4): G_f, then the alternatives around the handle
         # One device: plain (uncommitted) arrays on it, i.e. exactly the program plan_reorientation_batch
         # compiles (and shares the compilation cache with); several: the pose axis split over a mesh.
         self.devices = devices
         self.mesh = Mesh(np.array(devices), ("poses",))
         self.sharding = NamedSharding(self.mesh, PartitionSpec("poses")) if n_dev > 1 else None
         # Checks T_world_base and q_start once, before anything compiles.
-        planning._inputs(arm, spec, T[:1], np.eye(3)[None], T_world_base, q_start, config)
+        self._delta(T[:1])
+
+    def _delta(self, T_seen: np.ndarray) -> np.ndarray:
+        """(P, 3) roll, pitch, yaw from the seen poses (P, 4, 4) to the nominal, radians."""
+        return prepare_inputs(self.arm, self.spec, T_seen, None, self.T_world_base, self.q_start, self.config).A
 
     @property
     def num_chunks(self) -> int:
@@ -421,54 +410,12 @@ class _Evaluator:
             return self._plan_on_devices(T_seen, pose_ids, step, active)
 
     def _plan_on_devices(self, T_seen, pose_ids, step, active) -> dict[str, np.ndarray]:
-        R_EN = np.swapaxes(T_seen[:, :3, :3], -1, -2) @ self.R_nominal
-        config, T0, A, T_wb, q0, p = planning._inputs(self.arm, self.spec, T_seen, R_EN, self.T_world_base,
-                                                      self.q_start, self.config)
-        geom = planning.ObjectGeometry.from_spec(self.spec, T0.dtype)
+        inputs = prepare_inputs(self.arm, self.spec, T_seen, None, self.T_world_base, self.q_start, self.config)
         keys = _step_keys(self.key, jnp.int32(step), jnp.asarray(pose_ids, jnp.int32))
-        T0, A_dev, keys = self._put(T0), self._put(jnp.asarray(A)), self._put(keys)
-        out: dict[str, np.ndarray] = {}
-        for g, T_obj_grasp in enumerate(self.grasps):
-            geom_g = dataclasses.replace(geom, T_obj_grasp=jnp.asarray(T_obj_grasp, T0.dtype))
-            found, level, axis, table = planning._plan_many(self.arm, geom_g, T_wb, T0, A_dev, keys, q0, p,
-                                                            static=config._static())
-            T_final, angle = _select(table.T_world_obj, table.angle, T0, found, level, axis, place=self.place)
-            found = np.asarray(found)
-            res = {"found": found, "level": np.asarray(level, np.int32), "axis": np.asarray(axis, np.int32),
-                   "angle": np.asarray(angle, np.float64), "T_final": _rigid_np(T_final),
-                   "grasp_index": np.where(found, g, -1).astype(np.int32)}
-            if not out:
-                out = res | {"A": np.asarray(A, np.float64), "failure": np.asarray(table.failure, np.int32)}
-            else:
-                take = ~out["found"] & found
-                for k, v in res.items():
-                    out[k] = np.where(take.reshape(-1, *([1] * (v.ndim - 1))), v, out[k])
-            if np.all(out["found"] | ~active):
-                break
-        if self.config.grasp_search is not None:
-            self._search_grasps(out, T0, A, keys, active, T_wb, q0, p, geom, config)
-        return out
-
-    def _search_grasps(self, out, T0, A, keys, active, T_wb, q0, p, geom, config) -> None:
-        """The continuous grasp search (``PlannerConfig.grasp_search``, as in
-        :func:`jaxreorient.planning.plan_reorientation_batch`) for the active poses that no discrete
-        grasp serves; fills ``out`` in place. Runs on the host's default device, pose by pose chunk."""
-        todo = np.flatnonzero(active & ~out["found"])
-        if todo.size == 0:
-            return
-        T0_h, keys_h = jax.device_get(T0)[todo], jax.device_get(keys)[todo]
-        plans = planning._search_plans(self.arm, self.spec, geom, T_wb, jnp.asarray(T0_h), np.asarray(A)[todo],
-                                       jnp.asarray(keys_h), q0, p, config, len(self.grasps),
-                                       np.zeros(todo.size, bool), out["failure"][todo])
-        if not plans:
-            return
-        for k in ("found", "level", "axis", "angle", "T_final", "grasp_index"):
-            out[k] = np.array(out[k])  # writable copies (some are views of device arrays)
-        for j, plan in plans.items():
-            i = todo[j]
-            out["found"][i], out["level"][i], out["axis"][i] = True, plan.level, plan.axis
-            out["angle"][i], out["grasp_index"][i] = plan.angle, plan.grasp_index
-            out["T_final"][i] = _rigid_np(plan.T_world_obj_final[None])[0]
+        res = run_cascade(self.arm, self.spec, inputs, keys, active=active, put=self._put)
+        return {"found": res.found, "level": res.level, "axis": res.axis, "angle": np.asarray(res.angle, np.float64),
+                "T_final": _rigid_np(res.T_world_obj_final), "grasp_index": res.grasp_index,
+                "A": np.asarray(res.A, np.float64), "failure": np.asarray(res.table_gf.failure, np.int32)}
 
     def _observe(self, T_true: np.ndarray, pose_ids: np.ndarray, step: int) -> np.ndarray:
         if self.error_model is None:
@@ -504,17 +451,16 @@ class _Evaluator:
         A0 = None
         for step in range(self.max_steps + 1):
             T_seen = self._observe(T_true, pose_ids, step)
-            if step == 0:
-                R_EN = np.swapaxes(T_seen[:, :3, :3], -1, -2) @ self.R_nominal
-                dtype = self.arm.T_joint_ee.dtype
-                A0 = np.asarray(reorientation_delta(jnp.eye(3, dtype=dtype), jnp.asarray(R_EN, dtype))[1], np.float64)
             reached = active & (_geodesic_np(T_seen[:, :3, :3], self.R_nominal) < eps)
             outcome[reached] = int(Outcome.REACHED)
             active &= ~reached
             if step == self.max_steps or not active.any():
+                if step == 0:
+                    A0 = np.asarray(self._delta(T_seen), np.float64)
                 break
             out = self._plan(T_seen, pose_ids, step, active)
             if step == 0:  # the first step's plan is reported for the poses that needed one
+                A0 = out["A"]
                 first["found"] = active & out["found"]
                 for k in ("level", "axis", "grasp_index"):
                     first[k] = np.where(first["found"], out[k], -1).astype(np.int32)

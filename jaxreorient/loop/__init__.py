@@ -1,0 +1,12 @@
+"""The vision-in-the-loop episode (:mod:`.episode`), its settings (:mod:`.config`) and its policy
+beyond the paper's Algorithm 1 (:mod:`.policy`: the resting-pose snap and Case 2's support-face
+planning)."""
+
+from jaxreorient.loop.config import EpisodeConfig, Goal
+from jaxreorient.loop.episode import EpisodeResult, StepLogger, StepOutcome, StepRecord, run_episode
+from jaxreorient.loop.policy import PlanKind, goal_error, nearest_condition, plan_step, snap_to_rest, stand_turns
+
+__all__ = [
+    "EpisodeConfig", "EpisodeResult", "Goal", "PlanKind", "StepLogger", "StepOutcome", "StepRecord", "goal_error",
+    "nearest_condition", "plan_step", "run_episode", "snap_to_rest", "stand_turns",
+]

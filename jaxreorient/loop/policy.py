@@ -1,0 +1,275 @@
+"""The loop's policy beyond the paper's Algorithm 1: the resting-pose snap of an estimate and the
+support-face planning of Case 2.
+
+* The estimate is snapped onto the nearest resting pose of S (:func:`nearest_condition`,
+  :func:`snap_to_rest`): the object has settled between re-grasps, so a tilt off a resting face is
+  estimation error, not something to correct.
+* For the support-face goal (Case 2) the policy enumerates the single-axis turns that stand the
+  object on its support face (:func:`stand_turns`) and asks the planner for each; when the arm can
+  do none of them from here, it looks one re-grasp ahead for a turn about the table normal after
+  which it can (the face-down hammer, say, can be flipped only from a few headings).
+
+:func:`plan_step` picks a step's plan and says what it is for (:class:`PlanKind`). Every pose and
+goal here is in the world frame.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+
+import numpy as np
+
+from jaxreorient.geometry import check_rigid, check_rotation, exp_so3_np, geodesic_angle
+from jaxreorient.loop.config import EpisodeConfig, Goal
+from jaxreorient.planning import PlanResult, plan_reorientation
+from jaxreorient.spec import ObjectSpec, rotation_taking
+
+__all__ = ["PlanKind", "goal_error", "nearest_condition", "snap_to_rest", "stand_turns", "plan_step"]
+
+
+class PlanKind(enum.StrEnum):
+    """What a step's plan is for (``StepRecord.plan["kind"]``)."""
+
+    TOWARDS_GOAL = "towards_goal"
+    """Algorithm 1 towards the nominal."""
+    STAND = "stand"
+    """A single re-grasp that stands the object on its support face."""
+    REPOSITION = "reposition"
+    """A turn about the table normal after which a stand-up plans (look-ahead)."""
+    HEADING_FALLBACK = "heading_fallback"
+    """Algorithm 1 towards a heading of the support face, the first plan found."""
+
+
+def goal_error(R_world_obj: np.ndarray, spec: ObjectSpec, goal: str) -> float:
+    """Degrees from the goal: geodesic angle to the nominal, or tilt of the support axis (condition 0)."""
+    if goal == Goal.NOMINAL:
+        return float(np.degrees(geodesic_angle(R_world_obj, spec.T_world_obj_nominal[:3, :3])))
+    up = R_world_obj @ spec.standing_axes_obj[0]
+    return float(np.degrees(np.arccos(np.clip(up[2], -1.0, 1.0))))
+
+
+
+def nearest_condition(spec: ObjectSpec, R_world_obj: np.ndarray) -> tuple[int, float]:
+    """The condition of S whose axis points closest to the table normal, and that angle (radians).
+
+    Args:
+      R_world_obj: (3, 3) the object's orientation.
+    """
+    cos_tilt = (check_rotation(R_world_obj, "R_world_obj") @ spec.standing_axes_obj.T)[2]  # (M,)
+    m = int(np.argmax(cos_tilt))
+    return m, float(np.arccos(np.clip(cos_tilt[m], -1.0, 1.0)))
+
+
+
+def snap_to_rest(spec: ObjectSpec, T_world_obj: np.ndarray, condition: int) -> np.ndarray:
+    """(4, 4) ``T_world_obj`` turned by the smallest rotation that makes condition ``condition``'s
+    axis vertical (about the bounding-box centre), then moved along the table normal so that the
+    lowest box corner touches the table (z = 0): the resting pose nearest the given one."""
+    T = check_rigid(T_world_obj, "T_world_obj")
+    m = int(condition)
+    if not 0 <= m < len(spec.standing_names):
+        raise ValueError(f"{spec.name}: standing condition {condition!r} out of range 0..{len(spec.standing_names) - 1}")
+    R = T[:3, :3]
+    R_fix = rotation_taking(R @ spec.standing_axes_obj[m], np.array([0.0, 0.0, 1.0]))
+    R_new = R_fix @ R
+    centre_obj = 0.5 * spec.bbox_size
+    centre_world = R @ centre_obj + T[:3, 3]
+    out = np.eye(4)
+    out[:3, :3] = R_new
+    out[:3, 3] = centre_world - R_new @ centre_obj
+    out[2, 3] -= (spec.bbox_corners_obj() @ R_new.T + out[:3, 3])[:, 2].min()
+    return out
+
+
+
+_HALF_TURN = np.pi - 1e-3
+"""A half turn asked of the planner: exactly pi would leave its direction to rounding in the
+roll-pitch-yaw decomposition, so both directions are asked for explicitly, 0.06 degrees short."""
+
+
+
+def stand_turns(spec: ObjectSpec, R_world_obj: np.ndarray, tol_rad: float) -> list[tuple[int, float]]:
+    """Single-axis turns that stand the object on its support face (condition 0 of S).
+
+    A turn by theta about the object's own axis e (``R_world_obj @ Rot(e, theta)``) brings the
+    support axis a to the table normal when ``Rot(e, theta) a = w``, w the normal in the object
+    frame; it exists when a and w make the same angle with e (within ``tol_rad``). Pitch turns are
+    kept only below 90 degrees (a larger one decomposes into roll and yaw, so Algorithm 1 could not
+    be asked for it); a half turn comes in both directions (the arm may manage only one of them).
+
+    Args:
+      R_world_obj: (3, 3) the object's orientation.
+      tol_rad: how far (radians) the support axis may end from vertical.
+
+    Returns:
+      ``[(axis, angle_rad), ...]``, smallest turn first (ties: roll, pitch, yaw).
+    """
+    R = check_rotation(R_world_obj, "R_world_obj")
+    if not (np.isfinite(tol_rad) and 0 <= tol_rad < np.pi / 2):
+        raise ValueError(f"tol_rad must lie in [0, pi/2), got {tol_rad!r}")
+    a = spec.standing_axes_obj[0]
+    w = R.T @ np.array([0.0, 0.0, 1.0])
+    turns = []
+    for axis in range(3):
+        e = np.eye(3)[axis]
+        if abs(np.arccos(np.clip(e @ a, -1, 1)) - np.arccos(np.clip(e @ w, -1, 1))) > tol_rad:
+            continue
+        a_p, w_p = a - (e @ a) * e, w - (e @ w) * e
+        if np.linalg.norm(a_p) < 1e-6 or np.linalg.norm(w_p) < 1e-6:
+            continue  # the support axis lies along e: turning about e cannot change its tilt
+        theta = float(np.arctan2(e @ np.cross(a_p, w_p), a_p @ w_p))
+        if abs(theta) < 1e-6:
+            continue  # standing already
+        if np.pi - abs(theta) < np.deg2rad(3.0):
+            options = [np.copysign(_HALF_TURN, theta), -np.copysign(_HALF_TURN, theta)]
+        else:
+            options = [theta]
+        for th in options:
+            if axis == 1 and abs(th) >= np.pi / 2 - 1e-6:
+                continue
+            turns.append((axis, float(th)))
+    return sorted(turns, key=lambda t: (round(abs(t[1]), 6), t[0]))
+
+
+
+def plan_step(arm, spec, T_world_obj, R_world_obj_goal, key, config: EpisodeConfig, T_world_base,
+              q_home) -> tuple[PlanResult, PlanKind]:
+    """The step's plan and its kind, for the object at ``T_world_obj`` (4, 4) (estimated, snapped)
+    and the nominal orientation ``R_world_obj_goal`` (3, 3), both in the world frame.
+
+    Nominal goal: Algorithm 1 towards the nominal. When the object is off its support face and that
+    plan does not stand it on the face (or there is none), the support-face search runs instead:
+    stand it up at any heading first (the paper: bring it to its stable standing pose in one step),
+    later steps turn it to the nominal about the table normal; a turn towards the nominal while it
+    still lies off its face would only undo the search's look-ahead turns. Support-face goal: that
+    search.
+    """
+    args = (arm, spec, T_world_obj, key, config, T_world_base, q_home)
+    tol_deg = np.degrees(config.success_tol_rad)
+    if config.goal == Goal.NOMINAL:
+        result = _plan_towards(arm, spec, T_world_obj, R_world_obj_goal, key, config, T_world_base, q_home, (0.0,))
+        off_face = goal_error(T_world_obj[:3, :3], spec, Goal.SUPPORT_FACE) >= tol_deg
+        if not off_face or (result.plan is not None and goal_error(
+                result.plan.T_world_obj_final[:3, :3], spec, Goal.SUPPORT_FACE) < tol_deg):
+            return result, PlanKind.TOWARDS_GOAL
+        fallback, kind = _plan_support_face(*args, R_world_obj_goal=R_world_obj_goal,
+                                            headings_deg=config.support_face_yaws_deg[1:])
+        if fallback.plan is not None and kind != PlanKind.HEADING_FALLBACK:
+            return fallback, kind
+        return (result, PlanKind.TOWARDS_GOAL) if result.plan is not None else (fallback, kind)
+    return _plan_support_face(*args, R_world_obj_goal=R_world_obj_goal, headings_deg=config.support_face_yaws_deg)
+
+
+
+def _plan_support_face(arm, spec, T_world_obj, key, config: EpisodeConfig, T_world_base, q_home, *,
+                       R_world_obj_goal, headings_deg) -> tuple[PlanResult, PlanKind]:
+    """Stand the object on its support face: (1) a single re-grasp that does it; else (2) a turn
+    about the table normal after which one does (look-ahead); else (3) Algorithm 1 towards each
+    heading of the support face, the first plan found (the object moves, and the next image may
+    show a way)."""
+    tol = config.success_tol_rad
+    stand = _plan_stand(arm, spec, T_world_obj, key, config, T_world_base, q_home)
+    if stand is not None:
+        return stand, PlanKind.STAND
+    if config.reposition_step_deg > 0:
+        turn = _plan_reposition(arm, spec, T_world_obj, key, config, T_world_base, q_home)
+        if turn is not None:
+            return turn, PlanKind.REPOSITION
+    result = _plan_towards(arm, spec, T_world_obj, R_world_obj_goal, key,
+                           dataclasses.replace(config, goal=Goal.SUPPORT_FACE), T_world_base, q_home, headings_deg)
+    if result.plan is not None and goal_error(result.plan.T_world_obj_final[:3, :3], spec,
+                                               Goal.SUPPORT_FACE) < np.degrees(tol):
+        return result, PlanKind.STAND
+    if result.plan is None:
+        ahead = ", nor after a turn about the table normal" if config.reposition_step_deg > 0 else ""
+        result = dataclasses.replace(result, reason=f"no re-grasp stands the object on its support face (directly{ahead}), "
+                                                    f"and Algorithm 1 towards its headings finds none: {result.reason}")
+    return result, PlanKind.HEADING_FALLBACK
+
+
+
+def _plan_turn(arm, spec, T_world_obj, axis: int, angle: float, key, config: EpisodeConfig, T_world_base,
+               q_home) -> PlanResult:
+    """Algorithm 1 asked for exactly one turn, by ``angle`` (radians) about object axis ``axis``, with
+    every grasp of the planner and no halving (its eps is set between the angle and its half; the
+    static level count is kept, so nothing recompiles)."""
+    planner = config.planner
+    search = dataclasses.replace(planner.search, eps_rad=0.5 * (1.0 + planner.search.halving) * abs(angle))
+    planner = dataclasses.replace(planner, search=search, static_levels=planner.levels)
+    R_goal = T_world_obj[:3, :3] @ exp_so3_np(angle * np.eye(3)[axis])
+    return plan_reorientation(arm, spec, T_world_obj, key, planner, R_world_obj_goal=R_goal,
+                              T_world_base=T_world_base, q_start=q_home)
+
+
+
+def _plan_stand(arm, spec, T_world_obj, key, config: EpisodeConfig, T_world_base, q_home) -> PlanResult | None:
+    """The first executable single re-grasp (smallest turn first) that ends on the support face, or None."""
+    tol = config.success_tol_rad
+    for axis, angle in stand_turns(spec, T_world_obj[:3, :3], tol):
+        result = _plan_turn(arm, spec, T_world_obj, axis, angle, key, config, T_world_base, q_home)
+        if result.plan is not None and goal_error(result.plan.T_world_obj_final[:3, :3], spec,
+                                                   Goal.SUPPORT_FACE) < np.degrees(tol):
+            return result
+    return None
+
+
+
+def _plan_reposition(arm, spec, T_world_obj, key, config: EpisodeConfig, T_world_base, q_home) -> PlanResult | None:
+    """Look-ahead of two re-grasps: a turn about the table normal, then one that stands the object up.
+
+    The table normal must be an object axis (true of a snapped resting pose of a box-aligned S);
+    turns are tried smallest first, each with the planner's own predicted outcome checked for a
+    stand. When one works, the next larger turn in the same direction is preferred if it works too,
+    so that the object lands inside the region of headings that allow the stand rather than on its
+    edge (execution and the next estimate are a few degrees off)."""
+    R = T_world_obj[:3, :3]
+    axis = int(np.argmax(np.abs(R[2])))  # object axis along the table normal
+    if abs(R[2, axis]) < np.cos(np.deg2rad(1.0)):
+        return None
+    sign = float(np.sign(R[2, axis]))  # turning about world z by d is turning about that axis by sign * d
+    step = np.deg2rad(config.reposition_step_deg)
+    n = int(np.floor(np.pi / step + 1e-9))
+    turns = [s * k * step for k in range(1, n + 1) for s in (1.0, -1.0)]
+    turns = [d for d in turns if abs(d) < np.pi - 1e-9] + ([_HALF_TURN, -_HALF_TURN] if n * step >= np.pi - 1e-9 else [])
+    if axis == 1:  # pitch: beyond 90 degrees Algorithm 1 cannot be asked for it
+        turns = [d for d in turns if abs(d) < np.pi / 2 - 1e-6]
+    memo: dict[float, PlanResult | None] = {}
+
+    def works(d: float) -> PlanResult | None:
+        if d not in memo:
+            res = _plan_turn(arm, spec, T_world_obj, axis, sign * d, key, config, T_world_base, q_home)
+            ok = res.plan is not None and _plan_stand(arm, spec, res.plan.T_world_obj_final, key, config,
+                                                      T_world_base, q_home) is not None
+            memo[d] = res if ok else None
+        return memo[d]
+
+    for d in turns:
+        if works(d) is None:
+            continue
+        deeper = d + np.copysign(step, d)
+        if abs(deeper) < np.pi - 1e-9 and (axis != 1 or abs(deeper) < np.pi / 2 - 1e-6) and works(deeper) is not None:
+            return memo[deeper]
+        return memo[d]
+    return None
+
+
+
+def _plan_towards(arm, spec, T_world_obj, R_world_obj_goal, key, config: EpisodeConfig, T_world_base, q_home,
+                  yaws_deg):
+    """Run Algorithm 1 towards the nominal turned by each yaw; for the support-face goal, return the first
+    plan that stands the object on its support face, else the first plan found (else the first result)."""
+    first = None
+    for yaw in yaws_deg:
+        c, s = np.cos(np.deg2rad(yaw)), np.sin(np.deg2rad(yaw))
+        Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        result = plan_reorientation(arm, spec, T_world_obj, key, config.planner,
+                                    R_world_obj_goal=Rz @ R_world_obj_goal,  # the goal turned about the table normal
+                                    T_world_base=T_world_base, q_start=q_home)
+        if first is None or (first.plan is None and result.plan is not None):
+            first = result
+        if result.plan is not None and config.goal == Goal.SUPPORT_FACE:
+            if goal_error(result.plan.T_world_obj_final[:3, :3], spec, config.goal) < np.degrees(config.success_tol_rad):
+                return result
+    return first
+

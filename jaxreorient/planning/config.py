@@ -1,0 +1,252 @@
+"""Settings of the planner: Generate and Evaluate (:class:`PlannerConfig`), the continuous grasp
+search (:class:`GraspSearchConfig`) and the failure flags of a candidate (:class:`PlanFailure`)."""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+from typing import Any
+
+import numpy as np
+
+from jaxreorient.algorithm1 import SearchConfig, num_levels
+from jaxreorient.kinematics import IKConfig
+from jaxreorient.spec import ObjectSpec
+
+__all__ = ["PlanFailure", "failure_names", "GraspSearchConfig", "object_offset_range", "PlannerConfig"]
+
+
+class PlanFailure(enum.IntFlag):
+    """Why a candidate plan is infeasible (bit flags; 0 means feasible)."""
+
+    NONE = 0
+    SKIPPED = 1
+    """Not a candidate of the loop: the level is never reached or the axis is already within eps."""
+    IK_FAILED = 2
+    """Some waypoint has no IK solution within tolerance (unreachable, or outside the joint limits)."""
+    JOINT_JUMP = 4
+    """A joint moves more than ``max_joint_step`` between waypoints (a configuration flip)."""
+    ARM_BELOW_TABLE = 8
+    """A joint of the arm goes below the table top."""
+    LIFT_OUT_OF_RANGE = 16
+    """Turning the object clear of the table needs a lift above ``max_lift``."""
+    NOT_STANDING = 32
+    """Evaluate: the final orientation meets no condition of S."""
+    UNSTABLE = 64
+    """Physics: the placement did not end standing as predicted often enough."""
+    NOT_EVALUATED = 128
+    """The lazy search chose an earlier candidate, so (as in the sequential loop) it never solved
+    this one's IK; its analytic checks passed."""
+
+
+
+def failure_names(code: int) -> list[str]:
+    """The names of the failure flags set in ``code`` (empty when feasible)."""
+    return [f.name.lower() for f in PlanFailure if f.value and (int(code) & f.value)]
+
+
+
+@dataclasses.dataclass(frozen=True)
+class GraspSearchConfig:
+    """Settings of the continuous grasp search. Counts are static (they size the compiled program);
+    ranges, rates, margins and weights are traced (changing them does not recompile)."""
+
+    offset_range_m: tuple[float, float] = (-0.03, 0.03)
+    """(lo, hi) offset s of the grasp along the handle axis (G_f's x) from G_f, metres. The whole
+    range must keep the handle's centre line inside the bounding box (checked per object); keep it
+    within the handle's real extent, which the bounding box may overstate."""
+    phi_range_rad: tuple[float, float] = (-float(np.pi), float(np.pi))
+    """(lo, hi) turn phi about the handle's centre line, radians; a range of 2 pi is the full circle
+    (phi wraps), a narrower one is a box (phi is clipped)."""
+    tilt_range_rad: tuple[float, float] = (-0.25, 0.25)
+    """(lo, hi) tip of the approach axis along the handle, radians; (0, 0) searches (s, phi) only."""
+    num_starts: int = 8
+    """Starting grasps per candidate re-grasp (static)."""
+    max_candidates: int = 3
+    """Candidates of Algorithm 1 (first in trial order among those that end standing in S) the grasp
+    is optimised for (static)."""
+    steps: int = 10
+    """Adam steps per start (static); each solves the candidate's path as the planner does."""
+    verify_top: int = 4
+    """Best grasps planned with the exact planner (static); at most ``num_starts * max_candidates``."""
+    learning_rate: tuple[float, float, float] = (0.01, 0.15, 0.04)
+    """Adam step sizes for (s metres, phi radians, tilt radians): about the largest move per step."""
+    beta1: float = 0.9
+    """Adam's first-moment decay."""
+    beta2: float = 0.99
+    """Adam's second-moment decay."""
+    limit_margin_rad: float = 0.1
+    """Joints closer than this to a limit are penalised, radians."""
+    jump_margin_rad: float = 0.1
+    """Joint changes between waypoints above ``max_joint_step`` minus this are penalised, radians."""
+    table_extra_m: float = 0.01
+    """Joints lower than ``table_margin_m`` plus this above the table are penalised, metres."""
+    joint_weight_m_per_rad: float = 0.05
+    """Weight of the joint penalties against the residuals, metres per radian."""
+    pose_chunk: int = 1
+    """Poses searched at once by :func:`~jaxreorient.planning.plan_reorientation_batch` (static; 1 is
+    best on a CPU and shares the single-pose compile, more pays on an accelerator)."""
+
+    def __post_init__(self) -> None:
+        for name in ("num_starts", "max_candidates", "steps", "verify_top", "pose_chunk"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                raise ValueError(f"GraspSearchConfig.{name} must be an integer >= 1, got {v!r}")
+            object.__setattr__(self, name, int(v))
+        if self.verify_top > self.num_starts * self.max_candidates:
+            raise ValueError(f"GraspSearchConfig.verify_top {self.verify_top} exceeds num_starts * max_candidates "
+                             f"= {self.num_starts * self.max_candidates}")
+        for name in ("offset_range_m", "phi_range_rad", "tilt_range_rad"):
+            r = tuple(getattr(self, name))
+            if len(r) != 2 or not all(np.isfinite(x) for x in r):
+                raise ValueError(f"GraspSearchConfig.{name} must be two finite numbers (lo, hi), got {r!r}")
+            if r[0] > r[1]:
+                raise ValueError(f"GraspSearchConfig.{name} is empty: lo {r[0]} > hi {r[1]}")
+            object.__setattr__(self, name, (float(r[0]), float(r[1])))
+        if self.phi_range_rad[1] - self.phi_range_rad[0] > 2 * np.pi + 1e-9:
+            raise ValueError(f"GraspSearchConfig.phi_range_rad spans more than 2 pi: {self.phi_range_rad!r}")
+        lr = tuple(self.learning_rate)
+        if len(lr) != 3 or not all(np.isfinite(x) and x > 0 for x in lr):
+            raise ValueError(f"GraspSearchConfig.learning_rate must be 3 positive finite step sizes, got {lr!r}")
+        object.__setattr__(self, "learning_rate", tuple(float(x) for x in lr))
+        for name in ("beta1", "beta2"):
+            v = getattr(self, name)
+            if not (0.0 <= v < 1.0):
+                raise ValueError(f"GraspSearchConfig.{name} must lie in [0, 1), got {v!r}")
+        for name in ("limit_margin_rad", "jump_margin_rad", "table_extra_m", "joint_weight_m_per_rad"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"GraspSearchConfig.{name} must be finite and >= 0, got {v!r}")
+
+    @property
+    def periodic_phi(self) -> bool:
+        """Whether phi's range is the full circle (phi then wraps instead of being clipped)."""
+        return self.phi_range_rad[1] - self.phi_range_rad[0] >= 2 * np.pi - 1e-9
+
+    def check_object(self, spec: ObjectSpec) -> None:
+        """Raise ValueError if the offset range takes the handle's centre line out of ``spec``'s box."""
+        lo, hi = object_offset_range(spec)
+        if self.offset_range_m[0] < lo - 1e-9 or self.offset_range_m[1] > hi + 1e-9:
+            raise ValueError(f"GraspSearchConfig.offset_range_m {self.offset_range_m} takes the handle's centre line out "
+                             f"of {spec.name}'s bounding box; offsets must lie in [{lo:.4f}, {hi:.4f}] m")
+
+    def traced(self) -> dict[str, Any]:
+        lo = [self.offset_range_m[0], self.phi_range_rad[0], self.tilt_range_rad[0]]
+        hi = [self.offset_range_m[1], self.phi_range_rad[1], self.tilt_range_rad[1]]
+        return {"lo": lo, "hi": hi, "lr": list(self.learning_rate), "beta1": self.beta1, "beta2": self.beta2,
+                "limit_margin": self.limit_margin_rad, "jump_margin": self.jump_margin_rad,
+                "table_extra": self.table_extra_m, "joint_weight": self.joint_weight_m_per_rad}
+
+    def static(self) -> tuple:
+        return (self.max_candidates, self.num_starts, self.steps, self.verify_top, self.periodic_phi)
+
+
+
+def object_offset_range(spec: ObjectSpec) -> tuple[float, float]:
+    """(lo, hi) offsets along G_f's x axis, metres, that keep the handle's centre line inside the box."""
+    R_g, o = spec.T_obj_grasp[:3, :3], spec.T_obj_grasp[:3, 3]
+    centre, x = o + spec.handle_depth_m * R_g[:, 1], R_g[:, 0]
+    lo, hi = -np.inf, np.inf
+    for i in range(3):
+        if abs(x[i]) > 1e-12:
+            a, b = (0.0 - centre[i]) / x[i], (spec.bbox_size[i] - centre[i]) / x[i]
+            lo, hi = max(lo, min(a, b)), min(hi, max(a, b))
+    return float(lo), float(hi)
+
+
+
+@dataclasses.dataclass(frozen=True)
+class PlannerConfig:
+    """Settings of Generate and Evaluate. Sizes are static; lengths and tolerances are traced."""
+
+    search: SearchConfig = SearchConfig()
+    """Algorithm 1's knobs (eps, halving factor, axis order)."""
+    ik: IKConfig = IKConfig(num_seeds=8, max_iters=60)
+    """IK at the first waypoint; later waypoints warm-start from the previous one."""
+    ik_path_seeds: int = 1
+    """Random seeds beside the warm start at every later waypoint (static)."""
+    rotation_steps: int = 6
+    """Sub-steps k of the rotation in the air (static)."""
+    approach_m: float = 0.10
+    """Back-off of pregrasp and retreat along the grasp's approach axis, metres."""
+    lift_min_m: float = 0.06
+    """Smallest lift above the table before rotating, metres."""
+    air_clearance_m: float = 0.03
+    """Clearance kept between the rotating bounding box and the table, metres."""
+    place_clearance_m: float = 0.002
+    """Height of the bounding box above the table at release, metres."""
+    max_lift_m: float = 0.40
+    """Largest lift the plan may use, metres."""
+    max_joint_step: float = 1.2
+    """Largest change of one joint between consecutive waypoints, radians."""
+    table_margin_m: float = 0.01
+    """Joint anchors must stay this far above the table, metres."""
+    ik_chunk: int = 3
+    """Lazy search (static): candidates whose analytic checks pass (stands in S, lift in range) are
+    IK-solved this many at a time in the loop's trial order, stopping at the first round with a
+    feasible one, so the choice is the sequential loop's. 0 solves every candidate (full table)."""
+    alternative_grasps_deg: tuple[float, ...] = (90.0, -90.0, 180.0)
+    """Beyond the paper: when no plan exists with G_f, the search is repeated with G_f turned about
+    the handle's centre line by these angles (degrees; see :meth:`ObjectSpec.grasps_around_handle`),
+    in order, and the first grasp with a plan wins. ``()`` is the paper's algorithm (G_f only)."""
+    grasp_search: GraspSearchConfig | None = None
+    """Beyond the paper: where neither G_f nor the discrete alternatives give a plan, search the
+    continuous grasps along and around the handle by gradients through the IK and accept one only
+    after the exact planner verified it (:mod:`jaxreorient.grasp_search`). None (the default): off."""
+    static_levels: int | None = None
+    """Halving levels evaluated at once (static: it sizes the compiled program). None: the fewest
+    that cover |A| <= pi for this eps and halving, which change with them; a sweep over eps and
+    halving sets one count covering every setting so that it compiles once (checked to cover)."""
+
+    def __post_init__(self) -> None:
+        for name in ("approach_m", "lift_min_m", "air_clearance_m", "place_clearance_m", "max_lift_m",
+                     "max_joint_step", "table_margin_m"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"PlannerConfig.{name} must be finite and >= 0, got {v!r}")
+        if isinstance(self.ik_chunk, bool) or int(self.ik_chunk) != self.ik_chunk or self.ik_chunk < 0:
+            raise ValueError(f"ik_chunk must be an integer >= 0, got {self.ik_chunk!r}")
+        if int(self.rotation_steps) < 1 or int(self.ik_path_seeds) < 1:
+            raise ValueError(f"rotation_steps and ik_path_seeds must be >= 1, got {self.rotation_steps}, {self.ik_path_seeds}")
+        if self.max_lift_m < self.lift_min_m:
+            raise ValueError(f"max_lift_m {self.max_lift_m} is below lift_min_m {self.lift_min_m}")
+        self.ik.validate()
+        if self.static_levels is not None:
+            needed = max(1, num_levels(np.pi, self.search.eps_rad, self.search.halving))
+            if isinstance(self.static_levels, bool) or int(self.static_levels) != self.static_levels or self.static_levels < needed:
+                raise ValueError(f"static_levels must be an integer >= {needed} (the levels eps "
+                                 f"{np.degrees(self.search.eps_rad):.3g} deg and halving {self.search.halving} "
+                                 f"need), got {self.static_levels!r}")
+        if not all(np.isfinite(a) for a in self.alternative_grasps_deg):
+            raise ValueError(f"alternative_grasps_deg must be finite, got {self.alternative_grasps_deg!r}")
+        object.__setattr__(self, "alternative_grasps_deg", tuple(float(a) for a in self.alternative_grasps_deg))
+        if self.grasp_search is not None and not isinstance(self.grasp_search, GraspSearchConfig):
+            raise ValueError(f"grasp_search must be a GraspSearchConfig or None, got {type(self.grasp_search).__name__}")
+
+    def grasps(self, spec: ObjectSpec) -> np.ndarray:
+        """(G, 4, 4) the grasp frames tried in order: G_f, then the alternatives around the handle."""
+        if not self.alternative_grasps_deg:
+            return spec.T_obj_grasp[None]
+        return np.concatenate([spec.T_obj_grasp[None], spec.grasps_around_handle(np.deg2rad(self.alternative_grasps_deg))])
+
+    @property
+    def num_waypoints(self) -> int:
+        return int(self.rotation_steps) + 5
+
+    @property
+    def levels(self) -> int:
+        """Halving levels evaluated: ``static_levels`` if set, else the most the loop can visit for |A| <= pi."""
+        if self.static_levels is not None:
+            return int(self.static_levels)
+        return max(1, num_levels(np.pi, self.search.eps_rad, self.search.halving))
+
+    def traced(self) -> dict[str, Any]:
+        return {n: float(getattr(self, n)) for n in ("approach_m", "lift_min_m", "air_clearance_m",
+                                                      "place_clearance_m", "max_lift_m", "max_joint_step",
+                                                      "table_margin_m")} | {
+            "eps": float(self.search.eps_rad), "halving": float(self.search.halving)}
+
+    def static(self) -> tuple:
+        return (self.search.axis_order, self.levels, int(self.rotation_steps), int(self.ik_path_seeds), self.ik,
+                int(self.ik_chunk))
+
