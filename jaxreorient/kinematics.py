@@ -290,7 +290,7 @@ class Arm:
         """
         config = IKConfig() if config is None else config
         if not isinstance(config, IKConfig):
-            raise TypeError(f"config must be an IKConfig, got {type(config).__name__}")
+            raise ValueError(f"config must be an IKConfig, got {type(config).__name__}")
         config.validate()
         T = jnp.asarray(T_base_target)
         if T.ndim < 2 or T.shape[-2:] != (4, 4):

@@ -1,6 +1,6 @@
 """What the algorithm knows of an object: its bounding box, grasp frame, standing set and nominal pose.
 
-The object frame (DESIGN.md) has its origin at a corner of the bounding box, x along the
+The object frame (``docs/design.md``) has its origin at a corner of the bounding box, x along the
 handle (horizontal in the nominal pose), z along the table normal in the nominal pose and
 y = z x x, so the bounding box is ``[0, sx] x [0, sy] x [0, sz]`` in the object frame.
 
@@ -17,7 +17,9 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["ObjectSpec", "FORMAT_VERSION", "check_rigid"]
+from jaxreorient.geometry import check_rigid
+
+__all__ = ["ObjectSpec", "FORMAT_VERSION"]
 
 FORMAT_VERSION = 1
 
@@ -36,23 +38,6 @@ _BOX_TRIANGLES = np.array(
     ],
     dtype=np.int64,
 )
-
-
-def check_rigid(T: np.ndarray, name: str = "T") -> np.ndarray:
-    """``T`` as a float64 (4, 4) rigid transform, or a ValueError naming ``name`` and what is wrong
-    (shape, NaN/inf, a rotation that is not orthonormal with det +1, the last row)."""
-    T = np.asarray(T, dtype=np.float64)
-    if T.shape != (4, 4):
-        raise ValueError(f"{name} must have shape (4, 4), got {T.shape}")
-    if not np.all(np.isfinite(T)):
-        raise ValueError(f"{name} contains NaN or inf: {np.array2string(T, precision=4)}")
-    R = T[:3, :3]
-    err = np.abs(R.T @ R - np.eye(3)).max()
-    if err > 1e-6 or np.linalg.det(R) <= 0:
-        raise ValueError(f"{name} rotation is not orthonormal with det +1 (error {err:.2e}): {R.tolist()}")
-    if np.abs(T[3] - [0, 0, 0, 1]).max() > 0:
-        raise ValueError(f"{name} last row must be [0, 0, 0, 1], got {T[3].tolist()}")
-    return T
 
 
 def rotation_taking(a: np.ndarray, b: np.ndarray) -> np.ndarray:

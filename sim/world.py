@@ -16,7 +16,7 @@ if sys.platform.startswith("linux"):
 import mujoco
 import numpy as np
 
-from jaxreorient.spec import check_rigid
+from jaxreorient.geometry import check_rigid
 from jaxreorient.world import Frame
 from sim import arm as arm_mod
 from sim.camera import T_world_cvcam_from_mujoco, intrinsics_from_fovy

@@ -16,6 +16,8 @@ from scipy.spatial.transform import Rotation
 from jaxreorient.loop import (
     EpisodeConfig,
     Goal,
+    StepLogger,
+    StepOutcome,
     nearest_condition,
     run_episode,
     snap_to_rest,
@@ -23,6 +25,7 @@ from jaxreorient.loop import (
 )
 from jaxreorient.perception.estimator import EstimateResult, PoseEstimator
 from jaxreorient.perception.ransac import PoseStatus
+from jaxreorient.world import Frame
 from sim import OBJECT_NAMES, CameraConfig, SimWorld, make_object
 from experiments.common import get_database
 from sim.arm import PANDA_HOME, default_arm
@@ -42,11 +45,36 @@ def arm():
     return default_arm()
 
 
+class _ListLogger:
+    """A logger of the loop's contract (:class:`jaxreorient.loop.StepLogger`) that only keeps what it gets."""
+
+    def __init__(self):
+        self.calls = []
+
+    def log_step(self, record, frame):
+        self.calls.append((record, frame, record.outcome))
+
+
 def test_episode_brings_a_yawed_drill_to_nominal(drill_db, arm):
+    logger = _ListLogger()
+    assert isinstance(logger, StepLogger)
     with SimWorld("drill", camera=CAM, seed=2) as world:
         world.reset(pose_from_nominal(world.spec, (0, 0, 75)))
-        res = run_episode(world, PoseEstimator(drill_db), arm, world.spec, EpisodeConfig(max_steps=3), q_home=PANDA_HOME)
+        res = run_episode(world, PoseEstimator(drill_db), arm, world.spec, EpisodeConfig(max_steps=3), q_home=PANDA_HOME,
+                          logger=logger)
         assert res.success, res.reason
+        # The logger contract: one log_step per step, in order, with the step's record (its outcome
+        # known) and the frame it was estimated from.
+        assert [c[0] for c in logger.calls] == res.steps
+        assert [c[2] for c in logger.calls] == [s.outcome for s in res.steps]
+        assert StepOutcome.PENDING not in [c[2] for c in logger.calls]
+        for _, frame, _ in logger.calls:
+            assert isinstance(frame, Frame) and frame.rgb.shape == (CAM.height, CAM.width, 3) and frame.K.shape == (3, 3)
+        # The A the first plan was asked for turns the estimate onto the nominal (eq. 2, by the planner).
+        first = res.steps[0]
+        R_goal = np.asarray(first.T_world_obj_est)[:3, :3] @ Rotation.from_euler(
+            "ZYX", np.deg2rad(first.A_deg[::-1])).as_matrix()
+        assert np.degrees(Rotation.from_matrix(R_goal.T @ world.spec.T_world_obj_nominal[:3, :3]).magnitude()) < 3.0
         assert res.final_goal_err_deg < 5.0
         assert res.steps[0].outcome == "executed" and res.steps[0].plan["axis"] == "yaw"
         assert res.steps[-1].outcome == "done"
@@ -87,6 +115,13 @@ def test_step_limit_is_reported(drill_db, arm):
 def test_episode_config_is_validated(kwargs, match):
     with pytest.raises(ValueError, match=match):
         EpisodeConfig(**kwargs)
+
+
+def test_goal_strings_become_the_enum_and_a_logger_without_log_step_is_refused(drill_db, arm):
+    assert EpisodeConfig(goal="support_face").goal is Goal.SUPPORT_FACE
+    with SimWorld("drill", camera=CAM) as world:
+        with pytest.raises(ValueError, match="logger must have a log_step"):
+            run_episode(world, PoseEstimator(drill_db), arm, world.spec, logger=lambda rec, frame: None)
 
 
 # ---- resting-pose snap and the support-face turns (no physics, no vision) --------------------------

@@ -6,6 +6,7 @@ from __future__ import annotations
 import jax
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from jaxreorient.algorithm1 import SearchConfig
 from jaxreorient.geometry import rpy_to_matrix
@@ -62,6 +63,27 @@ def test_upright_object_off_by_yaw_gets_a_yaw_only_plan(arm):
     d = res.to_dict()
     assert d["chosen"]["axis"] == "yaw" and d["reason"] is None
     assert all({"axis", "angle_deg", "feasible", "reason"} <= set(c) for c in d["candidates"])
+
+
+@pytest.mark.parametrize("goal_yaw_deg", [-40.0, 25.0])
+def test_a_goal_in_the_world_frame_is_planned_to(arm, goal_yaw_deg):
+    """The goal orientation is any rotation in the world: here the nominal turned about the table
+    normal. A yawed upright drill gets the yaw that lands on that goal, and the planner's A is eq. 2
+    of the world rotations (scipy's decomposition of R_world_obj^T R_goal)."""
+    spec = make_object("drill").spec
+    T, _ = _pose_from_nominal(spec, (0, 0, 60))
+    R_goal = Rotation.from_euler("z", goal_yaw_deg, degrees=True).as_matrix() @ spec.T_world_obj_nominal[:3, :3]
+    res = plan_reorientation(arm, spec, T, jax.random.key(0), R_world_obj_goal=R_goal, q_start=PANDA_HOME)
+    yaw, pitch, roll = Rotation.from_matrix(T[:3, :3].T @ R_goal).as_euler("ZYX")
+    np.testing.assert_allclose(res.A, [roll, pitch, yaw], atol=1e-6)
+    assert res.plan is not None and res.plan.axis_name == "yaw", res.reason
+    R_final = res.plan.T_world_obj_final[:3, :3]
+    assert Rotation.from_matrix(R_final.T @ R_goal).magnitude() < 1e-6
+    batch = plan_reorientation_batch(arm, spec, np.stack([T, T]), jax.random.key(0),
+                                     R_world_obj_goal=np.stack([R_goal, spec.T_world_obj_nominal[:3, :3]]),
+                                     q_start=PANDA_HOME)
+    np.testing.assert_allclose(batch["A"][0], res.A, atol=1e-9)
+    np.testing.assert_allclose(batch["A"][1], [0.0, 0.0, np.deg2rad(-60.0)], atol=1e-6)
 
 
 def test_object_out_of_reach_has_no_plan_and_says_why(arm):
