@@ -20,6 +20,11 @@ leaves a file holding every message logged before the kill. Such a file has no s
 
 Files carry a format version in a metadata record named ``jaxreorient.episode_log``; the
 user's ``metadata`` goes into one named ``episode``.
+
+:class:`EpisodeLogger` writes messages; :class:`EpisodeMcapWriter` is the logger of
+:func:`jaxreorient.loop.run_episode` (``logger=``): per step, the camera image and calibration, the
+frame transforms of camera, true and estimated object and grasp, both bounding boxes, the metrics
+and the plan. :func:`read_messages` reads a file back.
 """
 
 from __future__ import annotations
@@ -52,16 +57,16 @@ from mcap.writer import Writer as _McapWriter
 from mcap_protobuf.decoder import DecoderFactory
 from mcap_protobuf.schema import register_schema
 
-from jaxreorient.geometry import project_orthonormal_np
+from jaxreorient.geometry import check_rigid, project_orthonormal_np, quat_wxyz_from_matrix
 
 __all__ = [
     "FORMAT_VERSION",
     "EpisodeLogger",
+    "EpisodeMcapWriter",
     "LoggedMessage",
     "EpisodeMessages",
     "JsonDecoderFactory",
     "read_messages",
-    "quat_xyzw_from_matrix",
 ]
 
 FORMAT_VERSION = 1
@@ -69,8 +74,6 @@ FORMAT_VERSION = 1
 
 _FORMAT_METADATA_NAME = "jaxreorient.episode_log"
 _USER_METADATA_NAME = "episode"
-# Matrices from float32 JAX code are orthonormal to about 1e-7; anything worse is a bug upstream.
-_RIGID_ATOL = 1e-6
 _MAX_T_S = (2**63 - 1) / 1e9  # log_time is uint64, protobuf Timestamp seconds int64
 _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
 _PERMISSIVE_JSON_SCHEMA = json.dumps({"type": "object"}).encode()
@@ -109,44 +112,12 @@ def _finite_array(x: Any, shape: tuple[int, ...], what: str) -> np.ndarray:
     return a
 
 
-def _check_rigid(T: Any, what: str) -> np.ndarray:
-    """A (4, 4) rigid transform (rotation with det +1, bottom row 0 0 0 1) as float64."""
-    T = _finite_array(T, (4, 4), what)
-    if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], rtol=0.0, atol=_RIGID_ATOL):
-        raise ValueError(f"{what} is not rigid: bottom row is {T[3].tolist()}, expected [0, 0, 0, 1]")
-    R = T[:3, :3]
-    ortho_err = float(np.max(np.abs(R.T @ R - np.eye(3))))
-    if ortho_err > _RIGID_ATOL:
-        raise ValueError(f"{what} is not rigid: rotation block has |R^T R - I|_max = {ortho_err:.3g} > {_RIGID_ATOL}")
-    if np.linalg.det(R) <= 0.0:
-        raise ValueError(f"{what} is not rigid: rotation block has det {np.linalg.det(R):.3g} (a reflection)")
-    return T
-
-
-def quat_xyzw_from_matrix(R: np.ndarray) -> np.ndarray:
-    """Unit quaternion ``(x, y, z, w)`` with ``w >= 0`` of a rotation matrix ``R`` (3, 3).
-
-    ``R`` is first projected onto SO(3) (SVD) so that matrices orthonormal only to float32
-    precision give the nearest rotation; then Shepperd's method, which divides by the largest of
-    the four quaternion magnitudes and so stays accurate near 180 degrees.
-    """
-    R = project_orthonormal_np(R)
-    tr = np.trace(R)
-    k = int(np.argmax([tr, R[0, 0], R[1, 1], R[2, 2]]))
-    if k == 0:
-        s = 2.0 * math.sqrt(max(1.0 + tr, 0.0))
-        q = [(R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, s / 4]
-    elif k == 1:
-        s = 2.0 * math.sqrt(max(1.0 + R[0, 0] - R[1, 1] - R[2, 2], 0.0))
-        q = [s / 4, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s, (R[2, 1] - R[1, 2]) / s]
-    elif k == 2:
-        s = 2.0 * math.sqrt(max(1.0 - R[0, 0] + R[1, 1] - R[2, 2], 0.0))
-        q = [(R[0, 1] + R[1, 0]) / s, s / 4, (R[1, 2] + R[2, 1]) / s, (R[0, 2] - R[2, 0]) / s]
-    else:
-        s = 2.0 * math.sqrt(max(1.0 - R[0, 0] - R[1, 1] + R[2, 2], 0.0))
-        q = [(R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, s / 4, (R[1, 0] - R[0, 1]) / s]
-    q = np.asarray(q) / np.linalg.norm(q)
-    return -q if q[3] < 0 else q
+def _quat_xyzw(R: np.ndarray) -> np.ndarray:
+    """Unit quaternion ``(x, y, z, w)`` with ``w >= 0`` (Foxglove's order) of a rotation ``R`` (3, 3),
+    first projected onto SO(3) so that matrices orthonormal only to float32 precision give the
+    nearest rotation."""
+    q = quat_wxyz_from_matrix(project_orthonormal_np(R), xp=np)
+    return q[[1, 2, 3, 0]]
 
 
 def _to_jsonable(x: Any, where: str) -> Any:
@@ -183,7 +154,7 @@ def _set_vec3(v3: Any, xyz: np.ndarray) -> None:
 
 def _set_quat(q: Any, R: np.ndarray) -> None:
     # Foxglove's Quaternion fields are x, y, z, w (not MuJoCo's wxyz).
-    q.x, q.y, q.z, q.w = (float(c) for c in quat_xyzw_from_matrix(R))
+    q.x, q.y, q.z, q.w = (float(c) for c in _quat_xyzw(R))
 
 
 # --------------------------------------------------------------------------------------------
@@ -402,7 +373,7 @@ class EpisodeLogger:
             _check_name(parent, f"parent frame id of {child!r}")
             if parent == child:
                 raise ValueError(f"frame {child!r} cannot be its own parent")
-            T = _check_rigid(T, f"T_{parent}_{child}")
+            T = check_rigid(T, f"T_{parent}_{child}")
             tf = msg.transforms.add(parent_frame_id=parent, child_frame_id=child)
             tf.timestamp.FromNanoseconds(t_ns)
             _set_vec3(tf.translation, T[:3, 3])
@@ -440,7 +411,7 @@ class EpisodeLogger:
             T = np.eye(4)
             T[:3, 3] = size / 2
         else:
-            T = _check_rigid(T_frame_boxcentre, "T_frame_boxcentre")
+            T = check_rigid(T_frame_boxcentre, "T_frame_boxcentre")
         colour = _finite_array(rgba, (4,), "rgba")
         if np.any(colour < 0) or np.any(colour > 1):
             raise ValueError(f"rgba must lie in [0, 1], got {colour.tolist()}")
@@ -499,6 +470,80 @@ class EpisodeLogger:
 
     def __repr__(self) -> str:
         return f"EpisodeLogger({str(self._path)!r}, {'closed' if self._closed else 'open'})"
+
+
+# --------------------------------------------------------------------------------------------
+# the episode loop's logger
+
+
+class EpisodeMcapWriter:
+    """The logger of :func:`jaxreorient.loop.run_episode` (``logger=``): one ``.mcap`` file per episode.
+
+    Per step (:meth:`log_step`, at the record's ``t_s``): the camera image (``/camera/image``) and its
+    calibration (``/camera/calibration``, from the frame's ``K`` and image size); frame transforms
+    (``/tf``) of ``cam``, ``object_true`` and ``object_est`` in ``world`` and of ``grasp`` (the object's
+    task grasp ``spec.T_obj_grasp``) in ``object_est``; the true and estimated bounding boxes
+    (``/scene``); the step's metrics (``/metrics``, the record without pictures) and its plan (``/plan``).
+
+    Args:
+        path: file to create (overwritten if it exists; its directory must exist).
+        spec: the object's :class:`jaxreorient.spec.ObjectSpec` (its ``bbox_size`` and ``T_obj_grasp``).
+        metadata: string key/value pairs about the episode, as in :class:`EpisodeLogger`.
+        **logger_options: ``flush_every``, ``chunk_size``, ``compression`` of :class:`EpisodeLogger`.
+
+    A context manager: ``with EpisodeMcapWriter(path, spec) as writer: run_episode(..., logger=writer)``
+    finishes the file also when the episode raises.
+    """
+
+    def __init__(self, path: str | os.PathLike, spec: Any, *, metadata: dict[str, str] | None = None,
+                 **logger_options: Any):
+        self.spec = spec
+        self.logger = EpisodeLogger(path, metadata=metadata, **logger_options)
+
+    @property
+    def path(self) -> Path:
+        """The file being written."""
+        return self.logger.path
+
+    def log_step(self, record: Any, frame: Any) -> None:
+        """Log one :class:`jaxreorient.loop.StepRecord` with the :class:`jaxreorient.world.Frame` it
+        was estimated from."""
+        t = float(record.t_s)
+        log, spec = self.logger, self.spec
+        rgb = np.asarray(frame.rgb)
+        log.log_image(t, rgb, frame_id="cam")  # checks that rgb is (H, W, 3) uint8
+        log.log_camera_calibration(t, frame.K, rgb.shape[1], rgb.shape[0], frame_id="cam")
+        tf = {"cam": ("world", frame.T_world_cam)}
+        if record.T_world_obj_true is not None:
+            tf["object_true"] = ("world", record.T_world_obj_true)
+        if record.T_world_obj_est is not None:
+            tf["object_est"] = ("world", record.T_world_obj_est)
+            tf["grasp"] = ("object_est", spec.T_obj_grasp)
+        log.log_transforms(t, tf)
+        if record.T_world_obj_true is not None:
+            log.log_box(t, "bbox_true", "object_true", spec.bbox_size, rgba=(0.2, 0.9, 0.2, 0.35))
+        if record.T_world_obj_est is not None:
+            log.log_box(t, "bbox_est", "object_est", spec.bbox_size, rgba=(1.0, 0.9, 0.0, 0.35))
+        execution = record.execution
+        metrics = {k: v for k, v in record.to_dict().items() if k not in ("execution", "plan")}
+        metrics["execution"] = None if execution is None else {
+            k: v for k, v in execution.items() if k not in ("snapshots", "pictures")}
+        log.log_json(t, "/metrics", metrics)
+        if record.plan is not None:
+            log.log_json(t, "/plan", record.plan)
+
+    def close(self) -> None:
+        """Finish the file (see :meth:`EpisodeLogger.close`). Idempotent."""
+        self.logger.close()
+
+    def __enter__(self) -> EpisodeMcapWriter:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"EpisodeMcapWriter({str(self.path)!r}, {'closed' if self.logger.closed else 'open'})"
 
 
 # --------------------------------------------------------------------------------------------

@@ -90,7 +90,7 @@ def main() -> None:
 
     if not args.skip_frames:
         from jaxreorient.perception.estimator import EstimatorConfig, PoseEstimator
-        from sim.experiments import get_database
+        from experiments.common import get_database
         from sim.scene import CameraConfig
         from sim.world import SimWorld
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import re
 import signal
 import subprocess
 import sys
@@ -20,7 +21,7 @@ from mcap_protobuf.decoder import DecoderFactory
 from scipy.spatial.transform import Rotation
 
 from jaxreorient import logging_mcap
-from jaxreorient.logging_mcap import EpisodeLogger, JsonDecoderFactory, quat_xyzw_from_matrix, read_messages
+from jaxreorient.logging_mcap import EpisodeLogger, EpisodeMcapWriter, JsonDecoderFactory, read_messages
 
 K = np.array([[120.0, 0.0, 31.5], [0.0, 118.0, 23.5], [0.0, 0.0, 1.0]])
 
@@ -204,12 +205,16 @@ def test_transforms_round_trip_against_scipy(tmp_path):
         np.testing.assert_array_equal([tf.translation.x, tf.translation.y, tf.translation.z], T[:3, 3])
 
 
-def test_nearly_orthonormal_rotation_maps_to_nearest_rotation():
+def test_nearly_orthonormal_rotation_maps_to_nearest_rotation(tmp_path):
     R = Rotation.from_euler("ZYX", [0.3, -1.2, 2.0]).as_matrix()
     noisy = R + 3e-7 * np.random.default_rng(1).standard_normal((3, 3))  # float32-level error
-    q = quat_xyzw_from_matrix(noisy)
+    with EpisodeLogger(tmp_path / "noisy.mcap") as log:
+        log.log_transforms(0.0, {"obj": ("world", _T(noisy, [0.0, 0.0, 0.0]))})
+    (msg,) = read_messages(tmp_path / "noisy.mcap")
+    rot = msg.message.transforms[0].rotation
+    q = np.array([rot.x, rot.y, rot.z, rot.w])
     np.testing.assert_allclose(Rotation.from_quat(q).as_matrix(), R, atol=1e-6)
-    assert abs(np.linalg.norm(q) - 1) < 1e-12
+    assert abs(np.linalg.norm(q) - 1) < 1e-12 and q[3] >= 0.0
 
 
 def test_camera_calibration(tmp_path):
@@ -436,9 +441,9 @@ _BAD_CALLS = {
     "t_string": (lambda log: log.log_json("1.0", "/m", {}), "real scalar"),
     "t_array": (lambda log: log.log_json(np.zeros(2), "/m", {}), "real scalar"),
     "tf_reflection": (lambda log: log.log_transforms(0.0, {"a": ("w", _reflection())}), "det"),
-    "tf_scaled": (lambda log: log.log_transforms(0.0, {"a": ("w", _scaled())}), "not rigid"),
-    "tf_bottom_row": (lambda log: log.log_transforms(0.0, {"a": ("w", _bottom_row())}), "bottom row"),
-    "tf_nan": (lambda log: log.log_transforms(0.0, {"a": ("w", _nan_translation())}), "finite"),
+    "tf_scaled": (lambda log: log.log_transforms(0.0, {"a": ("w", _scaled())}), "T_w_a[:3, :3] is not a rotation"),
+    "tf_bottom_row": (lambda log: log.log_transforms(0.0, {"a": ("w", _bottom_row())}), "T_w_a is not rigid"),
+    "tf_nan": (lambda log: log.log_transforms(0.0, {"a": ("w", _nan_translation())}), "T_w_a contains NaN"),
     "tf_shape": (lambda log: log.log_transforms(0.0, {"a": ("w", np.eye(4)[:3])}), "shape"),
     "tf_self_parent": (lambda log: log.log_transforms(0.0, {"a": ("a", np.eye(4))}), "own parent"),
     "tf_empty": (lambda log: log.log_transforms(0.0, {}), "non-empty"),
@@ -446,7 +451,8 @@ _BAD_CALLS = {
     "tf_empty_frame": (lambda log: log.log_transforms(0.0, {"a": ("", np.eye(4))}), "non-empty string"),
     "box_size": (lambda log: log.log_box(0.0, "b", "obj", np.array([0.1, -0.1, 0.1])), "positive"),
     "box_nan": (lambda log: log.log_box(0.0, "b", "obj", np.array([0.1, np.nan, 0.1])), "finite"),
-    "box_pose": (lambda log: log.log_box(0.0, "b", "obj", np.ones(3), T_frame_boxcentre=_scaled()), "not rigid"),
+    "box_pose": (lambda log: log.log_box(0.0, "b", "obj", np.ones(3), T_frame_boxcentre=_scaled()),
+                 "T_frame_boxcentre[:3, :3] is not a rotation"),
     "box_rgba": (lambda log: log.log_box(0.0, "b", "obj", np.ones(3), rgba=(1, 1, 1, 2)), "rgba"),
     "calib_K": (lambda log: log.log_camera_calibration(0.0, np.eye(3) * 2, 64, 48), "fx, fy > 0"),
     "calib_width": (lambda log: log.log_camera_calibration(0.0, K, 0, 48), "width"),
@@ -469,7 +475,7 @@ def test_bad_input_raises_and_writes_nothing(tmp_path, name):
     with EpisodeLogger(path) as log:
         log.log_transforms(0.0, {"obj": ("world", np.eye(4))})
         log.log_json(0.0, "/m", {"ok": 1})
-        with pytest.raises(ValueError, match=match.replace("(", r"\(").replace(")", r"\)")):
+        with pytest.raises(ValueError, match=re.escape(match)):
             call(log)
     assert [m.topic for m in read_messages(path)] == ["/tf", "/m"]
 
@@ -511,3 +517,83 @@ def test_write_after_close_and_close_on_exception(tmp_path):
             call()
     log.close()  # idempotent
     assert len(read_messages(path)) == 1
+
+
+# ---------------------------------------------------------------------------------------------
+# the episode loop's logger
+
+
+def _spec():
+    from jaxreorient.spec import ObjectSpec
+
+    return ObjectSpec(name="box", bbox_size=np.array([0.2, 0.1, 0.05]), T_obj_grasp=_T(np.eye(3), [0.1, 0.0, 0.05]),
+                      standing_axes_obj=np.array([[0.0, 0.0, 1.0]]), standing_names=("upright",),
+                      T_world_obj_nominal=np.eye(4))
+
+
+def _step(step: int, t_s: float, *, found: bool, plan=None):
+    from jaxreorient.loop import StepRecord
+
+    R = Rotation.from_euler("ZYX", [0.1 * step, 0.0, 0.0]).as_matrix()
+    est = _T(R.astype(np.float32).astype(np.float64), [0.5, 0.0, 0.0]) if found else None  # float32-level
+    return StepRecord(step=step, t_s=t_s, found=found, status="ok" if found else "few_matches",
+                      T_world_obj_est=est, T_world_obj_true=_T(R, [0.5, 0.0, 0.0]),
+                      est_err_deg=0.5 if found else None, goal_err_est_deg=4.0 if found else None,
+                      goal_err_true_deg=4.2, A_deg=[0.0, 0.0, 5.7 * step] if found else None, plan=plan,
+                      outcome="executed" if plan else "not_found", reason=None if found else "few matches",
+                      timings_ms={"estimate": 12.5, "plan": float("nan")},
+                      execution={"ok": True, "pictures": {"grasp": _image()}, "snapshots": [np.eye(4)]})
+
+
+def test_episode_writer_logs_steps_of_the_loop(tmp_path):
+    from jaxreorient.world import Frame
+
+    spec = _spec()
+    T_world_cam = _T(Rotation.from_euler("x", 180, degrees=True).as_matrix(), [0.5, 0.0, 1.0])
+    frame = Frame(rgb=_image(), K=K, T_world_cam=T_world_cam, depth=np.ones((48, 64), np.float32))
+    plan = {"axis": "yaw", "angle_deg": -20.0, "level": 0, "grasp_index": 0, "kind": "single"}
+    path = tmp_path / "episode.mcap"
+    with EpisodeMcapWriter(path, spec, metadata={"object": "box"}) as writer:
+        assert writer.path == path and not hasattr(writer, "__call__")
+        writer.log_step(_step(0, 0.5, found=True, plan=plan), frame)
+        writer.log_step(_step(1, 1.25, found=False), frame)
+    assert writer.logger.closed
+    msgs = read_messages(path)
+    assert not msgs.truncated and msgs.metadata["episode"] == {"object": "box"}
+    topics = [(m.topic, m.log_time_ns) for m in msgs]
+    assert topics == [(t, 500_000_000) for t in ("/camera/image", "/camera/calibration", "/tf", "/scene", "/scene",
+                                                 "/metrics", "/plan")] + \
+                     [(t, 1_250_000_000) for t in ("/camera/image", "/camera/calibration", "/tf", "/scene", "/metrics")]
+    by_topic = {}
+    for m in msgs:
+        by_topic.setdefault(m.topic, []).append(m.message)
+    cal = by_topic["/camera/calibration"][0]
+    assert (cal.width, cal.height) == (64, 48)  # from the frame's image
+    np.testing.assert_array_equal(np.reshape(cal.K, (3, 3)), K)
+    tf0 = {tf.child_frame_id: tf for tf in by_topic["/tf"][0].transforms}
+    assert {c: tf.parent_frame_id for c, tf in tf0.items()} == {"cam": "world", "object_true": "world",
+                                                               "object_est": "world", "grasp": "object_est"}
+    g = tf0["grasp"].translation
+    assert (g.x, g.y, g.z) == (0.1, 0.0, 0.05)
+    tf1 = {tf.child_frame_id for tf in by_topic["/tf"][1].transforms}
+    assert tf1 == {"cam", "object_true"}  # nothing estimated in step 1
+    assert [e.id for u in by_topic["/scene"] for e in u.entities] == ["bbox_true", "bbox_est", "bbox_true"]
+    m0, m1 = by_topic["/metrics"]
+    assert m0["step"] == 0 and m0["found"] and m0["A_deg"] == [0.0, 0.0, 0.0] and m0["timings_ms"]["plan"] is None
+    assert m0["execution"] == {"ok": True}  # pictures and snapshots stay out of the log
+    assert "plan" not in m0 and m1["outcome"] == "not_found" and m1["T_world_obj_est"] is None
+    assert by_topic["/plan"] == [plan]
+    # The file is complete: the official indexed reader reads it too.
+    summary, _, _ = _read_with_mcap(path)
+    assert summary.statistics.message_count == 12
+
+
+def test_episode_writer_closes_on_exception_and_refuses_bad_frames(tmp_path):
+    from jaxreorient.world import Frame
+
+    path = tmp_path / "bad.mcap"
+    bad = Frame(rgb=np.zeros((48, 64), np.uint8), K=K, T_world_cam=np.eye(4))
+    with pytest.raises(ValueError, match=r"\(H, W, 3\) uint8"):
+        with EpisodeMcapWriter(path, _spec()) as writer:
+            writer.log_step(_step(0, 0.0, found=True), bad)
+    assert writer.logger.closed and not read_messages(path).truncated

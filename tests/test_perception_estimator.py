@@ -14,8 +14,8 @@ from jaxreorient.geometry import geodesic_angle
 from jaxreorient.perception.database import Database
 from jaxreorient.perception.estimator import EstimatorConfig, PoseEstimator
 from jaxreorient.perception.features import MatchConfig, OrbConfig
+from experiments.common import get_database
 from sim import OBJECT_NAMES, CameraConfig, SimWorld
-from sim.experiments import get_database
 
 CAM = CameraConfig(width=448, height=448)
 

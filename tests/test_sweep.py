@@ -2,9 +2,9 @@
 byte, without recomputing finished chunks; a folder holding another sweep is refused; the tables,
 plots and start poses are what they say.
 
-All runs go through ``sim.cli.main`` in this process (float64, one compiled program shared with
+All runs go through ``experiments.cli.main`` in this process (float64, one compiled program shared with
 test_evaluate); the stopped run stops after two chunks through ``JAXREORIENT_SWEEP_STOP_AFTER``.
-One real ``python -m sim.cli`` process checks the refusal of a folder of another sweep.
+One real ``python -m experiments.cli`` process checks the refusal of a folder of another sweep.
 """
 
 from __future__ import annotations
@@ -17,9 +17,9 @@ import sys
 import numpy as np
 import pytest
 
-from sim.cli import main
+from experiments.cli import main
+from experiments.sweep import RESULT_COLUMNS, STOP_AFTER_ENV, SUMMARY_COLUMNS, start_poses
 from sim.objects import make_object
-from sim.sweep import RESULT_COLUMNS, STOP_AFTER_ENV, SUMMARY_COLUMNS, start_poses
 
 ARGS = ["sweep", "--object", "drill", "--eps-deg", "5,10", "--halving", "0.5,0.55", "--poses", "8", "--chunk", "8",
         "--max-steps", "2", "--seed", "3"]
@@ -62,7 +62,7 @@ def test_the_command_refuses_a_folder_of_another_sweep(fresh):
     args = list(ARGS)
     args[args.index("--halving") + 1] = "0.5,0.6"
     env = dict(os.environ, JAX_ENABLE_X64="1", JAX_PLATFORMS="cpu")
-    proc = subprocess.run([sys.executable, "-m", "sim.cli", *args, "--out", str(fresh)], env=env, capture_output=True,
+    proc = subprocess.run([sys.executable, "-m", "experiments.cli", *args, "--out", str(fresh)], env=env, capture_output=True,
                           text=True, timeout=300)
     assert proc.returncode == 1
     assert "holds a sweep with other arguments (halving: [0.5, 0.55] there, [0.5, 0.6] now" in proc.stderr

@@ -1,4 +1,5 @@
-"""Shared pieces of the experiments: the arm, cached feature databases, poses set from nominal."""
+"""What the experiments share: the cached feature databases (rendered in the simulated world, built by
+the library). The arm and poses set from nominal come from :mod:`sim.arm` and :mod:`sim.objects`."""
 
 from __future__ import annotations
 
@@ -12,13 +13,11 @@ from tqdm import tqdm
 
 from jaxreorient.perception.database import BACKPROJECT_METHODS, Database, build_database
 from jaxreorient.perception.triangulate import TriangulateConfig
-from sim.arm import default_arm  # noqa: F401  (re-exported)
-from sim.objects import pose_from_nominal  # noqa: F401  (re-exported)
 from sim.scene import CameraConfig
 from sim.views import database_view_poses, render_database_views
 from sim.world import SimWorld
 
-__all__ = ["default_arm", "database_path", "get_database", "pose_from_nominal", "cache_dir"]
+__all__ = ["database_path", "get_database", "cache_dir"]
 
 
 def cache_dir() -> Path:

@@ -10,15 +10,17 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from experiments.common import get_database
+from jaxreorient.logging_mcap import EpisodeMcapWriter
 from jaxreorient.loop import EpisodeConfig, run_episode
 from jaxreorient.perception.estimator import PoseEstimator
 from jaxreorient.viz import draw_box_and_axes
-from sim.arm import PANDA_HOME
-from sim.experiments import default_arm, get_database, pose_from_nominal
+from sim.arm import PANDA_HOME, default_arm
+from sim.objects import pose_from_nominal
 from sim.scene import CameraConfig
 from sim.world import SimWorld
 
-__all__ = ["run_demo", "filmstrip", "EpisodeMcapWriter"]
+__all__ = ["run_demo", "filmstrip"]
 
 FILM_COLUMNS = (("detect", "detect"), ("grasp", "grasp"), ("rotate", "lift and rotate"), ("place", "lower"),
                 ("settled", "release"))
@@ -43,43 +45,6 @@ def filmstrip(rows: list[list[tuple[str, np.ndarray | None]]], tile: int = 256) 
             tiles.append(np.full((tile, tile, 3), 255, np.uint8))
         grid.append(np.hstack(tiles))
     return np.vstack(grid)
-
-
-class EpisodeMcapWriter:
-    """Logs each loop step to an MCAP file: image, frame transforms, boxes, plan and metrics."""
-
-    def __init__(self, path: Path, spec, K: np.ndarray, size: tuple[int, int], metadata: dict[str, str]):
-        from jaxreorient.logging_mcap import EpisodeLogger
-
-        self.log = EpisodeLogger(path, metadata=metadata)
-        self.spec = spec
-        self.K = K
-        self.size = size
-
-    def __call__(self, rec, frame) -> None:
-        t = float(rec.t_s)
-        log = self.log
-        log.log_image(t, frame.rgb, frame_id="cam")
-        log.log_camera_calibration(t, self.K, self.size[0], self.size[1], frame_id="cam")
-        tf = {"cam": ("world", frame.T_world_cam)}
-        if rec.T_world_obj_true is not None:
-            tf["object_true"] = ("world", rec.T_world_obj_true)
-        if rec.T_world_obj_est is not None:
-            tf["object_est"] = ("world", rec.T_world_obj_est)
-            tf["grasp"] = ("object_est", self.spec.T_obj_grasp)
-        log.log_transforms(t, tf)
-        if rec.T_world_obj_true is not None:
-            log.log_box(t, "bbox_true", "object_true", self.spec.bbox_size, rgba=(0.2, 0.9, 0.2, 0.35))
-        if rec.T_world_obj_est is not None:
-            log.log_box(t, "bbox_est", "object_est", self.spec.bbox_size, rgba=(1.0, 0.9, 0.0, 0.35))
-        log.log_json(t, "/metrics", {k: v for k, v in rec.to_dict().items() if k not in ("execution", "plan")}
-                     | {"execution": None if rec.execution is None else
-                        {k: v for k, v in rec.execution.items() if k not in ("snapshots", "pictures")}})
-        if rec.plan is not None:
-            log.log_json(t, "/plan", rec.plan)
-
-    def close(self) -> None:
-        self.log.close()
 
 
 def _start_pose(world: SimWorld, seed: int, rpy_deg, condition, yaw_deg) -> np.ndarray:
@@ -112,8 +77,6 @@ def run_demo(object_name: str, out: Path, size: int = 640, seed: int = 0, rpy_de
         world.settle()
         rows: list[list[tuple[str, np.ndarray | None]]] = []
         mcap_path = out / "episode.mcap"
-        writer = EpisodeMcapWriter(mcap_path, spec, world.K, (size, size),
-                                   metadata={"object": object_name, "seed": str(seed)})
         print(f"{'step':>4} {'found':>5} {'est err':>8} {'to goal':>8} {'A (roll, pitch, yaw) deg':>27} "
               f"{'plan':>16} {'est ms':>7} {'plan ms':>8}  outcome")
 
@@ -137,11 +100,9 @@ def run_demo(object_name: str, out: Path, size: int = 640, seed: int = 0, rpy_de
                     row.append((label if key != "rotate" else f"{label} ({plan})", pics[k]))
             rows.append(row)
 
-        try:
+        with EpisodeMcapWriter(mcap_path, spec, metadata={"object": object_name, "seed": str(seed)}) as writer:
             res = run_episode(world, PoseEstimator(db), arm, spec, EpisodeConfig(max_steps=max_steps),
                               q_home=PANDA_HOME, logger=writer, on_step=on_step)
-        finally:
-            writer.close()
         strip = filmstrip(rows)
         cv2.imwrite(str(out / "filmstrip.png"), cv2.cvtColor(strip, cv2.COLOR_RGB2BGR))
         (out / "episode.json").write_text(json.dumps({"object": object_name, "seed": seed, "start_T_world_obj": T0.tolist(),

@@ -14,39 +14,28 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
+from experiments.paper import PAPER_TABLE1, TABLE1_OBJECTS, TABLE1_POSITIONS_DEG
 from jaxreorient.geometry import matrix_to_rpy
 from jaxreorient.perception.database import build_databases, rebackproject_to_box
 from jaxreorient.perception.estimator import PoseEstimator
 from jaxreorient.perception.triangulate import TriangulateConfig
-from sim.experiments import pose_from_nominal
+from sim.objects import pose_from_nominal
 from sim.scene import CameraConfig
 from sim.views import database_view_poses, render_database_views
 from sim.world import SimWorld
 
-__all__ = ["POSITIONS_DEG", "PAPER_TABLE1", "METHODS", "run_table1", "object_databases"]
+__all__ = ["POSITIONS_DEG", "METHODS", "run_table1", "format_table1", "object_databases",
+           "error_model_from_table1_json"]
 
-POSITIONS_DEG = {"P1": (0.0, 0.0, 22.5), "P2": (0.0, 0.0, 50.0), "P3": (0.0, 0.0, 75.5),
-                 "P4": (30.0, 0.0, 30.0), "P5": (60.0, 0.0, 30.0)}
-TABLE1_OBJECTS = ("juice_box", "chair", "drill", "hammer", "watering_can")
+POSITIONS_DEG = TABLE1_POSITIONS_DEG
+"""The protocol's positions P1-P5: the paper's expected (roll, pitch, yaw) from nominal, degrees."""
 METHODS = ("bbox", "depth", "triangulate")
-# The paper's Table I: estimated (roll, pitch, yaw) per position, and the average absolute errors.
-PAPER_TABLE1 = {
-    "juice_box": {"est": [(3.1, 5.3, 28.7), (1.5, 2.5, 53.3), (2.2, 3.5, 72.2), (24.3, 4.6, 36.7), (69.1, 6.3, 35.1)],
-                  "p1_p3": (2.3, 3.8, 3.3), "p4_p5": (7.4, 5.5, 5.9)},
-    "chair": {"est": [(6.2, 3.2, 23.1), (3.2, 4.6, 55.7), (3.6, 5.1, 71.8), (22.6, 5.3, 38.5), (67.1, 4.7, 37.2)],
-              "p1_p3": (3.3, 3.2, 3.0), "p4_p5": (7.3, 5.0, 7.9)},
-    "drill": {"est": [(6.1, 3.3, 31.0), (3.2, 0.3, 44.5), (5.6, 0.8, 78.0), (36.5, 3.5, 33.4), (53.4, 1.8, 21.6)],
-              "p1_p3": (5.0, 1.5, 4.5), "p4_p5": (6.6, 2.7, 5.9)},
-    "hammer": {"est": [(4.3, 6.1, 31.1), (2.6, 0.8, 47.6), (4.2, 3.9, 69.2), (38.5, 6.7, 25.7), (53.2, 5.1, 22.6)],
-               "p1_p3": (3.7, 3.6, 4.8), "p4_p5": (7.7, 5.9, 5.9)},
-    "watering_can": {"est": [(7.2, 4.2, 33.6), (2.4, 5.4, 56.7), (3.5, 4.3, 81.1), (34.5, 2.3, 37.3), (66.4, 2.1, 36.4)],
-                     "p1_p3": (4.4, 4.6, 6.8), "p4_p5": (5.5, 2.2, 6.9)},
-}
 
 
 def _nanmean(a, axis=None):
@@ -198,3 +187,44 @@ def format_table1(results: dict) -> str:
                  + "; median time per frame: "
                  + ", ".join(f"{m} {results['methods'][m]['median_ms_per_frame']:.1f} ms" for m in methods))
     return "\n".join(lines)
+
+
+_TABLE1_MEAN_KEYS = ("mean_abs_err_rpy_deg_p1_p3", "mean_abs_err_rpy_deg_p4_p5")
+
+
+def error_model_from_table1_json(path: str | os.PathLike, method: str = "bbox"):
+    """An :class:`jaxreorient.ErrorModel` fitted to a Table I result, the JSON that
+    ``jaxreorient table1 --json`` writes: the per-object mean absolute (roll, pitch, yaw) errors of
+    back-projection ``method`` over P1-P3 and over P4-P5 (two rows per object), fitted by
+    :meth:`~jaxreorient.ErrorModel.from_mean_abs_errors` (``std = sqrt(pi / 2) * mean|error|`` per
+    axis, averaged over the rows). No position error.
+
+    Raises:
+      ValueError: the file cannot be read, is not JSON, is not a Table I result of ``method``, or
+        holds non-finite means (an object never found); the message names the file.
+    """
+    from jaxreorient.evaluation import ErrorModel
+
+    try:
+        with open(path) as f:
+            d = json.load(f)
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot read the Table I result ({exc.strerror or exc})") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path}: not a JSON file ({exc})") from None
+    if not isinstance(d, dict) or not isinstance(d.get("methods"), dict):
+        found = f"keys {sorted(d)}" if isinstance(d, dict) else f"a JSON {type(d).__name__}"
+        raise ValueError(f"{path}: not a Table I result of 'jaxreorient table1 --json' (expected a JSON object "
+                         f"with key 'methods', found {found})")
+    if method not in d["methods"]:
+        raise ValueError(f"{path}: the Table I result has no method {method!r} (it has {sorted(d['methods'])})")
+    try:
+        rows = d["methods"][method]["objects"]
+        means = [row[k] for row in rows.values() for k in _TABLE1_MEAN_KEYS]
+    except (KeyError, TypeError, AttributeError) as exc:
+        raise ValueError(f"{path}: not a Table I result of method {method!r} (missing or malformed {exc})") from None
+    try:
+        return ErrorModel.from_mean_abs_errors(np.asarray(means, np.float64))
+    except (ValueError, TypeError) as exc:
+        raise ValueError(f"{path}: the mean absolute errors of method {method!r} do not fit an error model "
+                         f"({exc})") from None

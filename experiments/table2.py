@@ -20,20 +20,16 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from experiments.common import get_database
+from experiments.paper import PAPER_MS_PER_STEP, PAPER_TABLE2
 from jaxreorient.loop import EpisodeConfig, Goal, run_episode
 from jaxreorient.perception.estimator import PoseEstimator
-from sim.arm import PANDA_HOME
-from sim.experiments import default_arm, get_database
+from sim.arm import PANDA_HOME, default_arm
 from sim.objects import OBJECT_NAMES
 from sim.scene import CameraConfig
 from sim.world import SimWorld
 
-__all__ = ["PAPER_TABLE2", "format_table2", "run_table2", "summarise_object"]
-
-PAPER_TABLE2 = {  # success rate in % over 10 trials (None: not run in the paper)
-    "juice_box": (60, 40), "chair": (60, 40), "clothes_stand": (None, 80), "drill": (80, 40), "hammer": (80, 40),
-    "watering_can": (80, 40), "average": (72, 46.7),
-}
+__all__ = ["format_table2", "run_table2", "summarise_object"]
 
 
 def _start(spec, case: int, rng: np.random.Generator):
@@ -49,7 +45,7 @@ def _start(spec, case: int, rng: np.random.Generator):
 def summarise_object(results) -> dict:
     """Per-object numbers of a list of :class:`jaxreorient.loop.EpisodeResult`: success rate (truth),
     the rate the loop ended "done", the counts where the two disagree, the final outcomes and how
-    many executed plans were of each kind (:data:`jaxreorient.loop.PLAN_KINDS`)."""
+    many executed plans were of each kind (:class:`jaxreorient.loop.PlanKind`)."""
     results = list(results)
     if not results:
         raise ValueError("summarise_object needs at least one episode result")
@@ -132,18 +128,22 @@ def format_table2(res: dict) -> str:
     def pct(v):
         return "n/a" if v is None else f"{100 * v:.0f}%"
 
+    def paper_pct(v):
+        return "n/a" if v is None else f"{v:g}%"
+
     for name in res["case1"]["per_object"]:
         p1, p2 = PAPER_TABLE2.get(name, (None, None))
-        lines.append(f"{name:<14} {('n/a' if p1 is None else f'{p1}%'):>12} {pct(res['case1']['per_object'][name]):>12} "
-                     f"{('n/a' if p2 is None else f'{p2}%'):>13} {pct(res['case2']['per_object'].get(name)):>12}")
-    lines.append(f"{'average':<14} {'72%':>12} {pct(res['case1']['success_rate']):>12} {'46.7%':>13} "
+        lines.append(f"{name:<14} {paper_pct(p1):>12} {pct(res['case1']['per_object'][name]):>12} "
+                     f"{paper_pct(p2):>13} {pct(res['case2']['per_object'].get(name)):>12}")
+    p1, p2 = PAPER_TABLE2["average"]
+    lines.append(f"{'average':<14} {paper_pct(p1):>12} {pct(res['case1']['success_rate']):>12} {paper_pct(p2):>13} "
                  f"{pct(res['case2']['success_rate']):>12}")
     for c in ("case1", "case2"):
         r = res[c]
         if r["mean_regrasps"] is not None:
             lines.append(f"{c}: mean re-grasps {r['mean_regrasps']:.2f}; per step (median): estimation "
                          f"{r['ms_per_step_estimation']:.1f} ms, planning {r['ms_per_step_planning'] or float('nan'):.1f} ms "
-                         f"(the paper: about 45 ms for both)")
+                         f"(the paper: about {PAPER_MS_PER_STEP:g} ms for both)")
         for name, d in r.get("per_object_detail", {}).items():
             if d["success_not_done"] or d["done_not_success"]:
                 lines.append(f"  {name}: loop said done in {100 * d['done_by_estimate']:.0f}%; at the goal but not "

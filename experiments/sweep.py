@@ -2,8 +2,8 @@
 
 For one object, ``poses`` start poses are drawn from the seed (half upright and turned about
 the table normal only, the paper's Case 1; half arbitrary rotations from nominal, uniform on
-SO(3); all resting on the table through :func:`sim.experiments.pose_from_nominal`) and every
-pose is evaluated by :func:`jaxreorient.evaluate.evaluate_poses`'s chunked, sharded evaluator
+SO(3); all resting on the table through :func:`sim.objects.pose_from_nominal`) and every
+pose is evaluated by :func:`jaxreorient.evaluation.evaluate_poses`'s chunked, sharded evaluator
 under every (eps, halving) pair. All settings share one compiled program: eps and halving are
 traced and one static level count covers them all.
 
@@ -69,7 +69,7 @@ def start_poses(spec, n: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.nda
       ``rpy_deg`` (n, 3) roll, pitch, yaw from nominal (object axes, degrees); ``upright`` (n,)
       bool, True for yaw-only starts; ``T_world_obj`` (n, 4, 4) resting on the table.
     """
-    from sim.experiments import pose_from_nominal
+    from sim.objects import pose_from_nominal
 
     rng = np.random.default_rng(seed)
     upright = rng.random(n) < 0.5
@@ -109,7 +109,7 @@ def _write_block(path: Path, arrays: dict[str, np.ndarray], meta: dict[str, Any]
 
 
 def _read_block(path: Path, meta_expected: dict[str, Any]):
-    from jaxreorient.evaluate import PoseEvaluation
+    from jaxreorient.evaluation import PoseEvaluation
 
     try:
         with np.load(path, allow_pickle=False) as z:
@@ -145,15 +145,34 @@ def _check_manifest(out: Path, manifest: dict[str, Any], write: bool) -> None:
 
 
 def _error_model(spec_text: str | None):
-    from jaxreorient.evaluate import ErrorModel
-
+    """``--error-model``: ``none``; ``paper`` (fitted to the paper's Table I,
+    :func:`experiments.paper.paper_error_model`); or a JSON file, either measured errors
+    ``{"errors_deg": [...]}`` (:meth:`jaxreorient.ErrorModel.from_json`) or the Table I result of
+    ``jaxreorient table1 --json`` (:func:`experiments.table1.error_model_from_table1_json`, bbox)."""
     if spec_text in (None, "", "none"):
         return None
     if spec_text == "paper":
-        return ErrorModel.paper_table1()
-    if not Path(spec_text).is_file():
+        from experiments.paper import paper_error_model
+
+        return paper_error_model()
+    path = Path(spec_text)
+    if not path.is_file():
         raise ValueError(f"--error-model must be 'none', 'paper' or a JSON file, got {spec_text!r}")
-    return ErrorModel.from_json(spec_text)
+    try:
+        d = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{path}: not a readable JSON file ({exc})") from None
+    if isinstance(d, dict) and "methods" in d and "errors_deg" not in d:
+        from experiments.table1 import error_model_from_table1_json
+
+        return error_model_from_table1_json(path)
+    if not isinstance(d, dict) or "errors_deg" not in d:
+        found = f"keys {sorted(d)}" if isinstance(d, dict) else f"a JSON {type(d).__name__}"
+        raise ValueError(f"{path}: --error-model expects a JSON object with 'errors_deg' (measured errors) or a "
+                         f"Table I result of 'jaxreorient table1 --json' ('methods'); found {found}")
+    from jaxreorient.evaluation import ErrorModel
+
+    return ErrorModel.from_json(path)
 
 
 def run_sweep(object_name: str, eps_deg: list[float], halving: list[float], poses: int, out: str | os.PathLike,
@@ -168,7 +187,7 @@ def run_sweep(object_name: str, eps_deg: list[float], halving: list[float], pose
     import jax
     from tqdm import tqdm
 
-    from jaxreorient.evaluate import (
+    from jaxreorient.evaluation import (
         PoseEvaluation,
         StabilityCheck,
         default_chunk_size,
@@ -177,8 +196,7 @@ def run_sweep(object_name: str, eps_deg: list[float], halving: list[float], pose
         sweep_config,
     )
     from jaxreorient.planning import PlannerConfig
-    from sim.arm import PANDA_HOME
-    from sim.experiments import default_arm
+    from sim.arm import PANDA_HOME, default_arm
     from sim.objects import OBJECT_NAMES, make_object
 
     out = Path(out)

@@ -1,12 +1,18 @@
-"""The ``jaxreorient`` command line: experiments that join the library to the simulated world."""
+"""The ``jaxreorient`` command line: experiments that join the library to the simulated world.
+
+Numbers may be negative, also in comma lists, written either way: ``--rpy-deg -30,0,0`` or
+``--rpy-deg=-30,0,0``.
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
 import os
+import re
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 __all__ = ["main", "build_parser"]
@@ -24,7 +30,7 @@ def _floats(text: str, n: int, flag: str) -> list[float]:
 
 # ---- demo -----------------------------------------------------------------------------------------
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from sim.demo import run_demo
+    from experiments.demo import run_demo
 
     rpy = _floats(args.rpy_deg, 3, "--rpy-deg") if args.rpy_deg else None
     return run_demo(object_name=args.object, out=Path(args.out), size=args.size, seed=args.seed, rpy_deg=rpy,
@@ -33,7 +39,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _cmd_build_db(args: argparse.Namespace) -> int:
-    from sim.experiments import get_database
+    from experiments.common import get_database
     from sim.scene import CameraConfig
 
     t0 = time.perf_counter()
@@ -50,11 +56,9 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     import numpy as np
 
     from jaxreorient.algorithm1 import SearchConfig
-    from jaxreorient.grasp_search import GraspSearchConfig
-    from jaxreorient.planning import PlannerConfig, plan_reorientation
-    from sim.arm import PANDA_HOME
-    from sim.experiments import default_arm, pose_from_nominal
-    from sim.objects import make_object
+    from jaxreorient.planning import GraspSearchConfig, PlannerConfig, plan_reorientation
+    from sim.arm import PANDA_HOME, default_arm
+    from sim.objects import make_object, pose_from_nominal
 
     spec = make_object(args.object).spec
     rpy = _floats(args.rpy_deg, 3, "--rpy-deg")
@@ -92,7 +96,7 @@ def _cmd_plan(args: argparse.Namespace) -> int:
 
 
 def _cmd_table1(args: argparse.Namespace) -> int:
-    from sim.table1 import format_table1, run_table1
+    from experiments.table1 import format_table1, run_table1
 
     res = run_table1(objects=args.objects.split(","), trials=args.trials, size=args.size, yaw_step_deg=args.yaw_step_deg,
                      noise_px=args.noise_px, seed=args.seed, json_out=args.json)
@@ -103,7 +107,7 @@ def _cmd_table1(args: argparse.Namespace) -> int:
 
 
 def _cmd_table2(args: argparse.Namespace) -> int:
-    from sim.table2 import format_table2, run_table2
+    from experiments.table2 import format_table2, run_table2
 
     res = run_table2(objects=args.objects.split(","), trials=args.trials, size=args.size,
                      yaw_step_deg=args.yaw_step_deg, max_steps=args.max_steps, seed=args.seed, json_out=args.json)
@@ -115,10 +119,10 @@ def _cmd_table2(args: argparse.Namespace) -> int:
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
     if args.distributed:
-        from jaxreorient.evaluate import initialize_distributed
+        from jaxreorient.evaluation import initialize_distributed
 
         initialize_distributed()
-    from sim.sweep import SweepStopped, format_summary, run_sweep
+    from experiments.sweep import SweepStopped, format_summary, run_sweep
 
     def floats(text: str, flag: str) -> list[float]:
         try:
@@ -141,13 +145,84 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---- negative numbers -----------------------------------------------------------------------------
+_FLOAT = re.compile(r"\s*[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?\s*|\s*[-+]?(inf|infinity|nan)\s*", re.IGNORECASE)
+
+
+def _looks_like_numbers(token: str) -> bool:
+    """``-30``, ``-30,0,0``, ``-1e-3,2.5``: a token starting with ``-`` that is a comma list of numbers."""
+    return token.startswith("-") and all(_FLOAT.fullmatch(part) for part in token.split(","))
+
+
+class _Parser(argparse.ArgumentParser):
+    """An ``ArgumentParser`` that attaches a negative number (list) to the flag before it.
+
+    argparse takes ``-30,0,0`` for a flag, so ``--rpy-deg -30,0,0`` fails with "expected one
+    argument". Before parsing, a token that looks like numbers (:func:`_looks_like_numbers`) right
+    after a flag of this parser (or of the sub-command named before it) that takes a value is joined
+    to it as ``--rpy-deg=-30,0,0``, which argparse reads as typed. Which flags take values is recorded
+    as they are added (public API only); everything else, unknown flags included, is left to argparse.
+    """
+
+    def __init__(self, *args, **kwargs):
+        self._known_flags: set[str] = set()  # before super().__init__, which adds -h
+        self._value_flags: set[str] = set()
+        self._commands: dict[str, _Parser] = {}
+        super().__init__(*args, **kwargs)
+
+    def add_argument(self, *args, **kwargs):
+        action = super().add_argument(*args, **kwargs)
+        self._known_flags.update(action.option_strings)
+        if action.option_strings and action.nargs != 0:
+            self._value_flags.update(action.option_strings)
+        return action
+
+    def add_command(self, sub, name: str, **kwargs) -> _Parser:
+        """``sub.add_parser(name, **kwargs)`` (``sub`` from :meth:`add_subparsers`), remembered for
+        the rewrite of its flags' values."""
+        parser = sub.add_parser(name, **kwargs)
+        self._commands[name] = parser
+        return parser
+
+    def _takes_value(self, token: str) -> bool:
+        if token in self._known_flags:
+            return token in self._value_flags
+        if self.allow_abbrev and token.startswith("--") and "=" not in token:
+            matches = [f for f in self._known_flags if f.startswith(token)]
+            return len(matches) == 1 and matches[0] in self._value_flags
+        return False
+
+    def attach_negative_numbers(self, args: Sequence[str]) -> list[str]:
+        """``args`` with every number list after a value-taking flag joined to it by ``=``."""
+        args, out, parser, i = list(args), [], self, 0
+        while i < len(args):
+            token = args[i]
+            if token == "--":
+                out += args[i:]
+                break
+            if parser is self and token in self._commands:
+                parser = self._commands[token]
+            elif parser._takes_value(token) and i + 1 < len(args) and _looks_like_numbers(args[i + 1]):
+                out.append(f"{token}={args[i + 1]}")
+                i += 2
+                continue
+            out.append(token)
+            i += 1
+        return out
+
+    def parse_known_args(self, args=None, namespace=None):
+        args = sys.argv[1:] if args is None else args
+        return super().parse_known_args(self.attach_negative_numbers(args), namespace)
+
+
 def build_parser() -> argparse.ArgumentParser:
     from sim.objects import DEFAULT_OBJECT, OBJECT_NAMES
 
-    parser = argparse.ArgumentParser(prog="jaxreorient", description=__doc__)
+    parser = _Parser(prog="jaxreorient", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
 
-    demo = sub.add_parser("demo", help="a full vision-in-the-loop reorientation of one object, with log and pictures")
+    demo = parser.add_command(sub, "demo",
+                              help="a full vision-in-the-loop reorientation of one object, with log and pictures")
     demo.add_argument("--object", default=DEFAULT_OBJECT, choices=OBJECT_NAMES)
     demo.add_argument("--out", default="out/demo", help="output folder")
     demo.add_argument("--size", type=int, default=640, help="camera image size in pixels (square)")
@@ -159,7 +234,8 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--max-steps", type=int, default=6, help="re-grasps before giving up")
     demo.set_defaults(func=_cmd_demo)
 
-    db = sub.add_parser("build-db", help="render the object's training views and build its feature database")
+    db = parser.add_command(sub, "build-db",
+                            help="render the object's training views and build its feature database")
     db.add_argument("object", choices=OBJECT_NAMES)
     db.add_argument("--out", required=True, help="database file (.npz)")
     db.add_argument("--size", type=int, default=1024, help="image size in pixels (square)")
@@ -170,7 +246,7 @@ def build_parser() -> argparse.ArgumentParser:
     db.add_argument("--features", type=int, default=1000, help="ORB features per image")
     db.set_defaults(func=_cmd_build_db)
 
-    t1 = sub.add_parser("table1", help="the paper's Table I (pose estimation error) in simulation")
+    t1 = parser.add_command(sub, "table1", help="the paper's Table I (pose estimation error) in simulation")
     t1.add_argument("--objects", default="juice_box,chair,drill,hammer,watering_can",
                     help="comma-separated objects (the paper: all but the clothes stand)")
     t1.add_argument("--trials", type=int, default=5, help="trials per position, each with new sensor noise")
@@ -181,7 +257,7 @@ def build_parser() -> argparse.ArgumentParser:
     t1.add_argument("--json", default=None, help="write the results as JSON here")
     t1.set_defaults(func=_cmd_table1)
 
-    t2 = sub.add_parser("table2", help="the paper's Table II (reorientation success) in simulation")
+    t2 = parser.add_command(sub, "table2", help="the paper's Table II (reorientation success) in simulation")
     t2.add_argument("--objects", default=",".join(OBJECT_NAMES), help="comma-separated objects")
     t2.add_argument("--trials", type=int, default=50, help="episodes per object and case")
     t2.add_argument("--size", type=int, default=640, help="camera image size in pixels (square)")
@@ -191,7 +267,8 @@ def build_parser() -> argparse.ArgumentParser:
     t2.add_argument("--json", default=None, help="write the results as JSON here")
     t2.set_defaults(func=_cmd_table2)
 
-    plan = sub.add_parser("plan", help="what the robot would do for the object lying at a rotation from nominal")
+    plan = parser.add_command(sub, "plan",
+                              help="what the robot would do for the object lying at a rotation from nominal")
     plan.add_argument("object", choices=OBJECT_NAMES)
     plan.add_argument("--rpy-deg", required=True, help="roll,pitch,yaw from nominal, degrees (object axes)")
     plan.add_argument("--eps-deg", type=float, default=5.0, help="Algorithm 1's epsilon, degrees")
@@ -202,7 +279,8 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--json", default=None, help="write the result as JSON here")
     plan.set_defaults(func=_cmd_plan)
 
-    sw = sub.add_parser("sweep", help="Algorithm 1 over many start poses for every epsilon and halving factor")
+    sw = parser.add_command(sub, "sweep",
+                            help="Algorithm 1 over many start poses for every epsilon and halving factor")
     sw.add_argument("--object", default=DEFAULT_OBJECT, choices=OBJECT_NAMES)
     sw.add_argument("--eps-deg", default="1,2.5,5,10", help="comma-separated epsilons, degrees")
     sw.add_argument("--halving", default="0.5,0.6,0.75", help="comma-separated halving factors in (0, 1)")
@@ -213,7 +291,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="poses per compiled call, a multiple of the device count (default: 1 per CPU device, 64 per GPU)")
     sw.add_argument("--max-steps", type=int, default=6, help="re-grasps per pose before giving up")
     sw.add_argument("--error-model", default="none",
-                    help="pose-estimation error the planner sees: none, paper (Table I) or a JSON file")
+                    help="pose-estimation error the planner sees: none, paper (the paper's Table I) or a JSON "
+                         "file: measured errors {\"errors_deg\": [...]} or the output of 'jaxreorient table1 --json'")
     sw.add_argument("--stability", action="store_true", help="also score each first placement by physics")
     sw.add_argument("--distributed", action="store_true",
                     help="jax.distributed across hosts (JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, JAX_PROCESS_ID)")
