@@ -63,14 +63,13 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     spec = make_object(args.object).spec
     rpy = _floats(args.rpy_deg, 3, "--rpy-deg")
     T_world_obj = pose_from_nominal(spec, rpy)
-    R_EN = T_world_obj[:3, :3].T @ spec.T_world_obj_nominal[:3, :3]
     if not args.eps_deg > 0:
         raise SystemExit(f"jaxreorient: --eps-deg must be positive, got {args.eps_deg}")
     if not 0 < args.halving < 1:
         raise SystemExit(f"jaxreorient: --halving must lie in (0, 1), got {args.halving}")
     cfg = PlannerConfig(search=SearchConfig(eps_rad=float(np.deg2rad(args.eps_deg)), halving=args.halving),
                         grasp_search=GraspSearchConfig() if args.grasp_search else None)
-    res = plan_reorientation(default_arm(), spec, T_world_obj, R_EN, jax.random.key(args.seed), cfg, q_start=PANDA_HOME)
+    res = plan_reorientation(default_arm(), spec, T_world_obj, jax.random.key(args.seed), cfg, q_start=PANDA_HOME)
     d = {"object": args.object, "rpy_deg": rpy, **res.to_dict()}
     if d["chosen"] is not None:
         d["chosen"].pop("q_waypoints")

@@ -1,6 +1,6 @@
 """The paper's six objects, built from MuJoCo primitives in their object frames.
 
-Each object's body frame *is* its object frame (DESIGN.md): origin at the bounding-box corner,
+Each object's body frame *is* its object frame (`docs/design.md`): origin at the bounding-box corner,
 x along the handle (horizontal in the nominal pose), z up in the nominal pose. Geoms are placed
 so that the bounding box is exactly ``[0, sx] x [0, sy] x [0, sz]`` and every resting pose listed
 in the standing set ``S`` rests on a face of that box (so the analytic resting pose of

@@ -75,7 +75,7 @@ ACCELERATOR_CHUNK_PER_DEVICE = 64
 def default_chunk_size(devices: Sequence[jax.Device] | None = None) -> int:
     """Poses per compiled call when none is given: 64 per accelerator; on CPUs one per device,
     because the planner's ``while_loop``s run, under ``vmap``, until the chunk's slowest pose is
-    done (a chunk of 8 costs about 8 times its worst pose there; see docs/benchmarks.md)."""
+    done, and a CPU runs the lanes one after the other (measured in ``docs/benchmarks.md``)."""
     devices = list(jax.local_devices() if devices is None else devices)
     per_device = 1 if devices[0].platform == "cpu" else ACCELERATOR_CHUNK_PER_DEVICE
     return per_device * len(devices)
