@@ -7,6 +7,7 @@ Numbers may be negative, also in comma lists, written either way: ``--rpy-deg -3
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import os
 import re
@@ -296,7 +297,15 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--distributed", action="store_true",
                     help="jax.distributed across hosts (JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, JAX_PROCESS_ID)")
     sw.set_defaults(func=_cmd_sweep)
+
+    for name in COMMAND_MODULES:
+        importlib.import_module(name).add_command(parser, sub)
     return parser
+
+
+COMMAND_MODULES: tuple[str, ...] = ()
+"""Modules that each add their own sub-command: ``add_command(parser, sub)`` builds it with
+``parser.add_command(sub, NAME, ...)`` (so negative numbers work there too) and sets ``func``."""
 
 
 def main(argv: list[str] | None = None) -> int:
