@@ -17,10 +17,11 @@ MATMUL_PRECISION = "highest"
 def full_precision(fn: F) -> F:
     """Run ``fn`` (a public entry point) under ``jax.default_matmul_precision("highest")``.
 
-    On GPUs XLA otherwise computes float32 matmuls in TF32 (about 1e-3 relative error: millimetres
-    of forward-kinematics error, rotations that drift off SO(3), poses that fail the planner's own
-    checks); on CPUs it changes nothing. The precision is part of JAX's trace context, so programs
-    compiled under it are cached apart from any the caller compiles at another precision.
+    On GPUs XLA otherwise computes float32 matmuls in TF32 (a 10-bit mantissa: visible
+    forward-kinematics error, rotations that drift off SO(3), poses that fail the planner's own
+    checks; ``docs/benchmarks.md``, GPU runs); on CPUs it changes nothing. The precision is part
+    of JAX's trace context, so programs compiled under it are cached apart from any the caller
+    compiles at another precision.
     """
     import jax
 
@@ -35,9 +36,10 @@ def full_precision(fn: F) -> F:
 UNROLL_SMALL_LOOPS: bool | None = None
 """Whether kernels unroll their short fixed-length loops (a few Gauss–Newton steps, the pivots of
 a 6 x 6 solve); ``None``: on accelerators only. There every iteration of a compiled loop costs
-kernel launches and a read of the loop predicate by the host (about 10 us), which dominated the
-latency of batched RANSAC; on a CPU a loop costs little and unrolling lengthens compiles. The
-results are the same either way. Read at trace time: set it before the first call."""
+kernel launches and a read of the loop predicate by the host, which dominated the latency of
+batched RANSAC (``docs/benchmarks.md``, pose estimation on the GPU); on a CPU a loop costs little
+and unrolling lengthens compiles. The results are the same either way. Read at trace time: set it
+before the first call."""
 
 
 def unroll_small_loops() -> bool:
@@ -53,8 +55,8 @@ FUSED_SMALL_PRODUCTS: bool | None = None
 """Whether kernels write their 3-vector dot products and thin (N, 3) x (3, 3) products as
 elementwise products and sums rather than ``dot_general``; ``None``: on accelerators only. On a
 GPU XLA fuses those with their neighbours, while a batched matmul this small is a separate cuBLAS
-call; on a CPU the matmul form is faster (batched P3P RANSAC: 0.40 against 0.78 s for 256 sets on
-this project's 2-core machine). Read at trace time."""
+call; on a CPU the matmul form is faster (``docs/benchmarks.md``, pose estimation on the GPU).
+Read at trace time."""
 
 
 def fused_small_products() -> bool:

@@ -226,9 +226,9 @@ def project_orthonormal(M: jax.Array) -> jax.Array:
     """Nearest rotation (det +1) to each (..., 3, 3) matrix: ``argmax_R tr(R^T M)`` over SO(3)
     (Kabsch with the reflection correction), by Horn's quaternion method: the unit quaternion is
     the top eigenvector of a symmetric 4 x 4 matrix built from ``M``. Equal to the SVD solution
-    ``U diag(1, 1, det(U V^T)) V^T``, and on a GPU about 10x faster for a batch of thousands
-    (cuSOLVER's batched 4 x 4 ``eigh`` against its 3 x 3 SVD: 0.2 against 1.7 ms for 8192 on an
-    H100); the result is orthonormal to rounding whatever ``M``. Non-finite ``M`` gives NaN."""
+    ``U diag(1, 1, det(U V^T)) V^T``, and faster on a GPU for large batches, where a batched 4 x 4
+    ``eigh`` is cheaper than a batched 3 x 3 SVD (``docs/benchmarks.md``, pose estimation on the
+    GPU); the result is orthonormal to rounding whatever ``M``. Non-finite ``M`` gives NaN."""
     S = jnp.swapaxes(M, -1, -2)  # S_ij = sum b_i a_j for M = sum a b^T, R b ~ a
     xx, xy, xz = S[..., 0, 0], S[..., 0, 1], S[..., 0, 2]
     yx, yy, yz = S[..., 1, 0], S[..., 1, 1], S[..., 1, 2]

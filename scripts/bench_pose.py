@@ -119,7 +119,7 @@ def main() -> None:
                     continue
                 # The same ORB + matching, then OpenCV's RANSAC-EPnP.
                 t0 = time.perf_counter()
-                px, obj, mask, *_ = est._correspondences(f.rgb)
+                px, obj, mask, *_ = est.correspondences(f.rgb)
                 ok, rvec, tvec, _ = cv2.solvePnPRansac(obj[mask], px[mask], f.K, None, iterationsCount=1000,
                                                        reprojectionError=2.5, confidence=0.95, flags=cv2.SOLVEPNP_EPNP)
                 theirs.append(time.perf_counter() - t0)
@@ -160,7 +160,7 @@ def main() -> None:
     def consensus_only(args_j, keys, cfg):
         """The hypothesis loop alone (no final fits), as ransac_epnp runs it."""
         P, uv, K = args_j
-        return ransac_mod._consensus_batch(
+        return ransac_mod.consensus_batch(
             P, uv, K, keys, jnp.ones(P.shape[:2], bool), cfg.inlier_px, cfg.confidence, cfg.min_correspondences,
             max_iters=cfg.max_iters, minimal_solver=cfg.minimal_solver, sample_size=cfg.samples, batch=cfg.batch)
 
@@ -172,12 +172,12 @@ def main() -> None:
         t = {}
         t["consensus"], c = timed(lambda: consensus_only(args_j, keys, cfg))
         w = c.best_inliers.astype(P.dtype)
-        t["fit"], (R1, t1, _) = timed(lambda: epnp_mod._epnp_batch(c.P, c.uv, K, w))
+        t["fit"], (R1, t1, _) = timed(lambda: epnp_mod.epnp_batch(c.P, c.uv, K, w))
         for i in range(cfg.refits):
-            t[f"rescore_{i}"], w = timed(lambda: ransac_mod._rescore_batch(c.P, c.uv, K, c.valid, R1, t1,
+            t[f"rescore_{i}"], w = timed(lambda: ransac_mod.rescore_batch(c.P, c.uv, K, c.valid, R1, t1,
                                                                            cfg.inlier_px))
-            t[f"refit_{i}"], (R1, t1, _) = timed(lambda: epnp_mod._epnp_batch(c.P, c.uv, K, w.astype(P.dtype)))
-        t["finalize"], _ = timed(lambda: ransac_mod._finalize_batch(c, R1, t1, cfg.inlier_px, cfg.min_correspondences))
+            t[f"refit_{i}"], (R1, t1, _) = timed(lambda: epnp_mod.epnp_batch(c.P, c.uv, K, w.astype(P.dtype)))
+        t["finalize"], _ = timed(lambda: ransac_mod.finalize_batch(c, R1, t1, cfg.inlier_px, cfg.min_correspondences))
         return t
 
     def timed(fn, repeats=3):

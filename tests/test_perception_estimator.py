@@ -253,7 +253,7 @@ def test_single_program_ransac_and_second_attempts(databases):
 
     img, frame, T_cam_obj = _resting_view("drill", 1, 1.3, np.random.default_rng(5))
     est = PoseEstimator(databases["drill"])
-    px, obj, mask, *_ = est._correspondences(img)
+    px, obj, mask, *_ = est.correspondences(img)
     key = jax.random.key(3)
     staged = ransac_epnp(obj, px, frame.K, key, RansacConfig(), mask=mask)
     single = ransac_epnp(obj, px, frame.K, key, RansacConfig(), mask=mask, single_program=True)

@@ -38,6 +38,8 @@ from jaxreorient.perception import (
     ray_triangle,
     refine_pose,
 )
+from jaxreorient.perception.epnp import epnp_single
+from jaxreorient.perception.ransac import consensus_batch
 from jaxreorient.spec import ObjectSpec
 
 K = np.array([[1600.0, 0.0, 511.5], [0.0, 1600.0, 511.5], [0.0, 0.0, 1.0]])  # 1024 x 1024 camera
@@ -163,12 +165,9 @@ def test_minimal_sample_two_beta_epnp_recovers_the_pose(seed, planar):
     """RANSAC's 5-point hypotheses solve only EPnP's two-beta system: on noise-free samples it
     gives the true pose, as OpenCV's EPnP does on the same five points (non-planar; OpenCV's EPnP
     has no planar case), and as our full solve with every approximation does."""
-    import sys
-
     import jax.numpy as jnp
 
-    solve = jax.jit(sys.modules["jaxreorient.perception.epnp"]._epnp_single,
-                    static_argnames=("both_layouts", "two_betas_only"))
+    solve = jax.jit(epnp_single, static_argnames=("both_layouts", "two_betas_only"))
     rng = np.random.default_rng(300 + seed)
     for _ in range(8):
         sc = make_scene(rng, 5, planar=planar)
@@ -188,12 +187,9 @@ def test_accelerator_kernel_forms_give_the_same_poses(monkeypatch):
     there costs a host round trip) and P3P's and the projection's small products are written as
     fusible products and sums. Forced here on the CPU: the programs have no loop, P3P no matmul,
     and the poses are those of the CPU forms."""
-    import sys
-
     from jaxreorient import _jax_setup
-
-    epnp_mod = sys.modules["jaxreorient.perception.epnp"]
-    p3p_mod = sys.modules["jaxreorient.perception.p3p"]
+    from jaxreorient.perception.epnp import _refine_single
+    from jaxreorient.perception.p3p import _p3p_px_single
     s = make_scene(np.random.default_rng(21), 40, noise_px=1.0)
     args = (s["P_pad"], s["uv_pad"], K, epnp_weights(s))
     tri = (s["P"][:3], s["uv"][:3], K)
@@ -202,9 +198,9 @@ def test_accelerator_kernel_forms_give_the_same_poses(monkeypatch):
         monkeypatch.setattr(_jax_setup, "UNROLL_SMALL_LOOPS", accel)
         monkeypatch.setattr(_jax_setup, "FUSED_SMALL_PRODUCTS", accel)
         # Fresh functions, so nothing comes from the jit cache of the other form.
-        solve = jax.jit(lambda P, uv, K_, w: epnp_mod._epnp_single(P, uv, K_, w))
-        refine = jax.jit(lambda R, t, P, uv, K_, w: epnp_mod._refine_single(R, t, P, uv, K_, w, 5))
-        solve3 = jax.jit(lambda P, uv, K_: p3p_mod._p3p_px_single(P, uv, K_))
+        solve = jax.jit(lambda P, uv, K_, w: epnp_single(P, uv, K_, w))
+        refine = jax.jit(lambda R, t, P, uv, K_, w: _refine_single(R, t, P, uv, K_, w, 5))
+        solve3 = jax.jit(lambda P, uv, K_: _p3p_px_single(P, uv, K_))
         for fn, a in ((solve, args), (refine, (s["R"], s["t"], *args))):
             assert ("stablehlo.while" in fn.lower(*a).as_text()) != accel
         assert ("dot_general" in str(jax.make_jaxpr(solve3)(*tri))) != accel
@@ -386,14 +382,13 @@ def test_ransac_hundred_seeds_noisy_no_worse_than_opencv():
     R_true = _stack(scenes, "R")
     err_cv = np.array([float(rot_err_deg(cv_ransac(s)[0], s["R"])) for s in scenes])
     rows = [("OpenCV solvePnPRansac (EPnP)", err_cv)]
-    consensus = sys.modules["jaxreorient.perception.ransac"]._consensus_batch
     for solver, refine in (("epnp", False), ("epnp", True), ("p3p", False)):
         est = ransac_epnp(
             _stack(scenes, "P_pad"), _stack(scenes, "uv_pad"), K, jax.random.key(0),
             RansacConfig(refine=refine, minimal_solver=solver), mask=_stack(scenes, "mask"),
         )
         if solver == "epnp" and not refine:
-            compiled = consensus._cache_size()
+            compiled = consensus_batch._cache_size()
         assert np.all(np.asarray(est.ok))
         err = rot_err_deg(est.R, R_true)
         true_inl, got = _stack(scenes, "inlier_pad"), np.asarray(est.inliers)
@@ -403,7 +398,7 @@ def test_ransac_hundred_seeds_noisy_no_worse_than_opencv():
         rows.append((f"ours, {solver}, refine={refine}", err))
         assert np.median(err) <= np.median(err_cv), (solver, refine, np.median(err), np.median(err_cv))
         if solver == "epnp":
-            assert consensus._cache_size() == compiled  # refinement settings don't recompile the loop
+            assert consensus_batch._cache_size() == compiled  # refinement settings don't recompile the loop
     print("\nrotation error over 100 seeds (deg): median / 90th percentile / max")
     for name, e in rows:
         print(f"  {name:32s} {np.median(e):.4f} / {np.percentile(e, 90):.4f} / {e.max():.4f}")
@@ -486,7 +481,8 @@ def test_ransac_bad_input_in_a_batch_is_a_status_and_problems_are_independent(so
 )
 def test_stopping_rule_is_the_standard_formula(confidence, ratio, expected):
     """k = log(1 - confidence) / log(1 - w^s), rounded up, capped at max_iters (s = 5)."""
-    needed = sys.modules["jaxreorient.perception.ransac"]._needed_hypotheses
+    from jaxreorient.perception.ransac import _needed_hypotheses as needed
+
     k = float(needed(np.float64(confidence), np.float64(ratio), 5, 1000))
     with np.errstate(divide="ignore"):
         ref = np.log(1 - confidence) / np.log1p(-(ratio**5)) if 0 < ratio < 1 else (0.0 if ratio == 1 else np.inf)

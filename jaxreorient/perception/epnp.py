@@ -8,12 +8,19 @@ mean reprojection error wins), with three additions:
 * the paper's planar case: three control points, a 2N x 9 ``M`` and three distance constraints.
   :func:`epnp` solves both the general and the planar layout and the lower reprojection error
   chooses, so no planarity threshold decides; RANSAC's minimal samples solve one layout,
-  picked by their flatness, at half the cost;
+  picked by their flatness (one solve instead of two);
 * the paper's N = 1 closed-form beta (OpenCV keeps only its three linearisations);
 * per-correspondence weights (a 0/1 mask pads a problem to a fixed N).
 
 Everything is NaN-free: degenerate input (too few or coincident points, zero weights) yields a
 finite, meaningless pose, which the caller's status reports.
+
+Besides the public entry points, the kernels that :mod:`jaxreorient.perception.p3p`,
+:mod:`~jaxreorient.perception.ransac` and :mod:`~jaxreorient.perception.triangulate` build on are
+public here (:func:`epnp_single`, :func:`epnp_batch`, :func:`refine_batch`, :func:`pixel_errors`,
+:func:`normalise_pixels`, :func:`tiny_divisor`) together with the input checks
+(:func:`check_correspondences`, :func:`check_intrinsics`, :func:`float_dtype`); the package face
+:mod:`jaxreorient.perception` exports only the entry points.
 """
 
 from __future__ import annotations
@@ -29,7 +36,20 @@ from jaxreorient._jax_setup import full_precision
 from jaxreorient.geometry import exp_so3, project_orthonormal
 from jaxreorient.geometry import skew as skew_matrix
 
-__all__ = ["epnp", "project_points", "refine_pose"]
+__all__ = [
+    "epnp",
+    "project_points",
+    "refine_pose",
+    "check_correspondences",
+    "check_intrinsics",
+    "float_dtype",
+    "epnp_single",
+    "epnp_batch",
+    "refine_batch",
+    "pixel_errors",
+    "normalise_pixels",
+    "tiny_divisor",
+]
 
 # Control-point pairs whose distances constrain the betas, and the products beta_a beta_b in
 # OpenCV's column order [B11 B12 B22 B13 B23 B33 B14 B24 B34 B44] of L.
@@ -45,8 +65,11 @@ _PLANAR_BETAS = np.array([1.0, 1.0, 1.0, 0.0])
 _GAUSS_NEWTON_STEPS = 5  # as OpenCV's epnp::gauss_newton
 
 
-def _tiny(dtype) -> float:
-    return float(np.finfo(dtype).tiny) ** 0.5  # ~1e-154 (f64), ~1e-19 (f32): safe to divide by
+def tiny_divisor(dtype) -> float:
+    """The smallest magnitude the kernels divide by for a float ``dtype``: the square root of its
+    smallest normal number (about 1e-154 in float64, 1e-19 in float32), so a quotient or a square
+    stays finite; denominators below it are clamped to it."""
+    return float(np.finfo(dtype).tiny) ** 0.5
 
 
 def _spd_solve(A: jax.Array, b: jax.Array) -> jax.Array:
@@ -56,7 +79,7 @@ def _spd_solve(A: jax.Array, b: jax.Array) -> jax.Array:
     accelerators: :func:`jaxreorient._jax_setup.unroll_small_loops`); non-positive pivots are
     clamped so the result stays finite."""
     n = A.shape[-1]
-    tiny = _tiny(A.dtype)
+    tiny = tiny_divisor(A.dtype)
     Ab = jnp.concatenate([A, b[:, None]], axis=1)  # (n, n + 1)
     rows = jnp.arange(n)
 
@@ -76,7 +99,7 @@ def _solve_ls(A: jax.Array, b: jax.Array) -> jax.Array:
     all-zero columns a zero solution."""
     AtA = A.T @ A
     eps = jnp.finfo(A.dtype).eps
-    ridge = eps * jnp.trace(AtA) + _tiny(A.dtype)
+    ridge = eps * jnp.trace(AtA) + tiny_divisor(A.dtype)
     x = _spd_solve(AtA + ridge * jnp.eye(A.shape[1], dtype=A.dtype), A.T @ b)
     return jnp.where(jnp.isfinite(x), x, 0.0)
 
@@ -88,8 +111,10 @@ def _intrinsics(K: jax.Array):
     return fx, fy, K[0, 1], K[0, 2], K[1, 2]
 
 
-def _normalise(points_px: jax.Array, K: jax.Array) -> jax.Array:
-    """(N, 2) pixels -> (N, 2) normalised image coordinates ``K^-1 [u, v, 1]`` (skew allowed)."""
+def normalise_pixels(points_px: jax.Array, K: jax.Array) -> jax.Array:
+    """(N, 2) pixels -> (N, 2) normalised image coordinates (unitless), the first two entries
+    of ``K^-1 [u, v, 1]`` for the (3, 3) intrinsics ``K`` (skew allowed; a zero focal length is
+    replaced by 1, so the result stays finite). A kernel: traceable, no validation."""
     fx, fy, skew, cx, cy = _intrinsics(K)
     y = (points_px[:, 1] - cy) / fy
     x = (points_px[:, 0] - cx - skew * y) / fx
@@ -107,7 +132,7 @@ def _project(points_obj: jax.Array, R: jax.Array, t: jax.Array, K: jax.Array):
     else:
         X_cam = points_obj @ R.T + t
     z = X_cam[:, 2]
-    z_safe = jnp.maximum(z, _tiny(z.dtype))
+    z_safe = jnp.maximum(z, tiny_divisor(z.dtype))
     x, y = X_cam[:, 0] / z_safe, X_cam[:, 1] / z_safe
     u = K[0, 0] * x + K[0, 1] * y + K[0, 2]
     v = K[1, 1] * y + K[1, 2]
@@ -129,8 +154,18 @@ def project_points(points_obj: jax.Array, R_cam_obj: jax.Array, t_cam_obj: jax.A
     return _project(points_obj, R_cam_obj, t_cam_obj, K)[0]
 
 
-def _pixel_errors(points_obj, points_px, R, t, K):
-    """(N,) Euclidean reprojection errors in pixels (zero-safe norm) and (N,) depths."""
+def pixel_errors(points_obj, points_px, R, t, K):
+    """Reprojection errors of one pose (a kernel: traceable, vmap it for many).
+
+    Args:
+      points_obj: (N, 3) metres, object frame; points_px: (N, 2) pixels.
+      R: (3, 3), t: (3,) metres: the object's pose in the camera. K: (3, 3) intrinsics.
+
+    Returns:
+      (N,) Euclidean reprojection errors in pixels (zero-safe norm; a non-finite one becomes a
+      huge finite value) and (N,) camera depths in metres (non-positive: at or behind the camera,
+      where the error is large but finite).
+    """
     proj, z = _project(points_obj, R, t, K)
     d = proj - points_px
     sq = jnp.sum(d * d, axis=-1)
@@ -264,7 +299,7 @@ def _layout(planar, P, xy, w, W, c0, axes, scales, points_px, K, two_betas_only:
         H = jnp.einsum("n,ni,nj->ij", w, p_cam - pc0, P - c0)
         R = project_orthonormal(H)  # Kabsch: argmax_R tr(R^T H) over SO(3)
         t = pc0 - R @ c0
-        err, _ = _pixel_errors(P, points_px, R, t, K)
+        err, _ = pixel_errors(P, points_px, R, t, K)
         return R, t, jnp.sum(w * err) / W_safe
 
     return jax.vmap(pose)(betas)
@@ -274,12 +309,22 @@ def _layout(planar, P, xy, w, W, c0, axes, scales, points_px, K, two_betas_only:
 _SAMPLE_PLANAR_RATIO = 1e-2
 
 
-def _epnp_single(points_obj, points_px, K, weights, both_layouts: bool = True, two_betas_only: bool = False):
-    """One EPnP problem. (N, 3), (N, 2), (3, 3), (N,) -> R (3, 3), t (3,), mean pixel error ().
+def epnp_single(points_obj, points_px, K, weights, both_layouts: bool = True, two_betas_only: bool = False):
+    """One EPnP problem, the kernel of :func:`epnp` (traceable, no validation: vmap it).
 
-    ``both_layouts`` (static): solve the general and the planar layout and keep the lower error;
-    otherwise (RANSAC's minimal samples, half the cost) pick the layout by the points' flatness.
-    ``two_betas_only`` (static): see :func:`_layout` (RANSAC's 5-point samples)."""
+    Args:
+      points_obj: (N, 3) metres, object frame; points_px: (N, 2) pixels; K: (3, 3) intrinsics.
+      weights: (N,) non-negative weights (0 for padding); rows with NaN/inf are ignored.
+      both_layouts: static. Solve the general and the planar layout and keep the lower error;
+        otherwise (RANSAC's minimal samples: one solve instead of two) pick the layout by the
+        points' flatness.
+      two_betas_only: static. Only the two-beta solution (OpenCV's approx_2), for 5-point
+        samples, whose null space is exactly two-dimensional.
+
+    Returns:
+      ``R`` (3, 3), ``t`` (3,) metres (object to camera) and the weighted mean pixel error (); for
+      an unsolvable problem the identity, zero and the dtype's largest value. Always finite.
+    """
     dtype = points_obj.dtype
     finite = (
         jnp.all(jnp.isfinite(points_obj), -1) & jnp.all(jnp.isfinite(points_px), -1) & jnp.isfinite(weights)
@@ -288,7 +333,7 @@ def _epnp_single(points_obj, points_px, K, weights, both_layouts: bool = True, t
     P = jnp.where(finite[:, None], points_obj, 0.0)
     uv = jnp.where(finite[:, None], points_px, 0.0)
     K = jnp.where(jnp.isfinite(K), K, jnp.eye(3, dtype=dtype))
-    xy = _normalise(uv, K)
+    xy = normalise_pixels(uv, K)
 
     W = jnp.sum(w)
     W_safe = jnp.where(W > 0, W, 1.0)
@@ -300,7 +345,7 @@ def _epnp_single(points_obj, points_px, K, weights, both_layouts: bool = True, t
     scales = jnp.sqrt(jnp.maximum(evals, 0.0))
     # A flat direction (planar, collinear or coincident points) still needs a distinct control
     # point so the barycentric coordinates stay finite; the planar branch does not use it.
-    floor = jnp.maximum(1e-4 * scales[0], _tiny(dtype))
+    floor = jnp.maximum(1e-4 * scales[0], tiny_divisor(dtype))
     scales = jnp.maximum(scales, floor)
 
     if both_layouts:
@@ -324,8 +369,11 @@ def _epnp_single(points_obj, points_px, K, weights, both_layouts: bool = True, t
 
 
 @jax.jit
-def _epnp_batch(points_obj, points_px, K, weights):
-    return jax.vmap(_epnp_single, in_axes=(0, 0, None, 0))(points_obj, points_px, K, weights)
+def epnp_batch(points_obj, points_px, K, weights):
+    """:func:`epnp_single` (both layouts) over a batch, jit-compiled: (B, N, 3) metres, (B, N, 2)
+    pixels, (3, 3) shared ``K``, (B, N) weights -> R (B, 3, 3), t (B, 3) metres, mean pixel errors
+    (B,). No validation (that is :func:`epnp`'s)."""
+    return jax.vmap(epnp_single, in_axes=(0, 0, None, 0))(points_obj, points_px, K, weights)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -355,7 +403,7 @@ def _refine_single(R, t, points_obj, points_px, K, weights, iters: int):
         X = X_rot + t0
         # Points at or behind the camera (clamped in the projection) contribute no gradient; the
         # double where keeps 0 * inf out of padded or junk rows.
-        in_front = X[:, 2] > _tiny(dtype)
+        in_front = X[:, 2] > tiny_divisor(dtype)
         z = jnp.where(in_front, X[:, 2], 1.0)
         fx, fy, skew = K[0, 0], K[1, 1], K[0, 1]
         zero_n = jnp.zeros_like(z)
@@ -372,7 +420,7 @@ def _refine_single(R, t, points_obj, points_px, K, weights, iters: int):
         J = jacobian(R0, t0)
         JtJ = J.T @ J
         g = J.T @ r
-        A = JtJ + lam * jnp.diag(jnp.diag(JtJ)) + _tiny(dtype) * jnp.eye(6, dtype=dtype)
+        A = JtJ + lam * jnp.diag(jnp.diag(JtJ)) + tiny_divisor(dtype) * jnp.eye(6, dtype=dtype)
         dx = -_spd_solve(A, g)
         dx = jnp.where(jnp.all(jnp.isfinite(dx)), dx, 0.0)
         R1, t1 = exp_so3(dx[:3]) @ R0, t0 + dx[3:]
@@ -387,7 +435,11 @@ def _refine_single(R, t, points_obj, points_px, K, weights, iters: int):
 
 
 @functools.partial(jax.jit, static_argnames=("iters",))
-def _refine_batch(R, t, points_obj, points_px, K, weights, iters):
+def refine_batch(R, t, points_obj, points_px, K, weights, iters):
+    """Levenberg–Marquardt pose refinement over a batch, jit-compiled, the core of
+    :func:`refine_pose` without its validation: R (B, 3, 3), t (B, 3) metres, points_obj
+    (B, N, 3) metres, points_px (B, N, 2) pixels, (3, 3) shared ``K``, weights (B, N), ``iters``
+    (static) -> refined R (B, 3, 3) (orthonormalised), t (B, 3)."""
     return jax.vmap(_refine_single, in_axes=(0, 0, 0, 0, None, 0, None))(
         R, t, points_obj, points_px, K, weights, iters
     )
@@ -454,7 +506,9 @@ def check_correspondences(points_obj, points_px, weights=None, weights_name: str
     return points_obj, points_px, weights, points_obj.shape[:-2]
 
 
-def _float_dtype(*arrays):
+def float_dtype(*arrays):
+    """The floating dtype the kernels compute in for these arrays: their common result type with
+    Python ``float`` (the widest float among them; JAX's default float if none is floating)."""
     return jnp.result_type(float, *[a.dtype for a in arrays])
 
 
@@ -477,9 +531,9 @@ def epnp(points_obj, points_px, K, weights=None) -> tuple[jax.Array, jax.Array]:
     """
     points_obj, points_px, weights, batch = check_correspondences(points_obj, points_px, weights)
     K = check_intrinsics(K)
-    dtype = _float_dtype(points_obj, points_px, K)
+    dtype = float_dtype(points_obj, points_px, K)
     n = points_obj.shape[-2]
-    R, t, _ = _epnp_batch(
+    R, t, _ = epnp_batch(
         points_obj.astype(dtype).reshape(-1, n, 3),
         points_px.astype(dtype).reshape(-1, n, 2),
         K.astype(dtype),
@@ -511,9 +565,9 @@ def refine_pose(R_cam_obj, t_cam_obj, points_obj, points_px, K, weights=None, it
         )
     if not isinstance(iters, int) or iters < 0:
         raise ValueError(f"iters must be a non-negative int, got {iters!r}")
-    dtype = _float_dtype(points_obj, points_px, K, R_cam_obj, t_cam_obj)
+    dtype = float_dtype(points_obj, points_px, K, R_cam_obj, t_cam_obj)
     n = points_obj.shape[-2]
-    R, t = _refine_batch(
+    R, t = refine_batch(
         R_cam_obj.astype(dtype).reshape(-1, 3, 3),
         t_cam_obj.astype(dtype).reshape(-1, 3),
         points_obj.astype(dtype).reshape(-1, n, 3),

@@ -24,9 +24,8 @@ from jaxreorient.perception.features import (
     match_descriptors,
     texture_roi,
 )
-from jaxreorient.perception import ransac as _ransac_mod
 from jaxreorient.perception.epnp import check_intrinsics
-from jaxreorient.perception.ransac import PoseStatus, RansacConfig
+from jaxreorient.perception.ransac import PoseStatus, RansacConfig, ransac_single_program
 
 __all__ = ["EstimatorConfig", "EstimateResult", "PoseEstimator"]
 
@@ -42,8 +41,8 @@ class EstimatorConfig:
     ransac: RansacConfig = RansacConfig(refits=0, refine=True, refine_iters=5)
     """EPnP-in-RANSAC with the paper's settings (1000 iterations, 2.5 px, 0.95 confidence, 12
     correspondences), then, beyond the paper, 5 Levenberg–Marquardt steps on the inliers instead of
-    an EPnP re-fit: as fast, and the median rotation error on 30 upright drill images at 1024 px
-    fell from 0.17 to 0.15 degrees. ``RansacConfig()`` is EPnP alone."""
+    an EPnP re-fit: as fast, and more accurate (``docs/benchmarks.md``, pose estimation).
+    ``RansacConfig()`` is EPnP alone."""
     coarse_views: int = 2
     """Coarse-to-fine matching: vote for the ``coarse_views`` database views that share the most
     features with the image (against a per-view subsample of the database), then match the image
@@ -53,14 +52,14 @@ class EstimatorConfig:
     """Descriptors per view in the coarse (voting) index."""
     vote_stride: int = 2
     """``matcher="jax"``: in the first attempt every ``vote_stride``-th image descriptor votes
-    (the fine stage matches them all), which halves the voting's cost; the second attempt
+    (the fine stage matches them all), which halves the queries that vote; the second attempt
     (``retry_*``) lets all vote, so the tilted views that need every vote get them."""
     matcher: str = "jax"
     """Coarse-to-fine matching on ``"jax"``: voting and per-view matching by exact brute-force
-    Hamming distance in one compiled JAX program (about 5 ms for 1000 queries, 108 views, on one
-    CPU core; on an accelerator it runs there); ``"opencv"``: voting with a :class:`DescriptorIndex`
-    (``match.method``, FLANN LSH by default, the paper's matcher) and per-view matching with
-    OpenCV's brute-force matcher (about 20 ms). Both apply the same ratio test per view; with
+    Hamming distance in one compiled JAX program (on an accelerator it runs there); ``"opencv"``:
+    voting with a :class:`DescriptorIndex` (``match.method``, FLANN LSH by default, the paper's
+    matcher) and per-view matching with OpenCV's brute-force matcher, which is slower
+    (``docs/benchmarks.md``, pose estimation). Both apply the same ratio test per view; with
     ``coarse_views=0`` matching is always the paper's (``match.method`` against the whole database)."""
     roi: str = "texture"
     """``"texture"``: ORB on the box around the image's textured region only
@@ -72,9 +71,9 @@ class EstimatorConfig:
     """Coarse-to-fine only: a pose with fewer inliers than this (a view unlike every database
     view, e.g. the object tilted between two resting poses, as at Table I's P4/P5) is estimated
     again with ``retry_coarse_views`` views matched, and the result with more inliers is kept;
-    0: never. Upright views of a 1024 px image have 400-700 inliers and never pay for it. On 40
-    P4/P5 images (five objects, 640 px) the mean error fell from 11.2 to 1.7 degrees with the
-    depth database and from 3.3 to 2.5 with the triangulated one."""
+    0: never. Upright views of a 1024 px image have far more inliers and never pay for it; on the
+    tilted positions the retry lowers the mean error (both in ``docs/benchmarks.md``, pose
+    estimation)."""
     retry_coarse_views: int = 4
     """Views matched in that second attempt."""
     max_correspondences: int = 1024
@@ -303,8 +302,15 @@ class PoseEstimator:
         mask[:M] = True
         return px, obj, mask, M, 1e3 * (time.perf_counter() - t0)
 
-    def _correspondences(self, image: np.ndarray, use_roi: bool = True):
-        """px (N, 2), obj (N, 3), mask (N,), keypoints, matches, stage times (ms) of one image."""
+    def correspondences(self, image: np.ndarray, use_roi: bool = True):
+        """The 2-D/3-D pairs :meth:`estimate` would hand to RANSAC for one (H, W, 3) or (H, W) uint8
+        image (first attempt only; ``use_roi=False``: ORB on the whole image).
+
+        Returns:
+          ``px`` (N, 2) float64 pixels, ``obj`` (N, 3) float64 metres (object frame), ``mask`` (N,)
+          bool (false for padding; N = ``config.max_correspondences``), the number of keypoints,
+          the number of matches, and the stage times ``{"orb", "match"}`` in milliseconds.
+        """
         points_px, desc, _, t_orb = self._detect(image, use_roi)
         px, obj, mask, M, t_match = self._pairs(points_px, desc)
         return px, obj, mask, len(points_px), M, {"orb": t_orb, "match": t_match}
@@ -323,9 +329,9 @@ class PoseEstimator:
     def _ransac(self, frames, K, keys):
         # The arrays are ours (shapes, dtypes, a finite K checked by the caller): the compiled
         # single-program RANSAC directly, without ransac_epnp's validation and reshapes
-        # (a dozen small dispatches, about 1 ms a frame on a CPU).
+        # (a dozen small dispatches, which cost a CPU noticeable time per frame; docs/benchmarks.md).
         dtype = jnp.result_type(float)
-        est = _ransac_mod._ransac_single_program(
+        est = ransac_single_program(
             jnp.asarray(np.stack([f["obj"] for f in frames]), dtype), jnp.asarray(np.stack([f["px"] for f in frames]), dtype),
             jnp.asarray(K, dtype), keys, jnp.asarray(np.stack([f["mask"] for f in frames])), self.config.ransac)
         return jax.tree_util.tree_map(np.array, est)  # writable copies (a second attempt fills rows in)

@@ -136,7 +136,8 @@ def detect_orb(gray_or_rgb: np.ndarray, config: OrbConfig = OrbConfig(), mask: n
 def texture_roi(gray: np.ndarray, margin_px: int = 40, scale: int = 4, rel_threshold: float = 4.0,
                 min_threshold: float = 4.0) -> tuple[int, int, int, int] | None:
     """The box around the image's textured region: where a textured object lies on an untextured
-    table (the ORB keypoints lie there anyway), found in about 0.5 ms on a 1024 x 1024 image.
+    table (the ORB keypoints lie there anyway), found on a shrunk image, so far cheaper than ORB
+    on the whole image (timing in ``docs/benchmarks.md``, pose estimation).
 
     High-pass energy ``|I - blur(I)|`` of the image shrunk ``scale`` times, averaged over 2 x 2
     blocks, above ``max(min_threshold, rel_threshold x median)``; blocks grown by two, grouped in
@@ -160,7 +161,7 @@ def texture_roi(gray: np.ndarray, margin_px: int = 40, scale: int = 4, rel_thres
     small = cv2.resize(g, (W // scale, H // scale), interpolation=cv2.INTER_AREA)
     energy = cv2.absdiff(small, cv2.blur(small, (5, 5)))
     energy = cv2.resize(energy, (W // b, H // b), interpolation=cv2.INTER_AREA)
-    # The median of uint8 energies from their histogram (np.median sorts: 10x slower here).
+    # The median of uint8 energies from their histogram (np.median sorts, which is slower).
     cdf = np.cumsum(np.bincount(energy.ravel(), minlength=256))
     median = float(np.searchsorted(cdf, (energy.size + 1) // 2))
     threshold = max(float(min_threshold), float(rel_threshold) * median)
@@ -197,8 +198,9 @@ def hamming_distances(words_a: jax.Array, words_b_t: jax.Array) -> jax.Array:
     Returns:
       (A, B) int32 distances (bits). Written as a sum of W elementwise popcounts over rows of
       ``words_b_t`` rather than a reduction over a word axis: XLA then fuses it into one loop
-      vectorised along B (about 0.35 ns a pair on one x86 core with AVX-512, against 6 ns for
-      OpenCV's brute-force matcher). Transposing inside the kernel instead costs 3-5x.
+      vectorised along B, faster per pair than OpenCV's brute-force matcher; transposing inside
+      the kernel instead is several times slower (both in ``docs/benchmarks.md``, pose
+      estimation).
     """
     acc = jax.lax.population_count(words_a[:, 0, None] ^ words_b_t[0][None, :]).astype(jnp.int32)
     for w in range(1, words_a.shape[1]):

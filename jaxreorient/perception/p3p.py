@@ -14,23 +14,28 @@ plane gives a quadratic in the ratio of two depths; five Newton steps on the thr
 constraints polish the depths; the rotation follows from the difference vectors in closed form.
 The formulation with ``b_ij = y_i . y_j`` and the choice of which depth to eliminate (by the larger
 plane coefficient) follow the corrections in PoseLib's implementation (V. Larsson).
+
+:func:`p3p_single` (the kernel on bearing vectors) and :func:`pixel_bearings` are public for
+RANSAC's hypothesis loop (:mod:`jaxreorient.perception.ransac`), which calls them on points it has
+already sanitised.
 """
 
 from __future__ import annotations
-
-import sys
 
 import jax
 import jax.numpy as jnp
 
 from jaxreorient import _jax_setup
 from jaxreorient._jax_setup import full_precision
-# ``jaxreorient.perception.epnp`` is also the name of a function the package exports.
-import jaxreorient.perception.epnp  # noqa: F401
+from jaxreorient.perception.epnp import (
+    check_correspondences,
+    check_intrinsics,
+    float_dtype,
+    normalise_pixels,
+    tiny_divisor,
+)
 
-_epnp_mod = sys.modules["jaxreorient.perception.epnp"]
-
-__all__ = ["p3p"]
+__all__ = ["p3p", "p3p_single", "pixel_bearings"]
 
 _REFINE_STEPS = 5
 # R = Y X^-1 is a rotation only to rounding; beyond this many eps off orthonormal it is garbage
@@ -40,7 +45,7 @@ _ORTHONORMAL_TOL = 1e5
 
 def _safe_div(a, b):
     """a / b with b = 0 (or subnormal) replaced by a tiny number of the same sign: finite."""
-    tiny = jnp.asarray(_epnp_mod._tiny(jnp.result_type(a, b)), jnp.result_type(a, b))
+    tiny = jnp.asarray(tiny_divisor(jnp.result_type(a, b)), jnp.result_type(a, b))
     return a / jnp.where(jnp.abs(b) > tiny, b, jnp.where(b < 0, -tiny, tiny))
 
 
@@ -112,8 +117,9 @@ def _refine_depths(lam, y, a):
     difference vectors, not from ``l_i^2 + l_j^2 - 2 b_ij l_i l_j``, whose cancellation (rays a
     few degrees apart: ``b_ij`` near 1) costs float32 most of its digits. Non-finite steps are
     skipped. Steps are not required to lower the residual: from a rough float32 start that held
-    Newton back and lost the true pose in 0.6% more of 20,000 random triples; a step that ends
-    far off (near a singular Jacobian) gives depths or a rotation the caller's checks reject."""
+    Newton back and lost the true pose more often (``docs/benchmarks.md``, pose estimation on the
+    GPU, P3P's checks); a step that ends far off (near a singular Jacobian) gives depths or a
+    rotation the caller's checks reject."""
     pairs = ((0, 1), (0, 2), (1, 2))
 
     def residuals(lam):
@@ -136,10 +142,19 @@ def _refine_depths(lam, y, a):
     return jax.lax.fori_loop(0, _REFINE_STEPS, step, lam, unroll=True)
 
 
-def _p3p_single(points_obj, bearings):
-    """Lambda Twist for one triple. (3, 3) object points (metres, rows), (3, 3) unit bearing
-    vectors (camera frame, rows) -> R (4, 3, 3), t (4, 3), valid (4,) bool: ``lambda_i y_i =
-    R X_i + t`` with positive depths. Invalid slots hold the identity and zero (always finite)."""
+def p3p_single(points_obj, bearings):
+    """Lambda Twist for one triple (a kernel: traceable, no finiteness checks; vmap it).
+
+    Args:
+      points_obj: (3, 3) object points, metres, one per row.
+      bearings: (3, 3) unit bearing vectors in the camera frame, one per row
+        (:func:`pixel_bearings`).
+
+    Returns:
+      ``R`` (4, 3, 3), ``t`` (4, 3) metres and ``valid`` (4,) bool: up to four poses with
+      ``lambda_i y_i = R X_i + t`` at positive depths ``lambda_i``. Invalid slots hold the identity
+      and zero (always finite).
+    """
     dtype = points_obj.dtype
     X0, X1, X2 = points_obj[0], points_obj[1], points_obj[2]
     y = bearings
@@ -236,9 +251,10 @@ def _p3p_single(points_obj, bearings):
     return Rs, ts, valid
 
 
-def _bearings(points_px, K):
-    """(..., 2) pixels -> (..., 3) unit rays in the camera frame."""
-    xy = _epnp_mod._normalise(points_px, K)
+def pixel_bearings(points_px, K):
+    """(N, 2) pixels and (3, 3) intrinsics -> (N, 3) unit rays (bearing vectors) in the camera
+    frame, ``K^-1 [u, v, 1]`` normalised (a kernel: traceable, no validation)."""
+    xy = normalise_pixels(points_px, K)
     ray = jnp.concatenate([xy, jnp.ones_like(xy[..., :1])], axis=-1)
     return ray * jax.lax.rsqrt(jnp.sum(ray * ray, axis=-1, keepdims=True))
 
@@ -248,7 +264,7 @@ def _p3p_px_single(points_obj, points_px, K):
     finite = jnp.all(jnp.isfinite(points_obj)) & jnp.all(jnp.isfinite(points_px)) & jnp.all(jnp.isfinite(K))
     P = jnp.where(finite, points_obj, 0.0)
     K = jnp.where(jnp.isfinite(K), K, jnp.eye(3, dtype=K.dtype))
-    Rs, ts, valid = _p3p_single(P, _bearings(jnp.where(finite, points_px, 0.0), K))
+    Rs, ts, valid = p3p_single(P, pixel_bearings(jnp.where(finite, points_px, 0.0), K))
     return Rs, ts, valid & finite
 
 
@@ -272,11 +288,11 @@ def p3p(points_obj, points_px, K):
       particular order; invalid slots hold the identity and zero. Degenerate or non-finite input
       gives no valid slot, never NaN.
     """
-    points_obj, points_px, _, batch = _epnp_mod.check_correspondences(points_obj, points_px)
+    points_obj, points_px, _, batch = check_correspondences(points_obj, points_px)
     if points_obj.shape[-2] != 3:
         raise ValueError(f"p3p takes exactly three correspondences, got points_obj {points_obj.shape}")
-    K = _epnp_mod.check_intrinsics(K)
-    dtype = _epnp_mod._float_dtype(points_obj, points_px, K)
+    K = check_intrinsics(K)
+    dtype = float_dtype(points_obj, points_px, K)
     R, t, valid = _p3p_batch(
         points_obj.astype(dtype).reshape(-1, 3, 3), points_px.astype(dtype).reshape(-1, 3, 2), K.astype(dtype)
     )

@@ -8,6 +8,11 @@ re-fits on the re-scored inliers and an optional Levenberg–Marquardt refinemen
 problems (padded to one N with a mask) run in one call, vmapped; note that a batch runs as many
 rounds as its slowest problem needs. Failure is data: a :class:`PoseStatus` code and ``ok``
 mask, finite outputs always.
+
+The stages of :func:`ransac_epnp` are public too (:func:`consensus_batch`, :func:`rescore_batch`,
+:func:`finalize_batch`, :func:`ransac_single_program` and the :class:`Consensus` they hand on), for
+callers that have validated their arrays already (the pose estimator) and for timing each stage
+(``scripts/bench_pose.py``); they do no validation.
 """
 
 from __future__ import annotations
@@ -16,22 +21,36 @@ import dataclasses
 import enum
 import functools
 import math
-import sys
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-# ``jaxreorient.perception.epnp`` and ``.p3p`` are also names of functions the package exports.
-import jaxreorient.perception.epnp  # noqa: F401
-import jaxreorient.perception.p3p  # noqa: F401
 from jaxreorient._jax_setup import full_precision
 from jaxreorient.geometry import project_orthonormal
+from jaxreorient.perception.epnp import (
+    check_correspondences,
+    check_intrinsics,
+    epnp_batch,
+    epnp_single,
+    float_dtype,
+    normalise_pixels,
+    pixel_errors,
+    refine_batch,
+)
+from jaxreorient.perception.p3p import p3p_single, pixel_bearings
 
-_epnp_mod = sys.modules["jaxreorient.perception.epnp"]
-_p3p_mod = sys.modules["jaxreorient.perception.p3p"]
-
-__all__ = ["PoseStatus", "PoseEstimate", "RansacConfig", "ransac_epnp"]
+__all__ = [
+    "PoseStatus",
+    "PoseEstimate",
+    "RansacConfig",
+    "ransac_epnp",
+    "Consensus",
+    "consensus_batch",
+    "rescore_batch",
+    "finalize_batch",
+    "ransac_single_program",
+]
 
 
 class PoseStatus(enum.IntEnum):
@@ -74,17 +93,16 @@ class RansacConfig:
     """Static. How a sample becomes a hypothesis: ``"epnp"`` (the paper's EPnP), or ``"p3p"``
     (:func:`jaxreorient.perception.p3p.p3p`, Lambda Twist on the sample's first three points; the
     others choose among its up to four poses, as OpenCV's ``SOLVEPNP_P3P`` in RANSAC does). P3P is
-    pure arithmetic and its 4-point samples need fewer hypotheses (0.95 confidence at 50% inliers:
-    47 vs 95): for 1,024 sets of 500 on an H100 the hypothesis loop took 4.5 against 24.4 ms, the
-    whole call 8.1 against 29.0 ms, at the same median error (``docs/benchmarks.md``); on a CPU
-    2.8x faster batched. The fit on the consensus set is EPnP either way; EPnP stays the default,
-    as the paper's."""
+    pure arithmetic and its 4-point samples need fewer hypotheses by the stopping rule, so batched
+    RANSAC is faster with it, on accelerators most, at the same median error (measurements in
+    ``docs/benchmarks.md``, pose estimation). The fit on the consensus set is EPnP either way;
+    EPnP stays the default, as the paper's."""
     sample_size: int | None = None
     """Static. Correspondences per hypothesis; ``None``: 5 for ``"epnp"``, 4 for ``"p3p"``. EPnP
     needs >= 4 and P3P >= 4 (three to solve, the rest to choose). 5 for EPnP, as OpenCV's
-    EPnP-in-RANSAC: on 100 scenes (1 px noise, 30-50% outliers) 6-point samples were no more
-    accurate but drew 1.7x the hypotheses (0.95 confidence at 50% inliers: 190 vs 95); 5 points
-    still determine EPnP through its two-beta approximation (10 rows of M, a 2-D null space)."""
+    EPnP-in-RANSAC: 6-point samples were no more accurate but need more hypotheses by the stopping
+    rule (``docs/benchmarks.md``, pose estimation); 5 points still determine EPnP through its
+    two-beta approximation (10 rows of M, a 2-D null space)."""
     batch: int = 32
     """Static. Hypotheses drawn and scored in parallel per round; the stopping rule is checked
     between rounds, so up to ``batch - 1`` more hypotheses than needed may be drawn. Small
@@ -93,7 +111,7 @@ class RansacConfig:
     """Static. EPnP re-fits after the fit on the RANSAC inliers, each on the inliers of the
     previous fit (a local optimisation step, as in LO-RANSAC: the best minimal sample
     misclassifies points near the threshold). 0 is OpenCV's behaviour; 1 lowered the median
-    rotation error by 2-15% in each of 8 runs of 100 noisy scenes."""
+    rotation error on noisy scenes (``docs/benchmarks.md``, pose estimation)."""
     refine: bool = False
     """Static. Levenberg–Marquardt on the reprojection error over the final inliers after EPnP
     (the paper uses EPnP alone)."""
@@ -223,8 +241,9 @@ def _spread_ratio(points: jax.Array, w: jax.Array) -> jax.Array:
 
 
 @dataclasses.dataclass(frozen=True)
-class _Consensus:
-    """What the RANSAC loop hands to the final fit, per problem (internal pytree)."""
+class Consensus:
+    """What the RANSAC loop (:func:`consensus_batch`) hands to the final fit, per problem (a
+    pytree; batched, every field gains a leading problem axis). No validation: built by the loop."""
 
     P: jax.Array  # (N, 3) object points, invalid rows zeroed
     uv: jax.Array  # (N, 2) pixels, invalid rows zeroed
@@ -239,15 +258,15 @@ class _Consensus:
 
 
 jax.tree_util.register_dataclass(
-    _Consensus,
-    data_fields=[f.name for f in dataclasses.fields(_Consensus)],
+    Consensus,
+    data_fields=[f.name for f in dataclasses.fields(Consensus)],
     meta_fields=[],
 )
 
 
 def _inliers(P, uv, K, valid, R, t, inlier_px):
     """(N,) bool: valid, in front of the camera and within ``inlier_px`` after reprojection."""
-    err, z = _epnp_mod._pixel_errors(P, uv, R, t, K)
+    err, z = pixel_errors(P, uv, R, t, K)
     return valid & (err <= inlier_px) & (z > 0)
 
 
@@ -256,8 +275,8 @@ def _p3p_hypothesis(P_s, uv_s, K, ones):
     three points; the lowest summed pixel error over the other ``s - 3`` picks among its poses.
     The sample comes from the consensus loop's sanitised points and ``K`` (finite), so the public
     kernel's finiteness checks are not repeated per hypothesis."""
-    Rs, ts, valid = _p3p_mod._p3p_single(P_s[:3], _p3p_mod._bearings(uv_s[:3], K))
-    err = jax.vmap(lambda R, t: jnp.sum(_epnp_mod._pixel_errors(P_s[3:], uv_s[3:], R, t, K)[0]))(Rs, ts)
+    Rs, ts, valid = p3p_single(P_s[:3], pixel_bearings(uv_s[:3], K))
+    err = jax.vmap(lambda R, t: jnp.sum(pixel_errors(P_s[3:], uv_s[3:], R, t, K)[0]))(Rs, ts)
     err = jnp.where(valid, err, jnp.inf)
     best = jnp.argmin(err)
     return Rs[best], ts[best], valid[best]
@@ -265,11 +284,11 @@ def _p3p_hypothesis(P_s, uv_s, K, ones):
 
 def _epnp_hypothesis(P_s, uv_s, K, ones, two_betas_only: bool):
     """A hypothesis from one sample by EPnP (one control-point layout): R, t, ok."""
-    R, t, err = _epnp_mod._epnp_single(P_s, uv_s, K, ones, both_layouts=False, two_betas_only=two_betas_only)
+    R, t, err = epnp_single(P_s, uv_s, K, ones, both_layouts=False, two_betas_only=two_betas_only)
     return R, t, err < jnp.finfo(err.dtype).max
 
 
-def _consensus_single(points_obj, points_px, K, key, mask, cfg: RansacConfig) -> _Consensus:
+def _consensus_single(points_obj, points_px, K, key, mask, cfg: RansacConfig) -> Consensus:
     """Input checks and the RANSAC loop for one problem."""
     dtype = points_obj.dtype
     n_slots = points_obj.shape[0]
@@ -284,7 +303,7 @@ def _consensus_single(points_obj, points_px, K, key, mask, cfg: RansacConfig) ->
     wv = valid.astype(dtype)
     n_valid = jnp.sum(valid, dtype=jnp.int32)
     too_few = (n_valid < jnp.asarray(cfg.min_correspondences)) | (n_valid < s)
-    degenerate = (_spread_ratio(P, wv) < 1e-4) | (_spread_ratio(_epnp_mod._normalise(uv, K), wv) < 1e-4)
+    degenerate = (_spread_ratio(P, wv) < 1e-4) | (_spread_ratio(normalise_pixels(uv, K), wv) < 1e-4)
     flags = jnp.int32(PoseStatus.OK)
     flags = jnp.where(degenerate, jnp.int32(PoseStatus.DEGENERATE), flags)
     flags = jnp.where(too_few, jnp.int32(PoseStatus.TOO_FEW_CORRESPONDENCES), flags)
@@ -342,7 +361,7 @@ def _consensus_single(points_obj, points_px, K, key, mask, cfg: RansacConfig) ->
     if cfg.minimal_solver == "p3p":
         # P3P's R = Y X^-1 is orthonormal only to rounding; the best hypothesis may be returned.
         best_R = project_orthonormal(best_R)
-    return _Consensus(
+    return Consensus(
         P=P,
         uv=uv,
         K=K,
@@ -356,7 +375,7 @@ def _consensus_single(points_obj, points_px, K, key, mask, cfg: RansacConfig) ->
     )
 
 
-def _finalize_single(c: _Consensus, R1, t1, inlier_px, min_correspondences) -> PoseEstimate:
+def _finalize_single(c: Consensus, R1, t1, inlier_px, min_correspondences) -> PoseEstimate:
     """Keep the consensus-set fit unless it is broken (non-finite, or explaining under half the
     points the best minimal-sample hypothesis did: then that hypothesis is returned); count the
     inliers of the returned pose; set the status."""
@@ -369,7 +388,7 @@ def _finalize_single(c: _Consensus, R1, t1, inlier_px, min_correspondences) -> P
     t = jnp.where(use_final, t1, c.best_t)
     inliers = jnp.where(use_final, inl1, c.best_inliers)
     num_inliers = jnp.sum(inliers, dtype=jnp.int32)
-    err, _ = _epnp_mod._pixel_errors(c.P, c.uv, R, t, c.K)
+    err, _ = pixel_errors(c.P, c.uv, R, t, c.K)
     rms = jnp.sqrt(jnp.sum(jnp.where(inliers, err * err, 0.0)) / jnp.maximum(num_inliers, 1))
     status = jnp.where(
         (c.flags == PoseStatus.OK) & (num_inliers < jnp.asarray(min_correspondences)),
@@ -394,10 +413,23 @@ def _finalize_single(c: _Consensus, R1, t1, inlier_px, min_correspondences) -> P
 
 
 @functools.partial(jax.jit, static_argnames=("max_iters", "minimal_solver", "sample_size", "batch"))
-def _consensus_batch(
+def consensus_batch(
     points_obj, points_px, K, keys, mask, inlier_px, confidence, min_correspondences, *, max_iters, minimal_solver,
     sample_size, batch
 ):
+    """The RANSAC hypothesis loop over B problems, jit-compiled (the first stage of
+    :func:`ransac_epnp`, without its validation).
+
+    Args:
+      points_obj: (B, N, 3) metres; points_px: (B, N, 2) pixels; K: (3, 3) shared intrinsics.
+      keys: (B,) typed PRNG keys; mask: (B, N) bool, false for padding.
+      inlier_px (pixels), confidence, min_correspondences: traced, as in :class:`RansacConfig`.
+      max_iters, minimal_solver, sample_size (resolved: :attr:`RansacConfig.samples`), batch:
+        static, as in :class:`RansacConfig`.
+
+    Returns:
+      :class:`Consensus` with a leading B axis.
+    """
     cfg = RansacConfig(
         max_iters=max_iters,
         minimal_solver=minimal_solver,
@@ -412,20 +444,27 @@ def _consensus_batch(
 
 
 @jax.jit
-def _finalize_batch(consensus, R1, t1, inlier_px, min_correspondences):
+def finalize_batch(consensus, R1, t1, inlier_px, min_correspondences):
+    """The last stage of :func:`ransac_epnp`, jit-compiled: from a batched :class:`Consensus` and
+    the fit on its inliers, R1 (B, 3, 3) and t1 (B, 3) metres, the returned pose (the fit, or the
+    best hypothesis when the fit is broken), its inliers within ``inlier_px`` pixels and the status
+    (``min_correspondences`` inliers for OK) -> :class:`PoseEstimate` with a leading B axis."""
     finalize = jax.vmap(_finalize_single, in_axes=(0, 0, 0, None, None))
     return finalize(consensus, R1, t1, inlier_px, min_correspondences)
 
 
 @jax.jit
-def _rescore_batch(P, uv, K, valid, R, t, inlier_px):
+def rescore_batch(P, uv, K, valid, R, t, inlier_px):
+    """Inliers of B poses, jit-compiled: P (B, N, 3) metres, uv (B, N, 2) pixels, K (3, 3),
+    valid (B, N) bool, R (B, 3, 3), t (B, 3) metres -> (B, N) bool, valid correspondences in front
+    of the camera within ``inlier_px`` pixels (the weights of a re-fit)."""
     score = jax.vmap(_inliers, in_axes=(0, 0, None, 0, 0, 0, None))
     return score(P, uv, K, valid, R, t, jnp.asarray(inlier_px, P.dtype))
 
 
 def _ransac_flat(points_obj, points_px, K, keys, mask, cfg: RansacConfig) -> PoseEstimate:
     """(B, N, ...) problems -> PoseEstimate with leading B."""
-    c = _consensus_batch(
+    c = consensus_batch(
         points_obj,
         points_px,
         K,
@@ -441,20 +480,25 @@ def _ransac_flat(points_obj, points_px, K, keys, mask, cfg: RansacConfig) -> Pos
     )
     K_used = c.K[0]  # shared K; sanitised (identity if non-finite, then the status says so)
     dtype = c.P.dtype
-    R1, t1, _ = _epnp_mod._epnp_batch(c.P, c.uv, K_used, c.best_inliers.astype(dtype))
+    R1, t1, _ = epnp_batch(c.P, c.uv, K_used, c.best_inliers.astype(dtype))
     for _ in range(cfg.refits):
-        w = _rescore_batch(c.P, c.uv, K_used, c.valid, R1, t1, cfg.inlier_px).astype(dtype)
-        R1, t1, _ = _epnp_mod._epnp_batch(c.P, c.uv, K_used, w)
+        w = rescore_batch(c.P, c.uv, K_used, c.valid, R1, t1, cfg.inlier_px).astype(dtype)
+        R1, t1, _ = epnp_batch(c.P, c.uv, K_used, w)
     if cfg.refine:
-        w = _rescore_batch(c.P, c.uv, K_used, c.valid, R1, t1, cfg.inlier_px).astype(dtype)
-        R1, t1 = _epnp_mod._refine_batch(R1, t1, c.P, c.uv, K_used, w, cfg.refine_iters)
-    return _finalize_batch(c, R1, t1, cfg.inlier_px, cfg.min_correspondences)
+        w = rescore_batch(c.P, c.uv, K_used, c.valid, R1, t1, cfg.inlier_px).astype(dtype)
+        R1, t1 = refine_batch(R1, t1, c.P, c.uv, K_used, w, cfg.refine_iters)
+    return finalize_batch(c, R1, t1, cfg.inlier_px, cfg.min_correspondences)
 
 
-# The same stages as one program: one dispatch instead of five (about 1 ms less per call on a CPU,
-# where dispatches dominate a single problem) at the price of its own compile. RansacConfig is a
-# pytree whose sizes are static, so it is an ordinary argument here.
-_ransac_single_program = jax.jit(_ransac_flat)
+# The same stages as one program: one dispatch instead of five (faster per call on a CPU, where
+# dispatches dominate a single problem; docs/benchmarks.md) at the price of its own compile.
+# RansacConfig is a pytree whose sizes are static, so it is an ordinary argument here.
+ransac_single_program = jax.jit(_ransac_flat)
+"""The stages of :func:`ransac_epnp` as one jit-compiled program, without its validation or
+reshapes: ``(points_obj (B, N, 3) metres, points_px (B, N, 2) pixels, K (3, 3), keys (B,) typed
+PRNG keys, mask (B, N) bool, config: RansacConfig)`` -> :class:`PoseEstimate` with a leading B
+axis. The arrays must already have one floating dtype (``ransac_epnp(..., single_program=True)``
+calls it after its checks)."""
 
 
 # ----------------------------------------------------------------------------------------------
@@ -508,14 +552,14 @@ def ransac_epnp(points_obj, points_px, K, key, config: RansacConfig | None = Non
         config = RansacConfig()
     if not isinstance(config, RansacConfig):
         raise ValueError(f"config must be a RansacConfig, got {type(config).__name__}")
-    points_obj, points_px, mask, batch = _epnp_mod.check_correspondences(points_obj, points_px, mask, "mask")
+    points_obj, points_px, mask, batch = check_correspondences(points_obj, points_px, mask, "mask")
     if mask.dtype != jnp.bool_:
         raise ValueError(f"mask must be a bool array, got dtype {mask.dtype}")
-    K = _epnp_mod.check_intrinsics(K)
+    K = check_intrinsics(K)
     keys = _as_keys(key, batch)
-    dtype = _epnp_mod._float_dtype(points_obj, points_px, K)
+    dtype = float_dtype(points_obj, points_px, K)
     n = points_obj.shape[-2]
-    run = _ransac_single_program if single_program else _ransac_flat
+    run = ransac_single_program if single_program else _ransac_flat
     est = run(
         points_obj.astype(dtype).reshape(-1, n, 3),
         points_px.astype(dtype).reshape(-1, n, 2),

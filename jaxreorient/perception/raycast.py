@@ -1,7 +1,7 @@
 """Back-projection of image points onto the object: Möller–Trumbore ray/triangle tests against the
 bounding box (paper Sec. IV-B), and a depth-image variant (beyond the paper: the true surface).
 
-Camera convention (DESIGN.md): OpenCV pinhole, x right, y down, z forward, pixel centres at
+Camera convention (``docs/design.md``): OpenCV pinhole, x right, y down, z forward, pixel centres at
 integer coordinates; ``T_cam_obj`` (4, 4) maps object points into the camera frame.
 """
 

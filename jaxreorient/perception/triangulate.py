@@ -9,9 +9,10 @@ batched over keypoints with ``vmap``; a wrong match in one view is outvoted by t
 hypotheses through the keypoint's own view. A keypoint is kept only when the point reprojects
 within ``max_reproj_px`` in every view used, the rays meet at an angle of at least
 ``min_angle_deg`` (depth is determined) and the point lies in front of every camera and inside the
-bounding box grown by ``bbox_margin_m``; the others (a third to a half) are dropped.
+bounding box grown by ``bbox_margin_m``; the others are dropped (how many: ``docs/benchmarks.md``,
+pose estimation).
 
-Camera convention (DESIGN.md): OpenCV pinhole, pixel centres at integer coordinates;
+Camera convention (``docs/design.md``): OpenCV pinhole, pixel centres at integer coordinates;
 ``T_cam_obj`` (4, 4) maps object points into the camera frame.
 """
 
@@ -25,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxreorient.geometry import invert_T
-from jaxreorient.perception.epnp import _normalise
+from jaxreorient.perception.epnp import normalise_pixels
 from jaxreorient.perception.features import descriptor_words, hamming_distances
 
 __all__ = [
@@ -51,9 +52,9 @@ class TriangulateConfig:
     descriptors stop matching reliably beyond about 30 degrees of viewpoint change)."""
     min_view_angle_deg: float = 8.0
     """Neighbours closer than this are not used: the depth error of a point grows as one over the
-    sine of the baseline angle (1 px at 10 degrees is about 6 mm here), so with 5-degree yaw steps
-    the views 10 and 15 degrees away are the neighbours, not those 5 degrees away (Table I at
-    1024 px, 5-degree steps, P4/P5: 0.8 degrees, against 3.6 with the nearest views)."""
+    sine of the baseline angle, so with 5-degree yaw steps the views 10 and 15 degrees away are the
+    neighbours, not those 5 degrees away (more accurate poses at Table I's tilted positions:
+    ``docs/benchmarks.md``, pose estimation)."""
     epipolar_px: float = 2.0
     """Largest distance (pixels) of a candidate match from the epipolar line of the keypoint,
     checked in both views."""
@@ -71,12 +72,11 @@ class TriangulateConfig:
     refine: bool = False
     """Refine every match to sub-pixel by Lucas–Kanade tracking (:func:`refine_matches_lk`) when the
     view images are at hand (``build_database``). Off by default: the refined points lie closer to
-    the rendered surface (median 1.5-2.5 mm from the depth back-projection at 640 px, against
-    2.7-3.4 mm), yet the poses estimated from them were worse at the tilted Table I positions
-    (P4/P5 mean error 3.7 against 3.2 degrees over 32 images of four objects; with
-    ``lk_keep_unrefined=False``, which also drops a quarter of the points, 3.9 against 2.8 over 40):
-    a point triangulated from two ORB keypoints is where ORB puts the feature in every view, as it
-    will in the test image, sub-pixel offsets of the pyramid levels included."""
+    the rendered surface, yet the poses estimated from them were worse at the tilted Table I
+    positions, also with ``lk_keep_unrefined=False`` (which drops points too; figures in
+    ``docs/benchmarks.md``, pose estimation): a point triangulated from two ORB keypoints is where
+    ORB puts the feature in every view, as it will in the test image, sub-pixel offsets of the
+    pyramid levels included."""
     lk_window_px: int = 11
     """Lucas–Kanade window side (pixels)."""
     lk_levels: int = 1
@@ -90,12 +90,12 @@ class TriangulateConfig:
     rays always meet within the epipolar tolerance, so a match of two different points (an
     occluding contour, a T-junction) passes at 2; a third view exposes most of them."""
     fallback: str = "drop"
-    """Keypoints that cannot be triangulated (a third to a half of them): ``"drop"`` (left out of
-    the database) or ``"bbox"`` (back-projected onto the bounding box, as in the paper). Dropping
-    is the default: on the tilted Table I positions the box points of the non-box objects cost
-    more accuracy (chair and watering can, P4/P5: 5.1 against 4.0 degrees) than the lost
-    coverage. (Lifting them onto a plane fitted to the triangulated points around them was
-    tried too: 3.2 against 2.5 degrees over 40 P4/P5 images of five objects.)"""
+    """Keypoints that cannot be triangulated: ``"drop"`` (left out of the database) or ``"bbox"``
+    (back-projected onto the bounding box, as in the paper). Dropping is the default: on the tilted
+    Table I positions the box points of the non-box objects cost more accuracy than the lost
+    coverage. (Lifting them onto a plane fitted to the triangulated points around them was tried
+    too, and was less accurate than dropping; figures in ``docs/benchmarks.md``, pose
+    estimation.)"""
 
     def __post_init__(self) -> None:
         if not isinstance(self.neighbours, (int, np.integer)) or isinstance(self.neighbours, bool) or self.neighbours < 1:
@@ -202,7 +202,7 @@ def _triangulate_single(uv, mask, K, P, centres, max_reproj_px, min_angle):
     """
     V = uv.shape[0]
     dtype = uv.dtype
-    xy_n = _normalise(uv, K)
+    xy_n = normalise_pixels(uv, K)
     valid = mask & jnp.all(jnp.isfinite(uv), axis=-1)
     uv = jnp.where(valid[:, None], uv, 0.0)
     xy_n = jnp.where(valid[:, None], xy_n, 0.0)
@@ -420,9 +420,9 @@ def refine_matches_lk(image_a: np.ndarray, image_b: np.ndarray, px_a: np.ndarray
 
     ORB keypoints sit on their pyramid level's integer grid (up to 1.2^7 = 3.6 px apart at the
     top level) and two views rarely detect the same corner at the same sub-pixel spot: the
-    triangulated depth then errs by that offset over the sine of the baseline (several mm at 10
-    degrees). Tracking the patch around each pixel of a into b finds where *that* pixel went
-    (about 0.5 px instead of 1 px here), so the point triangulated lies on a's ray.
+    triangulated depth then errs by that offset over the sine of the baseline. Tracking the patch
+    around each pixel of a into b finds where *that* pixel went, more precisely than the keypoint
+    pair (``docs/benchmarks.md``, pose estimation), so the point triangulated lies on a's ray.
 
     Args:
       image_a, image_b: (H, W) uint8 grey images. px_a: (M, 2) pixels in a; px_b: (M, 2) their
