@@ -311,7 +311,7 @@ COMMAND_MODULES: tuple[str, ...] = ()
 def main(argv: list[str] | None = None) -> int:
     if sys.platform.startswith("linux"):
         os.environ.setdefault("MUJOCO_GL", "egl")
-    from jaxreorient._jax_setup import enable_compilation_cache
+    from jaxreorient import enable_compilation_cache
 
     args = build_parser().parse_args(argv)
     if getattr(args, "size", 1) <= 0:

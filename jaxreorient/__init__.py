@@ -1,10 +1,11 @@
 """jaxreorient: vision-in-the-loop preparatory object reorientation in JAX.
 
-The pipeline of the paper's Fig. 2, one module per stage: :mod:`jaxreorient.perception`
+The pipeline of the paper's Fig. 2, one package per stage: :mod:`jaxreorient.perception`
 (database, matching, EPnP/RANSAC), :mod:`jaxreorient.algorithm1` and :mod:`jaxreorient.planning`
-(Algorithm 1 with Generate and Evaluate; :mod:`jaxreorient.grasp_search`, beyond the paper, searches
-grasps along the handle where G_f has no plan), :mod:`jaxreorient.kinematics` (arm FK/IK from MJCF),
-:mod:`jaxreorient.stability` (physics), :mod:`jaxreorient.loop` (the episode).
+(Algorithm 1 with Generate and Evaluate, and beyond the paper the grasps around the handle),
+:mod:`jaxreorient.kinematics` (arm FK/IK from MJCF), :mod:`jaxreorient.stability` (physics),
+:mod:`jaxreorient.loop` (the episode), :mod:`jaxreorient.evaluation` (many poses at once).
+``docs/design.md`` describes the layout and its conventions.
 """
 
 import os as _os
@@ -15,6 +16,7 @@ if _sys.platform.startswith("linux"):
     _os.environ.setdefault("MUJOCO_GL", "egl")
 
 from jaxreorient import geometry  # noqa: E402
+from jaxreorient._jax_setup import enable_compilation_cache
 from jaxreorient.algorithm1 import SearchConfig, algorithm1_reference, reorientation_delta
 from jaxreorient.evaluation import ErrorModel, PoseEvaluation, evaluate_poses, initialize_distributed
 from jaxreorient.geometry import geodesic_angle, matrix_to_rpy, rpy_to_matrix
@@ -53,5 +55,5 @@ __all__ = [
     "PoseEstimate", "PoseStatus", "RansacConfig", "epnp", "p3p", "ransac_epnp",
     "PlannerConfig", "PlanResult", "plan_reorientation", "plan_reorientation_batch", "plan_reorientation_reference",
     "GraspSearchConfig", "GraspSearchResult", "grasp_frame", "search_grasp",
-    "ObjectSpec", "Frame", "World", "stability", "__version__",
+    "ObjectSpec", "Frame", "World", "stability", "enable_compilation_cache", "__version__",
 ]

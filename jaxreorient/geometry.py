@@ -40,6 +40,7 @@ __all__ = [
     "transform_points",
     "project_orthonormal",
     "project_orthonormal_np",
+    "exp_so3_np",
 ]
 
 

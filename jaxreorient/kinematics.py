@@ -670,7 +670,7 @@ def ik_sensitivity(arm: Arm, q: jax.Array, rot_weight) -> jax.Array:
     theorem where it succeeds (minimum-norm joint motion with weights (1, 1, 1, rot_weight x 3),
     joints at a limit held), as a matrix, for one q; where the target is out of reach it is the
     Gauss-Newton approximation of how the nearest miss moves (:meth:`Arm.ik` reports 0 there).
-    Used by the grasp search (:mod:`jaxreorient.grasp_search`), which needs a derivative also at
+    Used by the grasp search (:mod:`jaxreorient.planning.grasp_search`), which needs a derivative also at
     waypoints that miss their target. Not differentiable itself (a stop-gradient is applied).
     """
     q = jax.lax.stop_gradient(q)

@@ -19,7 +19,7 @@ import numpy as np
 
 from jaxreorient.geometry import check_rigid
 
-__all__ = ["ObjectSpec", "FORMAT_VERSION"]
+__all__ = ["ObjectSpec", "FORMAT_VERSION", "rotation_taking"]
 
 FORMAT_VERSION = 1
 

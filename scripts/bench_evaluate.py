@@ -50,7 +50,7 @@ def main() -> int:
     import numpy as np
 
     from experiments.sweep import start_poses
-    from jaxreorient._jax_setup import enable_compilation_cache
+    from jaxreorient import enable_compilation_cache
     from jaxreorient.evaluation import evaluate_poses, pose_key
     from jaxreorient.geometry import geodesic_angle
     from jaxreorient.planning import PlannerConfig, plan_reorientation

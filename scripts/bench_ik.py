@@ -65,7 +65,7 @@ def main() -> None:
     import pytorch_kinematics.mjcf
     import torch
 
-    from jaxreorient._jax_setup import enable_compilation_cache
+    from jaxreorient import enable_compilation_cache
     from jaxreorient.kinematics import Arm, IKConfig
     from sim import arm as sim_arm
 

@@ -40,7 +40,7 @@ def main() -> None:
     import numpy as np
     from tqdm import tqdm
 
-    from jaxreorient._jax_setup import enable_compilation_cache
+    from jaxreorient import enable_compilation_cache
     from jaxreorient.planning import PlannerConfig, plan_reorientation, plan_reorientation_batch, plan_reorientation_reference
     from sim.arm import PANDA_HOME, default_arm
     from sim.objects import make_object, pose_from_nominal

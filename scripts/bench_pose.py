@@ -75,7 +75,7 @@ def main() -> None:
     import jax
     import jax.numpy as jnp
 
-    from jaxreorient._jax_setup import enable_compilation_cache
+    from jaxreorient import enable_compilation_cache
     from jaxreorient.geometry import geodesic_angle
     from jaxreorient.perception.ransac import RansacConfig, ransac_epnp
 

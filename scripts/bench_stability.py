@@ -34,7 +34,7 @@ from jaxreorient import stability  # noqa: E402
 from jaxreorient.stability.c_backend import rollout_states  # noqa: E402
 from jaxreorient.stability.release import label_states, release_states  # noqa: E402
 from jaxreorient.geometry import exp_so3_np  # noqa: E402
-from jaxreorient._jax_setup import enable_compilation_cache  # noqa: E402
+from jaxreorient import enable_compilation_cache  # noqa: E402
 from jaxreorient.spec import ObjectSpec  # noqa: E402
 
 BODY = "object"  # sim.stability_model.STABILITY_BODY (not imported: see --inputs)

@@ -81,7 +81,7 @@ def main() -> None:
         ap.error(f"--families must be from random,resting and --poses >= 1, got {args.families!r}, {args.poses}")
     import jax
 
-    from jaxreorient._jax_setup import enable_compilation_cache
+    from jaxreorient import enable_compilation_cache
     from jaxreorient.planning import GraspSearchConfig
     from jaxreorient.planning import PlannerConfig, plan_reorientation_batch
     from jaxreorient.planning.kernel import some_candidate_stands

@@ -9,6 +9,7 @@ import dataclasses
 import mujoco
 import numpy as np
 
+from jaxreorient.geometry import quat_wxyz_from_matrix
 from sim import arm as arm_mod
 
 __all__ = ["SlipModel", "ExecutionResult", "execute_plan", "GRASP_PHASE", "RELEASE_PHASE"]
@@ -134,8 +135,7 @@ def execute_plan(
             T_hand_obj = np.linalg.inv(_body_pose(world, hand)) @ _body_pose(world, obj)
             T_slip = slip.sample(rng)
             T_hand_obj = T_hand_obj @ T_obj_grasp @ T_slip @ np.linalg.inv(T_obj_grasp)
-            quat_wxyz = np.zeros(4)
-            mujoco.mju_mat2Quat(quat_wxyz, T_hand_obj[:3, :3].reshape(9))
+            quat_wxyz = quat_wxyz_from_matrix(T_hand_obj[:3, :3], xp=np)
             m.eq_data[eq, 3:6] = T_hand_obj[:3, 3]
             m.eq_data[eq, 6:10] = quat_wxyz
             d.eq_active[eq] = 1

@@ -16,7 +16,7 @@ if sys.platform.startswith("linux"):
 import mujoco
 import numpy as np
 
-from jaxreorient.geometry import check_rigid
+from jaxreorient.geometry import check_rigid, quat_wxyz_from_matrix
 from jaxreorient.world import Frame
 from sim import arm as arm_mod
 from sim.camera import T_world_cvcam_from_mujoco, intrinsics_from_fovy
@@ -26,12 +26,6 @@ from sim.scene import CAMERA_NAME, OBJECT_BODY, TABLE_CENTRE_XY, TABLE_HALF_EXTE
 __all__ = ["SimWorld", "CameraConfig"]
 
 BELOW_TABLE_TOL = 1e-3  # metres a pose may reach below the table top (contact penetration)
-
-
-def _quat_wxyz_from_matrix(R: np.ndarray) -> np.ndarray:
-    q = np.zeros(4)
-    mujoco.mju_mat2Quat(q, np.ascontiguousarray(R, dtype=np.float64).reshape(9))
-    return q
 
 
 class SimWorld:
@@ -127,7 +121,7 @@ class SimWorld:
         T = self.validate_object_pose(T_world_obj)
         a = self._obj_qadr
         self.data.qpos[a:a + 3] = T[:3, 3]
-        self.data.qpos[a + 3:a + 7] = _quat_wxyz_from_matrix(T[:3, :3])
+        self.data.qpos[a + 3:a + 7] = quat_wxyz_from_matrix(T[:3, :3], xp=np)
         self.data.qvel[self._obj_dadr:self._obj_dadr + 6] = 0.0
         mujoco.mj_forward(self.model, self.data)
 

@@ -52,7 +52,7 @@ _FOUR_DEVICES = textwrap.dedent(
     os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
     import jax
     jax.config.update("jax_enable_x64", True)
-    from jaxreorient._jax_setup import enable_compilation_cache
+    from jaxreorient import enable_compilation_cache
     enable_compilation_cache()
     import numpy as np
     from jaxreorient.evaluation import evaluate_poses
