@@ -23,6 +23,7 @@ from jaxreorient.planning.grasp_search import run_search, search_outcome, search
 from jaxreorient.planning.inputs import PlanInputs
 from jaxreorient.planning.kernel import ObjectGeometry, PlanTable, chosen_candidates, phase_names, plan_many, \
     some_candidate_stands
+from jaxreorient.planning.physics import candidate_keys, full_table_config, physics_evaluate, score_placements
 from jaxreorient.planning.results import discrete_grasp_params
 from jaxreorient.spec import ObjectSpec
 
@@ -59,7 +60,11 @@ class CascadeResult:
     A: np.ndarray
     """(P, 3) roll, pitch, yaw of R_EN, radians."""
     table_gf: PlanTable
-    """G_f's candidate table (P, L, 3, ...), as device arrays (convert what you need)."""
+    """G_f's candidate table (P, L, 3, ...), as device arrays (convert what you need); with physics
+    Evaluate its failure flags carry :attr:`PlanFailure.UNSTABLE` where physics rejected."""
+    physics_gf: np.ndarray | None
+    """(P, L, 3) physics pass rates of G_f's candidates (``physics.NOT_ROLLED`` where none was
+    rolled out); None with the analytic Evaluate."""
     search_reasons: dict[int, str]
     """For poses the continuous search ran on (or was skipped for) without a plan: why."""
 
@@ -91,11 +96,20 @@ def run_cascade(arm, spec: ObjectSpec, inputs: PlanInputs, keys: jax.Array, *, a
     place = phase_names(config.rotation_steps).index("place")
     grasp_params = discrete_grasp_params(config)
     T0_dev, A_dev, keys_dev = put(T0), put(jnp.asarray(A, dtype)), put(keys)
+    physics = config.uses_physics
+    kernel_static = (full_table_config(config) if physics else config).static()
     out: CascadeResult | None = None
     for g, T_obj_grasp in enumerate(config.grasps(spec)):
         geom_g = dataclasses.replace(geom, T_obj_grasp=jnp.asarray(T_obj_grasp, dtype))
-        found, level, axis, table = plan_many(arm, geom_g, T_wb, T0_dev, A_dev, keys_dev, q0, p, static=config.static())
-        chosen = jax.device_get(chosen_candidates(table, T0_dev, found, level, axis, place=place))
+        found, level, axis, table = plan_many(arm, geom_g, T_wb, T0_dev, A_dev, keys_dev, q0, p, static=kernel_static)
+        rates = None
+        if physics:  # Evaluate by physics: every feasible candidate of the poses still without a plan
+            need = active if out is None else active & ~out.found
+            found, level, axis, failure, rates = physics_evaluate(config, spec, table, keys, need, g,
+                                                                  np.asarray(T_obj_grasp), place)
+            table = dataclasses.replace(table, failure=jnp.asarray(failure))
+        chosen = jax.device_get(chosen_candidates(table, T0_dev, jnp.asarray(found), jnp.asarray(level),
+                                                  jnp.asarray(axis), place=place))
         found = np.asarray(found)
         res = CascadeResult(
             found=found, level=np.asarray(level, np.int32), axis=np.asarray(axis, np.int32),
@@ -103,7 +117,7 @@ def run_cascade(arm, spec: ObjectSpec, inputs: PlanInputs, keys: jax.Array, *, a
             grasp_params=np.where(found[:, None], grasp_params[g], 0.0),
             T_obj_grasp=np.broadcast_to(np.asarray(T_obj_grasp), (P, 4, 4)), q=np.asarray(chosen["q"]),
             T_world_obj=np.asarray(chosen["T_world_obj"]), T_world_obj_final=np.asarray(chosen["T_world_obj_final"]),
-            A=np.asarray(A), table_gf=table, search_reasons={})
+            A=np.asarray(A), table_gf=table, physics_gf=rates, search_reasons={})
         if out is None:
             out = res
         else:  # poses G_f could not serve take the first alternative grasp that can
@@ -135,15 +149,26 @@ def _search(out: CascadeResult, arm, spec, geom, inputs: PlanInputs, keys, activ
     T0_h, keys_h = jnp.asarray(jax.device_get(T0))[todo], jnp.asarray(jax.device_get(keys))[todo]
     results = run_search(arm, geom, depth, T_wb, T0_h, np.asarray(A)[todo], keys_h, q0, p, sp, config, gs_run)
     G = len(config.grasps(spec))
+    place = phase_names(config.rotation_steps).index("place")
     for i, one in zip(todo, results):
         found = search_outcome(one)
         if found is None:
             out.search_reasons[int(i)] = search_reason(one)
             continue
+        if config.uses_physics:  # the searched grasp's plan must pass physics too
+            j = int(np.flatnonzero(todo == i)[0])
+            key = candidate_keys(keys_h[j:j + 1], jnp.full(1, G, jnp.int32), jnp.full(1, found["level"], jnp.int32),
+                                 jnp.full(1, found["axis"], jnp.int32))
+            rate = float(score_placements(config, spec, found["T_world_obj"][place][None], found["T_obj_grasp"][None],
+                                          key)[0])
+            if rate < config.physics.threshold:
+                out.search_reasons[int(i)] = (f"the grasp it found plans, but its placement fails the physics Evaluate "
+                                              f"(pass rate {rate:.2f} < {config.physics.threshold:.2f})")
+                continue
         values = {"found": True, "level": found["level"], "axis": found["axis"], "angle": found["angle"],
                   "grasp_index": G, "grasp_params": found["grasp_params"], "T_obj_grasp": found["T_obj_grasp"],
                   "q": found["q"], "T_world_obj": found["T_world_obj"],
-                  "T_world_obj_final": found["T_world_obj"][phase_names(config.rotation_steps).index("place")]}
+                  "T_world_obj_final": found["T_world_obj"][place]}
         for k, v in values.items():
             arr = np.array(getattr(out, k))  # writable copy (some are views of device arrays)
             arr[i] = v

@@ -13,7 +13,7 @@ from jaxreorient.algorithm1 import SearchConfig, num_levels
 from jaxreorient.kinematics import IKConfig
 from jaxreorient.spec import ObjectSpec
 
-__all__ = ["PlanFailure", "failure_names", "GraspSearchConfig", "object_offset_range", "PlannerConfig"]
+__all__ = ["PlanFailure", "failure_names", "GraspSearchConfig", "object_offset_range", "PhysicsEvaluate", "PlannerConfig"]
 
 
 class PlanFailure(enum.IntFlag):
@@ -156,6 +156,72 @@ def object_offset_range(spec: ObjectSpec) -> tuple[float, float]:
 
 
 @dataclasses.dataclass(frozen=True)
+class PhysicsEvaluate:
+    """Evaluate by physics: a kinematically feasible candidate passes when at least ``threshold`` of
+    its ``samples`` release rollouts (grasp slip and release noise, :class:`jaxreorient.stability.ReleaseNoise`)
+    come to rest in the condition of S its placement predicts, within the spec's tolerance
+    (:func:`jaxreorient.stability.score`: MJX on an accelerator, MuJoCo C on a CPU). Candidates of
+    one pose, and of all the poses of a batch, are rolled out as one batch; Algorithm 1's order is
+    unchanged (the first candidate in trial order that passes wins)."""
+
+    model_xml: str
+    """MJCF of the object alone as a free body above the table plane z = 0
+    (``sim.stability_model.stability_mjcf(name)`` for the simulated objects)."""
+    samples: int = 8
+    """Rollouts K per candidate; 0 turns physics off (the analytic check alone, exactly)."""
+    threshold: float = 0.9
+    """Share of the K rollouts that must end standing as predicted, in [0, 1]."""
+    stability: Any = None
+    """:class:`jaxreorient.stability.StabilityConfig` (solver, rest test, noise; its ``samples`` and
+    ``standing_tol_rad`` are replaced by ``samples`` and the spec's tolerance). None: its defaults."""
+    backend: str | None = None
+    """``"mjx"``, ``"mujoco"`` or None (the platform's default)."""
+    body: str = "object"
+    """Name of the object's free body in ``model_xml``."""
+
+    def __post_init__(self) -> None:
+        from jaxreorient.stability import BACKENDS, StabilityConfig
+
+        if isinstance(self.samples, bool) or not isinstance(self.samples, (int, np.integer)) or self.samples < 0:
+            raise ValueError(f"PhysicsEvaluate.samples must be an integer >= 0, got {self.samples!r}")
+        object.__setattr__(self, "samples", int(self.samples))
+        if not (isinstance(self.threshold, (int, float, np.floating)) and 0.0 <= float(self.threshold) <= 1.0):
+            raise ValueError(f"PhysicsEvaluate.threshold must lie in [0, 1], got {self.threshold!r}")
+        object.__setattr__(self, "threshold", float(self.threshold))
+        if self.stability is not None and not isinstance(self.stability, StabilityConfig):
+            raise ValueError(f"PhysicsEvaluate.stability must be a StabilityConfig or None, "
+                             f"got {type(self.stability).__name__}")
+        if self.backend not in (None, *BACKENDS):
+            raise ValueError(f"PhysicsEvaluate.backend must be one of {BACKENDS} or None, got {self.backend!r}")
+        if not isinstance(self.model_xml, str) or "<mujoco" not in self.model_xml:
+            raise ValueError("PhysicsEvaluate.model_xml must be MJCF text of the object above the table plane")
+        _check_body(self.model_xml, self.body)
+
+    def stability_config(self, standing_tol_rad: float):
+        """The :class:`jaxreorient.stability.StabilityConfig` the rollouts use."""
+        from jaxreorient.stability import StabilityConfig
+
+        base = StabilityConfig() if self.stability is None else self.stability
+        return dataclasses.replace(base, samples=max(self.samples, 1), standing_tol_rad=float(standing_tol_rad))
+
+
+def _check_body(model_xml: str, body: str) -> None:
+    """ValueError unless ``model_xml`` compiles and has a free body ``body``."""
+    import mujoco
+
+    try:
+        m = mujoco.MjModel.from_xml_string(model_xml)
+    except ValueError as exc:  # MuJoCo's parse or compile error
+        raise ValueError(f"PhysicsEvaluate.model_xml does not compile: {exc}") from None
+    b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, body) if isinstance(body, str) and body else -1
+    if b < 0:
+        names = [m.body(i).name for i in range(1, m.nbody)]
+        raise ValueError(f"PhysicsEvaluate.body {body!r} is not a body of model_xml (bodies: {names})")
+    if m.body_jntnum[b] != 1 or m.jnt_type[m.body_jntadr[b]] != mujoco.mjtJoint.mjJNT_FREE:
+        raise ValueError(f"PhysicsEvaluate.body {body!r} must have exactly one free joint")
+
+
+@dataclasses.dataclass(frozen=True)
 class PlannerConfig:
     """Settings of Generate and Evaluate. Sizes are static; lengths and tolerances are traced."""
 
@@ -192,7 +258,11 @@ class PlannerConfig:
     grasp_search: GraspSearchConfig | None = None
     """Beyond the paper: where neither G_f nor the discrete alternatives give a plan, search the
     continuous grasps along and around the handle by gradients through the IK and accept one only
-    after the exact planner verified it (:mod:`jaxreorient.grasp_search`). None (the default): off."""
+    after the exact planner verified it (:mod:`jaxreorient.planning.grasp_search`). None (the default): off."""
+    physics: PhysicsEvaluate | None = None
+    """Evaluate by physics (beyond the paper): every kinematically feasible candidate's placement is
+    rolled out with release noise and must come to rest in its predicted condition of S often
+    enough (:class:`PhysicsEvaluate`). None (the default): the paper's analytic check of S alone."""
     static_levels: int | None = None
     """Halving levels evaluated at once (static: it sizes the compiled program). None: the fewest
     that cover |A| <= pi for this eps and halving, which change with them; a sweep over eps and
@@ -222,6 +292,13 @@ class PlannerConfig:
         object.__setattr__(self, "alternative_grasps_deg", tuple(float(a) for a in self.alternative_grasps_deg))
         if self.grasp_search is not None and not isinstance(self.grasp_search, GraspSearchConfig):
             raise ValueError(f"grasp_search must be a GraspSearchConfig or None, got {type(self.grasp_search).__name__}")
+        if self.physics is not None and not isinstance(self.physics, PhysicsEvaluate):
+            raise ValueError(f"physics must be a PhysicsEvaluate or None, got {type(self.physics).__name__}")
+
+    @property
+    def uses_physics(self) -> bool:
+        """Whether Evaluate rolls candidates out (physics set with at least one sample)."""
+        return self.physics is not None and self.physics.samples > 0
 
     def grasps(self, spec: ObjectSpec) -> np.ndarray:
         """(G, 4, 4) the grasp frames tried in order: G_f, then the alternatives around the handle."""

@@ -93,13 +93,14 @@ def plan_reorientation(
     batch = inputs._replace(T_world_obj=inputs.T_world_obj[None], A=inputs.A[None])
     res = run_cascade(arm, spec, batch, _check_key(key)[None])
     table = jax.tree_util.tree_map(lambda x: np.asarray(x)[0], res.table_gf)
+    physics = None if res.physics_gf is None else res.physics_gf[0]
     if not res.found[0]:
-        return PlanResult(plan=None, A=res.A[0], table=table, reason=_reason(res, 0, config))
+        return PlanResult(plan=None, A=res.A[0], table=table, reason=_reason(res, 0, config), physics=physics)
     plan = Plan(axis=int(res.axis[0]), angle=float(res.angle[0]), level=int(res.level[0]), q_waypoints=res.q[0],
                 phases=phase_names(config.rotation_steps), T_world_obj_waypoints=res.T_world_obj[0],
                 T_obj_grasp=np.asarray(res.T_obj_grasp[0]), grasp_index=int(res.grasp_index[0]),
                 grasp_params=np.asarray(res.grasp_params[0], np.float64))
-    return PlanResult(plan=plan, A=res.A[0], table=table, reason=None)
+    return PlanResult(plan=plan, A=res.A[0], table=table, reason=None, physics=physics)
 
 
 @full_precision
@@ -123,7 +124,8 @@ def plan_reorientation_batch(
     ``T_world_obj_final`` (P, 4, 4) the predicted pose after the chosen plan (the input pose when
     none), ``q`` (P, W, n) its waypoints, ``grasp_index`` (P,) the grasp used (-1 when none; one past
     the alternatives for a grasp found by ``config.grasp_search``), ``grasp_params`` (P, 3) its
-    (s, phi, tilt) (zeros when none) and ``T_obj_grasp`` (P, 4, 4) its frame (G_f when none).
+    (s, phi, tilt) (zeros when none), ``T_obj_grasp`` (P, 4, 4) its frame (G_f when none) and
+    ``physics`` (P, L, 3) the physics pass rates of G_f's candidates (None with the analytic Evaluate).
     The continuous search runs, ``grasp_search.pose_chunk`` poses at a time, only for poses that
     neither G_f nor an alternative can serve.
     """
@@ -136,7 +138,8 @@ def plan_reorientation_batch(
     res = run_cascade(arm, spec, inputs, jax.random.split(_check_key(key), P))
     return {"found": res.found, "level": res.level, "axis": res.axis, "angle": res.angle, "A": res.A,
             "failure": np.asarray(res.table_gf.failure), "T_world_obj_final": res.T_world_obj_final, "q": res.q,
-            "grasp_index": res.grasp_index, "grasp_params": res.grasp_params, "T_obj_grasp": res.T_obj_grasp}
+            "grasp_index": res.grasp_index, "grasp_params": res.grasp_params, "T_obj_grasp": res.T_obj_grasp,
+            "physics": res.physics_gf}
 
 
 @full_precision

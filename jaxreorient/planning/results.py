@@ -65,9 +65,13 @@ class PlanResult:
     """Every candidate of G_f with its failure flags (numpy arrays)."""
     reason: str | None
     """Why there is no plan (None when there is one)."""
+    physics: np.ndarray | None = None
+    """(L, 3) physics pass rates of G_f's candidates (-1 where none was rolled out); None with the
+    analytic Evaluate."""
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-ready summary: ``chosen``, ``candidates`` and ``reason``."""
+        """JSON-ready summary: ``chosen``, ``candidates`` (each with its ``physics_pass_rate`` when
+        Evaluate is physics; None where it was not rolled out) and ``reason``."""
         cands = []
         for level in range(self.table.failure.shape[0]):
             for axis in range(3):
@@ -79,7 +83,9 @@ class PlanResult:
                     "angle_deg": float(np.degrees(self.table.angle[level, axis])),
                     "feasible": code == 0, "reason": ",".join(failure_names(code)) or None,
                     "lift_m": float(self.table.lift_m[level, axis]),
-                })
+                } | ({} if self.physics is None else {
+                    "physics_pass_rate": (None if self.physics[level, axis] < 0
+                                          else float(self.physics[level, axis]))}))
         chosen = None
         if self.plan is not None:
             chosen = {"axis": self.plan.axis_name, "angle_deg": float(np.degrees(self.plan.angle)),
@@ -91,8 +97,6 @@ class PlanResult:
                       "phases": list(self.plan.phases),
                       "q_waypoints": np.asarray(self.plan.q_waypoints).tolist()}
         return {"A_deg": np.degrees(self.A).tolist(), "chosen": chosen, "candidates": cands, "reason": self.reason}
-
-
 
 @dataclasses.dataclass(frozen=True)
 class GraspSearchResult:

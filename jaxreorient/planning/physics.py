@@ -1,0 +1,107 @@
+"""Evaluate by physics (:class:`~jaxreorient.planning.config.PhysicsEvaluate`): the placements of
+every kinematically feasible candidate of a batch of candidate tables, rolled out as one batch by
+:func:`jaxreorient.stability.score`, and the tables' choices made again on what physics says.
+
+Each candidate's release samples are drawn from its own key, folded from its pose's IK key with a
+stream of its own, the grasp and the candidate's (level, axis), so a candidate's pass rate does not
+depend on the other poses or candidates of the call: one pose planned alone and in a batch agree.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxreorient.algorithm1 import select_plan
+from jaxreorient.planning.config import PlanFailure, PlannerConfig
+from jaxreorient.planning.kernel import PlanTable
+from jaxreorient.spec import ObjectSpec
+
+__all__ = ["PHYSICS_STREAM", "NOT_ROLLED", "candidate_keys", "expected_conditions", "full_table_config",
+           "physics_evaluate", "score_placements"]
+
+PHYSICS_STREAM = 0x5057
+"""The branch of a pose's IK key that its candidates' release samples draw from."""
+
+NOT_ROLLED = -1.0
+"""Pass rate of a candidate that was not rolled out (not kinematically feasible, or not asked for)."""
+
+
+def expected_conditions(spec: ObjectSpec, R_world_obj: np.ndarray) -> np.ndarray:
+    """(N,) index of the condition of S whose axis points closest to the table normal, for the
+    orientations (N, 3, 3) of predicted placements."""
+    up = np.einsum("nj,mj->nm", np.asarray(R_world_obj)[:, 2, :], spec.standing_axes_obj)  # (N, M)
+    return np.argmax(up, axis=1)
+
+
+@jax.jit
+def candidate_keys(pose_keys, grasp, level, axis):
+    """(N,) release keys of candidates (grasp, level, axis) (N,) each, from their poses' IK keys (N,)."""
+    def one(k, g, lv, ax):
+        k = jax.random.fold_in(jax.random.fold_in(k, PHYSICS_STREAM), g)
+        return jax.random.fold_in(jax.random.fold_in(k, lv), ax)
+
+    return jax.vmap(one)(pose_keys, grasp, level, axis)
+
+
+def score_placements(config: PlannerConfig, spec: ObjectSpec, T_world_obj: np.ndarray, T_obj_grasp: np.ndarray,
+                     keys: jax.Array) -> np.ndarray:
+    """(N,) pass rates in [0, 1] of the placements ``T_world_obj`` (N, 4, 4) held by the grasps
+    ``T_obj_grasp`` (N, 4, 4) (their x axis is the slip axis), each from its key ``keys`` (N,)."""
+    from jaxreorient import stability
+
+    phys = config.physics
+    N = T_world_obj.shape[0]
+    if N == 0:
+        return np.zeros(0)
+    expected = expected_conditions(spec, T_world_obj[:, :3, :3])
+    stab = phys.stability_config(spec.standing_tol_rad)
+    fractions = np.zeros(N)
+    # One call per slip axis: the placements of one grasp share it (a grasp around the handle
+    # keeps G_f's x axis, so in practice this is one call).
+    axes = np.round(T_obj_grasp[:, :3, 0], 9)
+    for ax in np.unique(axes, axis=0):
+        sel = np.flatnonzero(np.all(axes == ax, axis=1))
+        placements = stability.Placements(T_world_obj=T_world_obj[sel], expected_condition=expected[sel],
+                                          standing_axes_obj=spec.standing_axes_obj, grasp_axis_obj=ax)
+        res = stability.score(phys.model_xml, placements, keys[sel], stab, phys.backend, body=phys.body)
+        fractions[sel] = np.asarray(res.fraction, np.float64)
+    return fractions
+
+
+def physics_evaluate(config: PlannerConfig, spec: ObjectSpec, table: PlanTable, keys: jax.Array, need: np.ndarray,
+                     grasp: int, T_obj_grasp: np.ndarray, place: int):
+    """Roll out the feasible candidates of the poses ``need`` (P,) of ``table`` (P, L, 3, ...) made
+    with grasp number ``grasp`` (frame ``T_obj_grasp`` (4, 4)); IK keys ``keys`` (P,).
+
+    Returns ``found``, ``level``, ``axis`` (P,) of the first candidate in trial order that is
+    feasible and passes (poses not in ``need`` keep the kinematic choice), the failure flags
+    (P, L, 3) with :attr:`PlanFailure.UNSTABLE` where physics rejected, and the pass rates
+    (P, L, 3) (:data:`NOT_ROLLED` where nothing was rolled out).
+    """
+    phys = config.physics
+    failure = np.array(table.failure, np.int32)
+    todo = (failure == 0) & np.asarray(need, bool)[:, None, None]
+    p, lv, ax = np.nonzero(todo)
+    rates = np.full(failure.shape, NOT_ROLLED)
+    if p.size:
+        T_place = np.asarray(jnp.asarray(table.T_world_obj)[p, lv, ax, place], np.float64)
+        cand_keys = candidate_keys(keys[p], jnp.full(p.size, grasp, jnp.int32), jnp.asarray(lv, jnp.int32),
+                                    jnp.asarray(ax, jnp.int32))
+        frac = score_placements(config, spec, T_place, np.broadcast_to(T_obj_grasp, (p.size, 4, 4)), cand_keys)
+        rates[p, lv, ax] = frac
+        failed = frac < phys.threshold
+        failure[p[failed], lv[failed], ax[failed]] |= int(PlanFailure.UNSTABLE)
+    valid = failure != int(PlanFailure.SKIPPED)
+    found, level, axis = jax.vmap(lambda f, v: select_plan(f, v, config.search.axis_order))(
+        jnp.asarray(failure == 0), jnp.asarray(valid))
+    return np.asarray(found), np.asarray(level, np.int32), np.asarray(axis, np.int32), failure, rates
+
+
+def full_table_config(config: PlannerConfig) -> PlannerConfig:
+    """The kernel settings of physics Evaluate: every candidate solved (no lazy search), so that all
+    kinematically feasible candidates are known before physics decides."""
+    return dataclasses.replace(config, ik_chunk=0)
