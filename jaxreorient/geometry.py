@@ -333,8 +333,7 @@ def check_rotation(R, name: str, *, batch: bool = False, atol: float = ROTATION_
         raise ValueError(f"{name} must have shape {'(..., 3, 3)' if batch else '(3, 3)'}, got {R.shape}")
     bad = ~np.all(np.isfinite(R), axis=(-2, -1))
     if np.any(bad):
-        where = f" at {np.argwhere(bad)[:5].tolist()}" if R.ndim > 2 else ""
-        raise ValueError(f"{name} contains NaN or inf{where}")
+        raise ValueError(f"{name} contains NaN or inf{_where(bad)}")
     if R.size:
         err = np.abs(np.swapaxes(R, -1, -2) @ R - np.eye(3)).max(axis=(-2, -1))
         det = np.linalg.det(R)
@@ -363,8 +362,7 @@ def check_rigid(T, name: str, *, batch: bool = False, atol: float = ROTATION_ATO
         raise ValueError(f"{name} must have shape {'(..., 4, 4)' if batch else '(4, 4)'}, got {T.shape}")
     bad = ~np.all(np.isfinite(T), axis=(-2, -1))
     if np.any(bad):
-        where = f" at {np.argwhere(bad)[:5].tolist()}" if T.ndim > 2 else ""
-        raise ValueError(f"{name} contains NaN or inf{where}")
+        raise ValueError(f"{name} contains NaN or inf{_where(bad)}")
     if T.size:
         row_err = np.abs(T[..., 3, :] - np.array([0.0, 0.0, 0.0, 1.0])).max(axis=-1)
         if np.any(row_err > atol):
@@ -373,6 +371,15 @@ def check_rigid(T, name: str, *, batch: bool = False, atol: float = ROTATION_ATO
                              f"{T[i + (3,)].tolist()}, expected [0, 0, 0, 1]")
     check_rotation(T[..., :3, :3], f"{name}[..., :3, :3]" if batch else f"{name}[:3, :3]", batch=True, atol=atol)
     return T
+
+
+def _where(bad: np.ndarray) -> str:
+    """Where in a batch the ``bad`` mask (batch shape) is set, for a message ("" unbatched)."""
+    if bad.ndim == 0:
+        return ""
+    idx = np.argwhere(bad)[:10]
+    listed = idx[:, 0].tolist() if bad.ndim == 1 else idx.tolist()
+    return f" at {'index' if len(listed) == 1 else 'indices'} {listed[0] if len(listed) == 1 else listed}"
 
 
 def _numeric(x) -> bool:

@@ -306,7 +306,7 @@ def test_stability_scores_the_first_placement(arm, spec, poses):
 @pytest.mark.parametrize(
     "bad, match",
     [
-        ("nan", r"NaN or inf at poses \[1\]"),
+        ("nan", r"T_world_obj contains NaN or inf at index 1"),
         ("shape", r"shape \(P, 4, 4\)"),
         ("single", r"shape \(P, 4, 4\)"),
         ("empty", "P >= 1"),
