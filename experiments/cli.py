@@ -36,7 +36,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     rpy = _floats(args.rpy_deg, 3, "--rpy-deg") if args.rpy_deg else None
     return run_demo(object_name=args.object, out=Path(args.out), size=args.size, seed=args.seed, rpy_deg=rpy,
                     condition=args.condition, yaw_deg=args.yaw_deg, yaw_step_deg=args.yaw_step_deg,
-                    max_steps=args.max_steps)
+                    max_steps=args.max_steps, evaluate=args.evaluate, physics_samples=args.physics_samples,
+                    physics_threshold=args.physics_threshold)
 
 
 def _cmd_build_db(args: argparse.Namespace) -> int:
@@ -57,6 +58,7 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     import numpy as np
 
     from jaxreorient.algorithm1 import SearchConfig
+    from experiments.common import planner_config
     from jaxreorient.planning import GraspSearchConfig, PlannerConfig, plan_reorientation
     from sim.arm import PANDA_HOME, default_arm
     from sim.objects import make_object, pose_from_nominal
@@ -70,15 +72,19 @@ def _cmd_plan(args: argparse.Namespace) -> int:
         raise SystemExit(f"jaxreorient: --halving must lie in (0, 1), got {args.halving}")
     cfg = PlannerConfig(search=SearchConfig(eps_rad=float(np.deg2rad(args.eps_deg)), halving=args.halving),
                         grasp_search=GraspSearchConfig() if args.grasp_search else None)
+    cfg = planner_config(args.object, args.evaluate, args.physics_samples, args.physics_threshold, base=cfg)
     res = plan_reorientation(default_arm(), spec, T_world_obj, jax.random.key(args.seed), cfg, q_start=PANDA_HOME)
     d = {"object": args.object, "rpy_deg": rpy, **res.to_dict()}
     if d["chosen"] is not None:
         d["chosen"].pop("q_waypoints")
     print(f"{args.object} at (roll, pitch, yaw) = {tuple(rpy)} deg from nominal; "
           f"R_EN gives A = ({', '.join(f'{a:.1f}' for a in d['A_deg'])}) deg")
-    print(f"{'level':>5} {'axis':>6} {'angle_deg':>10}  feasible  reason")
+    physics = args.evaluate == "physics"
+    print(f"{'level':>5} {'axis':>6} {'angle_deg':>10}  feasible" + ("  physics" if physics else "") + "  reason")
     for c in d["candidates"]:
-        print(f"{c['level']:>5} {c['axis']:>6} {c['angle_deg']:>10.2f}  {str(c['feasible']):>8}  {c['reason'] or ''}")
+        rate = c.get("physics_pass_rate")
+        col = (f"  {'' if rate is None else f'{100 * rate:.0f}%':>7}" if physics else "")
+        print(f"{c['level']:>5} {c['axis']:>6} {c['angle_deg']:>10.2f}  {str(c['feasible']):>8}{col}  {c['reason'] or ''}")
     if d["chosen"]:
         c = d["chosen"]
         g = c["grasp_params"]
@@ -110,7 +116,9 @@ def _cmd_table2(args: argparse.Namespace) -> int:
     from experiments.table2 import format_table2, run_table2
 
     res = run_table2(objects=args.objects.split(","), trials=args.trials, size=args.size,
-                     yaw_step_deg=args.yaw_step_deg, max_steps=args.max_steps, seed=args.seed, json_out=args.json)
+                     yaw_step_deg=args.yaw_step_deg, max_steps=args.max_steps, seed=args.seed, json_out=args.json,
+                     evaluate=args.evaluate, physics_samples=args.physics_samples,
+                     physics_threshold=args.physics_threshold, slip_deg=args.slip_deg)
     print(format_table2(res))
     if args.json:
         print(f"wrote {args.json}")
@@ -133,7 +141,8 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     try:
         summary = run_sweep(args.object, floats(args.eps_deg, "--eps-deg"), floats(args.halving, "--halving"),
                             args.poses, args.out, seed=args.seed, chunk=args.chunk, max_steps=args.max_steps,
-                            error_model=args.error_model, stability=args.stability)
+                            error_model=args.error_model, stability=args.stability, evaluate=args.evaluate,
+                            physics_samples=args.physics_samples, physics_threshold=args.physics_threshold)
     except SweepStopped as exc:
         print(f"jaxreorient: {exc}", file=sys.stderr)
         return 3
@@ -216,6 +225,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from experiments.common import add_evaluate_flags
     from sim.objects import DEFAULT_OBJECT, OBJECT_NAMES
 
     parser = _Parser(prog="jaxreorient", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -232,6 +242,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--seed", type=int, default=0, help="seed of the start pose (when not given), slip and planner")
     demo.add_argument("--yaw-step-deg", type=float, default=10.0, help="database yaw step, degrees")
     demo.add_argument("--max-steps", type=int, default=6, help="re-grasps before giving up")
+    add_evaluate_flags(demo)
     demo.set_defaults(func=_cmd_demo)
 
     db = parser.add_command(sub, "build-db",
@@ -265,6 +276,10 @@ def build_parser() -> argparse.ArgumentParser:
     t2.add_argument("--max-steps", type=int, default=6, help="re-grasps per episode before giving up")
     t2.add_argument("--seed", type=int, default=0)
     t2.add_argument("--json", default=None, help="write the results as JSON here")
+    t2.add_argument("--slip-deg", type=float, default=2.0,
+                    help="std of the hand's slip about the handle at the grasp, degrees (the execution model's; "
+                         "with --evaluate physics also the rollouts' release slip)")
+    add_evaluate_flags(t2)
     t2.set_defaults(func=_cmd_table2)
 
     plan = parser.add_command(sub, "plan",
@@ -277,6 +292,7 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--grasp-search", action="store_true",
                       help="where G_f and its alternatives have no plan, search grasps along and around the handle")
     plan.add_argument("--json", default=None, help="write the result as JSON here")
+    add_evaluate_flags(plan)
     plan.set_defaults(func=_cmd_plan)
 
     sw = parser.add_command(sub, "sweep",
@@ -296,6 +312,7 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--stability", action="store_true", help="also score each first placement by physics")
     sw.add_argument("--distributed", action="store_true",
                     help="jax.distributed across hosts (JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, JAX_PROCESS_ID)")
+    add_evaluate_flags(sw)
     sw.set_defaults(func=_cmd_sweep)
 
     for name in COMMAND_MODULES:

@@ -10,7 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from experiments.common import get_database
+from experiments.common import get_database, planner_config
 from jaxreorient.logging_mcap import EpisodeMcapWriter
 from jaxreorient.loop import EpisodeConfig, run_episode
 from jaxreorient.perception.estimator import PoseEstimator
@@ -62,7 +62,8 @@ def _start_pose(world: SimWorld, seed: int, rpy_deg, condition, yaw_deg) -> np.n
 
 
 def run_demo(object_name: str, out: Path, size: int = 640, seed: int = 0, rpy_deg=None, condition=None,
-             yaw_deg=None, yaw_step_deg: float = 10.0, max_steps: int = 6) -> int:
+             yaw_deg=None, yaw_step_deg: float = 10.0, max_steps: int = 6, evaluate: str = "analytic",
+             physics_samples: int = 8, physics_threshold: float = 0.9) -> int:
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     camera = CameraConfig(width=size, height=size)
@@ -101,7 +102,9 @@ def run_demo(object_name: str, out: Path, size: int = 640, seed: int = 0, rpy_de
             rows.append(row)
 
         with EpisodeMcapWriter(mcap_path, spec, metadata={"object": object_name, "seed": str(seed)}) as writer:
-            res = run_episode(world, PoseEstimator(db), arm, spec, EpisodeConfig(max_steps=max_steps),
+            config = EpisodeConfig(max_steps=max_steps, planner=planner_config(
+                object_name, evaluate, physics_samples, physics_threshold, slip_deg=np.degrees(world.slip.rot_std_rad)))
+            res = run_episode(world, PoseEstimator(db), arm, spec, config,
                               q_home=PANDA_HOME, logger=writer, on_step=on_step)
         strip = filmstrip(rows)
         cv2.imwrite(str(out / "filmstrip.png"), cv2.cvtColor(strip, cv2.COLOR_RGB2BGR))

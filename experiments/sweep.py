@@ -39,16 +39,17 @@ import numpy as np
 __all__ = ["FORMAT_VERSION", "STOP_AFTER_ENV", "RESULT_COLUMNS", "SUMMARY_COLUMNS", "SweepStopped", "start_poses",
            "run_sweep", "read_results", "summarize", "format_summary", "plot_sweep"]
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+"""2: the ``evaluate`` column (Algorithm 1's Evaluate, analytic or physics) and its manifest entry."""
 STOP_AFTER_ENV = "JAXREORIENT_SWEEP_STOP_AFTER"
 MIN_BLOCK_POSES = 64
 """A block file holds at least this many poses (whole chunks), unless the sweep has fewer."""
 _MANIFEST_KIND = "jaxreorient-sweep"
 
-RESULT_COLUMNS = ("object", "eps_deg", "halving", "pose_id", "start", "roll_deg", "pitch_deg", "yaw_deg", "found",
+RESULT_COLUMNS = ("object", "evaluate", "eps_deg", "halving", "pose_id", "start", "roll_deg", "pitch_deg", "yaw_deg", "found",
                   "axis", "angle_deg", "level", "steps", "success", "outcome", "final_err_deg", "failure_code",
                   "reasons")
-SUMMARY_COLUMNS = ("object", "eps_deg", "halving", "poses", "success_rate", "success_rate_upright",
+SUMMARY_COLUMNS = ("object", "evaluate", "eps_deg", "halving", "poses", "success_rate", "success_rate_upright",
                    "success_rate_arbitrary", "first_plan_rate", "mean_steps_success", "no_plan_rate",
                    "step_limit_rate", "top_reason")
 
@@ -177,8 +178,12 @@ def _error_model(spec_text: str | None):
 
 def run_sweep(object_name: str, eps_deg: list[float], halving: list[float], poses: int, out: str | os.PathLike,
               seed: int = 0, chunk: int | None = None, max_steps: int = 6, error_model: str | None = None,
-              stability: bool = False, progress: bool = True, stop_after: int | None = None) -> list[dict[str, Any]]:
+              stability: bool = False, progress: bool = True, stop_after: int | None = None,
+              evaluate: str = "analytic", physics_samples: int = 8,
+              physics_threshold: float = 0.9) -> list[dict[str, Any]]:
     """Run (or resume) a sweep into ``out``; returns the summary rows (process 0; others: []).
+    ``evaluate``: Algorithm 1's Evaluate, ``"analytic"`` or ``"physics"`` (``physics_samples``
+    rollouts per feasible candidate, ``physics_threshold`` to pass).
 
     Raises:
       ValueError: bad arguments, or ``out`` holds a sweep with other arguments.
@@ -195,7 +200,7 @@ def run_sweep(object_name: str, eps_deg: list[float], halving: list[float], pose
         levels_covering,
         sweep_config,
     )
-    from jaxreorient.planning import PlannerConfig
+    from experiments.common import planner_config
     from sim.arm import PANDA_HOME, default_arm
     from sim.objects import OBJECT_NAMES, make_object
 
@@ -216,6 +221,7 @@ def run_sweep(object_name: str, eps_deg: list[float], halving: list[float], pose
     if stop_after is None and os.environ.get(STOP_AFTER_ENV):
         stop_after = int(os.environ[STOP_AFTER_ENV])
     errors = _error_model(error_model)
+    base = planner_config(object_name, evaluate, physics_samples, physics_threshold)
     settings = [(e, h) for e in eps_deg for h in halving]
     static_levels = levels_covering([np.deg2rad(e) for e in eps_deg], halving)
     n_chunks = -(-int(poses) // chunk)
@@ -225,6 +231,8 @@ def run_sweep(object_name: str, eps_deg: list[float], halving: list[float], pose
         "format_version": FORMAT_VERSION, "kind": _MANIFEST_KIND, "object": object_name, "eps_deg": eps_deg,
         "halving": halving, "poses": int(poses), "seed": int(seed), "chunk": chunk, "max_steps": int(max_steps),
         "error_model": None if errors is None else dataclasses.asdict(errors), "stability": bool(stability),
+        "evaluate": evaluate, **({"physics_samples": int(physics_samples), "physics_threshold": float(physics_threshold)}
+                                 if evaluate == "physics" else {}),
         "static_levels": static_levels, "dtype": "float64" if jax.config.jax_enable_x64 else "float32",
         "block_poses": chunks_per_block * chunk,
     }
@@ -265,7 +273,7 @@ def run_sweep(object_name: str, eps_deg: list[float], halving: list[float], pose
             blocks = [b for c, b in mine if c == ci]
             if not blocks:
                 continue
-            config = sweep_config(PlannerConfig(), np.deg2rad(e), h, static_levels)
+            config = sweep_config(base, np.deg2rad(e), h, static_levels)
             todo = [k for b in blocks for k in block_chunks(b)]
             results = evaluate_chunks(arm, spec, T_world_obj, config, key, chunks=todo, max_steps=int(max_steps),
                                       chunk_size=chunk, error_model=errors, q_start=PANDA_HOME, stability=check)
@@ -291,7 +299,7 @@ def run_sweep(object_name: str, eps_deg: list[float], halving: list[float], pose
         for ci, (e, h) in enumerate(settings):
             for b in range(n_blocks):
                 res = _read_block(_block_path(out, ci, b), meta(ci, b))
-                yield from _result_rows(object_name, e, h, res, rpy_deg, upright, stability)
+                yield from _result_rows(object_name, evaluate, e, h, res, rpy_deg, upright, stability)
 
     summary = summarize(_write_csv(out / "results.csv", RESULT_COLUMNS + (("stable_fraction",) if stability else ()),
                                    rows()))
@@ -305,14 +313,15 @@ def run_sweep(object_name: str, eps_deg: list[float], halving: list[float], pose
 # ------------------------------------------------------------------------------------------------
 
 
-def _result_rows(object_name, eps, halving, res, rpy_deg, upright, stability) -> list[dict[str, str]]:
+def _result_rows(object_name, evaluate, eps, halving, res, rpy_deg, upright, stability) -> list[dict[str, str]]:
     from jaxreorient.algorithm1 import AXES
 
     rows = []
     reasons, outcomes = res.reasons(), res.outcome_names()
     for j, i in enumerate(res.pose_id):
         row = {
-            "object": object_name, "eps_deg": f"{eps:g}", "halving": f"{halving:g}", "pose_id": str(int(i)),
+            "object": object_name, "evaluate": evaluate, "eps_deg": f"{eps:g}", "halving": f"{halving:g}",
+            "pose_id": str(int(i)),
             "start": "upright" if upright[i] else "arbitrary",
             "roll_deg": f"{rpy_deg[i, 0]:.3f}", "pitch_deg": f"{rpy_deg[i, 1]:.3f}", "yaw_deg": f"{rpy_deg[i, 2]:.3f}",
             "found": str(int(res.found[j])), "axis": AXES[int(res.axis[j])] if res.found[j] else "",
@@ -356,7 +365,7 @@ def summarize(rows: Iterable[dict[str, str]]) -> list[dict[str, str]]:
     counters only)."""
     groups: dict[tuple[str, str, str], dict[str, Any]] = {}
     for r in rows:
-        g = groups.setdefault((r["object"], r["eps_deg"], r["halving"]), {
+        g = groups.setdefault((r["object"], r.get("evaluate", "analytic"), r["eps_deg"], r["halving"]), {
             "n": 0, "ok": 0, "n_up": 0, "ok_up": 0, "found": 0, "steps_ok": 0, "no_plan": 0, "step_limit": 0,
             "reasons": {}})
         ok, up = r["success"] == "1", r["start"] == "upright"
@@ -375,11 +384,11 @@ def summarize(rows: Iterable[dict[str, str]]) -> list[dict[str, str]]:
         return f"{k / n:.4f}" if n else ""
 
     out = []
-    for (obj, eps, h), g in groups.items():
+    for (obj, evaluate, eps, h), g in groups.items():
         n, n_arb = g["n"], g["n"] - g["n_up"]
         reasons = g["reasons"]
         out.append({
-            "object": obj, "eps_deg": eps, "halving": h, "poses": str(n), "success_rate": rate(g["ok"], n),
+            "object": obj, "evaluate": evaluate, "eps_deg": eps, "halving": h, "poses": str(n), "success_rate": rate(g["ok"], n),
             "success_rate_upright": rate(g["ok_up"], g["n_up"]),
             "success_rate_arbitrary": rate(g["ok"] - g["ok_up"], n_arb), "first_plan_rate": rate(g["found"], n),
             "mean_steps_success": f"{g['steps_ok'] / g['ok']:.3f}" if g["ok"] else "",

@@ -20,11 +20,12 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from experiments.common import get_database
+from experiments.common import get_database, planner_config
 from experiments.paper import PAPER_MS_PER_STEP, PAPER_TABLE2
 from jaxreorient.loop import EpisodeConfig, Goal, run_episode
 from jaxreorient.perception.estimator import PoseEstimator
 from sim.arm import PANDA_HOME, default_arm
+from sim.execution import SlipModel
 from sim.objects import OBJECT_NAMES
 from sim.scene import CameraConfig
 from sim.world import SimWorld
@@ -66,7 +67,12 @@ def summarise_object(results) -> dict:
 
 
 def run_table2(objects=OBJECT_NAMES, trials: int = 50, size: int = 640, yaw_step_deg: float = 10.0,
-               max_steps: int = 6, seed: int = 0, json_out: str | None = None, progress: bool = True) -> dict:
+               max_steps: int = 6, seed: int = 0, json_out: str | None = None, progress: bool = True,
+               evaluate: str = "analytic", physics_samples: int = 8, physics_threshold: float = 0.9,
+               slip_deg: float = 2.0) -> dict:
+    """Both cases for ``objects``, ``trials`` episodes each; ``evaluate`` is Algorithm 1's Evaluate
+    (``"analytic"`` or ``"physics"`` with ``physics_samples`` rollouts and ``physics_threshold``);
+    ``slip_deg`` the std of the hand's slip about the handle (execution, and the rollouts')."""
     if trials < 1:
         raise ValueError(f"trials must be >= 1, got {trials}")
     for o in objects:
@@ -74,13 +80,20 @@ def run_table2(objects=OBJECT_NAMES, trials: int = 50, size: int = 640, yaw_step
             raise ValueError(f"unknown object {o!r}; choose from {', '.join(OBJECT_NAMES)}")
     camera = CameraConfig(width=size, height=size)
     arm = default_arm()
+    if not (np.isfinite(slip_deg) and slip_deg >= 0):
+        raise ValueError(f"slip_deg must be a finite number >= 0, got {slip_deg!r}")
+    slip = SlipModel(rot_std_rad=float(np.deg2rad(slip_deg)))
+    planners = {name: planner_config(name, evaluate, physics_samples, physics_threshold, slip_deg=slip_deg)
+                for name in objects}  # checks the physics settings before anything renders
     out = {"settings": {"trials": trials, "size_px": size, "yaw_step_deg": yaw_step_deg, "max_steps": max_steps,
-                        "seed": seed}, "paper": PAPER_TABLE2}
+                        "seed": seed, "evaluate": evaluate, "slip_deg": slip_deg,
+                        **({"physics_samples": physics_samples, "physics_threshold": physics_threshold}
+                           if evaluate == "physics" else {})}, "paper": PAPER_TABLE2}
     for case in (1, 2):
         per_object, est_ms, plan_ms, steps_all, outcomes, detail = {}, [], [], [], {}, {}
         for name in objects:
             db = get_database(name, camera, yaw_step_deg=yaw_step_deg, progress=progress)
-            with SimWorld(name, camera=camera, seed=seed) as world:
+            with SimWorld(name, camera=camera, seed=seed, slip=slip) as world:
                 spec = world.spec
                 if case == 2 and len(spec.standing_names) < 2:
                     per_object[name] = None
@@ -93,7 +106,8 @@ def run_table2(objects=OBJECT_NAMES, trials: int = 50, size: int = 640, yaw_step
                     world.reset(_start(spec, case, rng))
                     world.settle()
                     res = run_episode(world, estimator, arm, spec,
-                                      EpisodeConfig(goal=goal, max_steps=max_steps, seed=int(rng.integers(1 << 30))),
+                                      EpisodeConfig(goal=goal, max_steps=max_steps, seed=int(rng.integers(1 << 30)),
+                                                    planner=planners[name]),
                                       q_home=PANDA_HOME)
                     results.append(res)
                     for s in res.steps:

@@ -3,6 +3,8 @@ that takes a value (``--rpy-deg -30,0,0`` and ``--rpy-deg=-30,0,0``); unknown fl
 
 from __future__ import annotations
 
+import re
+
 import pytest
 
 from experiments.cli import _looks_like_numbers, build_parser, main
@@ -92,3 +94,33 @@ def test_main_refuses_unknown_flags_and_bad_number_lists(capsys):
 ])
 def test_what_looks_like_numbers(token, expected):
     assert _looks_like_numbers(token) is expected
+
+
+def test_plan_with_physics_evaluate_reports_pass_rates(tmp_path, capsys):
+    """``plan --evaluate physics``: the chosen plan's candidate was rolled out and passed; its pass
+    rate is in the JSON and the table. An upright juice box turned about the table normal stays up."""
+    import json
+
+    out = tmp_path / "plan.json"
+    assert main(["plan", "juice_box", "--rpy-deg", "0,0,60", "--evaluate", "physics", "--physics-samples", "4",
+                 "--json", str(out)]) == 0
+    d = json.loads(out.read_text())
+    chosen = next(c for c in d["candidates"] if c["feasible"])
+    assert d["chosen"]["axis"] == chosen["axis"] == "yaw" and chosen["physics_pass_rate"] >= 0.9
+    assert all("physics_pass_rate" in c for c in d["candidates"])
+    assert "physics" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("argv, match", [
+    (["--physics-samples", "-1"], "samples must be an integer >= 0"),
+    (["--physics-threshold", "2"], r"threshold must lie in \[0, 1\]"),
+])
+def test_bad_physics_flags_give_one_line(argv, match, capsys):
+    assert main(["plan", "drill", "--rpy-deg", "0,0,60", "--evaluate", "physics", *argv]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and re.search(match, err[0]), err
+
+
+def test_table2_refuses_a_negative_slip(capsys):
+    assert main(["table2", "--objects", "drill", "--trials", "1", "--slip-deg", "-1"]) == 2
+    assert "slip_deg must be a finite number >= 0" in capsys.readouterr().err
