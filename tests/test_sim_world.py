@@ -194,7 +194,7 @@ def test_geometry_lies_in_the_bounding_box():
         ("below", "below the table"),
         ("nan", "NaN"),
         ("shape", r"shape \(4, 4\)"),
-        ("rotation", "orthonormal"),
+        ("rotation", "T_world_obj\[:3, :3\] is not a rotation matrix"),
     ],
 )
 def test_bad_input_is_refused_with_a_clear_error(bad, match):

@@ -46,7 +46,8 @@ def goal_error(R_world_obj: np.ndarray, spec: ObjectSpec, goal: str) -> float:
     if goal == Goal.NOMINAL:
         return float(np.degrees(geodesic_angle(R_world_obj, spec.T_world_obj_nominal[:3, :3])))
     up = R_world_obj @ spec.standing_axes_obj[0]
-    return float(np.degrees(np.arccos(np.clip(up[2], -1.0, 1.0))))
+    # atan2, not arccos: near vertical arccos turns rounding of up_z into micro-degrees of tilt.
+    return float(np.degrees(np.arctan2(np.linalg.norm(up[:2]), up[2])))
 
 
 
