@@ -1,0 +1,133 @@
+"""What Evaluate by physics buys over the analytic standing set, over many random start poses.
+
+    python scripts/physics_evaluate.py [--object drill] [--poses 2000] [--samples 8] [--threshold 0.9]
+                                       [--slip-deg 5] [--chunk 1] [--max-steps 3] [--json OUT]
+
+Start poses are physical: resting poses of S at random yaws and positions in the arm's workspace.
+Both runs go through :func:`jaxreorient.evaluation.evaluate_poses` (Algorithm 1 iterated on its
+own predicted outcome, max ``--max-steps`` re-grasps), in one process:
+
+(a) analytic Evaluate (the paper's check of S); each first plan's placement is then scored by the
+    same physics (K rollouts with the same release noise, fresh samples), which says how often
+    the analytic S accepts a placement that physics rejects;
+(b) Evaluate by physics (``PlannerConfig(physics=PhysicsEvaluate(...))``), every kinematically
+    feasible candidate rolled out.
+
+It prints, per mode, the first-plan rate, the success rate (the predicted outcome chain reaching
+the nominal), the success rate with the first placement confirmed by physics, poses per second
+and the ratio of the two runs' times; with ``--json`` it writes them with the command, the
+platform, the device and the CPU model and flags.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+
+
+def _cpu() -> dict:
+    model, flags = platform.processor() or "", []
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name") and not model.strip():
+                    model = line.split(":", 1)[1].strip()
+                if line.startswith("flags"):
+                    flags = line.split(":", 1)[1].split()
+                    break
+    except OSError:
+        pass
+    return {"cpu_model": model, "avx512f": "avx512f" in flags, "avx2": "avx2" in flags, "cores": os.cpu_count()}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--object", default="drill")
+    ap.add_argument("--poses", type=int, default=2000)
+    ap.add_argument("--samples", type=int, default=8, help="K rollouts per candidate (and per scored placement)")
+    ap.add_argument("--threshold", type=float, default=0.9, help="share of the K rollouts that must stand")
+    ap.add_argument("--slip-deg", type=float, default=5.0, help="std of the release slip about the handle, degrees")
+    ap.add_argument("--chunk", type=int, default=None, help="poses per compiled call (default: the evaluator's)")
+    ap.add_argument("--max-steps", type=int, default=3)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--backend", choices=["auto", "mjx", "mujoco"], default="auto")
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+    if args.poses < 1 or args.samples < 1 or not 0 <= args.threshold <= 1 or args.max_steps < 1:
+        ap.error("--poses, --samples and --max-steps must be >= 1, --threshold in [0, 1]")
+    if sys.platform.startswith("linux"):
+        os.environ.setdefault("MUJOCO_GL", "egl")
+    import dataclasses
+
+    import jax
+    import numpy as np
+    from tqdm import tqdm
+
+    from experiments.common import planner_config
+    from jaxreorient import enable_compilation_cache
+    from jaxreorient.evaluation import StabilityCheck, evaluate_poses
+    from sim.arm import PANDA_HOME, default_arm
+    from sim.objects import make_object
+    from sim.stability_model import STABILITY_BODY, stability_mjcf
+
+    enable_compilation_cache()
+    spec = make_object(args.object).spec
+    rng = np.random.default_rng(args.seed)
+    T = []
+    for _ in tqdm(range(args.poses), desc="start poses", leave=False):
+        r, bearing = rng.uniform(0.35, 0.70), rng.uniform(-1.0, 1.0)
+        T.append(spec.resting_pose(int(rng.integers(len(spec.standing_names))), rng.uniform(-np.pi, np.pi),
+                                   xy=(r * np.cos(bearing), r * np.sin(bearing))))
+    T = np.stack(T)
+    arm = default_arm()
+    physics_cfg = planner_config(args.object, "physics", args.samples, args.threshold, slip_deg=args.slip_deg)
+    backend = None if args.backend == "auto" else args.backend
+    physics_cfg = dataclasses.replace(physics_cfg, physics=dataclasses.replace(physics_cfg.physics, backend=backend))
+    analytic_cfg = dataclasses.replace(physics_cfg, physics=None)
+    stab = physics_cfg.physics.stability_config(spec.standing_tol_rad)
+    check = StabilityCheck(model_xml=stability_mjcf(args.object), config=stab, backend=backend, body=STABILITY_BODY)
+    key = jax.random.key(args.seed)
+    kw = dict(max_steps=args.max_steps, chunk_size=args.chunk, q_start=PANDA_HOME)
+
+    out = {"command": "python scripts/physics_evaluate.py " + " ".join(sys.argv[1:]), "object": args.object,
+           "poses": args.poses, "samples": args.samples, "threshold": args.threshold, "slip_deg": args.slip_deg,
+           "max_steps": args.max_steps, "jax": jax.__version__, "device": str(jax.devices()[0]),
+           "platform": jax.default_backend(), **_cpu()}
+    runs = {}
+    for mode, cfg, stability in (("analytic", analytic_cfg, check), ("physics", physics_cfg, check)):
+        warm = evaluate_poses(arm, spec, T[:1], cfg, key, stability=stability, **kw)  # compiles
+        del warm
+        t0 = time.perf_counter()
+        res = evaluate_poses(arm, spec, T, cfg, key, stability=stability, **kw)
+        seconds = time.perf_counter() - t0
+        found = res.found
+        stood = found & (res.stable_fraction >= args.threshold)
+        runs[mode] = {
+            "seconds": seconds, "poses_per_second": args.poses / seconds,
+            "first_plan_rate": float(found.mean()), "success_rate": float(res.success.mean()),
+            "first_placement_rejected_by_physics": float((found & ~stood).sum() / max(found.sum(), 1)),
+            "success_rate_first_placement_confirmed": float((res.success & (stood | ~found)).mean()),
+            "mean_steps_success": float(res.steps[res.success].mean()) if res.success.any() else None,
+        }
+        print(f"{mode:>8}: {seconds:7.1f} s ({args.poses / seconds:7.1f} poses/s); first plan "
+              f"{100 * found.mean():.1f}%; success {100 * res.success.mean():.1f}%; first placement rejected by "
+              f"physics {100 * runs[mode]['first_placement_rejected_by_physics']:.1f}% of the plans; success with "
+              f"it confirmed {100 * runs[mode]['success_rate_first_placement_confirmed']:.1f}%")
+    out["runs"] = runs
+    out["physics_over_analytic_time"] = runs["physics"]["seconds"] / runs["analytic"]["seconds"]
+    print(f"physics / analytic time: {out['physics_over_analytic_time']:.2f}x on {out['device']} "
+          f"({out['cpu_model']}, AVX-512: {out['avx512f']})")
+    if args.json:
+        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=1)
+        print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
