@@ -58,7 +58,7 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     import numpy as np
 
     from jaxreorient.algorithm1 import SearchConfig
-    from experiments.common import planner_config
+    from experiments.options import planner_config
     from jaxreorient.planning import GraspSearchConfig, PlannerConfig, plan_reorientation
     from sim.arm import PANDA_HOME, default_arm
     from sim.objects import make_object, pose_from_nominal
@@ -225,7 +225,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from experiments.common import add_evaluate_flags
+    from experiments.options import add_evaluate_flags
     from sim.objects import DEFAULT_OBJECT, OBJECT_NAMES
 
     parser = _Parser(prog="jaxreorient", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)

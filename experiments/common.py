@@ -17,7 +17,7 @@ from sim.scene import CameraConfig
 from sim.views import database_view_poses, render_database_views
 from sim.world import SimWorld
 
-__all__ = ["database_path", "get_database", "cache_dir", "EVALUATE_MODES", "planner_config", "add_evaluate_flags"]
+__all__ = ["database_path", "get_database", "cache_dir"]
 
 
 def cache_dir() -> Path:
@@ -64,44 +64,3 @@ def get_database(object_name: str, camera: CameraConfig, yaw_step_deg: float = 5
     db.save(path)
     return db
 
-
-EVALUATE_MODES = ("analytic", "physics")
-"""Algorithm 1's Evaluate on the command line: the paper's analytic check of S, or by physics."""
-
-
-def planner_config(object_name: str, evaluate: str = "analytic", physics_samples: int = 8,
-                   physics_threshold: float = 0.9, slip_deg: float | None = None, base=None):
-    """The :class:`jaxreorient.planning.PlannerConfig` of an experiment: ``base`` (the default one
-    when None) with Evaluate by physics when ``evaluate`` is ``"physics"`` (the object's stability
-    model, ``physics_samples`` rollouts, ``physics_threshold``; the release slip ``slip_deg``, the
-    execution model's, when given)."""
-    import numpy as np
-
-    from jaxreorient.planning import PhysicsEvaluate, PlannerConfig
-    from jaxreorient.stability import ReleaseNoise, StabilityConfig
-    from sim.stability_model import STABILITY_BODY, stability_mjcf
-
-    base = PlannerConfig() if base is None else base
-    if evaluate not in EVALUATE_MODES:
-        raise ValueError(f"evaluate must be one of {EVALUATE_MODES}, got {evaluate!r}")
-    if evaluate == "analytic":
-        return base
-    stab = StabilityConfig()
-    if slip_deg is not None:
-        if not (np.isfinite(slip_deg) and slip_deg >= 0):
-            raise ValueError(f"--slip-deg must be a finite number >= 0, got {slip_deg!r}")
-        stab = dataclasses.replace(stab, noise=dataclasses.replace(ReleaseNoise(), slip_std_rad=float(np.deg2rad(slip_deg))))
-    physics = PhysicsEvaluate(stability_mjcf(object_name), samples=physics_samples, threshold=physics_threshold,
-                              stability=stab, body=STABILITY_BODY)
-    return dataclasses.replace(base, physics=physics)
-
-
-def add_evaluate_flags(parser) -> None:
-    """``--evaluate``, ``--physics-samples`` and ``--physics-threshold`` on a sub-command."""
-    parser.add_argument("--evaluate", choices=EVALUATE_MODES, default="analytic",
-                        help="Algorithm 1's Evaluate: the analytic standing-set check (the paper's), or physics: "
-                             "every kinematically feasible candidate rolled out with release noise")
-    parser.add_argument("--physics-samples", type=int, default=8,
-                        help="rollouts per candidate with --evaluate physics (0: the analytic check)")
-    parser.add_argument("--physics-threshold", type=float, default=0.9,
-                        help="share of the rollouts that must end standing as predicted, in [0, 1]")

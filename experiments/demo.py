@@ -10,7 +10,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from experiments.common import get_database, planner_config
+from experiments.common import get_database
+from experiments.options import planner_config
 from jaxreorient.logging_mcap import EpisodeMcapWriter
 from jaxreorient.loop import EpisodeConfig, run_episode
 from jaxreorient.perception.estimator import PoseEstimator

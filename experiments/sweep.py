@@ -200,7 +200,7 @@ def run_sweep(object_name: str, eps_deg: list[float], halving: list[float], pose
         levels_covering,
         sweep_config,
     )
-    from experiments.common import planner_config
+    from experiments.options import planner_config
     from sim.arm import PANDA_HOME, default_arm
     from sim.objects import OBJECT_NAMES, make_object
 

@@ -20,7 +20,8 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from experiments.common import get_database, planner_config
+from experiments.common import get_database
+from experiments.options import planner_config
 from experiments.paper import PAPER_MS_PER_STEP, PAPER_TABLE2
 from jaxreorient.loop import EpisodeConfig, Goal, run_episode
 from jaxreorient.perception.estimator import PoseEstimator

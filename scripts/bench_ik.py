@@ -28,16 +28,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-
-def _cpu_name() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
+from machine_info import cpu_info  # noqa: E402  (beside this script)
 
 
 def main() -> None:
@@ -144,9 +135,9 @@ def main() -> None:
             torch.cuda.synchronize()
         return q
 
-    device_name = torch.cuda.get_device_name(0) if gpu else _cpu_name()
+    device_name = torch.cuda.get_device_name(0) if gpu else cpu_info()["cpu_model"]
     out = {
-        "device": "gpu" if gpu else "cpu", "device_name": device_name, "jax_device": str(jax.devices()[0]),
+        "device": "gpu" if gpu else "cpu", "device_name": device_name, "jax_device": str(jax.devices()[0]), **cpu_info(),
         "cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),
         "versions": {"jax": jax.__version__, "torch": torch.__version__, "mujoco": mujoco.__version__,
                      "python": platform.python_version()},

@@ -9,6 +9,9 @@
 (c) With ``--search-poses K``: latency of the continuous grasp search (``search_grasp``, default
     ``GraspSearchConfig``) after compile, on K poses resting on a random face of S at a random yaw
     and place of the workspace (the search runs whether or not G_f has a plan there).
+(d) With ``--physics-samples K``: latency of one pose with Evaluate by physics (K rollouts of every
+    kinematically feasible candidate, ``PlannerConfig.physics``; MuJoCo C on a CPU, MJX on an
+    accelerator) beside the analytic latency of (a), on the same poses, median after compile.
 ``--one-core`` restricts XLA and the process to one CPU core (set before JAX starts).
 """
 
@@ -30,6 +33,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--one-core", action="store_true")
     ap.add_argument("--search-poses", type=int, default=0, help="poses for the grasp-search latency (0: skip)")
+    ap.add_argument("--physics-samples", type=int, default=0, help="K for the physics-Evaluate latency (0: skip)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     if args.one_core:
@@ -41,6 +45,7 @@ def main() -> None:
     from tqdm import tqdm
 
     from jaxreorient import enable_compilation_cache
+    from machine_info import machine_info
     from jaxreorient.planning import PlannerConfig, plan_reorientation, plan_reorientation_batch, plan_reorientation_reference
     from sim.arm import PANDA_HOME, default_arm
     from sim.objects import make_object, pose_from_nominal
@@ -86,7 +91,7 @@ def main() -> None:
         out = plan_reorientation_batch(arm, spec, Tb, key, cfg, q_start=PANDA_HOME)
         tb.append(time.perf_counter() - t0)
     res = {
-        "device": str(jax.devices()[0]), "one_core": bool(args.one_core), "object": args.object,
+        **machine_info(), "one_core": bool(args.one_core), "object": args.object,
         "latency_ms_median_vectorised": 1e3 * float(np.median(lat_vec)),
         "latency_ms_median_sequential_reference": 1e3 * float(np.median(lat_ref)),
         "speedup_vs_sequential": float(np.median(lat_ref) / np.median(lat_vec)),
@@ -113,6 +118,30 @@ def main() -> None:
             found += out.plan is not None
         res |= {"search_poses": len(resting), "search_latency_ms_median": 1e3 * float(np.median(ts)),
                 "search_found": found}
+    if args.physics_samples > 0:
+        from experiments.options import planner_config
+
+        pcfg = planner_config(args.object, "physics", args.physics_samples, base=cfg)
+        plan_reorientation(arm, spec, poses[0], key, pcfg, q_start=PANDA_HOME)  # compile
+        lat_phys, lat_an, found = [], [], 0
+        for T in tqdm(poses, desc="physics latency"):
+            tp, ta = [], []
+            for _ in range(args.repeats):
+                t0 = time.perf_counter()
+                out = plan_reorientation(arm, spec, T, key, pcfg, q_start=PANDA_HOME)
+                tp.append(time.perf_counter() - t0)
+                t0 = time.perf_counter()
+                plan_reorientation(arm, spec, T, key, cfg, q_start=PANDA_HOME)
+                ta.append(time.perf_counter() - t0)
+            lat_phys.append(min(tp))
+            lat_an.append(min(ta))
+            found += out.plan is not None
+        res |= {"physics_samples": args.physics_samples,
+                "physics_latency_ms_median": 1e3 * float(np.median(lat_phys)),
+                "physics_latency_ms_p90": 1e3 * float(np.percentile(lat_phys, 90)),
+                "analytic_latency_ms_median_same_poses": 1e3 * float(np.median(lat_an)),
+                "physics_over_analytic_latency": float(np.median(lat_phys) / np.median(lat_an)),
+                "physics_found": f"{found}/{len(poses)}"}
     print(json.dumps(res, indent=1))
     if args.json:
         with open(args.json, "w") as fh:

@@ -3,14 +3,13 @@
 #
 #   scripts/gpu_benchmarks.sh OUT_DIR [part ...]
 #
-# Parts: ik, stability, evaluate_stability, evaluate, plan, evaluate_stability_big (chunks of 5000), pose (default: all but pose, in that
-# order, most wanted first; pose
-# needs OpenCV). Wheels found in .whl/ (and .cvwhl/) are installed into /tmp/site first, for a
+# Parts: physics_evaluate, ik, stability, evaluate_stability, evaluate, plan, evaluate_stability_big (chunks of 5000),
+# pose (default: physics_evaluate plan evaluate; pose needs OpenCV). Wheels found in .whl/ (and .cvwhl/) are installed into /tmp/site first, for a
 # machine that has JAX and PyTorch but not MuJoCo or OpenCV (see docs/benchmarks.md).
 set -u
 out=${1:?usage: scripts/gpu_benchmarks.sh OUT_DIR [part ...]}
 shift
-parts=${*:-ik stability evaluate_stability evaluate plan}
+parts=${*:-physics_evaluate plan evaluate}
 mkdir -p "$out"
 for d in .whl .cvwhl; do
   if compgen -G "$d/*.whl" >/dev/null; then
@@ -44,7 +43,10 @@ run() {  # run NAME LIMIT_S CMD...
 
 for p in $parts; do
   case $p in
-    plan) run plan 90 python3 scripts/bench_plan.py --poses 8 --batch 1024 --repeats 2 --json "$out/bench_plan_gpu.json" ;;
+    plan) run plan 150 python3 scripts/bench_plan.py --poses 8 --batch 1024 --repeats 2 --physics-samples 8 \
+      --json "$out/bench_plan_gpu.json" ;;
+    physics_evaluate) run physics_evaluate 400 python3 scripts/physics_evaluate.py --poses 10000 --chunk 2048 \
+      --samples 8 --backend mjx --json "$out/physics_evaluate_gpu.json" ;;
     evaluate) run evaluate 120 python3 scripts/bench_evaluate.py --poses 10000 --chunk 2048 --sequential 16 \
       --json "$out/bench_evaluate_gpu.json" ;;
     evaluate_stability) run evaluate_stability 170 python3 scripts/bench_evaluate.py --poses 10000 --chunk 2048 \

@@ -15,7 +15,8 @@ own predicted outcome, max ``--max-steps`` re-grasps), in one process:
 
 It prints, per mode, the first-plan rate, the success rate (the predicted outcome chain reaching
 the nominal), the success rate with the first placement confirmed by physics, poses per second
-and the ratio of the two runs' times; with ``--json`` it writes them with the command, the
+(planning alone, after a compile; the scoring of first placements runs apart) and the ratio of the
+two runs' times; with ``--json`` it writes them with the command, the
 platform, the device and the CPU model and flags.
 """
 
@@ -24,24 +25,8 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
 import time
-
-
-def _cpu() -> dict:
-    model, flags = platform.processor() or "", []
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name") and not model.strip():
-                    model = line.split(":", 1)[1].strip()
-                if line.startswith("flags"):
-                    flags = line.split(":", 1)[1].split()
-                    break
-    except OSError:
-        pass
-    return {"cpu_model": model, "avx512f": "avx512f" in flags, "avx2": "avx2" in flags, "cores": os.cpu_count()}
 
 
 def main() -> int:
@@ -67,7 +52,8 @@ def main() -> int:
     import numpy as np
     from tqdm import tqdm
 
-    from experiments.common import planner_config
+    from experiments.options import planner_config
+    from machine_info import machine_info
     from jaxreorient import enable_compilation_cache
     from jaxreorient.evaluation import StabilityCheck, evaluate_poses
     from sim.arm import PANDA_HOME, default_arm
@@ -95,15 +81,15 @@ def main() -> int:
 
     out = {"command": "python scripts/physics_evaluate.py " + " ".join(sys.argv[1:]), "object": args.object,
            "poses": args.poses, "samples": args.samples, "threshold": args.threshold, "slip_deg": args.slip_deg,
-           "max_steps": args.max_steps, "jax": jax.__version__, "device": str(jax.devices()[0]),
-           "platform": jax.default_backend(), **_cpu()}
+           "max_steps": args.max_steps, **machine_info()}
     runs = {}
-    for mode, cfg, stability in (("analytic", analytic_cfg, check), ("physics", physics_cfg, check)):
-        warm = evaluate_poses(arm, spec, T[:1], cfg, key, stability=stability, **kw)  # compiles
-        del warm
+    for mode, cfg in (("analytic", analytic_cfg), ("physics", physics_cfg)):
+        evaluate_poses(arm, spec, T[:1], cfg, key, **kw)  # compiles
         t0 = time.perf_counter()
-        res = evaluate_poses(arm, spec, T, cfg, key, stability=stability, **kw)
+        evaluate_poses(arm, spec, T, cfg, key, **kw)  # timed: planning alone
         seconds = time.perf_counter() - t0
+        # Again with each first placement scored by physics (fresh samples): what physics says of it.
+        res = evaluate_poses(arm, spec, T, cfg, key, stability=check, **kw)
         found = res.found
         stood = found & (res.stable_fraction >= args.threshold)
         runs[mode] = {
