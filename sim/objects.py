@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import zlib
+from typing import Any
 
 import numpy as np
 
@@ -65,17 +66,47 @@ def _grasp_top_down(origin_obj) -> np.ndarray:
 
 @dataclasses.dataclass(frozen=True)
 class SimObject:
-    """A simulated object: its geoms (object frame), physical properties and the :class:`ObjectSpec`."""
+    """A simulated object: its geoms (object frame), physical properties and the :class:`ObjectSpec`.
+
+    A built-in object is made of primitive ``geoms``; an object from a file (an object card,
+    :mod:`sim.mesh_objects`) has no ``geoms`` but a ``shape`` (:class:`jaxreorient.objects.ObjectShape`
+    in the object frame: textured visual meshes, collision geoms, mass properties) and its ``card``.
+    """
 
     name: str
     geoms: tuple[Geom, ...]
     spec: ObjectSpec
     friction: str = "0.9 0.02 0.002"
     rgba_hint: tuple[float, float, float] = (0.8, 0.8, 0.8)
+    shape: Any = None
+    """:class:`jaxreorient.objects.ObjectShape` in the object frame, for an object from a file."""
+    card: Any = None
+    """:class:`jaxreorient.objects.ObjectCard` it was made from, for an object from a file."""
 
     @property
     def mass(self) -> float:
+        if self.shape is not None:
+            return float(self.shape.mass_kg)
         return float(sum(g.mass for g in self.geoms))
+
+    def triangles_obj(self) -> np.ndarray:
+        """(T, 3, 3) the object's surface as triangles in the object frame (metres): a file's visual
+        meshes, or the built-in primitives triangulated (for the ``"mesh"`` back-projection)."""
+        if self.shape is not None:
+            return self.shape.triangles
+        from jaxreorient.objects import geom_triangles
+        from jaxreorient.spec import rotation_taking
+
+        out = []
+        for g in self.geoms:
+            if g.fromto is not None:
+                p0, p1 = np.asarray(g.fromto[:3], float), np.asarray(g.fromto[3:], float)
+                R = rotation_taking(np.array([0.0, 0.0, 1.0]), p1 - p0)
+                tri = geom_triangles(g.type, (g.size[0], 0.5 * np.linalg.norm(p1 - p0)), sections=96)
+                out.append(tri @ R.T + 0.5 * (p0 + p1))
+            else:
+                out.append(geom_triangles(g.type, g.size) + np.asarray(g.pos, float))
+        return np.concatenate(out)
 
     def texture_seed(self, geom_index: int) -> int:
         """Deterministic per-geom texture seed, stable across Python runs (no ``hash()``)."""

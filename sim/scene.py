@@ -47,6 +47,11 @@ def build_scene_xml(obj: SimObject, camera: CameraConfig, timestep: float = 0.00
     """The scene MJCF and its asset dict (texture PNGs by file name)."""
     assets: dict[str, bytes] = {}
     tex_xml, obj_geoms = [], []
+    if obj.shape is not None:  # an object from a file (sim/mesh_objects.py)
+        from sim.mesh_objects import shape_body_xml
+
+        tex_xml, body_xml, assets = shape_body_xml(obj.shape, "obj_", obj.friction)
+        obj_geoms = ["      " + line for line in body_xml]
     for i, g in enumerate(obj.geoms):
         fname = f"{obj.name}_{g.name}.png"
         assets[fname] = cube_texture_png(obj.texture_seed(i))

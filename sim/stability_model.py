@@ -9,7 +9,7 @@ masses are the scene's (:mod:`sim.scene`), the integrator and friction cone MuJo
 
 from __future__ import annotations
 
-from sim.objects import make_object
+from sim.objects import SimObject, make_object
 
 __all__ = ["STABILITY_BODY", "stability_mjcf"]
 
@@ -17,16 +17,26 @@ STABILITY_BODY = "object"
 """Name of the object's free body in :func:`stability_mjcf` (pass it to ``stability.score``)."""
 
 
-def stability_mjcf(name: str, timestep: float = 0.004) -> str:
-    """MJCF text (str) of object ``name`` (one of :data:`sim.objects.OBJECT_NAMES`) as a free body
-    named :data:`STABILITY_BODY`, above an infinite plane at z = 0 with the table's friction.
+def stability_mjcf(name: str | SimObject, timestep: float = 0.004) -> str:
+    """MJCF text (str) of object ``name`` (one of :data:`sim.objects.OBJECT_NAMES`, or a
+    :class:`SimObject`, e.g. one from a file) as a free body named :data:`STABILITY_BODY`, above an
+    infinite plane at z = 0 with the table's friction. An object from a file is its collision geoms
+    (primitives and convex meshes, the meshes' vertices inline; MJX collides both with a plane)
+    with its explicit mass properties.
 
     ``timestep`` (seconds) is only the XML's default; ``stability.score`` overrides it from its config.
     """
     if not timestep > 0:
         raise ValueError(f"timestep must be positive seconds, got {timestep!r}")
-    obj = make_object(name)  # raises ValueError on an unknown name
+    obj = name if isinstance(name, SimObject) else make_object(name)  # raises ValueError on an unknown name
     geoms = "\n".join("      " + g.xml("object", obj.friction) for g in obj.geoms)
+    mesh_assets = ""
+    if obj.shape is not None:
+        from sim.mesh_objects import shape_body_xml
+
+        asset_xml, body_xml, _ = shape_body_xml(obj.shape, "o_", obj.friction, visual=False, collision_rgba="0.8 0.8 0.8 1")
+        mesh_assets = "\n".join("    " + a for a in asset_xml)
+        geoms = "\n".join("      " + b.replace(' group="3"', "") for b in body_xml)
     # MuJoCo's default integrator settings, not the scene's (implicitfast, elliptic cone, impratio
     # 10; sim/scene.py), for two measured reasons: with implicitfast, an elliptic cone and the 4
     # solver iterations a batch of rollouts uses, MuJoCo C diverged on a juice box settling on its
@@ -39,6 +49,7 @@ def stability_mjcf(name: str, timestep: float = 0.004) -> str:
   <asset>
     <material name="object" rgba="{' '.join(f'{c:.3g}' for c in obj.rgba_hint)} 1"/>
     <material name="table" rgba="0.72 0.66 0.58 1"/>
+{mesh_assets}
   </asset>
   <worldbody>
     <geom name="table" type="plane" size="0 0 0.05" material="table" friction="0.9 0.02 0.002"/>

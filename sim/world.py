@@ -32,12 +32,13 @@ class SimWorld:
     """One object on the table, the arm, and the head camera.
 
     Args:
-      object_name: one of :data:`sim.objects.OBJECT_NAMES`.
+      object_name: one of :data:`sim.objects.OBJECT_NAMES`, or a :class:`SimObject` (e.g. an object
+        from a file, :func:`sim.mesh_objects.sim_object_from_card`).
       camera: the head camera (resolution, field of view, placement).
       timestep: physics step in seconds.
     """
 
-    def __init__(self, object_name: str = DEFAULT_OBJECT, camera: CameraConfig | None = None, timestep: float = 0.002,
+    def __init__(self, object_name: str | SimObject = DEFAULT_OBJECT, camera: CameraConfig | None = None, timestep: float = 0.002,
                  slip=None, seed: int = 0):
         from sim.execution import SlipModel
 
@@ -46,7 +47,7 @@ class SimWorld:
         self.rng = np.random.default_rng(seed)
         if not (0.0 < float(timestep) <= 0.01):
             raise ValueError(f"timestep must lie in (0, 0.01] seconds, got {timestep!r}")
-        self.obj: SimObject = make_object(object_name)
+        self.obj: SimObject = object_name if isinstance(object_name, SimObject) else make_object(object_name)
         self.spec = self.obj.spec
         self.camera = camera if camera is not None else CameraConfig()
         xml, assets = build_scene_xml(self.obj, self.camera, timestep)

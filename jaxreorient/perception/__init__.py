@@ -1,4 +1,4 @@
-"""Pose estimation kernels (paper Sec. IV): ray/box back-projection, EPnP, P3P and RANSAC in JAX.
+"""Pose estimation kernels (paper Sec. IV): ray/box and ray/mesh back-projection, EPnP, P3P and RANSAC in JAX.
 
 Host-side parts (ORB features, matching, databases) build on these; everything here is jit-compiled
 JAX with Python-side validation, NaN-free, batched over leading dimensions where documented.
@@ -10,6 +10,8 @@ from jaxreorient.perception.ransac import PoseEstimate, PoseStatus, RansacConfig
 from jaxreorient.perception.raycast import (
     backproject_depth,
     backproject_to_box,
+    backproject_to_mesh,
+    cast_rays_mesh,
     pixel_rays_cam,
     ray_mesh,
     ray_triangle,
@@ -26,6 +28,8 @@ __all__ = [
     "ransac_epnp",
     "backproject_depth",
     "backproject_to_box",
+    "backproject_to_mesh",
+    "cast_rays_mesh",
     "pixel_rays_cam",
     "ray_mesh",
     "ray_triangle",

@@ -22,16 +22,17 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxreorient.perception.features import OrbConfig, detect_orb
-from jaxreorient.perception.raycast import backproject_depth, backproject_to_box
+from jaxreorient.perception.raycast import MESH_CHUNK_TRIANGLES, backproject_depth, backproject_to_box, backproject_to_mesh
 from jaxreorient.perception.triangulate import TriangulateConfig, triangulate_view_keypoints
 from jaxreorient.spec import ObjectSpec
 
-__all__ = ["DatabaseView", "Database", "build_database", "build_databases", "rebackproject_to_box", "retriangulate", "DATABASE_FORMAT",
+__all__ = ["DatabaseView", "Database", "build_database", "build_databases", "rebackproject_to_box",
+           "rebackproject_to_mesh", "retriangulate", "DATABASE_FORMAT",
            "DATABASE_VERSION", "BACKPROJECT_METHODS"]
 
 DATABASE_FORMAT = "jaxreorient.database"
 DATABASE_VERSION = 1
-BACKPROJECT_METHODS = ("bbox", "depth", "triangulate")
+BACKPROJECT_METHODS = ("bbox", "depth", "triangulate", "mesh")
 
 _ARRAYS = {
     # name: (dtype, trailing shape)
@@ -89,8 +90,9 @@ class Database:
     image_size: tuple[int, int]
     """(width, height) of the training images, pixels."""
     backproject: str
-    """``"bbox"`` (paper: Möller–Trumbore onto the bounding box), ``"depth"`` (the rendered depth)
-    or ``"triangulate"`` (matched across neighbouring views and triangulated; no depth sensor)."""
+    """``"bbox"`` (paper: Möller–Trumbore onto the bounding box), ``"depth"`` (the rendered depth),
+    ``"triangulate"`` (matched across neighbouring views and triangulated; no depth sensor) or
+    ``"mesh"`` (Möller–Trumbore onto the object's own triangle mesh)."""
     params: dict[str, Any]
     """Build parameters (ORB settings, yaw step, ...), JSON-serialisable."""
 
@@ -213,6 +215,45 @@ def rebackproject_to_box(db: Database) -> Database:
     )
 
 
+def rebackproject_to_mesh(db: Database, triangles_obj, chunk: int = MESH_CHUNK_TRIANGLES) -> Database:
+    """The same keypoints and descriptors back-projected onto the object's triangle mesh
+    ``triangles_obj`` (T, 3, 3) metres in the object frame (:func:`backproject_to_mesh`), from the
+    stored 2-D points and view poses; entries whose ray misses the mesh are dropped. Lets one
+    rendering pass give a depth, a bounding-box and a mesh database."""
+    triangles = _mesh_triangles(triangles_obj)
+    keep, points = np.zeros(len(db), bool), np.zeros((len(db), 3), np.float32)
+    n_pad = max(1, int(np.bincount(db.view_index).max())) if len(db) else 1
+    for v, T in enumerate(db.T_cam_obj_views):
+        sel = np.flatnonzero(db.view_index == v)
+        if not len(sel):
+            continue
+        p, ok = _mesh_points(db.points_px[sel], db.K, T, triangles, n_pad, chunk)
+        points[sel] = p
+        keep[sel] = ok
+    return dataclasses.replace(
+        db, descriptors=db.descriptors[keep], points_px=db.points_px[keep], points_obj=points[keep],
+        view_index=db.view_index[keep], backproject="mesh",
+        params={**db.params, "derived_from": db.backproject, "mesh_triangles": int(triangles.shape[0])},
+    )
+
+
+def _mesh_triangles(triangles_obj) -> jnp.ndarray:
+    tri = np.asarray(triangles_obj, np.float64) if triangles_obj is not None else None
+    if tri is None or tri.ndim != 3 or tri.shape[1:] != (3, 3) or len(tri) < 1 or not np.all(np.isfinite(tri)):
+        raise ValueError("triangles_obj must be a finite (T, 3, 3) array of the object's triangles (object frame, "
+                         f"metres) for backproject='mesh', got {None if tri is None else tri.shape}")
+    return jnp.asarray(tri)
+
+
+def _mesh_points(points_px: np.ndarray, K: np.ndarray, T_cam_obj: np.ndarray, triangles, n_pad: int, chunk: int):
+    """Möller–Trumbore back-projection onto the mesh of (n, 2) pixels padded to ``n_pad`` rows;
+    returns (n, 3) float32 points and (n,) bool hits."""
+    n = len(points_px)
+    p, ok = backproject_to_mesh(_padded_px(points_px, n_pad), jnp.asarray(K), jnp.asarray(T_cam_obj), triangles,
+                                chunk=chunk)
+    return np.asarray(p)[:n].astype(np.float32), np.asarray(ok, bool)[:n]
+
+
 def _padded_px(points_px: np.ndarray, n_pad: int) -> jnp.ndarray:
     """(n, 2) pixels padded with NaN rows to at least ``n_pad`` (one compiled back-projection for
     every view; NaN rows come back as misses)."""
@@ -281,6 +322,7 @@ def build_database(
     triangulate: TriangulateConfig = TriangulateConfig(),
     params: dict[str, Any] | None = None,
     progress: Any = None,
+    triangles_obj: Any = None,
 ) -> Database:
     """Extract ORB features from every view and back-project them into the object frame.
 
@@ -293,12 +335,15 @@ def build_database(
       backproject: ``"bbox"`` (Möller–Trumbore onto the 12 triangles of the bounding box, as in the
         paper), ``"depth"`` (the 3-D surface point from the view's depth image) or
         ``"triangulate"`` (each view's keypoints matched to its neighbouring views' under the
-        epipolar constraint of the known poses, refined to sub-pixel and triangulated; needs no depth).
+        epipolar constraint of the known poses, refined to sub-pixel and triangulated; needs no depth)
+        or ``"mesh"`` (Möller–Trumbore onto the object's own triangles, ``triangles_obj``).
       orb: ORB settings.
       triangulate: matching and triangulation settings for ``backproject="triangulate"``.
       params: extra build parameters to record in the file.
       progress: an optional callable ``progress(n)`` called after each view (e.g. ``tqdm.update``);
         with ``"triangulate"`` it is called twice per view (features, then triangulation).
+      triangles_obj: (T, 3, 3) the object's triangles in the object frame (metres), needed for
+        ``"mesh"`` (any T: they are tested in chunks).
 
     Returns:
       The :class:`Database`; keypoints whose ray misses the box (or whose depth is invalid, or that
@@ -307,7 +352,8 @@ def build_database(
     if backproject not in BACKPROJECT_METHODS:
         raise ValueError(f"backproject must be one of {BACKPROJECT_METHODS}, got {backproject!r}")
     return build_databases(views, spec, K, methods=(backproject,), nominal_view=nominal_view, orb=orb,
-                           triangulate=triangulate, params=params, progress=progress)[backproject]
+                           triangulate=triangulate, params=params, progress=progress,
+                           triangles_obj=triangles_obj)[backproject]
 
 
 def build_databases(
@@ -315,15 +361,17 @@ def build_databases(
     spec: ObjectSpec,
     K: np.ndarray,
     *,
-    methods=BACKPROJECT_METHODS,
+    methods=("bbox", "depth", "triangulate"),
     nominal_view: int = 0,
     orb: OrbConfig = OrbConfig(),
     triangulate: TriangulateConfig = TriangulateConfig(),
     params: dict[str, Any] | None = None,
     progress: Any = None,
+    triangles_obj: Any = None,
 ) -> dict[str, Database]:
     """:func:`build_database` for several back-projection methods from one pass over the views:
-    the same ORB keypoints and descriptors, one :class:`Database` per method in ``methods``."""
+    the same ORB keypoints and descriptors, one :class:`Database` per method in ``methods``
+    (``"mesh"`` needs ``triangles_obj``)."""
     methods = tuple(methods)
     if not methods or any(m not in BACKPROJECT_METHODS for m in methods) or len(set(methods)) != len(methods):
         raise ValueError(f"methods must be distinct entries of {BACKPROJECT_METHODS}, got {methods!r}")
@@ -333,6 +381,7 @@ def build_databases(
     if K.shape != (3, 3) or not np.all(np.isfinite(K)):
         raise ValueError(f"K must be a finite (3, 3) matrix, got {K.shape}")
     triangles = jnp.asarray(spec.bbox_triangles_obj())
+    mesh_triangles = _mesh_triangles(triangles_obj) if "mesh" in methods else None
     n_pad = int(orb.num_features)
     keypoints, descs, grays, poses, conds, yaws = [], [], [], [], [], []
     per_method = {m: ([], []) for m in methods if m != "triangulate"}  # method: (points_obj, keep) per view
@@ -352,6 +401,8 @@ def build_databases(
             p, ok = np.zeros((n, 3), np.float32), np.zeros(n, bool)
             if n and m == "bbox":
                 p, ok = _box_points(points_px, K, T, triangles, n_pad)
+            elif n and m == "mesh":
+                p, ok = _mesh_points(points_px, K, T, mesh_triangles, n_pad, MESH_CHUNK_TRIANGLES)
             elif n and m == "depth":
                 if view.depth is None:
                     raise ValueError(f"view {v} has no depth image, needed for backproject='depth'")
@@ -383,6 +434,8 @@ def build_databases(
     for m in methods:
         pts, keep = per_method[m]
         extra = {"triangulate": dataclasses.asdict(triangulate)} if m == "triangulate" else {}
+        if m == "mesh":
+            extra = {"mesh_triangles": int(mesh_triangles.shape[0])}
         out[m] = Database(
             descriptors=cat([d[k] for d, k in zip(descs, keep)], (0, 32), np.uint8),
             points_px=cat([q[k] for q, k in zip(keypoints, keep)], (0, 2), np.float32),

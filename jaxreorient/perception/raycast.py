@@ -1,5 +1,6 @@
 """Back-projection of image points onto the object: Möller–Trumbore ray/triangle tests against the
-bounding box (paper Sec. IV-B), and a depth-image variant (beyond the paper: the true surface).
+bounding box (paper Sec. IV-B) or against the object's own triangle mesh (the paper's method with
+the exact surface), and a depth-image variant (beyond the paper: the rendered surface).
 
 Camera convention (``docs/design.md``): OpenCV pinhole, x right, y down, z forward, pixel centres at
 integer coordinates; ``T_cam_obj`` (4, 4) maps object points into the camera frame.
@@ -15,7 +16,11 @@ import numpy as np
 
 from jaxreorient.geometry import invert_T
 
-__all__ = ["ray_triangle", "ray_mesh", "backproject_to_box", "backproject_depth", "pixel_rays_cam"]
+__all__ = ["ray_triangle", "ray_mesh", "cast_rays_mesh", "backproject_to_box", "backproject_to_mesh",
+           "backproject_depth", "pixel_rays_cam", "MESH_CHUNK_TRIANGLES"]
+
+MESH_CHUNK_TRIANGLES = 256
+"""Triangles tested per step of :func:`cast_rays_mesh` (memory grows with rays x chunk, not the mesh)."""
 
 
 def _barycentric_tol(dtype) -> float:
@@ -69,6 +74,67 @@ def ray_mesh(origin: jax.Array, direction: jax.Array, triangles: jax.Array) -> t
     t_min = jnp.min(jnp.where(hits, ts, jnp.inf))
     hit = jnp.any(hits)
     return hit, jnp.where(hit, t_min, 0.0)
+
+
+def _chunked_triangles(triangles, chunk: int):
+    """(T, 3, 3) -> (C, chunk, 3, 3), padded with all-zero triangles (degenerate: every ray misses)."""
+    n = triangles.shape[0]
+    c = -(-n // chunk)
+    pad = c * chunk - n
+    if pad:
+        triangles = jnp.concatenate([triangles, jnp.zeros((pad, 3, 3), triangles.dtype)])
+    return triangles.reshape(c, chunk, 3, 3)
+
+
+@functools.partial(jax.jit, static_argnames=("chunk",))
+def _cast_rays_mesh(origins, directions, triangles, chunk):
+    chunks = _chunked_triangles(triangles, chunk)
+    per_ray = jax.vmap(ray_mesh, in_axes=(0, 0, None))
+
+    def step(best, tri):
+        hit, t = per_ray(origins, directions, tri)
+        return jnp.minimum(best, jnp.where(hit, t, jnp.inf)), None
+
+    init = jnp.full(origins.shape[:1], jnp.inf, jnp.result_type(origins, directions, triangles))
+    best, _ = jax.lax.scan(step, init, chunks)
+    hit = jnp.isfinite(best) & jnp.all(jnp.isfinite(origins), -1) & jnp.all(jnp.isfinite(directions), -1)
+    return hit, jnp.where(hit, best, 0.0)
+
+
+def _check_triangles(triangles, name: str = "triangles_obj"):
+    triangles = jnp.asarray(triangles)
+    if triangles.ndim != 3 or triangles.shape[1:] != (3, 3) or triangles.shape[0] < 1:
+        raise ValueError(f"{name} must have shape (T, 3, 3) with T >= 1, got {triangles.shape}")
+    return triangles
+
+
+def _check_chunk(chunk) -> int:
+    if not (isinstance(chunk, (int, np.integer)) and int(chunk) >= 1):
+        raise ValueError(f"chunk must be a positive int, got {chunk!r}")
+    return int(chunk)
+
+
+def cast_rays_mesh(origins, directions, triangles, *, chunk: int = MESH_CHUNK_TRIANGLES) -> tuple[jax.Array, jax.Array]:
+    """Nearest hit of each of N rays with a triangle mesh of any size, ``chunk`` triangles at a time.
+
+    :func:`ray_mesh` (Möller–Trumbore, :func:`ray_triangle`) over the triangles in chunks under
+    ``lax.scan``, keeping each ray's nearest hit, so memory is O(N x chunk) for a mesh of any size.
+
+    Args:
+      origins: (N, 3) ray origins; directions: (N, 3) ray directions (any non-zero length);
+        triangles: (T, 3, 3) vertices, all in one frame (e.g. metres in the object frame).
+      chunk: triangles per scan step (static: a new value compiles anew).
+
+    Returns:
+      ``hit`` (N,) bool and ``t`` (N,) the smallest positive ray parameter (in units of
+      ``|direction|``; 0 where the ray misses). NaN-free; non-finite rays miss.
+    """
+    origins, directions = jnp.asarray(origins), jnp.asarray(directions)
+    if origins.ndim != 2 or origins.shape[1] != 3 or directions.shape != origins.shape:
+        raise ValueError(f"origins and directions must both have shape (N, 3), got {origins.shape}, {directions.shape}")
+    triangles = _check_triangles(triangles, "triangles")
+    origins, directions, triangles = _as_float(origins, directions, triangles)
+    return _cast_rays_mesh(origins, directions, triangles, _check_chunk(chunk))
 
 
 def pixel_rays_cam(points_px: jax.Array, K: jax.Array) -> jax.Array:
@@ -128,10 +194,42 @@ def backproject_to_box(points_px, K, T_cam_obj, triangles_obj) -> tuple[jax.Arra
       (zeros where the ray misses), and ``hit`` (N,) bool. NaN-free; non-finite pixels miss.
     """
     points_px, K, T_cam_obj = _check_common(points_px, K, T_cam_obj)
-    triangles_obj = jnp.asarray(triangles_obj)
-    if triangles_obj.ndim != 3 or triangles_obj.shape[1:] != (3, 3) or triangles_obj.shape[0] < 1:
-        raise ValueError(f"triangles_obj must have shape (T, 3, 3) with T >= 1, got {triangles_obj.shape}")
+    triangles_obj = _check_triangles(triangles_obj)
     return _backproject_to_box(*_as_float(points_px, K, T_cam_obj, triangles_obj))
+
+
+@functools.partial(jax.jit, static_argnames=("chunk",))
+def _backproject_to_mesh(points_px, K, T_cam_obj, triangles_obj, chunk):
+    T_obj_cam = invert_T(T_cam_obj)
+    dirs_obj = pixel_rays_cam(points_px, K) @ T_obj_cam[:3, :3].T
+    origins_obj = jnp.broadcast_to(T_obj_cam[:3, 3], dirs_obj.shape)
+    hit, t = _cast_rays_mesh(origins_obj, dirs_obj, triangles_obj, chunk)
+    points_obj = origins_obj + t[:, None] * dirs_obj
+    return jnp.where(hit[:, None], points_obj, 0.0), hit
+
+
+def backproject_to_mesh(points_px, K, T_cam_obj, triangles_obj, *,
+                        chunk: int = MESH_CHUNK_TRIANGLES) -> tuple[jax.Array, jax.Array]:
+    """Cast a ray from the camera centre through each pixel onto the object's own triangle mesh.
+
+    The paper's Möller–Trumbore back-projection with the exact surface instead of the bounding box:
+    :func:`backproject_to_box`'s rays, intersected by :func:`cast_rays_mesh` (``chunk`` triangles
+    at a time, so a scan of 10^5 triangles fits in memory).
+
+    Args:
+      points_px: (N, 2) pixel coordinates (u right, v down; pixel centres at integers).
+      K: (3, 3) intrinsics.
+      T_cam_obj: (4, 4) object pose in the camera (maps object points to camera points).
+      triangles_obj: (T, 3, 3) the object's triangles in the object frame, metres.
+      chunk: triangles per scan step (static).
+
+    Returns:
+      ``points_obj`` (N, 3) metres, the nearest hit in front of the camera in the object frame
+      (zeros where the ray misses), and ``hit`` (N,) bool. NaN-free; non-finite pixels miss.
+    """
+    points_px, K, T_cam_obj = _check_common(points_px, K, T_cam_obj)
+    triangles_obj = _check_triangles(triangles_obj)
+    return _backproject_to_mesh(*_as_float(points_px, K, T_cam_obj, triangles_obj), _check_chunk(chunk))
 
 
 def _depth_nearest(depth, u, v):
