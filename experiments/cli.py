@@ -63,7 +63,9 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     from sim.arm import PANDA_HOME, default_arm
     from sim.objects import make_object, pose_from_nominal
 
-    spec = make_object(args.object).spec
+    from experiments.objects import resolve_object
+
+    spec = resolve_object(args.object).spec
     rpy = _floats(args.rpy_deg, 3, "--rpy-deg")
     T_world_obj = pose_from_nominal(spec, rpy)
     if not args.eps_deg > 0:
@@ -105,7 +107,8 @@ def _cmd_table1(args: argparse.Namespace) -> int:
     from experiments.table1 import format_table1, run_table1
 
     res = run_table1(objects=args.objects.split(","), trials=args.trials, size=args.size, yaw_step_deg=args.yaw_step_deg,
-                     noise_px=args.noise_px, seed=args.seed, json_out=args.json)
+                     noise_px=args.noise_px, seed=args.seed, json_out=args.json,
+                     methods=tuple(args.methods.split(",")))
     print(format_table1(res))
     if args.json:
         print(f"wrote {args.json}")
@@ -225,6 +228,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from experiments.objects import OBJECT_HELP
     from experiments.options import add_evaluate_flags
     from sim.objects import DEFAULT_OBJECT, OBJECT_NAMES
 
@@ -233,7 +237,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     demo = parser.add_command(sub, "demo",
                               help="a full vision-in-the-loop reorientation of one object, with log and pictures")
-    demo.add_argument("--object", default=DEFAULT_OBJECT, choices=OBJECT_NAMES)
+    demo.add_argument("--object", default=DEFAULT_OBJECT, help=OBJECT_HELP)
     demo.add_argument("--out", default="out/demo", help="output folder")
     demo.add_argument("--size", type=int, default=640, help="camera image size in pixels (square)")
     demo.add_argument("--condition", type=int, default=None, help="start resting in this condition of S")
@@ -247,19 +251,22 @@ def build_parser() -> argparse.ArgumentParser:
 
     db = parser.add_command(sub, "build-db",
                             help="render the object's training views and build its feature database")
-    db.add_argument("object", choices=OBJECT_NAMES)
+    db.add_argument("object", help=OBJECT_HELP)
     db.add_argument("--out", required=True, help="database file (.npz)")
     db.add_argument("--size", type=int, default=1024, help="image size in pixels (square)")
     db.add_argument("--yaw-step-deg", type=float, default=5.0, help="yaw step between views, degrees (paper: 5)")
-    db.add_argument("--backproject", choices=("bbox", "depth", "triangulate"), default="bbox",
+    db.add_argument("--backproject", choices=("bbox", "depth", "triangulate", "mesh"), default="bbox",
                     help="bbox: Moller-Trumbore onto the bounding box (paper); depth: from the rendered depth; "
-                         "triangulate: matched across neighbouring views and triangulated (no depth sensor)")
+                         "triangulate: matched across neighbouring views and triangulated (no depth sensor); "
+                         "mesh: Moller-Trumbore onto the object's own triangles")
     db.add_argument("--features", type=int, default=1000, help="ORB features per image")
     db.set_defaults(func=_cmd_build_db)
 
     t1 = parser.add_command(sub, "table1", help="the paper's Table I (pose estimation error) in simulation")
     t1.add_argument("--objects", default="juice_box,chair,drill,hammer,watering_can",
-                    help="comma-separated objects (the paper: all but the clothes stand)")
+                    help="comma-separated objects (the paper: all but the clothes stand); any object: " + OBJECT_HELP)
+    t1.add_argument("--methods", default="bbox,depth,triangulate",
+                    help="comma-separated back-projections: bbox, depth, triangulate, mesh (the object's triangles)")
     t1.add_argument("--trials", type=int, default=5, help="trials per position, each with new sensor noise")
     t1.add_argument("--size", type=int, default=1024, help="image size in pixels (square; the paper's 1024)")
     t1.add_argument("--yaw-step-deg", type=float, default=5.0, help="database yaw step, degrees (the paper's 5)")
@@ -284,7 +291,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     plan = parser.add_command(sub, "plan",
                               help="what the robot would do for the object lying at a rotation from nominal")
-    plan.add_argument("object", choices=OBJECT_NAMES)
+    plan.add_argument("object", help=OBJECT_HELP)
     plan.add_argument("--rpy-deg", required=True, help="roll,pitch,yaw from nominal, degrees (object axes)")
     plan.add_argument("--eps-deg", type=float, default=5.0, help="Algorithm 1's epsilon, degrees")
     plan.add_argument("--halving", type=float, default=0.5, help="halving factor")
@@ -297,7 +304,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     sw = parser.add_command(sub, "sweep",
                             help="Algorithm 1 over many start poses for every epsilon and halving factor")
-    sw.add_argument("--object", default=DEFAULT_OBJECT, choices=OBJECT_NAMES)
+    sw.add_argument("--object", default=DEFAULT_OBJECT, help=OBJECT_HELP)
     sw.add_argument("--eps-deg", default="1,2.5,5,10", help="comma-separated epsilons, degrees")
     sw.add_argument("--halving", default="0.5,0.6,0.75", help="comma-separated halving factors in (0, 1)")
     sw.add_argument("--poses", type=int, default=1000, help="start poses (half upright, half arbitrary)")
@@ -320,7 +327,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-COMMAND_MODULES: tuple[str, ...] = ()
+COMMAND_MODULES: tuple[str, ...] = ("experiments.objects",)
 """Modules that each add their own sub-command: ``add_command(parser, sub)`` builds it with
 ``parser.add_command(sub, NAME, ...)`` (so negative numbers work there too) and sets ``func``."""
 

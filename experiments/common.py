@@ -36,31 +36,39 @@ def database_path(object_name: str, size: int, yaw_step_deg: float, backproject:
     return cache_dir() / "db" / f"{object_name}-{size}px-{yaw_step_deg:g}deg-{backproject}-{digest}.npz"
 
 
-def get_database(object_name: str, camera: CameraConfig, yaw_step_deg: float = 5.0, backproject: str = "bbox",
+def get_database(object_name, camera: CameraConfig, yaw_step_deg: float = 5.0, backproject: str = "bbox",
                  num_features: int = 1000, path: str | os.PathLike | None = None, rebuild: bool = False,
                  progress: bool = True, triangulate: TriangulateConfig | None = None) -> Database:
     """Load the object's database from the cache, or render and build it (with a progress bar).
 
-    ``backproject``: ``"bbox"`` (the paper's), ``"depth"`` or ``"triangulate"`` (no depth sensor;
-    ``triangulate`` holds its settings, the defaults when None)."""
+    ``object_name``: a built-in name, a registered card's name or a card file
+    (:func:`experiments.objects.resolve_object`); a card's digest enters the cache key.
+    ``backproject``: ``"bbox"`` (the paper's), ``"depth"``, ``"triangulate"`` (no depth sensor;
+    ``triangulate`` holds its settings, the defaults when None) or ``"mesh"`` (the object's own
+    triangles)."""
     from jaxreorient.perception.features import OrbConfig
 
     if backproject not in BACKPROJECT_METHODS:
         raise ValueError(f"backproject must be one of {BACKPROJECT_METHODS}, got {backproject!r}")
+    from experiments.objects import object_key, resolve_object
+
     tri = triangulate if triangulate is not None else TriangulateConfig()
-    path = Path(path) if path is not None else database_path(object_name, camera.width, yaw_step_deg, backproject,
+    obj = resolve_object(object_name)
+    path = Path(path) if path is not None else database_path(object_key(obj), camera.width, yaw_step_deg, backproject,
                                                                num_features, tri)
     if path.exists() and not rebuild:
-        return Database.load(path, expected_object=object_name)
+        return Database.load(path, expected_object=obj.name)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with SimWorld(object_name, camera=camera) as world:
+    object_name = obj.name
+    with SimWorld(obj, camera=camera) as world:
         poses = database_view_poses(world, yaw_step_deg=yaw_step_deg)
         passes = 2 if backproject == "triangulate" else 1  # features, then triangulation
         with tqdm(total=passes * len(poses), desc=f"database {object_name}", disable=not progress, unit="view") as bar:
             db = build_database(render_database_views(world, poses, depth=(backproject == "depth")), world.spec,
                                 world.K, backproject=backproject, orb=OrbConfig(num_features=num_features),
                                 triangulate=tri, params={"yaw_step_deg": yaw_step_deg, "image_px": camera.width},
-                                progress=bar.update)
+                                progress=bar.update,
+                                triangles_obj=obj.triangles_obj() if backproject == "mesh" else None)
     db.save(path)
     return db
 

@@ -71,7 +71,9 @@ def run_demo(object_name: str, out: Path, size: int = 640, seed: int = 0, rpy_de
     db = get_database(object_name, camera, yaw_step_deg=yaw_step_deg)
     print(f"database: {len(db.T_cam_obj_views)} views, {len(db)} features ({time.perf_counter() - t0:.1f} s)")
     arm = default_arm()
-    with SimWorld(object_name, camera=camera, seed=seed) as world:
+    from experiments.objects import resolve_object
+
+    with SimWorld(resolve_object(object_name), camera=camera, seed=seed) as world:
         world.record_phases = ("grasp", f"rotate_{EpisodeConfig().planner.rotation_steps}", "place", "settled")
         spec = world.spec
         T0 = _start_pose(world, seed, rpy_deg, condition, yaw_deg)

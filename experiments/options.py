@@ -35,7 +35,9 @@ def planner_config(object_name: str, evaluate: str = "analytic", physics_samples
         if not (np.isfinite(slip_deg) and slip_deg >= 0):
             raise ValueError(f"--slip-deg must be a finite number >= 0, got {slip_deg!r}")
         stab = dataclasses.replace(stab, noise=dataclasses.replace(ReleaseNoise(), slip_std_rad=float(np.deg2rad(slip_deg))))
-    physics = PhysicsEvaluate(stability_mjcf(object_name), samples=physics_samples, threshold=physics_threshold,
+    from experiments.objects import resolve_object
+
+    physics = PhysicsEvaluate(stability_mjcf(resolve_object(object_name)), samples=physics_samples, threshold=physics_threshold,
                               stability=stab, body=STABILITY_BODY)
     return dataclasses.replace(base, physics=physics)
 

@@ -202,11 +202,10 @@ def run_sweep(object_name: str, eps_deg: list[float], halving: list[float], pose
     )
     from experiments.options import planner_config
     from sim.arm import PANDA_HOME, default_arm
-    from sim.objects import OBJECT_NAMES, make_object
+    from experiments.objects import object_key, resolve_object
 
     out = Path(out)
-    if object_name not in OBJECT_NAMES:
-        raise ValueError(f"unknown object {object_name!r}; choose from {', '.join(OBJECT_NAMES)}")
+    obj = resolve_object(object_name)  # a built-in, a registered card or a card file; ValueError otherwise
     eps_deg, halving = [float(e) for e in eps_deg], [float(h) for h in halving]
     if not eps_deg or not all(np.isfinite(e) and e > 0 for e in eps_deg) or len(set(eps_deg)) != len(eps_deg):
         raise ValueError(f"--eps-deg must be distinct positive degrees, got {eps_deg}")
@@ -228,7 +227,8 @@ def run_sweep(object_name: str, eps_deg: list[float], halving: list[float], pose
     chunks_per_block = -(-MIN_BLOCK_POSES // chunk)
     n_blocks = -(-n_chunks // chunks_per_block)
     manifest = {
-        "format_version": FORMAT_VERSION, "kind": _MANIFEST_KIND, "object": object_name, "eps_deg": eps_deg,
+        "format_version": FORMAT_VERSION, "kind": _MANIFEST_KIND, "object": object_name,
+        **({"object_key": object_key(obj)} if obj.card is not None else {}), "eps_deg": eps_deg,
         "halving": halving, "poses": int(poses), "seed": int(seed), "chunk": chunk, "max_steps": int(max_steps),
         "error_model": None if errors is None else dataclasses.asdict(errors), "stability": bool(stability),
         "evaluate": evaluate, **({"physics_samples": int(physics_samples), "physics_threshold": float(physics_threshold)}
@@ -246,7 +246,7 @@ def run_sweep(object_name: str, eps_deg: list[float], halving: list[float], pose
         _check_manifest(out, manifest, write=False)
     (out / "chunks").mkdir(parents=True, exist_ok=True)
 
-    spec = make_object(object_name).spec
+    spec = obj.spec
     rpy_deg, upright, T_world_obj = start_poses(spec, int(poses), int(seed))
     arm = default_arm()
     key = jax.random.key(int(seed))
@@ -254,7 +254,7 @@ def run_sweep(object_name: str, eps_deg: list[float], halving: list[float], pose
     if stability:
         from sim.stability_model import STABILITY_BODY, stability_mjcf
 
-        check = StabilityCheck(model_xml=stability_mjcf(object_name), body=STABILITY_BODY)
+        check = StabilityCheck(model_xml=stability_mjcf(obj), body=STABILITY_BODY)
 
     def meta(ci: int, b: int) -> dict[str, Any]:
         return {"format_version": FORMAT_VERSION, "config_index": ci, "block_index": b,

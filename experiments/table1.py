@@ -22,7 +22,7 @@ from tqdm import tqdm
 
 from experiments.paper import PAPER_TABLE1, TABLE1_OBJECTS, TABLE1_POSITIONS_DEG
 from jaxreorient.geometry import matrix_to_rpy
-from jaxreorient.perception.database import build_databases, rebackproject_to_box
+from jaxreorient.perception.database import build_databases, rebackproject_to_box, rebackproject_to_mesh
 from jaxreorient.perception.estimator import PoseEstimator
 from jaxreorient.perception.triangulate import TriangulateConfig
 from sim.objects import pose_from_nominal
@@ -30,12 +30,14 @@ from sim.scene import CameraConfig
 from sim.views import database_view_poses, render_database_views
 from sim.world import SimWorld
 
-__all__ = ["POSITIONS_DEG", "METHODS", "run_table1", "format_table1", "object_databases",
+__all__ = ["POSITIONS_DEG", "METHODS", "DEFAULT_METHODS", "run_table1", "format_table1", "object_databases",
            "error_model_from_table1_json"]
 
 POSITIONS_DEG = TABLE1_POSITIONS_DEG
 """The protocol's positions P1-P5: the paper's expected (roll, pitch, yaw) from nominal, degrees."""
-METHODS = ("bbox", "depth", "triangulate")
+METHODS = ("bbox", "depth", "triangulate", "mesh")
+"""Every back-projection Table I can compare; ``mesh`` is Möller–Trumbore onto the object's own triangles."""
+DEFAULT_METHODS = ("bbox", "depth", "triangulate")
 
 
 def _nanmean(a, axis=None):
@@ -51,11 +53,13 @@ def _wrap_deg(a):
     return (np.asarray(a) + 180.0) % 360.0 - 180.0
 
 
-def _paper_mean(key: str, objects) -> float:
-    return float(np.mean([np.mean(PAPER_TABLE1[o][key]) for o in objects if o in PAPER_TABLE1]))
+def _paper_mean(key: str, objects) -> float | None:
+    """The paper's mean over the objects it measured (None: it measured none of them)."""
+    vals = [np.mean(PAPER_TABLE1[o][key]) for o in objects if o in PAPER_TABLE1]
+    return float(np.mean(vals)) if vals else None
 
 
-def object_databases(world: SimWorld, yaw_step_deg: float, methods=METHODS,
+def object_databases(world: SimWorld, yaw_step_deg: float, methods=DEFAULT_METHODS,
                      triangulate: TriangulateConfig = TriangulateConfig(), progress: bool = True) -> dict:
     """One database per method from one rendering pass: the depth database, then the same
     keypoints back-projected onto the box and triangulated across views."""
@@ -67,20 +71,23 @@ def object_databases(world: SimWorld, yaw_step_deg: float, methods=METHODS,
                               triangulate=triangulate, progress=bar.update, params={"yaw_step_deg": yaw_step_deg})
     # The paper's bounding-box points from the depth database's keypoints, as before.
     dbs["bbox"] = rebackproject_to_box(dbs["depth"])
+    if "mesh" in methods:  # and onto the object's own triangles
+        dbs["mesh"] = rebackproject_to_mesh(dbs["depth"], world.obj.triangles_obj())
     return {m: dbs[m] for m in methods}
 
 
 def run_table1(objects=TABLE1_OBJECTS, trials: int = 5, size: int = 1024, yaw_step_deg: float = 5.0,
                noise_px: float = 3.0, shift_m: float = 0.02, seed: int = 0, json_out: str | None = None,
-               progress: bool = True, methods=METHODS, triangulate: TriangulateConfig = TriangulateConfig(),
+               progress: bool = True, methods=DEFAULT_METHODS, triangulate: TriangulateConfig = TriangulateConfig(),
                databases=None) -> dict:
     """Run the protocol; returns (and optionally writes) the JSON-ready result.
 
     ``databases``: optional callable ``databases(world) -> {method: Database}`` replacing
     :func:`object_databases` (e.g. to reuse databases built earlier)."""
-    for o in objects:
-        if o not in PAPER_TABLE1:
-            raise ValueError(f"unknown Table I object {o!r}; choose from {', '.join(TABLE1_OBJECTS)}")
+    from experiments.objects import resolve_object
+
+    for o in objects:  # the paper's objects, or any other (built-in, registered card, card file)
+        resolve_object(o)
     methods = tuple(methods)
     if not methods or any(m not in METHODS for m in methods):
         raise ValueError(f"methods must be a non-empty subset of {METHODS}, got {methods}")
@@ -97,7 +104,7 @@ def run_table1(objects=TABLE1_OBJECTS, trials: int = 5, size: int = 1024, yaw_st
     timings = {m: [] for m in methods}
     db_sizes = {m: {} for m in methods}
     for name in objects:
-        with SimWorld(name, camera=camera) as world:
+        with SimWorld(resolve_object(name), camera=camera) as world:
             if databases is not None:
                 dbs = databases(world)
             else:
@@ -166,21 +173,24 @@ def format_table1(results: dict) -> str:
     w = 18
 
     def f(v):
-        return "(" + ", ".join(f"{x:4.1f}" for x in v) + ")"
+        return "n/a" if v is None else "(" + ", ".join(f"{x:4.1f}" for x in v) + ")"
+
+    def g(v):
+        return f"{'n/a':>{w}}" if v is None else f"{v:>{w}.2f}"
 
     lines = ["Average absolute error (roll, pitch, yaw) in degrees: P1->P3 | P4->P5"]
     head = [f"{'paper':>{w}}"] + [f"{'ours ' + m:>{w}}" for m in methods]
     lines.append(f"{'object':<14} " + " ".join(head) + "   " + " ".join(head))
     for o in objects:
-        left = [f"{f(PAPER_TABLE1[o]['p1_p3']):>{w}}"] + [
+        left = [f"{f(PAPER_TABLE1.get(o, {}).get('p1_p3')):>{w}}"] + [
             f"{f(results['methods'][m]['objects'][o]['mean_abs_err_rpy_deg_p1_p3']):>{w}}" for m in methods]
-        right = [f"{f(PAPER_TABLE1[o]['p4_p5']):>{w}}"] + [
+        right = [f"{f(PAPER_TABLE1.get(o, {}).get('p4_p5')):>{w}}"] + [
             f"{f(results['methods'][m]['objects'][o]['mean_abs_err_rpy_deg_p4_p5']):>{w}}" for m in methods]
         lines.append(f"{o:<14} " + " ".join(left) + "   " + " ".join(right))
     pa = results["paper"]
-    left = [f"{pa['mean_abs_err_deg_p1_p3']:>{w}.2f}"] + [f"{results['methods'][m]['mean_abs_err_deg_p1_p3']:>{w}.2f}"
+    left = [g(pa['mean_abs_err_deg_p1_p3'])] + [f"{results['methods'][m]['mean_abs_err_deg_p1_p3']:>{w}.2f}"
                                                            for m in methods]
-    right = [f"{pa['mean_abs_err_deg_p4_p5']:>{w}.2f}"] + [f"{results['methods'][m]['mean_abs_err_deg_p4_p5']:>{w}.2f}"
+    right = [g(pa['mean_abs_err_deg_p4_p5'])] + [f"{results['methods'][m]['mean_abs_err_deg_p4_p5']:>{w}.2f}"
                                                             for m in methods]
     lines.append(f"{'mean':<14} " + " ".join(left) + "   " + " ".join(right))
     lines.append("found: " + ", ".join(f"{m} {results['methods'][m]['found_rate']:.0%}" for m in methods)

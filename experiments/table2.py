@@ -15,6 +15,7 @@ Success is the paper's: the object *ends* within 5 degrees of the goal, judged b
 from __future__ import annotations
 
 import json
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -76,9 +77,10 @@ def run_table2(objects=OBJECT_NAMES, trials: int = 50, size: int = 640, yaw_step
     ``slip_deg`` the std of the hand's slip about the handle (execution, and the rollouts')."""
     if trials < 1:
         raise ValueError(f"trials must be >= 1, got {trials}")
+    from experiments.objects import resolve_object
+
     for o in objects:
-        if o not in OBJECT_NAMES:
-            raise ValueError(f"unknown object {o!r}; choose from {', '.join(OBJECT_NAMES)}")
+        resolve_object(o)  # a built-in, a registered card or a card file; ValueError otherwise
     camera = CameraConfig(width=size, height=size)
     arm = default_arm()
     if not (np.isfinite(slip_deg) and slip_deg >= 0):
@@ -94,14 +96,15 @@ def run_table2(objects=OBJECT_NAMES, trials: int = 50, size: int = 640, yaw_step
         per_object, est_ms, plan_ms, steps_all, outcomes, detail = {}, [], [], [], {}, {}
         for name in objects:
             db = get_database(name, camera, yaw_step_deg=yaw_step_deg, progress=progress)
-            with SimWorld(name, camera=camera, seed=seed, slip=slip) as world:
+            with SimWorld(resolve_object(name), camera=camera, seed=seed, slip=slip) as world:
                 spec = world.spec
                 if case == 2 and len(spec.standing_names) < 2:
                     per_object[name] = None
                     continue
                 estimator = PoseEstimator(db)
                 goal = Goal.NOMINAL if case == 1 else Goal.SUPPORT_FACE
-                rng = np.random.default_rng([seed, case, OBJECT_NAMES.index(name)])
+                rng = np.random.default_rng([seed, case, OBJECT_NAMES.index(name) if name in OBJECT_NAMES
+                                             else zlib.crc32(name.encode())])
                 results = []
                 for k in tqdm(range(trials), desc=f"case {case} {name}", disable=not progress, leave=False):
                     world.reset(_start(spec, case, rng))

@@ -299,3 +299,41 @@ def test_hope_card_and_drops(name):
     obj = sim_object_from_card(card)
     res = drop_poses(obj, 20, seed=1)
     assert res["in_S"] >= 0.9, res
+
+
+# ---- the command line ----------------------------------------------------------------------------
+def test_object_commands(carton, tmp_path, monkeypatch, capsys):
+    from experiments.cli import main
+    from experiments.objects import resolve_object
+
+    monkeypatch.setenv("JAXREORIENT_OBJECTS", str(tmp_path / "objects"))
+    monkeypatch.setenv("JAXREORIENT_CACHE", str(tmp_path / "cache"))
+    assert main(["object", "add", str(carton), "--name", "carton", "--density", "300", "--drops", "2",
+                 "--yaw-deg", "-30"]) == 0
+    card = tmp_path / "objects" / "carton.json"
+    assert card.is_file() and json.loads(card.read_text())["nominal"]["yaw_deg"] == pytest.approx(-30.0)
+    assert main(["object", "add", str(carton), "--name", "carton"]) == 2  # registered already
+    assert "--force" in capsys.readouterr().err
+    assert main(["object", "list"]) == 0
+    assert "carton: box (110, 65, 70) mm" in capsys.readouterr().out
+    assert main(["object", "show", "carton", "--out", str(tmp_path / "carton.png"), "--size", "96"]) == 0
+    import cv2
+
+    img = cv2.imread(str(tmp_path / "carton.png"))
+    assert img is not None and img.shape[0] >= 96 and img.shape[1] == 3 * 96
+    # Every command takes a registered name or a card path.
+    assert main(["plan", "carton", "--rpy-deg", "0,0,-60", "--json", str(tmp_path / "plan.json")]) == 0
+    assert json.loads((tmp_path / "plan.json").read_text())["object"] == "carton"
+    assert resolve_object(str(card)).spec.name == "carton"
+    assert main(["plan", "no_such_object", "--rpy-deg", "0,0,0"]) == 2
+    assert "unknown object 'no_such_object'" in capsys.readouterr().err
+    assert main(["build-db", "carton", "--out", str(tmp_path / "db.npz"), "--size", "96", "--yaw-step-deg", "120",
+                 "--backproject", "mesh", "--features", "200"]) in (0, 1)
+    from jaxreorient.perception.database import Database
+
+    db = Database.load(tmp_path / "db.npz", expected_object="carton")
+    assert db.backproject == "mesh" and len(db.T_cam_obj_views) == 3 * len(resolve_object("carton").spec.standing_names)
+    if len(db):
+        # Mesh points lie on the carton's surface: inside its box, on a face of one of its two boxes.
+        p = db.points_obj
+        assert np.all(p > -1e-4) and np.all(p < resolve_object("carton").spec.bbox_size + 1e-4)
