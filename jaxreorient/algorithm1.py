@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxreorient.geometry import matrix_to_rpy
+from jaxreorient.geometry import check_rotation, is_traced, matrix_to_rpy
 
 __all__ = [
     "AXES",
@@ -87,7 +87,20 @@ def reorientation_delta(R_CE: jax.Array, R_CN: jax.Array) -> tuple[jax.Array, ja
 
     Returns:
       ``R_EN`` (..., 3, 3) and ``A`` (..., 3) radians.
+
+    Raises:
+      ValueError: concrete (not traced) ``R_CE`` or ``R_CN`` that is not a stack of rotation
+        matrices, naming the argument (:func:`jaxreorient.geometry.check_rotation`); the two
+        must broadcast. Traced input (inside ``jit``) is not checked.
     """
+    for name, R in (("R_CE", R_CE), ("R_CN", R_CN)):
+        if not is_traced(R):
+            check_rotation(R, name, batch=True)
+    R_CE, R_CN = jnp.asarray(R_CE), jnp.asarray(R_CN)
+    try:
+        np.broadcast_shapes(R_CE.shape, R_CN.shape)
+    except ValueError:
+        raise ValueError(f"R_CE {R_CE.shape} and R_CN {R_CN.shape} do not broadcast") from None
     R_EN = jnp.swapaxes(R_CE, -1, -2) @ R_CN
     return R_EN, matrix_to_rpy(R_EN)
 

@@ -36,6 +36,8 @@ __all__ = [
     "matrix_from_quat_wxyz",
     "check_rotation",
     "check_rigid",
+    "check_rpy",
+    "is_traced",
     "invert_T",
     "transform_points",
     "project_orthonormal",
@@ -78,6 +80,25 @@ def rot_z(angle: jax.Array) -> jax.Array:
     return jnp.stack([c, -s, z, s, c, z, z, z, o], axis=-1).reshape(*jnp.shape(c), 3, 3)
 
 
+def is_traced(x) -> bool:
+    """True while ``x`` is a JAX tracer (inside ``jit``, ``vmap``, ``grad``...), where values cannot
+    be checked; the public functions here validate only concrete input."""
+    return isinstance(x, jax.core.Tracer)
+
+
+def check_rpy(rpy, name: str = "rpy") -> np.ndarray:
+    """``rpy`` as float64 ``(..., 3)`` finite angles (radians), or a ``ValueError`` naming ``name``."""
+    a = np.asarray(rpy, dtype=np.float64) if _numeric(rpy) else None
+    if a is None:
+        raise ValueError(f"{name} must be (..., 3) (roll, pitch, yaw) angles in radians, got {rpy!r}")
+    if a.ndim < 1 or a.shape[-1] != 3:
+        raise ValueError(f"{name} must have shape (..., 3) (roll, pitch, yaw), got {a.shape}")
+    bad = ~np.all(np.isfinite(a), axis=-1)
+    if np.any(bad):
+        raise ValueError(f"{name} contains NaN or inf{_where(bad)}: angles must be finite radians")
+    return a
+
+
 def rpy_to_matrix(rpy: jax.Array) -> jax.Array:
     """Roll, pitch, yaw to a rotation matrix.
 
@@ -86,7 +107,13 @@ def rpy_to_matrix(rpy: jax.Array) -> jax.Array:
 
     Returns:
       (..., 3, 3) ``Rz(yaw) @ Ry(pitch) @ Rx(roll)``.
+
+    Raises:
+      ValueError: concrete (not traced) ``rpy`` of the wrong shape or with NaN or inf
+        (:func:`check_rpy`); traced input is not checked.
     """
+    if not is_traced(rpy):
+        check_rpy(rpy, "rpy")
     rpy = jnp.asarray(rpy)
     return rot_z(rpy[..., 2]) @ rot_y(rpy[..., 1]) @ rot_x(rpy[..., 0])
 
@@ -104,7 +131,13 @@ def matrix_to_rpy(R: jax.Array) -> jax.Array:
 
     Returns:
       (..., 3) angles in radians.
+
+    Raises:
+      ValueError: concrete (not traced) ``R`` that is not a stack of rotation matrices
+        (:func:`check_rotation`); traced input is not checked.
     """
+    if not is_traced(R):
+        check_rotation(R, "R", batch=True)
     R = jnp.asarray(R)
     r00, r01, r02 = R[..., 0, 0], R[..., 0, 1], R[..., 0, 2]
     r10, r11, r12 = R[..., 1, 0], R[..., 1, 1], R[..., 1, 2]

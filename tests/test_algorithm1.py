@@ -100,3 +100,35 @@ def test_reorientation_delta_inverts_the_offset():
 def test_bad_settings_are_refused(kwargs, match):
     with pytest.raises(ValueError, match=match):
         SearchConfig(**kwargs)
+
+
+@pytest.mark.parametrize(
+    "R_CE, R_CN, message",
+    [
+        (2.0 * np.eye(3), np.eye(3),
+         "R_CE is not a rotation matrix (|R^T R - I| = 3.00e+00, det 8; a rotation has |R^T R - I| <= 1e-05 and det +1)"),
+        (np.eye(3), np.diag([1.0, -1.0, 1.0]),
+         "R_CN is not a rotation matrix (|R^T R - I| = 0.00e+00, det -1; a rotation has |R^T R - I| <= 1e-05 and det +1)"),
+        (np.full((3, 3), np.nan), np.eye(3), "R_CE contains NaN or inf"),
+        (np.stack([np.eye(3), np.full((3, 3), np.inf)]), np.eye(3), "R_CE contains NaN or inf at index 1"),
+        (np.eye(3)[:2], np.eye(3), "R_CE must have shape (..., 3, 3), got (2, 3)"),
+        (np.stack([np.eye(3)] * 2), np.stack([np.eye(3)] * 3), "R_CE (2, 3, 3) and R_CN (3, 3, 3) do not broadcast"),
+    ],
+)
+def test_reorientation_delta_refuses_bad_rotations(R_CE, R_CN, message):
+    with pytest.raises(ValueError) as info:
+        reorientation_delta(R_CE, R_CN)
+    assert str(info.value) == message
+
+
+def test_reorientation_delta_in_the_suite_precision_and_under_jit():
+    """Against scipy, in whatever precision the suite runs (float32 or float64); inside jit no
+    validation runs (traced input)."""
+    R_CN = Rotation.from_euler("ZYX", [0.4, 0.3, -0.2]).as_matrix()
+    R_CE = Rotation.from_euler("ZYX", [-1.0, 0.1, 0.5]).as_matrix()
+    R_EN, A = reorientation_delta(R_CE, R_CN)
+    R_ref = R_CE.T @ R_CN
+    np.testing.assert_allclose(np.asarray(R_EN, np.float64), R_ref, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(A, np.float64), Rotation.from_matrix(R_ref).as_euler("ZYX")[::-1], atol=1e-5)
+    R_EN_j, A_j = jax.jit(reorientation_delta)(jnp.asarray(R_CE), jnp.asarray(R_CN))
+    np.testing.assert_allclose(np.asarray(A_j), np.asarray(A), atol=1e-6)

@@ -150,3 +150,50 @@ def test_project_orthonormal_is_the_svd_kabsch_solution(shape):
     assert np.all(np.linalg.det(R32) > 0)
     zero = np.asarray(G.project_orthonormal(np.zeros((3, 3))))  # no preferred rotation: still one
     np.testing.assert_allclose(zero.T @ zero, np.eye(3), atol=1e-12)
+
+
+# ---------------------------------------------------------------------------------------------
+# Validation of concrete input (outside jit); traced input is not checked. These run in the
+# precision the suite is set to (float32 or float64) and compare against scipy where numbers are
+# involved.
+
+
+def _not_rotation():
+    return 2.0 * np.eye(3)
+
+
+@pytest.mark.parametrize(
+    "call, message",
+    [
+        (lambda: G.rpy_to_matrix([np.nan, 0.0, 0.0]), "rpy contains NaN or inf: angles must be finite radians"),
+        (lambda: G.rpy_to_matrix(np.array([[0.0, 0.0, 0.0], [0.0, np.inf, 0.0]])),
+         "rpy contains NaN or inf at index 1: angles must be finite radians"),
+        (lambda: G.rpy_to_matrix([0.1, 0.2]), "rpy must have shape (..., 3) (roll, pitch, yaw), got (2,)"),
+        (lambda: G.rpy_to_matrix("roll"), "rpy must be (..., 3) (roll, pitch, yaw) angles in radians, got 'roll'"),
+        (lambda: G.matrix_to_rpy(_not_rotation()),
+         "R is not a rotation matrix (|R^T R - I| = 3.00e+00, det 8; a rotation has |R^T R - I| <= 1e-05 and det +1)"),
+        (lambda: G.matrix_to_rpy(np.diag([1.0, 1.0, -1.0])),
+         "R is not a rotation matrix (|R^T R - I| = 0.00e+00, det -1; a rotation has |R^T R - I| <= 1e-05 and det +1)"),
+        (lambda: G.matrix_to_rpy(np.full((3, 3), np.nan)), "R contains NaN or inf"),
+        (lambda: G.matrix_to_rpy(np.eye(4)), "R must have shape (..., 3, 3), got (4, 4)"),
+    ],
+)
+def test_rpy_helpers_refuse_bad_concrete_input(call, message):
+    with pytest.raises(ValueError) as info:
+        call()
+    assert str(info.value) == message
+
+
+def test_rpy_helpers_accept_float32_rotations_and_skip_tracers():
+    R = Rotation.from_euler("ZYX", [0.3, -0.2, 1.1]).as_matrix()
+    # A rotation rounded to float32 is a rotation to the validator's tolerance.
+    rpy = np.asarray(G.matrix_to_rpy(R.astype(np.float32)), np.float64)
+    np.testing.assert_allclose(rpy, [1.1, -0.2, 0.3], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(G.rpy_to_matrix(jnp.asarray(rpy)), np.float64), R, atol=1e-6)
+    # Traced input is not validated (no ValueError inside jit, however bad the value).
+    out = jax.jit(G.matrix_to_rpy)(jnp.asarray(_not_rotation()))
+    assert out.shape == (3,)
+    assert jax.jit(G.rpy_to_matrix)(jnp.zeros(3)).shape == (3, 3)
+    # Gradients still flow (grad traces its argument).
+    g = jax.grad(lambda a: G.rpy_to_matrix(a)[0, 1])(jnp.asarray([0.1, 0.2, 0.3]))
+    assert np.all(np.isfinite(np.asarray(g)))
