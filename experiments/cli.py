@@ -8,13 +8,17 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import json
 import os
 import re
 import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
+
+import numpy as np
+
+from experiments.errors import CommandFailed
+from experiments.files import check_output_file, write_json
 
 __all__ = ["main", "build_parser"]
 
@@ -23,9 +27,9 @@ def _floats(text: str, n: int, flag: str) -> list[float]:
     try:
         vals = [float(v) for v in text.split(",")]
     except ValueError:
-        raise SystemExit(f"jaxreorient: {flag} expects {n} comma-separated numbers, got {text!r}") from None
+        raise ValueError(f"{flag} expects {n} comma-separated numbers, got {text!r}") from None
     if len(vals) != n or not all(abs(v) < float("inf") for v in vals):
-        raise SystemExit(f"jaxreorient: {flag} expects {n} comma-separated finite numbers, got {text!r}")
+        raise ValueError(f"{flag} expects {n} comma-separated finite numbers, got {text!r}")
     return vals
 
 
@@ -44,35 +48,47 @@ def _cmd_build_db(args: argparse.Namespace) -> int:
     from experiments.common import get_database
     from sim.scene import CameraConfig
 
+    check_output_file(args.out, "--out")
     t0 = time.perf_counter()
     db = get_database(args.object, CameraConfig(width=args.size, height=args.size), yaw_step_deg=args.yaw_step_deg,
                       backproject=args.backproject, num_features=args.features, path=args.out, rebuild=True)
     views = len(db.T_cam_obj_views)
     print(f"{args.object}: {views} views, {len(db)} features back-projected ({args.backproject}) "
           f"in {time.perf_counter() - t0:.1f} s -> {args.out}")
+    if len(db) == 0:
+        raise CommandFailed(f"no feature was back-projected ({views} views at {args.size} px): the database is "
+                            f"empty; more views (a smaller --yaw-step-deg) or a larger --size give features")
     return 0
+
+
+def _search_config(eps_deg: float, halving: float):
+    """Algorithm 1's settings of --eps-deg and --halving (ValueError naming the flags)."""
+    from jaxreorient.algorithm1 import SearchConfig, num_levels
+
+    if not eps_deg > 0:
+        raise ValueError(f"--eps-deg must be positive degrees, got {eps_deg:g}")
+    if not 0 < halving < 1:
+        raise ValueError(f"--halving must lie in (0, 1), got {halving:g}")
+    # As many halving levels as this eps and halving need (the default bound is for the library's users).
+    return SearchConfig(eps_rad=float(np.deg2rad(eps_deg)), halving=halving,
+                        max_levels=max(SearchConfig.max_levels, num_levels(np.pi, np.deg2rad(eps_deg), halving)))
 
 
 def _cmd_plan(args: argparse.Namespace) -> int:
     import jax
-    import numpy as np
 
-    from jaxreorient.algorithm1 import SearchConfig
     from experiments.options import planner_config
     from jaxreorient.planning import GraspSearchConfig, PlannerConfig, plan_reorientation
     from sim.arm import PANDA_HOME, default_arm
-    from sim.objects import make_object, pose_from_nominal
+    from sim.objects import pose_from_nominal
 
     from experiments.objects import resolve_object
 
     spec = resolve_object(args.object).spec
     rpy = _floats(args.rpy_deg, 3, "--rpy-deg")
     T_world_obj = pose_from_nominal(spec, rpy)
-    if not args.eps_deg > 0:
-        raise SystemExit(f"jaxreorient: --eps-deg must be positive, got {args.eps_deg}")
-    if not 0 < args.halving < 1:
-        raise SystemExit(f"jaxreorient: --halving must lie in (0, 1), got {args.halving}")
-    cfg = PlannerConfig(search=SearchConfig(eps_rad=float(np.deg2rad(args.eps_deg)), halving=args.halving),
+    json_out = check_output_file(args.json, "--json")
+    cfg = PlannerConfig(search=_search_config(args.eps_deg, args.halving),
                         grasp_search=GraspSearchConfig() if args.grasp_search else None)
     cfg = planner_config(args.object, args.evaluate, args.physics_samples, args.physics_threshold, base=cfg)
     res = plan_reorientation(default_arm(), spec, T_world_obj, jax.random.key(args.seed), cfg, q_start=PANDA_HOME)
@@ -96,28 +112,34 @@ def _cmd_plan(args: argparse.Namespace) -> int:
         print(f"chosen: rotate {c['angle_deg']:.2f} deg about {c['axis']} (level {c['level']}) with {grasp}")
     else:
         print(f"no plan: {d['reason']}")
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(d, indent=2))
-        print(f"wrote {args.json}")
+    if json_out:
+        print(f"wrote {write_json(json_out, d, indent=2)}")
+    if d["chosen"] is None and d["candidates"]:  # no candidate at all: already within eps, nothing to do
+        raise CommandFailed(f"no plan: {d['reason']}")
     return 0
 
 
 def _cmd_table1(args: argparse.Namespace) -> int:
     from experiments.table1 import format_table1, run_table1
 
+    check_output_file(args.json, "--json")
     res = run_table1(objects=args.objects.split(","), trials=args.trials, size=args.size, yaw_step_deg=args.yaw_step_deg,
                      noise_px=args.noise_px, seed=args.seed, json_out=args.json,
                      methods=tuple(args.methods.split(",")))
     print(format_table1(res))
     if args.json:
         print(f"wrote {args.json}")
+    lost = [m for m, r in res["methods"].items() if r["found_rate"] == 0.0]
+    if lost:
+        raise CommandFailed(f"no pose was estimated at all with {', '.join(lost)} (its means are NaN): the "
+                            f"images give no matches (a larger --size, less --noise-px?)")
     return 0
 
 
 def _cmd_table2(args: argparse.Namespace) -> int:
     from experiments.table2 import format_table2, run_table2
 
+    check_output_file(args.json, "--json")
     res = run_table2(objects=args.objects.split(","), trials=args.trials, size=args.size,
                      yaw_step_deg=args.yaw_step_deg, max_steps=args.max_steps, seed=args.seed, json_out=args.json,
                      evaluate=args.evaluate, physics_samples=args.physics_samples,
@@ -137,20 +159,22 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
     def floats(text: str, flag: str) -> list[float]:
         try:
-            return [float(v) for v in text.split(",")]
+            values = [float(v) for v in text.split(",")]
         except ValueError:
-            raise SystemExit(f"jaxreorient: {flag} expects comma-separated numbers, got {text!r}") from None
+            raise ValueError(f"{flag} expects comma-separated numbers, got {text!r}") from None
+        if not all(np.isfinite(values)):
+            raise ValueError(f"{flag} expects finite numbers, got {text!r}")
+        return values
 
+    eps_deg, halving = floats(args.eps_deg, "--eps-deg"), floats(args.halving, "--halving")
     try:
-        summary = run_sweep(args.object, floats(args.eps_deg, "--eps-deg"), floats(args.halving, "--halving"),
+        summary = run_sweep(args.object, eps_deg, halving,
                             args.poses, args.out, seed=args.seed, chunk=args.chunk, max_steps=args.max_steps,
                             error_model=args.error_model, stability=args.stability, evaluate=args.evaluate,
                             physics_samples=args.physics_samples, physics_threshold=args.physics_threshold)
     except SweepStopped as exc:
-        print(f"jaxreorient: {exc}", file=sys.stderr)
+        print(f"jaxreorient sweep: stopped: {exc}", file=sys.stderr)
         return 3
-    except ValueError as exc:
-        raise SystemExit(f"jaxreorient: {exc}") from None
     if summary:
         print(format_summary(summary))
         print(f"wrote {Path(args.out) / 'results.csv'}, summary.csv, success_vs_eps.png, steps_vs_eps.png")
@@ -232,7 +256,8 @@ def build_parser() -> argparse.ArgumentParser:
     from experiments.options import add_evaluate_flags
     from sim.objects import DEFAULT_OBJECT, OBJECT_NAMES
 
-    parser = _Parser(prog="jaxreorient", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = _Parser(prog="jaxreorient", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
+                     epilog=EXIT_CODES)
     sub = parser.add_subparsers(dest="command", required=True)
 
     demo = parser.add_command(sub, "demo",
@@ -332,19 +357,64 @@ COMMAND_MODULES: tuple[str, ...] = ("experiments.objects",)
 ``parser.add_command(sub, NAME, ...)`` (so negative numbers work there too) and sets ``func``."""
 
 
+EXIT_CODES = """exit status: 0 the job succeeded; 1 it ran and failed (a failed episode, an empty database,
+a result without a single estimate); 2 bad input (a flag, a file), said in one line; 3 a sweep
+stopped on purpose (JAXREORIENT_SWEEP_STOP_AFTER), to be resumed."""
+
+# Bounds of the numeric flags, by destination (None: open); floats must also be finite.
+_BOUNDS: dict[str, tuple[float | None, float | None, str]] = {
+    "size": (64, 4096, "pixels"), "trials": (1, None, ""), "max_steps": (1, None, "re-grasps"),
+    "yaw_step_deg": (0.5, 180, "degrees"), "noise_px": (0, None, "8-bit levels"), "eps_deg": (None, None, "degrees"),
+    "halving": (None, None, ""), "seed": (0, None, ""), "features": (1, 100_000, "features"),
+    "poses": (1, None, "poses"), "chunk": (1, None, "poses"), "condition": (0, None, ""),
+    "slip_deg": (0, 90, "degrees"), "physics_samples": (None, None, ""), "physics_threshold": (None, None, ""),
+}
+
+
+def _check_numbers(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """ValueError naming the flag of a number that is not finite or out of its bounds."""
+    sub = getattr(parser, "_commands", {}).get(args.command)
+    for action in (sub._actions if sub is not None else []):
+        value = getattr(args, action.dest, None)
+        if not action.option_strings or not isinstance(value, (int, float)) or isinstance(value, bool):
+            continue
+        flag = max(action.option_strings, key=len)
+        if isinstance(value, float) and not np.isfinite(value):
+            raise ValueError(f"{flag} must be a finite number, got {value}")
+        lo, hi, unit = _BOUNDS.get(action.dest, (None, None, ""))
+        if (lo is not None and value < lo) or (hi is not None and value > hi):
+            span = f"at least {lo:g}" if hi is None else f"between {lo:g} and {hi:g}"
+            raise ValueError(f"{flag} must be {span}{f' ({unit})' if unit else ''}, got {value:g}")
+
+
 def main(argv: list[str] | None = None) -> int:
+    """The command line; returns the exit status (:data:`EXIT_CODES`)."""
     if sys.platform.startswith("linux"):
         os.environ.setdefault("MUJOCO_GL", "egl")
     from jaxreorient import enable_compilation_cache
 
-    args = build_parser().parse_args(argv)
-    if getattr(args, "size", 1) <= 0:
-        raise SystemExit(f"jaxreorient: --size must be positive, got {args.size}")
-    enable_compilation_cache()
+    parser = build_parser()
+    args = parser.parse_args(argv)
     try:
+        _check_numbers(parser, args)
+        enable_compilation_cache()
         return int(args.func(args) or 0)
+    except CommandFailed as e:  # the job ran and failed: say what, without a traceback
+        print(f"jaxreorient {args.command}: failed: {e}", file=sys.stderr)
+        return 1
     except ValueError as e:  # bad input found by the library: say what, without a traceback
         print(f"jaxreorient {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # a file or folder that cannot be read or written
+        where = f"{e.filename}: " if e.filename else ""
+        print(f"jaxreorient {args.command}: error: {where}{e.strerror or e}", file=sys.stderr)
+        return 2
+    except Exception as e:  # noqa: BLE001 -- MuJoCo's renderer raises its own FatalError
+        import mujoco
+
+        if not isinstance(e, mujoco.FatalError):
+            raise
+        print(f"jaxreorient {args.command}: error: MuJoCo: {e} (a smaller --size renders?)", file=sys.stderr)
         return 2
 
 

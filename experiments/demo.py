@@ -3,20 +3,24 @@ table on the terminal, an MCAP log (Foxglove) and a filmstrip like the paper's F
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
 import cv2
+import jax
 import numpy as np
 
 from experiments.common import get_database
+from experiments.errors import CommandFailed
+from experiments.files import RunFolder, write_json
 from experiments.options import planner_config
 from jaxreorient.logging_mcap import EpisodeMcapWriter
 from jaxreorient.loop import EpisodeConfig, run_episode
 from jaxreorient.perception.estimator import PoseEstimator
+from jaxreorient.planning import plan_reorientation
 from jaxreorient.viz import draw_box_and_axes
 from sim.arm import PANDA_HOME, default_arm
+from sim.execution import SlipModel
 from sim.objects import pose_from_nominal
 from sim.scene import CameraConfig
 from sim.world import SimWorld
@@ -53,34 +57,86 @@ def _start_pose(world: SimWorld, seed: int, rpy_deg, condition, yaw_deg) -> np.n
     if rpy_deg is not None:
         return pose_from_nominal(spec, rpy_deg)
     rng = np.random.default_rng(seed)
-    n = len(spec.standing_names)
     if condition is None:
         condition = 0  # upright, far off in yaw: several re-grasps, each re-planned from a new image
-    if not 0 <= condition < n:
-        raise SystemExit(f"jaxreorient: --condition must lie in 0..{n - 1} for {spec.name} ({', '.join(spec.standing_names)})")
     yaw = np.deg2rad(yaw_deg) if yaw_deg is not None else rng.uniform(np.deg2rad(100), np.deg2rad(170)) * rng.choice([-1, 1])
     return spec.resting_pose(condition, yaw=float(yaw))
+
+
+RUN_MARKER = ".jaxreorient-demo"
+"""A file in every demo output folder: a later run may replace that folder, and no other."""
 
 
 def run_demo(object_name: str, out: Path, size: int = 640, seed: int = 0, rpy_deg=None, condition=None,
              yaw_deg=None, yaw_step_deg: float = 10.0, max_steps: int = 6, evaluate: str = "analytic",
              physics_samples: int = 8, physics_threshold: float = 0.9) -> int:
-    out.mkdir(parents=True, exist_ok=True)
+    """One episode; its filmstrip, MCAP log and JSON go to ``out`` when it succeeds. The run writes
+    into a temporary folder beside ``out``: a failed run is kept as ``<out>-failed-<time>`` (its
+    log beside its reason) and ``out`` keeps the earlier run; a killed run leaves ``out`` as it was.
+
+    Raises:
+      ValueError: bad settings, before anything is written; CommandFailed: the episode failed.
+    """
     t0 = time.perf_counter()
     camera = CameraConfig(width=size, height=size)
-    db = get_database(object_name, camera, yaw_step_deg=yaw_step_deg)
-    print(f"database: {len(db.T_cam_obj_views)} views, {len(db)} features ({time.perf_counter() - t0:.1f} s)")
-    arm = default_arm()
+    # Every setting is checked before anything is written or rendered.
+    from experiments.objects import resolve_object
+
+    spec = resolve_object(object_name).spec
+    if condition is not None and not 0 <= condition < len(spec.standing_names):
+        raise ValueError(f"--condition must lie in 0..{len(spec.standing_names) - 1} for {spec.name} "
+                         f"({', '.join(spec.standing_names)})")
+    planner = planner_config(object_name, evaluate, physics_samples, physics_threshold,
+                             slip_deg=float(np.degrees(SlipModel().rot_std_rad)))
+    config = EpisodeConfig(max_steps=max_steps, planner=planner)
+    run = RunFolder(out, "--out", RUN_MARKER)
+    try:
+        db = get_database(object_name, camera, yaw_step_deg=yaw_step_deg)
+        print(f"database: {len(db.T_cam_obj_views)} views, {len(db)} features ({time.perf_counter() - t0:.1f} s)")
+        if len(db) == 0:
+            raise CommandFailed(f"the {size} px database of {object_name} has no features; a larger --size "
+                                f"gives the views some texture to detect")
+        arm = default_arm()
+        res, T0, rows, first = _episode(run.path, object_name, db, arm, camera, config, seed, rpy_deg, condition,
+                                        yaw_deg)
+    except BaseException as exc:
+        (run.path / "reason.txt").write_text(f"{type(exc).__name__}: {exc}\n")
+        failed = run.keep_failed()
+        if isinstance(exc, (ValueError, CommandFailed)):
+            raise type(exc)(f"{exc} (the partial run is kept in {failed})") from None
+        raise
+    verdict = "SUCCESS" if res.success else "FAILURE"
+    print(f"{verdict}: {res.reason}; {res.num_regrasps} re-grasp(s); final error to nominal "
+          + (f"{res.final_goal_err_deg:.2f} deg" if res.final_goal_err_deg is not None else "unknown")
+          + f"; {time.perf_counter() - t0:.1f} s in all")
+    print(f"  first calls (compiling): estimation {first['estimate']:.0f} ms, planning {first['plan']:.0f} ms; "
+          f"the step times above are after them")
+    if not res.success:
+        (run.path / "reason.txt").write_text(f"episode failed: {res.reason}\n")
+        failed = run.keep_failed()
+        raise CommandFailed(f"the episode failed ({res.reason}); its log and pictures are in {failed}, {out} is "
+                            f"left as it was")
+    final = run.commit()
+    print(f"  wrote {final / 'filmstrip.png'} (one row per step: detect, grasp, lift and rotate, lower, release)")
+    print(f"  wrote {final / 'episode.mcap'} (open in Foxglove) and {final / 'episode.json'}")
+    return 0
+
+
+def _episode(folder: Path, object_name, db, arm, camera, config, seed, rpy_deg, condition, yaw_deg):
+    """The episode, its files written into ``folder``: (result, start pose, filmstrip rows, the
+    first calls' times in ms)."""
+    (folder / RUN_MARKER).write_text("jaxreorient demo output\n")
     from experiments.objects import resolve_object
 
     with SimWorld(resolve_object(object_name), camera=camera, seed=seed) as world:
-        world.record_phases = ("grasp", f"rotate_{EpisodeConfig().planner.rotation_steps}", "place", "settled")
+        world.record_phases = ("grasp", f"rotate_{config.planner.rotation_steps}", "place", "settled")
         spec = world.spec
         T0 = _start_pose(world, seed, rpy_deg, condition, yaw_deg)
         world.reset(T0)
         world.settle()
+        estimator = PoseEstimator(db)
+        first = _warm_up(world, estimator, arm, spec, config)
         rows: list[list[tuple[str, np.ndarray | None]]] = []
-        mcap_path = out / "episode.mcap"
         print(f"{'step':>4} {'found':>5} {'est err':>8} {'to goal':>8} {'A (roll, pitch, yaw) deg':>27} "
               f"{'plan':>16} {'est ms':>7} {'plan ms':>8}  outcome")
 
@@ -99,26 +155,30 @@ def run_demo(object_name: str, out: Path, size: int = 640, seed: int = 0, rpy_de
             row = [(f"step {rec.step}: detect", detect)]
             pics = (rec.execution or {}).get("pictures", {})
             for key, label in FILM_COLUMNS[1:]:
-                k = key if key != "rotate" else f"rotate_{EpisodeConfig().planner.rotation_steps}"
+                k = key if key != "rotate" else f"rotate_{config.planner.rotation_steps}"
                 if k in pics:
                     row.append((label if key != "rotate" else f"{label} ({plan})", pics[k]))
             rows.append(row)
 
-        with EpisodeMcapWriter(mcap_path, spec, metadata={"object": object_name, "seed": str(seed)}) as writer:
-            config = EpisodeConfig(max_steps=max_steps, planner=planner_config(
-                object_name, evaluate, physics_samples, physics_threshold, slip_deg=np.degrees(world.slip.rot_std_rad)))
-            res = run_episode(world, PoseEstimator(db), arm, spec, config,
-                              q_home=PANDA_HOME, logger=writer, on_step=on_step)
-        strip = filmstrip(rows)
-        cv2.imwrite(str(out / "filmstrip.png"), cv2.cvtColor(strip, cv2.COLOR_RGB2BGR))
-        (out / "episode.json").write_text(json.dumps({"object": object_name, "seed": seed, "start_T_world_obj": T0.tolist(),
-                                                      **res.to_dict()}, indent=1, default=_json_default))
-    verdict = "SUCCESS" if res.success else "FAILURE"
-    print(f"{verdict}: {res.reason}; {res.num_regrasps} re-grasp(s); final error to nominal "
-          f"{res.final_goal_err_deg:.2f} deg; {time.perf_counter() - t0:.1f} s in all")
-    print(f"  wrote {out / 'filmstrip.png'} (one row per step: detect, grasp, lift and rotate, lower, release)")
-    print(f"  wrote {mcap_path} (open in Foxglove) and {out / 'episode.json'}")
-    return 0
+        with EpisodeMcapWriter(folder / "episode.mcap", spec,
+                               metadata={"object": object_name, "seed": str(seed)}) as writer:
+            res = run_episode(world, estimator, arm, spec, config, q_home=PANDA_HOME, logger=writer, on_step=on_step)
+        cv2.imwrite(str(folder / "filmstrip.png"), cv2.cvtColor(filmstrip(rows), cv2.COLOR_RGB2BGR))
+        write_json(folder / "episode.json", {"object": object_name, "seed": seed, "start_T_world_obj": T0.tolist(),
+                                             "first_calls_ms": first, **res.to_dict()}, default=_json_default)
+    return res, T0, rows, first
+
+
+def _warm_up(world, estimator, arm, spec, config) -> dict[str, float]:
+    """The first estimate and plan, before the episode: they compile (seconds), so that the
+    episode's step times are steady-state. Returns their times in ms."""
+    frame = world.render()
+    t0 = time.perf_counter()
+    est = estimator.estimate(frame.rgb, frame.K)
+    t_est = time.perf_counter()
+    T = frame.T_world_cam @ est.T_cam_obj if est.ok else world.object_pose()
+    plan_reorientation(arm, spec, T, jax.random.key(0), config.planner, q_start=PANDA_HOME)
+    return {"estimate": 1e3 * (t_est - t0), "plan": 1e3 * (time.perf_counter() - t_est)}
 
 
 def _json_default(o):

@@ -30,6 +30,7 @@ import dataclasses
 import io
 import json
 import os
+import zipfile
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
@@ -116,8 +117,9 @@ def _read_block(path: Path, meta_expected: dict[str, Any]):
         with np.load(path, allow_pickle=False) as z:
             meta = json.loads(str(z["meta"]))
             arrays = {k: z[k] for k in z.files if k != "meta"}
-    except (OSError, ValueError, KeyError) as exc:
-        raise ValueError(f"unreadable block file {path} ({exc}); delete it to recompute that block") from None
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:  # truncated or foreign file
+        raise ValueError(f"unreadable block file {path} ({type(exc).__name__}: {exc}); delete it to recompute "
+                         f"that block") from None
     if meta != meta_expected:
         raise ValueError(f"block file {path} belongs to another sweep ({meta} != {meta_expected}); delete it")
     return PoseEvaluation.from_arrays(arrays)
@@ -127,9 +129,11 @@ def _check_manifest(out: Path, manifest: dict[str, Any], write: bool) -> None:
     path = out / "manifest.json"
     if path.exists():
         try:
-            old = json.loads(path.read_text())
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"{path} is not valid JSON ({exc}); use another --out") from None
+            old = json.loads(path.read_bytes().decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise ValueError(f"{path} is not a sweep manifest (not JSON: {exc}); use another --out") from None
+        if not isinstance(old, dict) or old.get("kind") != _MANIFEST_KIND:
+            raise ValueError(f"{path} is not a jaxreorient sweep manifest; use another --out")
         if old != manifest:
             diffs = [f"{k}: {old.get(k)!r} there, {manifest.get(k)!r} now" for k in sorted(set(old) | set(manifest))
                      if old.get(k) != manifest.get(k)]
@@ -205,6 +209,8 @@ def run_sweep(object_name: str, eps_deg: list[float], halving: list[float], pose
     from experiments.objects import object_key, resolve_object
 
     out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} is a file; give a folder for the sweep")
     obj = resolve_object(object_name)  # a built-in, a registered card or a card file; ValueError otherwise
     eps_deg, halving = [float(e) for e in eps_deg], [float(h) for h in halving]
     if not eps_deg or not all(np.isfinite(e) and e > 0 for e in eps_deg) or len(set(eps_deg)) != len(eps_deg):

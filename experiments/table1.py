@@ -15,11 +15,11 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
+from experiments.files import write_json
 from experiments.paper import PAPER_TABLE1, TABLE1_OBJECTS, TABLE1_POSITIONS_DEG
 from jaxreorient.geometry import matrix_to_rpy
 from jaxreorient.perception.database import build_databases, rebackproject_to_box, rebackproject_to_mesh
@@ -161,8 +161,7 @@ def run_table1(objects=TABLE1_OBJECTS, trials: int = 5, size: int = 1024, yaw_st
     results["paper"] = {"mean_abs_err_deg_p1_p3": _paper_mean("p1_p3", objects),
                         "mean_abs_err_deg_p4_p5": _paper_mean("p4_p5", objects), "objects": PAPER_TABLE1}
     if json_out:
-        Path(json_out).parent.mkdir(parents=True, exist_ok=True)
-        Path(json_out).write_text(json.dumps(results, indent=1))
+        write_json(json_out, results)
     return results
 
 

@@ -14,14 +14,13 @@ Success is the paper's: the object *ends* within 5 degrees of the goal, judged b
 
 from __future__ import annotations
 
-import json
 import zlib
-from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
 from experiments.common import get_database
+from experiments.files import write_json
 from experiments.options import planner_config
 from experiments.paper import PAPER_MS_PER_STEP, PAPER_TABLE2
 from jaxreorient.loop import EpisodeConfig, Goal, run_episode
@@ -135,8 +134,7 @@ def run_table2(objects=OBJECT_NAMES, trials: int = 50, size: int = 640, yaw_step
             "per_object_detail": detail,
         }
     if json_out:
-        Path(json_out).parent.mkdir(parents=True, exist_ok=True)
-        Path(json_out).write_text(json.dumps(out, indent=1))
+        write_json(json_out, out)
     return out
 
 

@@ -81,10 +81,10 @@ def test_main_refuses_unknown_flags_and_bad_number_lists(capsys):
         main(["plan", "drill", "--rpy-deg", "-30,0,0", "--bogus"])
     assert info.value.code == 2
     assert "unrecognized arguments: --bogus" in capsys.readouterr().err
-    with pytest.raises(SystemExit, match="--rpy-deg expects 3 comma-separated finite numbers, got .-30,0."):
-        main(["plan", "drill", "--rpy-deg", "-30,0"])
-    with pytest.raises(SystemExit, match="--eps-deg must be positive"):
-        main(["plan", "drill", "--rpy-deg", "-30,0,0", "--eps-deg", "-5"])
+    assert main(["plan", "drill", "--rpy-deg", "-30,0"]) == 2
+    assert "--rpy-deg expects 3 comma-separated finite numbers, got '-30,0'" in capsys.readouterr().err
+    assert main(["plan", "drill", "--rpy-deg", "-30,0,0", "--eps-deg", "-5"]) == 2
+    assert "--eps-deg must be positive degrees, got -5" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("token, expected", [
@@ -123,4 +123,4 @@ def test_bad_physics_flags_give_one_line(argv, match, capsys):
 
 def test_table2_refuses_a_negative_slip(capsys):
     assert main(["table2", "--objects", "drill", "--trials", "1", "--slip-deg", "-1"]) == 2
-    assert "slip_deg must be a finite number >= 0" in capsys.readouterr().err
+    assert "--slip-deg must be between 0 and 90 (degrees), got -1" in capsys.readouterr().err

@@ -304,7 +304,7 @@ def test_object_that_slips_and_falls_ends_the_episode_cleanly(drill_db, arm):
         (["table1", "--objects", "spoon", "--trials", "1"], "unknown Table I object 'spoon'"),
         (["plan", "drill", "--rpy-deg", "1,2"], "expects 3 comma-separated"),
         (["plan", "drill", "--rpy-deg", "0,0,30", "--halving", "1.5"], "--halving must lie in"),
-        (["demo", "--size", "0"], "--size must be positive"),
+        (["demo", "--size", "0"], "--size must be between 64 and 4096 (pixels), got 0"),
     ],
 )
 def test_command_line_refuses_bad_input_with_a_message(argv, message, capsys):

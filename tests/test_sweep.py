@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import csv
 import os
+import re
 import subprocess
 import sys
 
@@ -64,8 +65,9 @@ def test_the_command_refuses_a_folder_of_another_sweep(fresh):
     env = dict(os.environ, JAX_ENABLE_X64="1", JAX_PLATFORMS="cpu")
     proc = subprocess.run([sys.executable, "-m", "experiments.cli", *args, "--out", str(fresh)], env=env, capture_output=True,
                           text=True, timeout=300)
-    assert proc.returncode == 1
+    assert proc.returncode == 2
     assert "holds a sweep with other arguments (halving: [0.5, 0.55] there, [0.5, 0.6] now" in proc.stderr
+    assert proc.stderr.strip().count("\n") == 0 and proc.stderr.startswith("jaxreorient sweep: error: ")
     assert not list((fresh / "chunks").glob(".*tmp*"))
 
 
@@ -77,7 +79,7 @@ def test_the_command_refuses_a_folder_of_another_sweep(fresh):
         (["--error-model", "paper"], r"error_model: None there"),
     ],
 )
-def test_a_folder_of_another_sweep_is_refused(fresh, change, match):
+def test_a_folder_of_another_sweep_is_refused(fresh, change, match, capsys):
     before = sorted((p.name, p.stat().st_mtime_ns) for p in fresh.rglob("*"))
     args = list(ARGS)
     for flag, value in zip(change[::2], change[1::2]):
@@ -85,8 +87,8 @@ def test_a_folder_of_another_sweep_is_refused(fresh, change, match):
             args[args.index(flag) + 1] = value
         else:
             args += [flag, value]
-    with pytest.raises(SystemExit, match=match):
-        main(args + ["--out", str(fresh)])
+    assert main(args + ["--out", str(fresh)]) == 2
+    assert re.search(match, capsys.readouterr().err)
     assert sorted((p.name, p.stat().st_mtime_ns) for p in fresh.rglob("*")) == before
 
 
@@ -95,13 +97,15 @@ def test_a_folder_of_another_sweep_is_refused(fresh, change, match):
     [(["--halving", "0.5,1.5"], r"--halving must be distinct factors in \(0, 1\)"),
      (["--eps-deg", "5,x"], "--eps-deg expects comma-separated numbers"),
      (["--eps-deg", "5,5"], "--eps-deg must be distinct positive degrees"),
-     (["--chunk", "0"], "--chunk must be a positive multiple")],
+     (["--chunk", "0"], r"--chunk must be at least 1 \(poses\), got 0"),
+     (["--eps-deg", "5,nan"], "--eps-deg expects finite numbers")],
 )
-def test_bad_arguments_are_refused(tmp_path, change, match):
+def test_bad_arguments_are_refused(tmp_path, change, match, capsys):
     args = list(ARGS)
     args[args.index(change[0]) + 1] = change[1]
-    with pytest.raises(SystemExit, match=match):
-        main(args + ["--out", str(tmp_path / "x")])
+    assert main(args + ["--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and re.search(match, err[0]), err
     assert not (tmp_path / "x").exists()
 
 

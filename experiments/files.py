@@ -1,0 +1,89 @@
+"""Output files of the experiments: checked before a run starts (a folder where a file is wanted,
+or the other way round, is one clear line) and written so that a killed run never leaves a half
+file or a half-overwritten folder behind."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+__all__ = ["check_output_file", "check_output_folder", "write_json", "RunFolder"]
+
+
+def check_output_file(path: str | os.PathLike | None, flag: str) -> Path | None:
+    """``path`` as a Path if a file can be written there (ValueError naming ``flag`` otherwise)."""
+    if path is None:
+        return None
+    p = Path(path)
+    if p.is_dir():
+        raise ValueError(f"{flag} {p} is a folder; give a file path")
+    if p.parent.exists() and not p.parent.is_dir():
+        raise ValueError(f"{flag} {p}: {p.parent} is a file, not a folder")
+    return p
+
+
+def check_output_folder(path: str | os.PathLike, flag: str) -> Path:
+    """``path`` as a Path if it is a folder or does not exist yet (ValueError naming ``flag`` otherwise)."""
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise ValueError(f"{flag} {p} is a file; give a folder")
+    return p
+
+
+def write_json(path: str | os.PathLike, payload: Any, **dump_kw) -> Path:
+    """Write ``payload`` as JSON to ``path`` through a temporary file renamed into place."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_name(f".{p.name}.tmp-{os.getpid()}")
+    try:
+        tmp.write_text(json.dumps(payload, **({"indent": 1} | dump_kw)))
+        os.replace(tmp, p)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return p
+
+
+class RunFolder:
+    """A run's output folder that an earlier run's output survives: the run writes into a fresh
+    temporary folder beside ``final``; :meth:`commit` puts it in place of ``final`` (whose earlier
+    run, if any, is removed only then), :meth:`keep_failed` moves it beside ``final`` as
+    ``<final>-failed-<time>`` and leaves ``final`` as it was. A run killed before either leaves
+    ``final`` untouched (and a ``.<name>.partial-<pid>`` folder behind).
+
+    ``final`` must be absent, empty, or hold an earlier run's files (``marker`` in it); anything
+    else is refused, so a user's folder is never replaced.
+    """
+
+    def __init__(self, final: str | os.PathLike, flag: str, marker: str):
+        self.final = check_output_folder(final, flag)
+        self.marker = marker
+        if self.final.is_dir() and any(self.final.iterdir()) and not (self.final / marker).exists():
+            raise ValueError(f"{flag} {self.final} holds files that are not an earlier run's (no {marker}); "
+                             f"give an empty or new folder")
+        self.final.parent.mkdir(parents=True, exist_ok=True)
+        self.path = self.final.parent / f".{self.final.name}.partial-{os.getpid()}"
+        shutil.rmtree(self.path, ignore_errors=True)
+        self.path.mkdir()
+
+    def commit(self) -> Path:
+        """Put the run in place of ``final``; returns ``final``."""
+        old = self.final.parent / f".{self.final.name}.old-{os.getpid()}"
+        if self.final.exists():
+            os.replace(self.final, old)
+        os.replace(self.path, self.final)
+        shutil.rmtree(old, ignore_errors=True)
+        return self.final
+
+    def keep_failed(self) -> Path:
+        """Keep the run beside ``final`` as ``<final>-failed-<time>``; returns that folder."""
+        failed = self.final.parent / f"{self.final.name}-failed-{time.strftime('%Y%m%d-%H%M%S')}"
+        n = 1
+        while failed.exists():
+            failed = failed.with_name(f"{failed.name.split('.')[0]}.{n}")
+            n += 1
+        os.replace(self.path, failed)
+        return failed
