@@ -17,6 +17,7 @@ and never an exception inside ``jit``.
 from __future__ import annotations
 
 import dataclasses
+import enum
 import os
 from typing import Any
 
@@ -38,9 +39,9 @@ mujoco = _LazyMujoco()
 import numpy as np
 
 from jaxreorient._jax_setup import full_precision
-from jaxreorient.geometry import log_so3, make_T
+from jaxreorient.geometry import ROTATION_ATOL, check_rigid, is_traced, log_so3, make_T
 
-__all__ = ["Arm", "IKConfig", "IKResult", "fk_frames", "ik_sensitivity"]
+__all__ = ["Arm", "IKConfig", "IKResult", "IKStatus", "fk_frames", "ik_sensitivity"]
 
 _HINGE, _SLIDE = 3, 2  # mujoco.mjtJoint.mjJNT_HINGE, mjJNT_SLIDE (checked in the tests)
 # Seed range (per side) for joints without limits: a full turn for hinges, metres for slides.
@@ -49,6 +50,25 @@ _UNLIMITED_SLIDE_SEED = 1.0
 # square root of the working precision's epsilon (1.5e-10 m in float64 at pos_tol = 1 mm): q then
 # sits on the target to rounding, not just inside the tolerance (what the implicit gradient assumes).
 _POLISH = 10.0
+# Inside a program a target counts as rigid when its rotation block is within this of orthonormal
+# (|R^T R - I| entries) and its last row within it of [0, 0, 0, 1]: ten times the host check's
+# tolerance, so that targets composed from float32 products inside a program still pass.
+_TRACED_RIGID_ATOL = 10 * ROTATION_ATOL
+
+
+class IKStatus(enum.IntEnum):
+    """Why :meth:`Arm.ik` succeeded or not for a target (``IKResult.status``, int32 inside programs)."""
+
+    OK = 0
+    """A seed meets both tolerances."""
+    NOT_REACHED = 1
+    """No seed meets both tolerances (out of reach, or the iterations ran out): ``q`` is the
+    nearest miss and ``pos_err``/``rot_err`` its errors."""
+    NON_FINITE_TARGET = 2
+    """The target holds NaN or inf (only inside a program: outside, :meth:`Arm.ik` raises)."""
+    NOT_RIGID_TARGET = 3
+    """The target is not a rigid transform (rotation block not orthonormal with det +1, or last row
+    not [0, 0, 0, 1]; only inside a program: outside, :meth:`Arm.ik` raises)."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -283,10 +303,15 @@ class Arm:
           q_init: (..., n) (broadcastable to the targets' batch) warm-start joint values, or None.
 
         Returns:
-          IKResult with fields of shape (..., n) / (...,).
+          IKResult with fields of shape (..., n) / (...,). Targets that are not finite rigid
+          transforms get ``ok`` False, ``status`` :attr:`IKStatus.NON_FINITE_TARGET` or
+          :attr:`IKStatus.NOT_RIGID_TARGET` and infinite ``pos_err``/``rot_err`` (there is no
+          distance to a non-pose); that happens only inside a program (traced targets).
 
         Raises:
-          ValueError: wrong shapes, or a config value out of range.
+          ValueError: wrong shapes, a config value out of range, or concrete (not traced) targets
+            that hold NaN or inf or are not rigid (:func:`jaxreorient.geometry.check_rigid`,
+            naming ``T_base_target`` and the batch index).
         """
         config = IKConfig() if config is None else config
         if not isinstance(config, IKConfig):
@@ -296,6 +321,8 @@ class Arm:
         if T.ndim < 2 or T.shape[-2:] != (4, 4):
             raise ValueError(f"T_base_target must have shape (..., 4, 4), got {T.shape}")
         batch = T.shape[:-2]
+        if not is_traced(T_base_target):
+            check_rigid(T, "T_base_target", batch=True)
         if q_init is not None:
             q_init = self._check_q(q_init, "q_init")
             try:
@@ -363,16 +390,22 @@ class IKResult:
     """Output of :meth:`Arm.ik`; every field is finite.
 
     Attributes:
-      q: (..., n) joint values inside the limits.
-      ok: (...,) True where both errors are within the tolerances and the target was finite.
-      pos_err: (...,) distance between the site and the target position, metres.
-      rot_err: (...,) angle between the site and the target orientation, radians.
+      q: (..., n) joint values inside the limits, always finite (meaningless where the target is
+        not a finite rigid transform).
+      ok: (...,) True where both errors are within the tolerances and the target was a finite
+        rigid transform (``status == IKStatus.OK``).
+      pos_err: (...,) distance between the site and the target position, metres; inf where the
+        target is not a finite rigid transform, never NaN.
+      rot_err: (...,) angle between the site and the target orientation, radians; inf where the
+        target is not a finite rigid transform, never NaN.
+      status: (...,) int32 :class:`IKStatus` code.
     """
 
     q: jax.Array
     ok: jax.Array
     pos_err: jax.Array
     rot_err: jax.Array
+    status: jax.Array
 
 
 # --------------------------------------------------------------------------------------------
@@ -612,10 +645,24 @@ def _solve_target(arm: Arm, T_target, seeds, config: IKConfig):
     return q, e, J, cost, done
 
 
-def _ik_one_primal(arm: Arm, T_target, seeds, config: IKConfig):
-    """One target (4, 4) with seeds (S, n) -> (q (n,), ok (), pos_err (), rot_err (), J (6, n))."""
+def _target_status(T_target) -> jax.Array:
+    """() int32: OK, or NON_FINITE_TARGET / NOT_RIGID_TARGET for a target that is not a pose."""
     finite = jnp.all(jnp.isfinite(T_target))
-    T_safe = jnp.where(finite, T_target, jnp.eye(4, dtype=T_target.dtype))  # flagged below
+    T = jnp.where(finite, T_target, jnp.eye(4, dtype=T_target.dtype))
+    R = T[:3, :3]
+    ortho = jnp.max(jnp.abs(_mm(R.T, R) - jnp.eye(3, dtype=R.dtype)))
+    det = jnp.sum(R[:, 0] * _cross(R[:, 1], R[:, 2]))
+    last_row = jnp.max(jnp.abs(T[3] - jnp.array([0.0, 0.0, 0.0, 1.0], T.dtype)))
+    rigid = (ortho <= _TRACED_RIGID_ATOL) & (det > 0) & (last_row <= _TRACED_RIGID_ATOL)
+    return jnp.where(~finite, jnp.int32(IKStatus.NON_FINITE_TARGET),
+                     jnp.where(rigid, jnp.int32(IKStatus.OK), jnp.int32(IKStatus.NOT_RIGID_TARGET)))
+
+
+def _ik_one_primal(arm: Arm, T_target, seeds, config: IKConfig):
+    """One target (4, 4) with seeds (S, n) -> (q (n,), ok (), pos_err (), rot_err (), status (), J (6, n))."""
+    target_status = _target_status(T_target)
+    pose = target_status == IKStatus.OK
+    T_safe = jnp.where(pose, T_target, jnp.eye(4, dtype=T_target.dtype))  # flagged by the status
     q_all, e_all, J_all, cost, polished = _solve_target(arm, T_safe, seeds, config)
     pos_err = _norm(e_all[:, :3])
     rot_err = _norm(e_all[:, 3:])  # |log(R_target R_ee^T)| is the geodesic angle
@@ -623,8 +670,11 @@ def _ik_one_primal(arm: Arm, T_target, seeds, config: IKConfig):
     # The first polished seed, else the first successful one (q_init is seed 0), else the lowest cost.
     rank = jnp.where(polished & ok_all, 0, jnp.where(ok_all, 1, 2))
     best = jnp.where(jnp.any(ok_all), jnp.argmin(rank), jnp.argmin(cost))
-    ok = ok_all[best] & finite
-    return q_all[best], ok, pos_err[best], rot_err[best], J_all[best]
+    ok = ok_all[best] & pose
+    status = jnp.where(pose, jnp.where(ok, jnp.int32(IKStatus.OK), jnp.int32(IKStatus.NOT_REACHED)), target_status)
+    inf = jnp.asarray(jnp.inf, pos_err.dtype)
+    return (q_all[best], ok, jnp.where(pose, pos_err[best], inf), jnp.where(pose, rot_err[best], inf), status,
+            J_all[best])
 
 
 def _norm(v):
@@ -635,14 +685,14 @@ def _norm(v):
 
 @jax.custom_jvp
 def _ik_one(arm: Arm, T_target, seeds, config: IKConfig):
-    return _ik_one_primal(arm, T_target, seeds, config)[:4]
+    return _ik_one_primal(arm, T_target, seeds, config)[:5]
 
 
 @_ik_one.defjvp
 def _ik_one_jvp(primals, tangents):
     arm, T_target, seeds, config = primals
     dT = tangents[1]
-    q, ok, pos_err, rot_err, J = _ik_one_primal(arm, T_target, seeds, config)
+    q, ok, pos_err, rot_err, status, J = _ik_one_primal(arm, T_target, seeds, config)
     # Implicit function theorem at the solution: J dq = (dp, dw), dw = vee(dR R^T).
     finite = jnp.all(jnp.isfinite(T_target))
     R_t = jnp.where(finite, T_target[:3, :3], jnp.eye(3, dtype=T_target.dtype))
@@ -658,7 +708,8 @@ def _ik_one_jvp(primals, tangents):
     dq = jnp.linalg.pinv(Jw) @ (wr * dx)
     dq = jnp.where(ok, dq * free, 0.0)
     zeros = jnp.zeros_like(pos_err)
-    return (q, ok, pos_err, rot_err), (dq, np.zeros(ok.shape, jax.dtypes.float0), zeros, zeros)
+    float0 = lambda x: np.zeros(x.shape, jax.dtypes.float0)
+    return (q, ok, pos_err, rot_err, status), (dq, float0(ok), zeros, zeros, float0(status))
 
 
 @full_precision
@@ -697,5 +748,5 @@ def _ik_flat(arm: Arm, T_target, key, q_init, config: IKConfig):
         mid = 0.5 * (seed_lo + seed_hi)
         q0 = jnp.clip(jnp.where(jnp.isfinite(q_init), q_init, mid), lo, hi)
         seeds = jnp.concatenate([q0[:, None, :], seeds], axis=1)
-    q, ok, pos_err, rot_err = jax.vmap(_ik_one, in_axes=(None, 0, 0, None))(arm, T_target, seeds, config)
-    return IKResult(q=q, ok=ok, pos_err=pos_err, rot_err=rot_err)
+    q, ok, pos_err, rot_err, status = jax.vmap(_ik_one, in_axes=(None, 0, 0, None))(arm, T_target, seeds, config)
+    return IKResult(q=q, ok=ok, pos_err=pos_err, rot_err=rot_err, status=status)

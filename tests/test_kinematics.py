@@ -18,7 +18,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from jaxreorient import geometry
-from jaxreorient.kinematics import Arm, IKConfig, IKResult
+from jaxreorient.kinematics import Arm, IKConfig, IKResult, IKStatus
 from sim import arm as sim_arm
 
 # The issue's acceptance test is >= 99.5% success at 1 mm / 0.5 deg on 10,000 targets; that takes
@@ -230,19 +230,40 @@ def test_fk_and_jacobian_reject_wrong_shapes(arms):
 
 
 def bad_targets(T_reach: np.ndarray) -> dict[str, np.ndarray]:
-    """Targets the Panda cannot reach (its reach from the shoulder is about 1 m) or that are not poses."""
+    """Targets the Panda cannot reach (its reach from the shoulder is about 1 m)."""
     T0 = T_reach[0]
     out = {}
-    out["nan"] = T0.copy()
-    out["nan"][0, 3] = np.nan
-    out["nan_rotation"] = T0.copy()
-    out["nan_rotation"][1, 1] = np.nan
-    out["inf"] = T0.copy()
-    out["inf"][2, 3] = np.inf
     out["far"] = T0.copy()
     out["far"][:3, 3] = [2.0, 0.5, 0.3]
     out["behind_below_base"] = T0.copy()
     out["behind_below_base"][:3, 3] = [-0.6, 0.0, -0.9]
+    return out
+
+
+def non_poses(T0: np.ndarray) -> dict[str, tuple[np.ndarray, str, IKStatus]]:
+    """Targets that are not finite rigid transforms: (target, the ValueError outside jit, the status inside)."""
+    out = {}
+    T = T0.copy()
+    T[0, 3] = np.nan
+    out["nan"] = (T, "T_base_target contains NaN or inf", IKStatus.NON_FINITE_TARGET)
+    T = T0.copy()
+    T[1, 1] = np.nan
+    out["nan_rotation"] = (T, "T_base_target contains NaN or inf", IKStatus.NON_FINITE_TARGET)
+    T = T0.copy()
+    T[2, 3] = np.inf
+    out["inf"] = (T, "T_base_target contains NaN or inf", IKStatus.NON_FINITE_TARGET)
+    T = T0.copy()
+    T[:3, :3] *= 1.5
+    out["scaled"] = (T, "T_base_target[..., :3, :3] is not a rotation matrix (|R^T R - I| = 1.25e+00, det 3.38; "
+                        "a rotation has |R^T R - I| <= 1e-05 and det +1)", IKStatus.NOT_RIGID_TARGET)
+    T = T0.copy()
+    T[:3, 0] *= -1.0
+    out["reflection"] = (T, "T_base_target[..., :3, :3] is not a rotation matrix (|R^T R - I| = 0.00e+00, det -1; "
+                            "a rotation has |R^T R - I| <= 1e-05 and det +1)", IKStatus.NOT_RIGID_TARGET)
+    T = T0.copy()
+    T[3, 0] = 0.5
+    out["last_row"] = (T, "T_base_target is not rigid: its last row is [0.5, 0.0, 0.0, 1.0], expected [0, 0, 0, 1]",
+                       IKStatus.NOT_RIGID_TARGET)
     return out
 
 
@@ -284,14 +305,63 @@ def test_ik_panda_solves_random_reachable_targets(arms, panda_ik):
     assert np.median(result.pos_err[:n][ok]) < 1e-7
 
 
-@pytest.mark.parametrize("name", ["nan", "nan_rotation", "inf", "far", "behind_below_base"])
+@pytest.mark.parametrize("name", ["far", "behind_below_base"])
 def test_ik_bad_targets_fail_cleanly(arms, panda_ik, name):
     _, result, index = panda_ik
     i = index[name]
-    assert not result.ok[i]
+    assert not result.ok[i] and result.status[i] == IKStatus.NOT_REACHED
     for field in (result.q[i], result.pos_err[i], result.rot_err[i]):
         assert np.all(np.isfinite(field))
+    assert result.pos_err[i] > 1e-3  # the nearest miss's true error, not 0
     assert_inside_limits(arms["panda"], result.q[i])
+
+
+def test_ik_reachable_targets_have_status_ok(panda_ik):
+    _, result, _ = panda_ik
+    np.testing.assert_array_equal(result.status[:N_IK_TARGETS] == IKStatus.OK, result.ok[:N_IK_TARGETS])
+
+
+@pytest.mark.parametrize("name", ["nan", "nan_rotation", "inf", "scaled", "reflection", "last_row"])
+def test_ik_refuses_non_poses_outside_jit(arms, name):
+    arm = arms["panda"]
+    T0 = np.array([[0.0, -1.0, 0.0, 0.4], [1.0, 0.0, 0.0, 0.1], [0.0, 0.0, 1.0, 0.5], [0.0, 0.0, 0.0, 1.0]])
+    T, message, _ = non_poses(T0)[name]
+    with pytest.raises(ValueError) as info:
+        arm.ik(T, jax.random.key(0))
+    assert str(info.value) == message
+    # In a batch the message names the entry.
+    with pytest.raises(ValueError) as info:
+        arm.ik(np.stack([T0, T0, T]), jax.random.key(0))
+    if "NaN" in message:
+        assert str(info.value) == message + " at index 2"
+    else:
+        assert " at [2]" in str(info.value)
+
+
+def test_ik_reports_non_poses_as_a_status_inside_jit(arms):
+    """Traced targets are not validated: a NaN or non-rigid one gets its status, ok False, infinite
+    errors (never NaN, never 0), a finite q inside the limits; the good targets of the batch are
+    unaffected. In the suite's precision (float32 or float64)."""
+    arm = arms["panda"]
+    rng = np.random.default_rng(5)
+    q_true = random_q(arm, rng, (3,))
+    T_good = np.asarray(arm.fk(q_true), np.float64)
+    cases = non_poses(T_good[0])
+    T_all = np.concatenate([T_good, np.stack([c[0] for c in cases.values()])])
+    solve = jax.jit(lambda T: arm.ik(T, jax.random.key(0)))
+    res = jax.tree.map(np.asarray, solve(T_all))
+    np.testing.assert_array_equal(res.status[3:], [int(c[2]) for c in cases.values()])
+    assert not res.ok[3:].any() and np.all(np.isinf(res.pos_err[3:])) and np.all(np.isinf(res.rot_err[3:]))
+    assert np.all(np.isfinite(res.q)) and not np.any(np.isnan(res.pos_err)) and not np.any(np.isnan(res.rot_err))
+    assert_inside_limits(arm, res.q)
+    assert res.ok[:3].all() and np.all(res.status[:3] == IKStatus.OK)
+    # The good targets are solved as without the bad ones in the batch (FK of q against the target).
+    T_q = np.asarray(arm.fk(res.q[:3]), np.float64)
+    tol = 1e-3 if res.q.dtype == np.float32 else 1e-6
+    np.testing.assert_allclose(T_q[:, :3, 3], T_good[:, :3, 3], atol=tol)
+    # The derivative where the target is not a pose is zero, not NaN.
+    g = jax.grad(lambda T: jnp.sum(arm.ik(T, jax.random.key(0)).q))(jnp.asarray(cases["nan"][0]))
+    assert np.all(np.asarray(g) == 0.0)
 
 
 def test_ik_rejects_bad_inputs(arms):
