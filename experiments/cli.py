@@ -216,6 +216,7 @@ class _Parser(argparse.ArgumentParser):
     def add_command(self, sub, name: str, **kwargs) -> _Parser:
         """``sub.add_parser(name, **kwargs)`` (``sub`` from :meth:`add_subparsers`), remembered for
         the rewrite of its flags' values."""
+        kwargs.setdefault("epilog", EXIT_CODES)
         parser = sub.add_parser(name, **kwargs)
         self._commands[name] = parser
         return parser
