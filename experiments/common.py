@@ -17,7 +17,7 @@ from sim.scene import CameraConfig
 from sim.views import database_view_poses, render_database_views
 from sim.world import SimWorld
 
-__all__ = ["database_path", "get_database", "cache_dir"]
+__all__ = ["database_path", "get_database", "cache_dir", "warm_up"]
 
 
 def cache_dir() -> Path:
@@ -72,3 +72,23 @@ def get_database(object_name, camera: CameraConfig, yaw_step_deg: float = 5.0, b
     db.save(path)
     return db
 
+
+def warm_up(world, estimator, arm, spec, planner) -> dict[str, float]:
+    """One estimate of the world's current frame and one plan from it, before an experiment's
+    timed steps: the first calls compile (seconds), so the times an experiment reports after this
+    are steady-state. Returns the first calls' times, ``{"estimate": ms, "plan": ms}``; the world
+    is left as it was (rendering does not move it)."""
+    import time
+
+    import jax
+
+    from jaxreorient.planning import plan_reorientation
+    from sim.arm import PANDA_HOME
+
+    frame = world.render()
+    t0 = time.perf_counter()
+    est = estimator.estimate(frame.rgb, frame.K)
+    t_est = time.perf_counter()
+    T = frame.T_world_cam @ est.T_cam_obj if est.ok else world.object_pose()
+    plan_reorientation(arm, spec, T, jax.random.key(0), planner, q_start=PANDA_HOME)
+    return {"estimate": 1e3 * (t_est - t0), "plan": 1e3 * (time.perf_counter() - t_est)}

@@ -7,17 +7,15 @@ import time
 from pathlib import Path
 
 import cv2
-import jax
 import numpy as np
 
-from experiments.common import get_database
+from experiments.common import get_database, warm_up
 from experiments.errors import CommandFailed
 from experiments.files import RunFolder, write_json
 from experiments.options import planner_config
 from jaxreorient.logging_mcap import EpisodeMcapWriter
 from jaxreorient.loop import EpisodeConfig, run_episode
 from jaxreorient.perception.estimator import PoseEstimator
-from jaxreorient.planning import plan_reorientation
 from jaxreorient.viz import draw_box_and_axes
 from sim.arm import PANDA_HOME, default_arm
 from sim.execution import SlipModel
@@ -135,7 +133,7 @@ def _episode(folder: Path, object_name, db, arm, camera, config, seed, rpy_deg, 
         world.reset(T0)
         world.settle()
         estimator = PoseEstimator(db)
-        first = _warm_up(world, estimator, arm, spec, config)
+        first = warm_up(world, estimator, arm, spec, config.planner)
         rows: list[list[tuple[str, np.ndarray | None]]] = []
         print(f"{'step':>4} {'found':>5} {'est err':>8} {'to goal':>8} {'A (roll, pitch, yaw) deg':>27} "
               f"{'plan':>16} {'est ms':>7} {'plan ms':>8}  outcome")
@@ -167,18 +165,6 @@ def _episode(folder: Path, object_name, db, arm, camera, config, seed, rpy_deg, 
         write_json(folder / "episode.json", {"object": object_name, "seed": seed, "start_T_world_obj": T0.tolist(),
                                              "first_calls_ms": first, **res.to_dict()}, default=_json_default)
     return res, T0, rows, first
-
-
-def _warm_up(world, estimator, arm, spec, config) -> dict[str, float]:
-    """The first estimate and plan, before the episode: they compile (seconds), so that the
-    episode's step times are steady-state. Returns their times in ms."""
-    frame = world.render()
-    t0 = time.perf_counter()
-    est = estimator.estimate(frame.rgb, frame.K)
-    t_est = time.perf_counter()
-    T = frame.T_world_cam @ est.T_cam_obj if est.ok else world.object_pose()
-    plan_reorientation(arm, spec, T, jax.random.key(0), config.planner, q_start=PANDA_HOME)
-    return {"estimate": 1e3 * (t_est - t0), "plan": 1e3 * (time.perf_counter() - t_est)}
 
 
 def _json_default(o):

@@ -19,7 +19,7 @@ import zlib
 import numpy as np
 from tqdm import tqdm
 
-from experiments.common import get_database
+from experiments.common import get_database, warm_up
 from experiments.files import write_json
 from experiments.options import planner_config
 from experiments.paper import PAPER_MS_PER_STEP, PAPER_TABLE2
@@ -92,7 +92,7 @@ def run_table2(objects=OBJECT_NAMES, trials: int = 50, size: int = 640, yaw_step
                         **({"physics_samples": physics_samples, "physics_threshold": physics_threshold}
                            if evaluate == "physics" else {})}, "paper": PAPER_TABLE2}
     for case in (1, 2):
-        per_object, est_ms, plan_ms, steps_all, outcomes, detail = {}, [], [], [], {}, {}
+        per_object, est_ms, plan_ms, steps_all, outcomes, detail, first_calls = {}, [], [], [], {}, {}, {}
         for name in objects:
             db = get_database(name, camera, yaw_step_deg=yaw_step_deg, progress=progress)
             with SimWorld(resolve_object(name), camera=camera, seed=seed, slip=slip) as world:
@@ -101,6 +101,8 @@ def run_table2(objects=OBJECT_NAMES, trials: int = 50, size: int = 640, yaw_step
                     per_object[name] = None
                     continue
                 estimator = PoseEstimator(db)
+                # The first calls compile: made here, so that the step times below are steady-state.
+                first_calls[name] = warm_up(world, estimator, arm, spec, planners[name])
                 goal = Goal.NOMINAL if case == 1 else Goal.SUPPORT_FACE
                 rng = np.random.default_rng([seed, case, OBJECT_NAMES.index(name) if name in OBJECT_NAMES
                                              else zlib.crc32(name.encode())])
@@ -122,7 +124,6 @@ def run_table2(objects=OBJECT_NAMES, trials: int = 50, size: int = 640, yaw_step
                 outcomes[name] = detail[name]["final_outcomes"]
                 steps_all += [r.num_regrasps for r in results]
         rates = [v for v in per_object.values() if v is not None]
-        # Medians: the first call of each object pays for compiles, which a mean would fold in.
         out[f"case{case}"] = {
             "success_rate": float(np.mean(rates)) if rates else None,
             "per_object": per_object,
@@ -131,6 +132,7 @@ def run_table2(objects=OBJECT_NAMES, trials: int = 50, size: int = 640, yaw_step
             "ms_per_step_planning": float(np.median(plan_ms)) if plan_ms else None,
             "ms_per_step_planning_p90": float(np.percentile(plan_ms, 90)) if plan_ms else None,
             "final_outcomes": outcomes,
+            "first_calls_ms": first_calls,
             "per_object_detail": detail,
         }
     if json_out:
@@ -157,9 +159,15 @@ def format_table2(res: dict) -> str:
     for c in ("case1", "case2"):
         r = res[c]
         if r["mean_regrasps"] is not None:
-            lines.append(f"{c}: mean re-grasps {r['mean_regrasps']:.2f}; per step (median): estimation "
-                         f"{r['ms_per_step_estimation']:.1f} ms, planning {r['ms_per_step_planning'] or float('nan'):.1f} ms "
-                         f"(the paper: about {PAPER_MS_PER_STEP:g} ms for both)")
+            lines.append(f"{c}: mean re-grasps {r['mean_regrasps']:.2f}; per step (median, after a warm-up call): "
+                         f"estimation {r['ms_per_step_estimation']:.1f} ms, planning "
+                         f"{r['ms_per_step_planning'] or float('nan'):.1f} ms (the paper: about {PAPER_MS_PER_STEP:g} ms "
+                         f"for both)")
+            first = r.get("first_calls_ms") or {}
+            if first:
+                lines.append(f"  first calls per object (compiling, not in the medians): estimation "
+                             f"{np.median([f['estimate'] for f in first.values()]):.0f} ms, planning "
+                             f"{np.median([f['plan'] for f in first.values()]):.0f} ms (median over objects)")
         for name, d in r.get("per_object_detail", {}).items():
             if d["success_not_done"] or d["done_not_success"]:
                 lines.append(f"  {name}: loop said done in {100 * d['done_by_estimate']:.0f}%; at the goal but not "
