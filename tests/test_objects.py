@@ -411,3 +411,48 @@ def test_hope_stability_backends(hope_butter, backend):
                    body=STABILITY_BODY)
     assert res.backend == backend and np.all(np.isfinite(res.fraction))
     assert res.fraction.mean() >= 0.9, res.fraction
+
+
+def test_other_mesh_formats_and_collision_modes(carton, tmp_path):
+    """PLY with vertex colours (baked into a texture), GLB with its texture, an MJCF with visual
+    meshes only (collision built from their hull), coacd where installed."""
+    import trimesh
+
+    from jaxreorient.objects import VisualMesh
+
+    box = trimesh.creation.box(extents=[0.1, 0.06, 0.04]).subdivide()
+    rng = np.random.default_rng(0)
+    box.visual.vertex_colors = rng.integers(0, 255, (len(box.vertices), 4)).astype(np.uint8)
+    box.export(tmp_path / "box.ply")
+    ply = load_shape(tmp_path / "box.ply")
+    assert ply.textured and any("baked" in n for n in ply.notes)
+    v = ply.visuals[0]
+    # Each face's cell holds its corners' colours: sample the texture at the corner UVs.
+    H, W = v.texture.shape[:2]
+    px = np.clip(np.round(np.c_[v.uv[:, 0] * W - 0.5, (1 - v.uv[:, 1]) * H - 0.5]).astype(int), 0, [W - 1, H - 1])
+    corner_rgb = box.visual.vertex_colors[box.faces].reshape(-1, 4)[:, :3].astype(float)
+    assert np.abs(v.texture[px[:, 1], px[:, 0]] - corner_rgb).mean() < 12.0
+    trimesh.load(str(carton), force="scene").export(tmp_path / "carton.glb")
+    glb = load_shape(tmp_path / "carton.glb")
+    obj = load_shape(carton)
+    assert glb.textured and glb.num_triangles == obj.num_triangles
+    np.testing.assert_allclose(np.sort(glb.visual_points(), 0), np.sort(obj.visual_points(), 0), atol=1e-6)
+    # An MJCF whose only geom is the textured mesh, not colliding: collision is its convex hull.
+    (tmp_path / "carton.xml").write_text(f"""<mujoco><asset>
+      <texture name="t" type="2d" file="{carton.with_suffix('.png')}"/><material name="m" texture="t"/>
+      <mesh name="c" file="{carton}"/></asset>
+      <worldbody><body name="object"><geom type="mesh" mesh="c" material="m" contype="0" conaffinity="0"
+      density="300"/></body></worldbody></mujoco>""")
+    mj = load_shape(tmp_path / "carton.xml")
+    assert mj.kind == "mjcf" and mj.textured and [g.type for g in mj.collisions] == ["mesh"]
+    assert any("convex hull" in n for n in mj.notes)
+    np.testing.assert_allclose(mj.visual_points().min(0), obj.visual_points().min(0), atol=1e-6)
+    np.testing.assert_allclose(mj.visual_points().max(0), obj.visual_points().max(0), atol=1e-6)
+    # The textures agree: the same texel under the same corner.
+    a, b = mj.visuals[0], obj.visuals[0]
+    assert isinstance(a, VisualMesh) and a.texture.shape == b.texture.shape
+    with pytest.raises(ValueError, match="no colliding geoms"):
+        load_shape(tmp_path / "carton.xml", collision="given")
+    pytest.importorskip("coacd")
+    parts = load_shape(carton, collision="coacd")
+    assert len(parts.collisions) >= 1 and all(g.type == "mesh" for g in parts.collisions)

@@ -540,7 +540,8 @@ def _bake_colours(corner_rgb: np.ndarray):
     a = np.clip((xs - 1.0) / (cell - 3.0), 0, 1)  # barycentric weights of corners 1 and 2, inset by a pixel
     b = np.clip((ys - 1.0) / (cell - 3.0), 0, 1)
     s = a + b
-    a, b = np.where(s > 1, a / s, a), np.where(s > 1, b / s, b)
+    s = np.maximum(s, 1.0)  # outside the triangle: back onto its long edge
+    a, b = a / s, b / s
     w = np.stack([1 - a - b, a, b], -1)  # (cell, cell, 3)
     tiles = np.einsum("ijk,fkc->fijc", w, corner_rgb)  # (F, cell, cell, 3)
     atlas = np.zeros((g * g, cell, cell, 3), np.float64)
