@@ -133,7 +133,9 @@ def test_epnp_noise_free_matches_opencv_and_truth(batch_shape):
     n_problems = int(np.prod(batch_shape))
     scenes = [make_scene(rng, int(rng.integers(8, NPAD + 1))) for _ in range(n_problems)]
     stack = lambda k: np.stack([s[k] for s in scenes]).reshape(*batch_shape, *scenes[0][k].shape)
-    R, t = epnp(stack("P_pad"), stack("uv_pad"), K, stack("mask").astype(np.float64))
+    res = epnp(stack("P_pad"), stack("uv_pad"), K, stack("mask").astype(np.float64))
+    R, t = res[:2]
+    assert np.all(np.asarray(res.status) == PoseStatus.OK) and np.all(np.asarray(res.ok))
     assert R.shape == (*batch_shape, 3, 3) and t.shape == (*batch_shape, 3)
     R, t = np.asarray(R).reshape(-1, 3, 3), np.asarray(t).reshape(-1, 3)
     for i, s in enumerate(scenes):
@@ -153,7 +155,8 @@ def test_epnp_random_poses_hypothesis(rotvec, centre, n, seed):
     s = make_scene(
         np.random.default_rng(seed), n, R=Rotation.from_rotvec(rotvec).as_matrix(), t_centre=np.array(centre)
     )
-    R, t = epnp(s["P_pad"], s["uv_pad"], K, epnp_weights(s))
+    R, t, status, _ = epnp(s["P_pad"], s["uv_pad"], K, epnp_weights(s))
+    assert int(status) == PoseStatus.OK
     assert_pose_close(R, t, s["R"], s["t"], "ours vs truth")
     R_cv, t_cv = cv_epnp(s)
     assert_pose_close(R, t, R_cv, t_cv, "ours vs OpenCV")
@@ -215,7 +218,8 @@ def test_epnp_planar_box_face(seed):
     """Coplanar points (one face of the box): the planar layout must solve them exactly. OpenCV's
     EPnP has no planar case (it often fails here), so its IPPE solver is the reference."""
     s = make_scene(np.random.default_rng(100 + seed), int(np.random.default_rng(seed).integers(8, NPAD)), planar=True)
-    R, t = epnp(s["P_pad"], s["uv_pad"], K, epnp_weights(s))
+    R, t, status, _ = epnp(s["P_pad"], s["uv_pad"], K, epnp_weights(s))
+    assert int(status) == PoseStatus.OK  # planar is not degenerate
     assert_pose_close(R, t, s["R"], s["t"], "ours vs truth")
     ok, rvec, tvec = cv2.solvePnP(s["P"], s["uv"], K, None, flags=cv2.SOLVEPNP_IPPE)
     assert ok
@@ -224,13 +228,99 @@ def test_epnp_planar_box_face(seed):
 
 def test_epnp_weights_ignore_padding_and_non_finite_rows():
     s = make_scene(np.random.default_rng(7), 40, noise_px=1.0)
-    R_a, t_a = epnp(s["P_pad"], s["uv_pad"], K, epnp_weights(s))
+    R_a, t_a, status_a, _ = epnp(s["P_pad"], s["uv_pad"], K, epnp_weights(s))
     P, uv = s["P_pad"].copy(), s["uv_pad"].copy()
     P[~s["mask"]] = np.nan  # NaN in masked-out rows and inf in their pixels change nothing
     uv[~s["mask"]] = np.inf
-    R_b, t_b = epnp(P, uv, K, s["mask"])
+    R_b, t_b, status_b, _ = epnp(P, uv, K, s["mask"])
     np.testing.assert_allclose(R_a, R_b, atol=1e-12)
     np.testing.assert_allclose(t_a, t_b, atol=1e-12)
+    assert int(status_a) == int(status_b) == PoseStatus.OK  # masked-out junk is not reported
+
+
+def _epnp_case(name, rng):
+    """One EPnP problem of 40 noisy correspondences in NPAD slots, spoiled as ``name`` says;
+    returns (P, uv, weights, expected status)."""
+    s = make_scene(rng, 40, noise_px=0.5)
+    P, uv, w = s["P_pad"].copy(), s["uv_pad"].copy(), s["mask"].astype(np.float64)
+    valid = np.flatnonzero(s["mask"])
+    expected = PoseStatus.OK
+    if name == "nan_point":
+        P[valid[3], 1] = np.nan
+        expected = PoseStatus.NON_FINITE_INPUT
+    elif name == "inf_pixel":
+        uv[valid[5], 0] = np.inf
+        expected = PoseStatus.NON_FINITE_INPUT
+    elif name == "nan_weight":
+        w[valid[2]] = np.nan
+        expected = PoseStatus.NON_FINITE_INPUT
+    elif name == "three":
+        w[valid[3:]] = 0.0
+        expected = PoseStatus.TOO_FEW_CORRESPONDENCES
+    elif name == "none":
+        w[:] = 0.0
+        expected = PoseStatus.TOO_FEW_CORRESPONDENCES
+    elif name == "coincident":
+        P[valid] = np.array([0.1, 0.2, 0.05])
+        uv[valid] = project(P[valid], s["R"], s["t"])
+        expected = PoseStatus.DEGENERATE
+    elif name == "coincident_pixels":
+        uv[valid] = np.array([400.25, 611.5])
+        expected = PoseStatus.DEGENERATE
+    elif name == "collinear":
+        a = rng.uniform(0, 1, (len(valid), 1))
+        P[valid] = np.array([0.1, 0.0, 0.05]) + a * np.array([0.0, 0.2, 0.1])
+        uv[valid] = project(P[valid], s["R"], s["t"])
+        expected = PoseStatus.DEGENERATE
+    elif name != "good":
+        raise AssertionError(name)
+    return P, uv, w, expected, s
+
+
+_EPNP_CASES = ["good", "nan_point", "inf_pixel", "nan_weight", "three", "none", "coincident", "coincident_pixels",
+               "collinear"]
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_epnp_bad_input_is_a_status(dtype):
+    """NaN/inf in a row not masked out, fewer than 4 valid rows, coincident or collinear points:
+    a PoseStatus for each problem of one batch (also inside jit), finite outputs, and the good
+    problem solved as OpenCV solves it. float32 inputs compute in float32 (float64 ones in the
+    suite's precision)."""
+    rng = np.random.default_rng(31)
+    cases = [_epnp_case(name, rng) for name in _EPNP_CASES]
+    P = np.stack([c[0] for c in cases]).astype(dtype)
+    uv = np.stack([c[1] for c in cases]).astype(dtype)
+    w = np.stack([c[2] for c in cases]).astype(dtype)
+    res = epnp(P, uv, K.astype(dtype), w)
+    expected = [int(c[3]) for c in cases]
+    np.testing.assert_array_equal(np.asarray(res.status), expected)
+    np.testing.assert_array_equal(np.asarray(res.ok), [e == PoseStatus.OK for e in expected])
+    assert all(np.all(np.isfinite(np.asarray(x, np.float64))) for x in res[:2])
+    np.testing.assert_allclose(np.linalg.det(np.asarray(res.R, np.float64)), 1.0, atol=1e-5)
+    tol_deg = 0.05 if np.asarray(res.R).dtype == np.float32 else 1e-6
+    good = cases[0][4]
+    ok, rvec, tvec = cv2.solvePnP(good["P"], good["uv"], K, None, flags=cv2.SOLVEPNP_EPNP)
+    assert ok and float(rot_err_deg(res.R[0], cv_pose(rvec, tvec)[0])) < max(tol_deg, 0.05)
+    # NON_FINITE_INPUT still solves from the finite rows: the pose with the bad row masked out.
+    w_masked = w[1].copy()
+    w_masked[~np.all(np.isfinite(P[1]), -1)] = 0.0
+    R_masked = np.asarray(epnp(P[1], uv[1], K.astype(dtype), w_masked).R)
+    assert float(rot_err_deg(res.R[1], R_masked)) < max(tol_deg, 1e-3)
+    # Inside jit (traced input, nothing can raise) the statuses are the same.
+    jitted = jax.jit(lambda P_, uv_, w_: epnp(P_, uv_, K.astype(dtype), w_).status)
+    np.testing.assert_array_equal(np.asarray(jitted(P, uv, w)), expected)
+
+
+def test_epnp_non_finite_K_raises_outside_jit_and_is_a_status_inside():
+    s = make_scene(np.random.default_rng(4), 30)
+    K_bad = K.copy()
+    K_bad[0, 2] = np.nan
+    with pytest.raises(ValueError) as info:
+        epnp(s["P"], s["uv"], K_bad)
+    assert str(info.value).startswith("K contains NaN or inf: [[1600.0, 0.0, nan]")
+    status = jax.jit(lambda K_: epnp(s["P"], s["uv"], K_).status)(K_bad)
+    assert int(status) == PoseStatus.NON_FINITE_INPUT
 
 
 # ---------------------------------------------------------------------------------------------
@@ -473,6 +563,29 @@ def test_ransac_bad_input_in_a_batch_is_a_status_and_problems_are_independent(so
     np.testing.assert_array_equal(np.asarray(rev.status)[::-1], status)
     np.testing.assert_allclose(np.asarray(rev.R)[::-1][nb:], np.asarray(est.R)[nb:], atol=1e-10)
     np.testing.assert_array_equal(np.asarray(rev.inliers)[::-1], np.asarray(est.inliers))
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_ransac_coincident_points_are_degenerate_in_either_precision(dtype):
+    """Coincident object points (or pixels) are DEGENERATE, not NO_CONSENSUS, also where the
+    centroid's rounding leaves spreads of rounding noise (float32): 100 random coincident sets."""
+    rng = np.random.default_rng(77)
+    P = np.zeros((B_SEEDS, NPAD, 3))
+    uv = np.zeros((B_SEEDS, NPAD, 2))
+    mask = np.zeros((B_SEEDS, NPAD), bool)
+    for i in range(B_SEEDS):
+        n = int(rng.integers(12, NPAD + 1))
+        mask[i, :n] = True
+        P[i] = rng.uniform(-0.3, 0.3, 3) + [0.0, 0.0, 0.8]
+        uv[i] = rng.uniform(0, IMAGE - 1, 2)
+        if i % 2:  # coincident objects points seen at scattered pixels, or scattered points at one pixel
+            uv[i, :n] = rng.uniform(0, IMAGE - 1, (n, 2))
+        elif i % 4 == 0:
+            P[i, :n] = rng.normal(0, 0.1, (n, 3)) + [0.0, 0.0, 1.0]
+    est = ransac_epnp(P.astype(dtype), uv.astype(dtype), K.astype(dtype), jax.random.key(3), mask=mask)
+    assert np.all(np.asarray(est.status) == PoseStatus.DEGENERATE), np.asarray(est.status)
+    assert np.all(np.asarray(est.num_hypotheses) == 0)
+    assert all(np.all(np.isfinite(np.asarray(x, np.float64))) for x in jax.tree_util.tree_leaves(est))
 
 
 @pytest.mark.parametrize(
@@ -725,7 +838,8 @@ _FLOAT32_SCRIPT = textwrap.dedent(
     uv[:40] = rng.uniform(0, 1023, (40, 2))
     mask = np.arange(128) < 110
     rot_err = lambda Ra: np.degrees(Rotation.from_matrix(R.T @ np.asarray(Ra, np.float64)).magnitude())
-    R_e, t_e = epnp(P, uv, K, np.arange(128) >= 40)  # the shape RANSAC's final fit compiles
+    R_e, t_e, status_e, _ = epnp(P, uv, K, np.arange(128) >= 40)  # the shape RANSAC's final fit compiles
+    assert int(status_e) == PoseStatus.OK
     assert R_e.dtype == np.float32 and rot_err(R_e) < 0.5, rot_err(R_e)
     est = ransac_epnp(P, uv, K, jax.random.key(0), mask=mask)
     assert bool(est.ok) and rot_err(est.R) < 0.5, (PoseStatus(int(est.status)), rot_err(est.R))

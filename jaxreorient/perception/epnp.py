@@ -13,7 +13,8 @@ mean reprojection error wins), with three additions:
 * per-correspondence weights (a 0/1 mask pads a problem to a fixed N).
 
 Everything is NaN-free: degenerate input (too few or coincident points, zero weights) yields a
-finite, meaningless pose, which the caller's status reports.
+finite, meaningless pose. :func:`epnp` says so in its result's ``status`` (a :class:`PoseStatus`,
+also inside ``jit``); the kernels leave the status to their callers (RANSAC computes its own).
 
 Besides the public entry points, the kernels that :mod:`jaxreorient.perception.p3p`,
 :mod:`~jaxreorient.perception.ransac` and :mod:`~jaxreorient.perception.triangulate` build on are
@@ -25,7 +26,9 @@ public here (:func:`epnp_single`, :func:`epnp_batch`, :func:`refine_batch`, :fun
 
 from __future__ import annotations
 
+import enum
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -37,6 +40,8 @@ from jaxreorient.geometry import exp_so3, project_orthonormal
 from jaxreorient.geometry import skew as skew_matrix
 
 __all__ = [
+    "PoseStatus",
+    "EpnpResult",
     "epnp",
     "project_points",
     "refine_pose",
@@ -49,7 +54,50 @@ __all__ = [
     "pixel_errors",
     "normalise_pixels",
     "tiny_divisor",
+    "is_degenerate",
+    "input_status",
+    "MIN_EPNP_CORRESPONDENCES",
 ]
+
+
+class PoseStatus(enum.IntEnum):
+    """Outcome of a pose estimate (``EpnpResult.status``, ``PoseEstimate.status``; int32 inside
+    programs). When several apply, the one reported is, first to last: NON_FINITE_INPUT,
+    TOO_FEW_CORRESPONDENCES, DEGENERATE, NO_CONSENSUS."""
+
+    OK = 0
+    """A determined pose (RANSAC: supported by at least ``min_correspondences`` inliers)."""
+    TOO_FEW_CORRESPONDENCES = 1
+    """Fewer valid correspondences than the solver needs (:func:`epnp`: 4; RANSAC:
+    ``min_correspondences``, and at least ``sample_size``)."""
+    DEGENERATE = 2
+    """The valid object points (or their pixels) are coincident or collinear: pose not determined
+    (RANSAC draws no hypotheses)."""
+    NO_CONSENSUS = 3
+    """RANSAC only: the final pose has fewer than ``min_correspondences`` inliers."""
+    NON_FINITE_INPUT = 4
+    """A correspondence not masked out (mask true, weight not 0), a weight, or ``K`` holds NaN or
+    inf (the pose uses the finite rows)."""
+
+
+MIN_EPNP_CORRESPONDENCES = 4
+"""Fewest valid correspondences for which :func:`epnp` reports a determined pose."""
+
+
+class EpnpResult(NamedTuple):
+    """What :func:`epnp` returns (a host-side record of arrays; every field has the batch shape
+    ``...`` first). ``R, t = result[:2]`` gives the pose alone."""
+
+    R: jax.Array
+    """(..., 3, 3) ``R_cam_obj``, a proper rotation, always finite."""
+    t: jax.Array
+    """(..., 3) ``t_cam_obj`` metres, always finite."""
+    status: jax.Array
+    """(...,) int32 :class:`PoseStatus` code: OK, NON_FINITE_INPUT, TOO_FEW_CORRESPONDENCES or
+    DEGENERATE. Where it is not OK the pose is arbitrary (NON_FINITE_INPUT: solved from the finite
+    rows alone)."""
+    ok: jax.Array
+    """(...,) bool: ``status == PoseStatus.OK``."""
 
 # Control-point pairs whose distances constrain the betas, and the products beta_a beta_b in
 # OpenCV's column order [B11 B12 B22 B13 B23 B33 B14 B24 B34 B44] of L.
@@ -278,7 +326,7 @@ def _layout(planar, P, xy, w, W, c0, axes, scales, points_px, K, two_betas_only:
     d_obj = c_obj[_PAIRS_A] - c_obj[_PAIRS_B]
     rho = jnp.sum(d_obj * d_obj, axis=-1) * pair_w
     dots = jnp.einsum("apd,bpd->pab", dv, dv)  # (6, 4, 4)
-    L = dots[:, _MONO_A, _MONO_B] * _MONO_FACTOR * pair_w[:, None]  # (6, 10)
+    L = dots[:, _MONO_A, _MONO_B] * jnp.asarray(_MONO_FACTOR, dtype) * pair_w[:, None]  # (6, 10)
 
     if two_betas_only:
         b0, b1 = _betas_two(_solve_ls(jnp.stack([L[:, 0], L[:, 1], L[:, 2]], axis=-1), rho))
@@ -366,6 +414,57 @@ def epnp_single(points_obj, points_px, K, weights, both_layouts: bool = True, tw
     R = jnp.where(good, R, jnp.eye(3, dtype=dtype))
     t = jnp.where(good, t, jnp.zeros(3, dtype))
     return R, t, jnp.where(good, err, jnp.finfo(dtype).max)
+
+
+def is_degenerate(points: jax.Array, w: jax.Array) -> jax.Array:
+    """Whether the (N, d) ``points`` with weights ``w`` (N,) (0: unused) are coincident or collinear
+    (a kernel: traceable, vmap it): their second principal spread is below 1e-4 of the first, or
+    at the rounding level of their coordinates (64 eps times their largest magnitude), which
+    catches coincident points whose spreads are rounding noise. No points counts as degenerate."""
+    dtype = points.dtype
+    used = w > 0
+    W = jnp.sum(jnp.where(used, w, 0.0))
+    c = jnp.sum(jnp.where(used[:, None], w[:, None] * points, 0.0), axis=0) / jnp.maximum(W, tiny_divisor(dtype))
+    D = jnp.where(used[:, None], points - c, 0.0)
+    cov = jnp.einsum("n,ni,nj->ij", jnp.where(used, w, 0.0), D, D) / jnp.maximum(W, tiny_divisor(dtype))
+    s = jnp.sqrt(jnp.maximum(jnp.linalg.eigvalsh(cov)[::-1], 0.0))
+    scale = jnp.max(jnp.where(used[:, None], jnp.abs(points), 0.0))
+    noise = 64.0 * jnp.finfo(dtype).eps * scale + tiny_divisor(dtype)
+    return (s[1] <= 1e-4 * s[0]) | (s[1] <= noise)
+
+
+def input_status(points_obj, points_px, K, weights, min_count) -> jax.Array:
+    """The :class:`PoseStatus` (int32) that the input alone decides, for one problem (a kernel:
+    traceable, vmap it): NON_FINITE_INPUT where a weight, a row of non-zero weight, or ``K``
+    holds NaN or inf; else TOO_FEW_CORRESPONDENCES below ``min_count`` finite rows of positive weight;
+    else DEGENERATE when those rows' object points or pixels are coincident or collinear
+    (:func:`is_degenerate`); else OK.
+
+    Args:
+      points_obj: (N, 3) metres; points_px: (N, 2) pixels; K: (3, 3); weights: (N,) (0: unused).
+      min_count: () fewest valid rows (traced or static).
+    """
+    dtype = points_obj.dtype
+    weights = weights.astype(dtype)
+    finite_rows = jnp.all(jnp.isfinite(points_obj), -1) & jnp.all(jnp.isfinite(points_px), -1)
+    K_finite = jnp.all(jnp.isfinite(K))
+    non_finite = jnp.any((weights != 0) & ~finite_rows) | ~jnp.all(jnp.isfinite(weights)) | ~K_finite
+    valid = (weights > 0) & jnp.isfinite(weights) & finite_rows
+    wv = valid.astype(dtype)
+    P = jnp.where(valid[:, None], points_obj, 0.0)
+    xy = normalise_pixels(jnp.where(valid[:, None], points_px, 0.0), jnp.where(K_finite, K, jnp.eye(3, dtype=dtype)))
+    too_few = jnp.sum(valid, dtype=jnp.int32) < jnp.asarray(min_count, jnp.int32)
+    degenerate = is_degenerate(P, wv) | is_degenerate(xy, wv)
+    status = jnp.where(degenerate, jnp.int32(PoseStatus.DEGENERATE), jnp.int32(PoseStatus.OK))
+    status = jnp.where(too_few, jnp.int32(PoseStatus.TOO_FEW_CORRESPONDENCES), status)
+    return jnp.where(non_finite, jnp.int32(PoseStatus.NON_FINITE_INPUT), status)
+
+
+@jax.jit
+def _input_status_batch(points_obj, points_px, K, weights):
+    return jax.vmap(input_status, in_axes=(0, 0, None, 0, None))(
+        points_obj, points_px, K, weights, MIN_EPNP_CORRESPONDENCES
+    )
 
 
 @jax.jit
@@ -459,12 +558,13 @@ def _concrete(x) -> np.ndarray | None:
 
 def check_intrinsics(K) -> jax.Array:
     """Validate a (3, 3) pinhole ``K`` (shape always; values when concrete) and return it as an array."""
+    K_given = K
     K = jnp.asarray(K)
     if K.shape != (3, 3):
         raise ValueError(f"K must have shape (3, 3), got {K.shape}")
     if not jnp.issubdtype(K.dtype, jnp.number) or jnp.issubdtype(K.dtype, jnp.complexfloating):
         raise ValueError(f"K must be real-valued, got dtype {K.dtype}")
-    Kn = _concrete(K)
+    Kn = _concrete(K_given)  # the given values, not rounded to JAX's default precision
     if Kn is not None:
         if not np.all(np.isfinite(Kn)):
             raise ValueError(f"K contains NaN or inf: {Kn.tolist()}")
@@ -513,33 +613,44 @@ def float_dtype(*arrays):
 
 
 @full_precision
-def epnp(points_obj, points_px, K, weights=None) -> tuple[jax.Array, jax.Array]:
+def epnp(points_obj, points_px, K, weights=None) -> EpnpResult:
     """EPnP pose from 2-D/3-D correspondences (jit-compiled; one compile per shape).
 
     Args:
-      points_obj: (..., N, 3) metres, points in the object frame. N >= 4 valid (>= 3 if coplanar)
-        for a meaningful pose; non-planar minimal samples work best with N >= 6.
+      points_obj: (..., N, 3) metres, points in the object frame. At least 4 valid rows, not
+        coincident or collinear, for a determined pose; non-planar minimal samples work best with
+        N >= 6.
       points_px: (..., N, 2) pixels, OpenCV convention (pixel centres at integer coordinates).
       K: (3, 3) intrinsics (shared by the batch).
       weights: (..., N) non-negative weights, or a bool/0-1 mask for padded slots; ``None`` means
-        all ones. Rows with weight 0, or with any NaN/inf, are ignored.
+        all ones. Rows with weight 0 are ignored; rows holding NaN/inf are left out of the solve
+        too, but unless masked out (weight 0) they make the status NON_FINITE_INPUT.
 
     Returns:
-      ``R_cam_obj`` (..., 3, 3), a proper rotation, and ``t_cam_obj`` (..., 3) metres, mapping
-      object points into the camera (``x_cam = R x_obj + t``). Always finite; for degenerate input
-      the pose is arbitrary (use :func:`jaxreorient.perception.ransac_epnp` for a status).
+      :class:`EpnpResult` ``(R, t, status, ok)``: ``R`` (..., 3, 3) ``R_cam_obj``, a proper
+      rotation, and ``t`` (..., 3) ``t_cam_obj`` metres, mapping object points into the camera
+      (``x_cam = R x_obj + t``), always finite; ``status`` (...,) :class:`PoseStatus` and ``ok``.
+      Bad input is a status, never an exception, also inside ``jit``: NON_FINITE_INPUT (a row not
+      masked out holds NaN or inf), TOO_FEW_CORRESPONDENCES (fewer than 4 valid rows), DEGENERATE
+      (the valid object points or their pixels are coincident or collinear); the pose is then
+      arbitrary (for NON_FINITE_INPUT, the solve of the finite rows).
+
+    Raises:
+      ValueError: wrong shapes or dtypes, or a concrete ``K`` that is not a finite pinhole matrix.
     """
     points_obj, points_px, weights, batch = check_correspondences(points_obj, points_px, weights)
     K = check_intrinsics(K)
     dtype = float_dtype(points_obj, points_px, K)
     n = points_obj.shape[-2]
-    R, t, _ = epnp_batch(
+    flat = (
         points_obj.astype(dtype).reshape(-1, n, 3),
         points_px.astype(dtype).reshape(-1, n, 2),
         K.astype(dtype),
         weights.astype(dtype).reshape(-1, n),
     )
-    return R.reshape(*batch, 3, 3), t.reshape(*batch, 3)
+    R, t, _ = epnp_batch(*flat)
+    status = _input_status_batch(*flat).reshape(batch)
+    return EpnpResult(R.reshape(*batch, 3, 3), t.reshape(*batch, 3), status, status == PoseStatus.OK)
 
 
 def refine_pose(R_cam_obj, t_cam_obj, points_obj, points_px, K, weights=None, iters: int = 10):

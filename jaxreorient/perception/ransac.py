@@ -29,11 +29,13 @@ import numpy as np
 from jaxreorient._jax_setup import full_precision
 from jaxreorient.geometry import project_orthonormal
 from jaxreorient.perception.epnp import (
+    PoseStatus,
     check_correspondences,
     check_intrinsics,
     epnp_batch,
     epnp_single,
     float_dtype,
+    is_degenerate,
     normalise_pixels,
     pixel_errors,
     refine_batch,
@@ -51,23 +53,6 @@ __all__ = [
     "finalize_batch",
     "ransac_single_program",
 ]
-
-
-class PoseStatus(enum.IntEnum):
-    """Outcome of a pose estimate (``PoseEstimate.status``). When several apply, the one reported
-    is, first to last: NON_FINITE_INPUT, TOO_FEW_CORRESPONDENCES, DEGENERATE, NO_CONSENSUS."""
-
-    OK = 0
-    """A pose supported by at least ``min_correspondences`` inliers."""
-    TOO_FEW_CORRESPONDENCES = 1
-    """Fewer valid correspondences than ``min_correspondences`` (or than ``sample_size``)."""
-    DEGENERATE = 2
-    """The valid object points (or their pixels) are coincident or collinear: pose not determined
-    (no hypotheses are drawn)."""
-    NO_CONSENSUS = 3
-    """The final pose has fewer than ``min_correspondences`` inliers."""
-    NON_FINITE_INPUT = 4
-    """A correspondence not masked out, or ``K``, holds NaN or inf (the pose uses the finite rows)."""
 
 
 def _is_number(x) -> bool:
@@ -229,17 +214,6 @@ def _needed_hypotheses(confidence, inlier_ratio, sample_size: int, max_iters: in
     return jnp.minimum(jnp.ceil(k), float(max_iters))
 
 
-def _spread_ratio(points: jax.Array, w: jax.Array) -> jax.Array:
-    """Second over first principal standard deviation of the weighted (N, d) points: ~0 when
-    they are collinear or coincident (then 0)."""
-    W = jnp.maximum(jnp.sum(w), 1.0)
-    c = jnp.sum(w[:, None] * points, axis=0) / W
-    D = jnp.where(w[:, None] > 0, points - c, 0.0)
-    evals = jnp.linalg.eigvalsh(jnp.einsum("n,ni,nj->ij", w, D, D) / W)[::-1]
-    s = jnp.sqrt(jnp.maximum(evals, 0.0))
-    return jnp.where(s[0] > 0, s[1] / jnp.where(s[0] > 0, s[0], 1.0), 0.0)
-
-
 @dataclasses.dataclass(frozen=True)
 class Consensus:
     """What the RANSAC loop (:func:`consensus_batch`) hands to the final fit, per problem (a
@@ -303,7 +277,7 @@ def _consensus_single(points_obj, points_px, K, key, mask, cfg: RansacConfig) ->
     wv = valid.astype(dtype)
     n_valid = jnp.sum(valid, dtype=jnp.int32)
     too_few = (n_valid < jnp.asarray(cfg.min_correspondences)) | (n_valid < s)
-    degenerate = (_spread_ratio(P, wv) < 1e-4) | (_spread_ratio(normalise_pixels(uv, K), wv) < 1e-4)
+    degenerate = is_degenerate(P, wv) | is_degenerate(normalise_pixels(uv, K), wv)
     flags = jnp.int32(PoseStatus.OK)
     flags = jnp.where(degenerate, jnp.int32(PoseStatus.DEGENERATE), flags)
     flags = jnp.where(too_few, jnp.int32(PoseStatus.TOO_FEW_CORRESPONDENCES), flags)
