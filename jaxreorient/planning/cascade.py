@@ -23,7 +23,7 @@ from jaxreorient.planning.grasp_search import run_search, search_outcome, search
 from jaxreorient.planning.inputs import PlanInputs
 from jaxreorient.planning.kernel import ObjectGeometry, PlanTable, chosen_candidates, phase_names, plan_many, \
     some_candidate_stands
-from jaxreorient.planning.physics import candidate_keys, full_table_config, physics_evaluate, score_placements
+from jaxreorient.planning.physics import candidate_keys, physics_evaluate, score_placements
 from jaxreorient.planning.results import discrete_grasp_params
 from jaxreorient.spec import ObjectSpec
 
@@ -97,7 +97,7 @@ def run_cascade(arm, spec: ObjectSpec, inputs: PlanInputs, keys: jax.Array, *, a
     grasp_params = discrete_grasp_params(config)
     T0_dev, A_dev, keys_dev = put(T0), put(jnp.asarray(A, dtype)), put(keys)
     physics = config.uses_physics
-    kernel_static = (full_table_config(config) if physics else config).static()
+    kernel_static = config.static()  # with physics: the lazy search solves every admissible candidate
     out: CascadeResult | None = None
     for g, T_obj_grasp in enumerate(config.grasps(spec)):
         geom_g = dataclasses.replace(geom, T_obj_grasp=jnp.asarray(T_obj_grasp, dtype))

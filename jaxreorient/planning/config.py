@@ -324,6 +324,9 @@ class PlannerConfig:
             "eps": float(self.search.eps_rad), "halving": float(self.search.halving)}
 
     def static(self) -> tuple:
+        """The settings that size or shape the compiled program: axis order, levels, rotation steps,
+        path seeds, IK settings, the lazy search's chunk and whether it stops at the first feasible
+        candidate (with physics Evaluate it solves every admissible one, so physics can choose)."""
         return (self.search.axis_order, self.levels, int(self.rotation_steps), int(self.ik_path_seeds), self.ik,
-                int(self.ik_chunk))
+                int(self.ik_chunk), not self.uses_physics)
 

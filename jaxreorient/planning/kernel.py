@@ -148,7 +148,7 @@ def solve_path(arm: Arm, T_base_targets, key, q_start, ik: IKConfig, path_seeds:
 
 def candidate(arm, geom, T_world_base, T_world_obj0, axis, angle, key, q_start, p, static):
     """Generate + Evaluate for ONE candidate -> failure flags (), q (W, n), T_world_obj (W, 4, 4), lift ()."""
-    _, _, k, path_seeds, ik, _ = static
+    _, _, k, path_seeds, ik, _, _ = static
     T_objs, lift, lift_ok = object_waypoints(T_world_obj0, geom, axis, angle, p, k)
     T_base_ee = jnp.linalg.inv(T_world_base) @ ee_waypoints(T_objs, geom, p["approach_m"])
     q, ok = solve_path(arm, T_base_ee, key, q_start, ik, path_seeds)
@@ -178,7 +178,7 @@ def candidate_key(key, level, axis):
 
 
 def plan_one(arm, geom, T_world_base, T_world_obj0, A, key, q_start, p, static):
-    axis_order, L, k, _, _, chunk = static
+    axis_order, L, k, _, _, chunk, stop_at_first = static
     angles, valid = halving_ladder(A, p["eps"], p["halving"], L)
     levels = jnp.repeat(jnp.arange(L), 3)
     axes = jnp.tile(jnp.arange(3), L)
@@ -189,7 +189,7 @@ def plan_one(arm, geom, T_world_base, T_world_obj0, A, key, q_start, p, static):
         failure, q, T_objs, lift = run(axes, flat_angles, keys)
     else:
         failure, q, T_objs, lift = _lazy_search(run, geom, T_world_obj0, axes, flat_angles, keys, valid.reshape(-1),
-                                                p, axis_order, L, k, chunk, q_start)
+                                                p, axis_order, L, k, chunk, q_start, stop_at_first)
     failure = jnp.where(valid.reshape(-1), failure, int(PlanFailure.SKIPPED)).astype(jnp.int32)
     W, n = q.shape[1], q.shape[2]
     table = PlanTable(angle=angles, failure=failure.reshape(L, 3), q=q.reshape(L, 3, W, n),
@@ -199,7 +199,8 @@ def plan_one(arm, geom, T_world_base, T_world_obj0, A, key, q_start, p, static):
 
 
 
-def _lazy_search(run, geom, T_world_obj0, axes, flat_angles, keys, valid, p, axis_order, L, k, chunk, q_start):
+def _lazy_search(run, geom, T_world_obj0, axes, flat_angles, keys, valid, p, axis_order, L, k, chunk, q_start,
+                 stop_at_first: bool = True):
     """Solve IK only for analytically admissible candidates, ``chunk`` at a time in trial order, until
     one is feasible. Returns the same (failure, q, T_objs, lift) arrays as solving all of them, with
     NOT_EVALUATED where the search stopped before a candidate."""
@@ -217,7 +218,8 @@ def _lazy_search(run, geom, T_world_obj0, axes, flat_angles, keys, valid, p, axi
 
     def cond(state):
         c, found, _, _ = state
-        return (~found) & (c * chunk < n_adm)
+        more = c * chunk < n_adm
+        return (~found) & more if stop_at_first else more
 
     def body(state):
         c, found, failure, q = state

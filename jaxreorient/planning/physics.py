@@ -9,8 +9,6 @@ depend on the other poses or candidates of the call: one pose planned alone and 
 
 from __future__ import annotations
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -20,8 +18,7 @@ from jaxreorient.planning.config import PlanFailure, PlannerConfig
 from jaxreorient.planning.kernel import PlanTable
 from jaxreorient.spec import ObjectSpec
 
-__all__ = ["PHYSICS_STREAM", "NOT_ROLLED", "candidate_keys", "expected_conditions", "full_table_config",
-           "physics_evaluate", "score_placements"]
+__all__ = ["PHYSICS_STREAM", "NOT_ROLLED", "candidate_keys", "expected_conditions", "physics_evaluate", "score_placements"]
 
 PHYSICS_STREAM = 0x5057
 """The branch of a pose's IK key that its candidates' release samples draw from."""
@@ -99,9 +96,3 @@ def physics_evaluate(config: PlannerConfig, spec: ObjectSpec, table: PlanTable, 
     found, level, axis = jax.vmap(lambda f, v: select_plan(f, v, config.search.axis_order))(
         jnp.asarray(failure == 0), jnp.asarray(valid))
     return np.asarray(found), np.asarray(level, np.int32), np.asarray(axis, np.int32), failure, rates
-
-
-def full_table_config(config: PlannerConfig) -> PlannerConfig:
-    """The kernel settings of physics Evaluate: every candidate solved (no lazy search), so that all
-    kinematically feasible candidates are known before physics decides."""
-    return dataclasses.replace(config, ik_chunk=0)
