@@ -7,6 +7,7 @@ import dataclasses
 import hashlib
 import json
 import os
+import sys
 from pathlib import Path
 
 from tqdm import tqdm
@@ -45,7 +46,12 @@ def get_database(object_name, camera: CameraConfig, yaw_step_deg: float = 5.0, b
     (:func:`experiments.objects.resolve_object`); a card's digest enters the cache key.
     ``backproject``: ``"bbox"`` (the paper's), ``"depth"``, ``"triangulate"`` (no depth sensor;
     ``triangulate`` holds its settings, the defaults when None) or ``"mesh"`` (the object's own
-    triangles)."""
+    triangles).
+
+    A cached file that cannot be used (corrupt, truncated, foreign, another format version) is
+    rebuilt, with one line on stderr saying why; ``rebuild=True`` rebuilds it in any case. A file
+    given as ``path`` that cannot be used raises the loader's ``ValueError`` instead (it may not
+    be ours to overwrite), unless ``rebuild``."""
     from jaxreorient.perception.features import OrbConfig
 
     if backproject not in BACKPROJECT_METHODS:
@@ -54,10 +60,17 @@ def get_database(object_name, camera: CameraConfig, yaw_step_deg: float = 5.0, b
 
     tri = triangulate if triangulate is not None else TriangulateConfig()
     obj = resolve_object(object_name)
+    cached = path is None
     path = Path(path) if path is not None else database_path(object_key(obj), camera.width, yaw_step_deg, backproject,
                                                                num_features, tri)
     if path.exists() and not rebuild:
-        return Database.load(path, expected_object=obj.name)
+        try:
+            return Database.load(path, expected_object=obj.name)
+        except ValueError as e:
+            if not cached:
+                raise
+            reason = " ".join(str(e).split())  # one line
+            print(f"jaxreorient: {reason}; rebuilding the cached database", file=sys.stderr, flush=True)
     path.parent.mkdir(parents=True, exist_ok=True)
     object_name = obj.name
     with SimWorld(obj, camera=camera) as world:

@@ -158,7 +158,7 @@ def test_blank_image_and_bad_input(databases):
     r = est.estimate(np.full((CAM.height, CAM.width, 3), 128, np.uint8), K)
     assert not r.ok and r.status.name == "TOO_FEW_CORRESPONDENCES"
     assert np.all(np.isfinite(r.T_cam_obj))
-    with pytest.raises(ValueError, match="K must be a finite"):
+    with pytest.raises(ValueError, match="K must be finite"):
         est.estimate(np.zeros((8, 8, 3), np.uint8), np.full((3, 3), np.nan))
     with pytest.raises(ValueError, match="uint8"):
         est.estimate(np.zeros((8, 8, 3), np.float32), K)

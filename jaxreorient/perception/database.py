@@ -42,6 +42,7 @@ _ARRAYS = {
     "view_index": (np.int32, ()),
 }
 _VIEW_ARRAYS = {"T_cam_obj_views": (np.float64, (4, 4)), "view_condition": (np.int32, ()), "view_yaw": (np.float64, ())}
+_ZIP_MAGIC = b"PK\x03\x04"  # every .npz archive starts with a zip local file header
 
 
 @dataclasses.dataclass(frozen=True)
@@ -153,17 +154,36 @@ class Database:
 
     @classmethod
     def load(cls, path: str | os.PathLike, expected_object: str | None = None) -> "Database":
-        """Read a database written by :meth:`save`, checking format, version, shapes and object."""
+        """Read a database written by :meth:`save`, checking format, version, shapes and object.
+
+        Raises:
+          FileNotFoundError: ``path`` does not exist.
+          ValueError: naming the file: ``"<path>: not a jaxreorient database (...)"`` for anything
+            that is not one (random bytes, another ``.npy``/``.npz`` or zip file, Python objects,
+            which are never loaded), ``"<path>: truncated or corrupted database file (...)"``
+            for a damaged one, or a version, object or contents mismatch.
+        """
         path = Path(path)
+        if path.is_dir():
+            raise ValueError(f"{path}: is a directory, not a jaxreorient database file")
         try:
             # Our own handle: np.load leaks its file when the archive is truncated.
-            with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:
-                files = set(z.files)
-                missing = sorted({"meta", *_ARRAYS, *_VIEW_ARRAYS} - files)
-                if missing:
-                    raise ValueError(f"{path}: not a jaxreorient database (missing {', '.join(missing)})")
-                meta = json.loads(str(z["meta"][()]))
-                arrays = {name: z[name] for name in (*_ARRAYS, *_VIEW_ARRAYS)}
+            with open(path, "rb") as fh:
+                magic = fh.read(len(_ZIP_MAGIC))
+                if magic != _ZIP_MAGIC:
+                    what = "an empty file" if not magic else "not an .npz archive"
+                    raise ValueError(f"{path}: not a jaxreorient database ({what})")
+                fh.seek(0)
+                with np.load(fh, allow_pickle=False) as z:
+                    files = set(z.files)
+                    missing = sorted({"meta", *_ARRAYS, *_VIEW_ARRAYS} - files)
+                    if missing:
+                        raise ValueError(f"{path}: not a jaxreorient database (missing {', '.join(missing)})")
+                    meta_array = z["meta"]
+                    if meta_array.dtype.kind != "U" or meta_array.shape != ():
+                        raise ValueError(f"{path}: not a jaxreorient database (its meta entry is not one string)")
+                    meta = json.loads(str(meta_array[()]))
+                    arrays = {name: z[name] for name in (*_ARRAYS, *_VIEW_ARRAYS)}
         except FileNotFoundError:
             raise
         except (zipfile.BadZipFile, zlib.error, EOFError, OSError, KeyError, json.JSONDecodeError, UnicodeDecodeError) as e:
@@ -171,7 +191,11 @@ class Database:
         except ValueError as e:
             if str(e).startswith(str(path)):
                 raise
-            raise ValueError(f"{path}: unreadable database file ({e})") from e
+            if "allow_pickle" in str(e) or "pickle" in str(e):
+                # numpy's message advises unsafe loading; a database never holds Python objects.
+                raise ValueError(f"{path}: not a jaxreorient database (it holds Python objects, which are never "
+                                 "loaded)") from None
+            raise ValueError(f"{path}: truncated or corrupted database file ({e})") from e
         if not isinstance(meta, dict) or meta.get("format") != DATABASE_FORMAT:
             raise ValueError(f"{path}: not a jaxreorient database (format {meta.get('format') if isinstance(meta, dict) else meta!r})")
         if meta.get("format_version") != DATABASE_VERSION:

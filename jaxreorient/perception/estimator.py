@@ -27,7 +27,39 @@ from jaxreorient.perception.features import (
 from jaxreorient.perception.epnp import check_intrinsics
 from jaxreorient.perception.ransac import PoseStatus, RansacConfig, ransac_single_program
 
-__all__ = ["EstimatorConfig", "EstimateResult", "PoseEstimator"]
+__all__ = ["EstimatorConfig", "EstimateResult", "PoseEstimator", "check_image", "check_camera_matrix", "MIN_IMAGE_PX"]
+
+MIN_IMAGE_PX = 64
+"""Smallest image side the estimator takes, pixels: ORB finds no keypoint within 31 px of an
+image's border (and OpenCV's ORB fails outright on a side of 1 px)."""
+
+
+def check_image(image, name: str = "image") -> np.ndarray:
+    """``image`` as an (H, W) or (H, W, 3) uint8 array with both sides at least
+    :data:`MIN_IMAGE_PX`, or a ``ValueError`` naming ``name`` and what is wrong."""
+    img = np.asarray(image)
+    if img.dtype != np.uint8 or img.ndim not in (2, 3) or (img.ndim == 3 and img.shape[2] != 3):
+        raise ValueError(f"{name} must be (H, W) or (H, W, 3) uint8, got {img.shape} {img.dtype}")
+    H, W = img.shape[:2]
+    if min(H, W) < MIN_IMAGE_PX:
+        raise ValueError(f"{name} is {W} x {H} pixels; the pose estimator needs at least {MIN_IMAGE_PX} x "
+                         f"{MIN_IMAGE_PX} (ORB finds no features within 31 px of the border)")
+    return img
+
+
+def check_camera_matrix(K) -> np.ndarray:
+    """``K`` as a float64 (3, 3) pinhole matrix, or a ``ValueError`` saying what is wrong with it:
+    its shape, NaN or inf entries, or its layout (positive focal lengths, last row [0, 0, 1])."""
+    try:
+        K = np.asarray(K, np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"K must be a (3, 3) matrix of numbers, got {K!r}") from None
+    if K.shape != (3, 3):
+        raise ValueError(f"K must have shape (3, 3), got {K.shape}")
+    if not np.all(np.isfinite(K)):
+        raise ValueError(f"K must be finite, got {K.tolist()}")
+    check_intrinsics(K)  # positive focal lengths, last row [0, 0, 1]
+    return K
 
 
 @dataclasses.dataclass(frozen=True)
@@ -272,9 +304,7 @@ class PoseEstimator:
     def _detect(self, image: np.ndarray, use_roi: bool = True):
         """ORB keypoints (N, 2), descriptors (N, 32), whether a crop was used, and the time (ms)."""
         t0 = time.perf_counter()
-        img = np.asarray(image)
-        if img.dtype != np.uint8 or img.ndim not in (2, 3) or (img.ndim == 3 and img.shape[2] != 3):
-            raise ValueError(f"image must be (H, W) or (H, W, 3) uint8, got {img.shape} {img.dtype}")
+        img = check_image(image)
         gray = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
         box = None
         if use_roi and self.config.roi == "texture":
@@ -323,8 +353,16 @@ class PoseEstimator:
 
     @full_precision
     def estimate(self, image: np.ndarray, K: np.ndarray, key: jax.Array | None = None) -> EstimateResult:
-        """Estimate ``T_cam_obj`` from one (H, W, 3) uint8 image taken with intrinsics ``K`` (3, 3)."""
-        return self.estimate_batch([image], K, key=key)[0]
+        """Estimate ``T_cam_obj`` from one (H, W, 3) uint8 image taken with intrinsics ``K`` (3, 3).
+
+        Raises:
+          ValueError: an image that is not (H, W) or (H, W, 3) uint8 or is smaller than
+            :data:`MIN_IMAGE_PX` on a side (:func:`check_image`), or a ``K`` of the wrong shape,
+            with NaN or inf, or not a pinhole matrix (:func:`check_camera_matrix`). Failure to
+            find the object is not an error: ``ok`` is False and ``status`` says why.
+        """
+        K = check_camera_matrix(K)
+        return self.estimate_batch([check_image(image)], K, key=key)[0]
 
     def _ransac(self, frames, K, keys):
         # The arrays are ours (shapes, dtypes, a finite K checked by the caller): the compiled
@@ -367,11 +405,8 @@ class PoseEstimator:
         again from the whole image; with coarse-to-fine matching a pose with fewer than
         ``config.retry_min_inliers`` inliers is estimated again against ``retry_coarse_views`` views."""
         cfg = self.config
-        K = np.asarray(K, np.float64)
-        if K.shape != (3, 3) or not np.all(np.isfinite(K)):
-            raise ValueError(f"K must be a finite (3, 3) matrix, got shape {K.shape}")
-        check_intrinsics(K)  # positive focal lengths, last row [0, 0, 1]
-        images = list(images)
+        K = check_camera_matrix(K)
+        images = [check_image(img, f"images[{i}]") for i, img in enumerate(images)]
         if not images:
             return []
         t_start = time.perf_counter()
