@@ -22,8 +22,9 @@ from jaxreorient.objects import ObjectCard, ObjectShape
 from jaxreorient.spec import rotation_taking
 from sim.objects import SimObject
 
-__all__ = ["sim_object_from_card", "load_card_object", "shape_body_xml", "shape_physics_xml", "confirm_resting_poses",
-           "drop_poses", "classify_up", "PHYSICS_OPTIONS"]
+__all__ = ["sim_object_from_card", "load_card_object", "shape_body_xml", "shape_physics_xml", "stability_body_xml",
+           "hull_points", "confirm_resting_poses", "drop_poses", "classify_up", "PHYSICS_OPTIONS", "STABILITY_HULL_POINTS",
+           "STABILITY_SPHERE_M"]
 
 PHYSICS_OPTIONS = 'timestep="0.002" integrator="implicitfast" cone="elliptic" impratio="10"'
 """The scene's solver options (:mod:`sim.scene`), used for the drops too."""
@@ -105,6 +106,52 @@ def shape_body_xml(shape: ObjectShape, prefix: str, friction: str, *, visual: bo
         else:
             body_xml.append(f'<geom {common} type="{g.type}" size="{_fmt(g.size)}" {_pose_attrs(g.T_shape_geom)}/>')
     return asset_xml, body_xml, assets
+
+
+STABILITY_HULL_POINTS = 48
+"""Most spheres that stand for one convex mesh in the stability model (:func:`stability_body_xml`)."""
+STABILITY_SPHERE_M = 0.001
+"""Radius (metres) of those spheres; each sits inside its vertex, touching the hull's surface there."""
+
+
+def hull_points(vertices: np.ndarray, n: int = STABILITY_HULL_POINTS) -> np.ndarray:
+    """At most ``n`` (P, 3) of a convex mesh's hull vertices, farthest-point sampled (the extremes first:
+    the hull of the sample keeps the shape's resting faces up to the sampling's resolution)."""
+    import trimesh
+
+    v = np.asarray(trimesh.convex.convex_hull(np.asarray(vertices, np.float64)).vertices, np.float64)
+    if len(v) <= n:
+        return v
+    c = v.mean(0)
+    chosen = [int(np.argmax(np.linalg.norm(v - c, axis=1)))]
+    dist = np.linalg.norm(v - v[chosen[0]], axis=1)
+    while len(chosen) < n:
+        k = int(np.argmax(dist))
+        chosen.append(k)
+        dist = np.minimum(dist, np.linalg.norm(v - v[k], axis=1))
+    return v[sorted(chosen)]
+
+
+def stability_body_xml(shape: ObjectShape, friction: str) -> list[str]:
+    """Body lines of the shape for :func:`sim.stability_model.stability_mjcf`: its explicit inertial,
+    its primitive collision geoms, and each convex mesh as spheres of :data:`STABILITY_SPHERE_M` at
+    (sampled) hull vertices, moved inwards by the radius."""
+    lines = [_inertial_xml(shape)]
+    k = 0
+    for i, g in enumerate(shape.collisions):
+        if g.type != "mesh":
+            lines.append(f'<geom name="collision{i}" type="{g.type}" size="{_fmt(g.size)}" {_pose_attrs(g.T_shape_geom)} '
+                         f'material="object" friction="{friction}"/>')
+            continue
+        p = hull_points(g.vertices @ g.T_shape_geom[:3, :3].T + g.T_shape_geom[:3, 3])
+        c = p.mean(0)
+        inward = c - p
+        inward /= np.maximum(np.linalg.norm(inward, axis=1, keepdims=True), 1e-12)
+        for q in p + STABILITY_SPHERE_M * inward:
+            lines.append(f'<geom name="hull{k}" type="sphere" size="{STABILITY_SPHERE_M:g}" pos="{_fmt(q)}" '
+                         f'material="object" friction="{friction}"/>')
+            k += 1
+    return lines
 
 
 def shape_physics_xml(shape: ObjectShape, friction: str, body: str = "object", options: str = PHYSICS_OPTIONS) -> str:

@@ -21,8 +21,10 @@ def stability_mjcf(name: str | SimObject, timestep: float = 0.004) -> str:
     """MJCF text (str) of object ``name`` (one of :data:`sim.objects.OBJECT_NAMES`, or a
     :class:`SimObject`, e.g. one from a file) as a free body named :data:`STABILITY_BODY`, above an
     infinite plane at z = 0 with the table's friction. An object from a file is its collision geoms
-    (primitives and convex meshes, the meshes' vertices inline; MJX collides both with a plane)
-    with its explicit mass properties.
+    with its explicit mass properties: primitives as they are, and each convex mesh as small
+    spheres at its hull's vertices (at most :data:`sim.mesh_objects.STABILITY_HULL_POINTS`,
+    farthest-point sampled), since ``jaxreorient.stability``'s closed-form bounds take primitives
+    only; a convex body meets a plane at its vertices, so its resting poses are kept.
 
     ``timestep`` (seconds) is only the XML's default; ``stability.score`` overrides it from its config.
     """
@@ -30,13 +32,10 @@ def stability_mjcf(name: str | SimObject, timestep: float = 0.004) -> str:
         raise ValueError(f"timestep must be positive seconds, got {timestep!r}")
     obj = name if isinstance(name, SimObject) else make_object(name)  # raises ValueError on an unknown name
     geoms = "\n".join("      " + g.xml("object", obj.friction) for g in obj.geoms)
-    mesh_assets = ""
     if obj.shape is not None:
-        from sim.mesh_objects import shape_body_xml
+        from sim.mesh_objects import stability_body_xml
 
-        asset_xml, body_xml, _ = shape_body_xml(obj.shape, "o_", obj.friction, visual=False, collision_rgba="0.8 0.8 0.8 1")
-        mesh_assets = "\n".join("    " + a for a in asset_xml)
-        geoms = "\n".join("      " + b.replace(' group="3"', "") for b in body_xml)
+        geoms = "\n".join("      " + b for b in stability_body_xml(obj.shape, obj.friction))
     # MuJoCo's default integrator settings, not the scene's (implicitfast, elliptic cone, impratio
     # 10; sim/scene.py), for two measured reasons: with implicitfast, an elliptic cone and the 4
     # solver iterations a batch of rollouts uses, MuJoCo C diverged on a juice box settling on its
@@ -49,7 +48,6 @@ def stability_mjcf(name: str | SimObject, timestep: float = 0.004) -> str:
   <asset>
     <material name="object" rgba="{' '.join(f'{c:.3g}' for c in obj.rgba_hint)} 1"/>
     <material name="table" rgba="0.72 0.66 0.58 1"/>
-{mesh_assets}
   </asset>
   <worldbody>
     <geom name="table" type="plane" size="0 0 0.05" material="table" friction="0.9 0.02 0.002"/>

@@ -277,9 +277,14 @@ def test_mesh_object_in_the_world(carton_card):
         # Textured: many colours on the object, not one material's shade.
         colours = np.unique(f.rgb[f.object_mask] // 16, axis=0)
         assert len(colours) > 40
-    # Both stability models load the mesh object.
+    # The stability model: the hull as spheres at its vertices (the carton's hull has 16), the mass as given.
     m = mujoco.MjModel.from_xml_string(stability_mjcf(obj))
-    assert m.nmesh == 1 and m.body("object").mass[0] == pytest.approx(obj.mass)
+    from sim.mesh_objects import hull_points
+
+    n_hull = len(hull_points(obj.shape.collisions[0].vertices))
+    assert m.nmesh == 0 and m.ngeom == 1 + n_hull and 8 <= n_hull <= 16
+    assert m.body("object").mass[0] == pytest.approx(obj.mass)
+    np.testing.assert_allclose(m.body("object").ipos, obj.shape.com, atol=1e-9)
 
 
 # ---- the HOPE scans ------------------------------------------------------------------------------
@@ -396,21 +401,42 @@ def test_hope_database_mesh_and_estimate(hope_butter):
         assert np.degrees(float(geodesic_angle(T_world_est[:3, :3], T[:3, :3]))) < 3.0
 
 
-@needs_hope
-@pytest.mark.parametrize("backend", ["mujoco", "mjx"])
-def test_hope_stability_backends(hope_butter, backend):
-    """Both stability backends roll the scan out: its resting poses of S stand, a pose on an edge falls."""
+def _stability(obj, backend):
     import jaxreorient.stability as st
     from sim.stability_model import STABILITY_BODY, stability_mjcf
 
-    spec = hope_butter.spec
+    spec = obj.spec
     M = len(spec.standing_names)
     T = np.stack([spec.resting_pose(m, yaw=0.3 * m) for m in range(M)])
     cfg = st.StabilityConfig(samples=4, steps=300, prefilter=False, mjx_min_batch=8)
-    res = st.score(stability_mjcf(hope_butter), st.Placements.from_spec(spec, T, np.arange(M)), 0, cfg, backend,
+    res = st.score(stability_mjcf(obj), st.Placements.from_spec(spec, T, np.arange(M)), 0, cfg, backend,
                    body=STABILITY_BODY)
     assert res.backend == backend and np.all(np.isfinite(res.fraction))
-    assert res.fraction.mean() >= 0.9, res.fraction
+    return res
+
+
+@needs_hope
+def test_hope_stability(hope_butter):
+    """The scan's resting poses of S stand in the stability rollouts (its collision box as given)."""
+    assert _stability(hope_butter, "mujoco").fraction.min() >= 0.75
+
+
+@pytest.fixture(scope="module")
+def carton_c_stability(carton_card):
+    from sim.mesh_objects import sim_object_from_card
+
+    return _stability(sim_object_from_card(carton_card), "mujoco")
+
+
+def test_mesh_stability_backends(carton_card, carton_c_stability):
+    """A convex-hull object in both stability backends (the hull as spheres at its vertices): the
+    resting poses of S mostly stand, and MJX agrees with MuJoCo C."""
+    from sim.mesh_objects import sim_object_from_card
+
+    c = carton_c_stability
+    assert c.fraction.mean() >= 0.8, c.fraction
+    j = _stability(sim_object_from_card(carton_card), "mjx")
+    np.testing.assert_allclose(j.fraction, c.fraction, atol=0.25)
 
 
 def test_other_mesh_formats_and_collision_modes(carton, tmp_path):
