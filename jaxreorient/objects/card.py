@@ -292,7 +292,7 @@ def derive_card(source: str | os.PathLike, name: str, *, scale: float = 1.0, mas
                 density_kg_m3: float | None = None, friction=None, collision: str = "auto", body: str | None = None,
                 nominal: str | int | None = None, nominal_yaw_rad: float = 0.0, nominal_xy_m=(0.0, 0.0),
                 T_file_grasp=None, gripper: Gripper = Gripper(), confirm: Confirm | None = None,
-                min_probability: float = 0.0, standing_tol_deg: float = 5.0, min_rest_fraction: float = 0.5,
+                min_probability: float = 0.0, standing_tol_deg: float = 5.0, min_rest_fraction: float = 0.75,
                 shape: ObjectShape | None = None) -> ObjectCard:
     """Derive an object's card from its file.
 
