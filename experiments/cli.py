@@ -41,7 +41,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return run_demo(object_name=args.object, out=Path(args.out), size=args.size, seed=args.seed, rpy_deg=rpy,
                     condition=args.condition, yaw_deg=args.yaw_deg, yaw_step_deg=args.yaw_step_deg,
                     max_steps=args.max_steps, evaluate=args.evaluate, physics_samples=args.physics_samples,
-                    physics_threshold=args.physics_threshold)
+                    physics_threshold=args.physics_threshold, live=args.live)
 
 
 def _cmd_build_db(args: argparse.Namespace) -> int:
@@ -272,6 +272,8 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--seed", type=int, default=0, help="seed of the start pose (when not given), slip and planner")
     demo.add_argument("--yaw-step-deg", type=float, default=10.0, help="database yaw step, degrees")
     demo.add_argument("--max-steps", type=int, default=6, help="re-grasps before giving up")
+    demo.add_argument("--live", action="store_true",
+                      help="also serve the log's channels live to Foxglove on ws://127.0.0.1:8765 while the loop runs")
     add_evaluate_flags(demo)
     demo.set_defaults(func=_cmd_demo)
 

@@ -13,14 +13,14 @@ from experiments.common import get_database, warm_up
 from experiments.errors import CommandFailed
 from experiments.files import RunFolder, write_json
 from experiments.options import planner_config
-from jaxreorient.logging_mcap import EpisodeMcapWriter
+from jaxreorient.logging_mcap import EpisodeMcapWriter, SceneModel
 from jaxreorient.loop import EpisodeConfig, run_episode
 from jaxreorient.perception.estimator import PoseEstimator
 from jaxreorient.viz import draw_box_and_axes
-from sim.arm import PANDA_HOME, default_arm
+from sim.arm import BASE_BODY, PANDA_HOME, default_arm
 from sim.execution import SlipModel
 from sim.objects import pose_from_nominal
-from sim.scene import CameraConfig
+from sim.scene import OBJECT_BODY, CameraConfig
 from sim.world import SimWorld
 
 __all__ = ["run_demo", "filmstrip"]
@@ -67,7 +67,7 @@ RUN_MARKER = ".jaxreorient-demo"
 
 def run_demo(object_name: str, out: Path, size: int = 640, seed: int = 0, rpy_deg=None, condition=None,
              yaw_deg=None, yaw_step_deg: float = 10.0, max_steps: int = 6, evaluate: str = "analytic",
-             physics_samples: int = 8, physics_threshold: float = 0.9) -> int:
+             physics_samples: int = 8, physics_threshold: float = 0.9, live: bool = False) -> int:
     """One episode; its filmstrip, MCAP log and JSON go to ``out`` when it succeeds. The run writes
     into a temporary folder beside ``out``: a failed run is kept as ``<out>-failed-<time>`` (its
     log beside its reason) and ``out`` keeps the earlier run; a killed run leaves ``out`` as it was.
@@ -96,7 +96,7 @@ def run_demo(object_name: str, out: Path, size: int = 640, seed: int = 0, rpy_de
                                 f"gives the views some texture to detect")
         arm = default_arm()
         res, T0, rows, first = _episode(run.path, object_name, db, arm, camera, config, seed, rpy_deg, condition,
-                                        yaw_deg)
+                                        yaw_deg, live)
     except BaseException as exc:
         (run.path / "reason.txt").write_text(f"{type(exc).__name__}: {exc}\n")
         failed = run.keep_failed()
@@ -120,7 +120,7 @@ def run_demo(object_name: str, out: Path, size: int = 640, seed: int = 0, rpy_de
     return 0
 
 
-def _episode(folder: Path, object_name, db, arm, camera, config, seed, rpy_deg, condition, yaw_deg):
+def _episode(folder: Path, object_name, db, arm, camera, config, seed, rpy_deg, condition, yaw_deg, live=False):
     """The episode, its files written into ``folder``: (result, start pose, filmstrip rows, the
     first calls' times in ms)."""
     (folder / RUN_MARKER).write_text("jaxreorient demo output\n")
@@ -128,6 +128,7 @@ def _episode(folder: Path, object_name, db, arm, camera, config, seed, rpy_deg, 
 
     with SimWorld(resolve_object(object_name), camera=camera, seed=seed) as world:
         world.record_phases = ("grasp", f"rotate_{config.planner.rotation_steps}", "place", "settled")
+        world.record_trajectory, world.image_rate_hz = True, LOG_IMAGE_RATE_HZ  # the arm and camera in the log
         spec = world.spec
         T0 = _start_pose(world, seed, rpy_deg, condition, yaw_deg)
         world.reset(T0)
@@ -158,13 +159,31 @@ def _episode(folder: Path, object_name, db, arm, camera, config, seed, rpy_deg, 
                     row.append((label if key != "rotate" else f"{label} ({plan})", pics[k]))
             rows.append(row)
 
-        with EpisodeMcapWriter(folder / "episode.mcap", spec,
+        scene = SceneModel(world.model, BASE_BODY, object_body=OBJECT_BODY)  # its joints: trajectory_joint_names
+        with EpisodeMcapWriter(folder / "episode.mcap", spec, scene=scene, q_start=world.joint_positions(),
+                               live_port=LIVE_PORT if live else None,
                                metadata={"object": object_name, "seed": str(seed)}) as writer:
+            if live:
+                print(f"live: connect Foxglove to ws://127.0.0.1:{writer.live_port} while the episode runs")
             res = run_episode(world, estimator, arm, spec, config, q_home=PANDA_HOME, logger=writer, on_step=on_step)
         cv2.imwrite(str(folder / "filmstrip.png"), cv2.cvtColor(filmstrip(rows), cv2.COLOR_RGB2BGR))
         write_json(folder / "episode.json", {"object": object_name, "seed": seed, "start_T_world_obj": T0.tolist(),
-                                             "first_calls_ms": first, **res.to_dict()}, default=_json_default)
+                                             "first_calls_ms": first, **_without_motion(res.to_dict())}, default=_json_default)
     return res, T0, rows, first
+
+
+LOG_IMAGE_RATE_HZ = 2.0
+"""Camera images per simulated second in the MCAP log while the arm moves."""
+LIVE_PORT = 8765
+"""Port of ``--live``'s WebSocket server (Foxglove's default)."""
+
+
+def _without_motion(summary: dict) -> dict:
+    """The episode's JSON without the per-control-step trajectories and images (they are in the log)."""
+    for step in summary["steps"]:
+        if step.get("execution"):
+            step["execution"] = {k: v for k, v in step["execution"].items() if k not in ("trajectory", "images")}
+    return summary
 
 
 def _json_default(o):

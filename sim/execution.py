@@ -66,7 +66,18 @@ def _interp(q0: np.ndarray, q1: np.ndarray, s: float) -> np.ndarray:
     return q0 + s * (q1 - q0)
 
 
-def _move(world, q_from: np.ndarray, q_to: np.ndarray, speed: float, hold: float) -> float:
+def _advance(world, n: int, on_control_step, phase: str) -> None:
+    """``n`` physics steps; with ``on_control_step`` it is called after every one of them."""
+    if on_control_step is None:
+        mujoco.mj_step(world.model, world.data, nstep=n)
+        return
+    for _ in range(n):
+        mujoco.mj_step(world.model, world.data)
+        on_control_step(phase)
+
+
+def _move(world, q_from: np.ndarray, q_to: np.ndarray, speed: float, hold: float, on_control_step=None,
+          phase: str = "") -> float:
     """Track a joint-space segment with the position actuators; returns the tracking error at its end."""
     dt = world.model.opt.timestep
     duration = max(0.2, float(np.abs(q_to - q_from).max()) / speed)
@@ -74,8 +85,10 @@ def _move(world, q_from: np.ndarray, q_to: np.ndarray, speed: float, hold: float
     for k in range(1, n + 1):
         world.data.ctrl[:7] = _interp(q_from, q_to, k / n)
         mujoco.mj_step(world.model, world.data)
+        if on_control_step is not None:
+            on_control_step(phase)
     world.data.ctrl[:7] = q_to
-    mujoco.mj_step(world.model, world.data, nstep=max(1, int(hold / dt)))
+    _advance(world, max(1, int(hold / dt)), on_control_step, phase)
     return float(np.abs(world.arm_q() - q_to).max())
 
 
@@ -96,6 +109,7 @@ def execute_plan(
     speed_rad_s: float = 1.5,
     settle_time: float = 3.0,
     on_phase=None,
+    on_control_step=None,
 ) -> ExecutionResult:
     """Run a joint-space plan: home -> waypoints -> home, grasping at ``"grasp"`` and letting go at
     ``"place"``.
@@ -106,6 +120,9 @@ def execute_plan(
       T_obj_grasp: (4, 4) the grasp frame G_f in the object frame (the slip acts in it).
       rng: randomness for the slip.
       on_phase: optional ``on_phase(phase_name)`` called when each waypoint's phase is complete.
+      on_control_step: optional ``on_control_step(phase_name)`` called after every physics step
+        (each new actuator set-point), with the waypoint the arm is moving to or holding at
+        (``"home"`` on the way back, ``"settle"`` while the object settles, every 0.02 s there).
     """
     q_waypoints = np.asarray(q_waypoints, np.float64)
     phases = list(phases)
@@ -127,8 +144,9 @@ def execute_plan(
     snapshots: dict[str, np.ndarray] = {}
     q_prev = world.arm_q()
     err = 0.0
+    cb = on_control_step
     for q, phase in zip(q_waypoints, phases):
-        err = max(err, _move(world, q_prev, q, speed_rad_s, hold=0.05))
+        err = max(err, _move(world, q_prev, q, speed_rad_s, hold=0.05, on_control_step=cb, phase=phase))
         q_prev = q
         if phase == GRASP_PHASE:
             # Close on the object where it actually is, shifted by the hand's slip.
@@ -140,17 +158,17 @@ def execute_plan(
             m.eq_data[eq, 6:10] = quat_wxyz
             d.eq_active[eq] = 1
             d.ctrl[7:9] = 0.0
-            mujoco.mj_step(m, d, nstep=int(0.2 / m.opt.timestep))
+            _advance(world, int(0.2 / m.opt.timestep), cb, phase)
         elif phase == RELEASE_PHASE:
             d.eq_active[eq] = 0
             d.ctrl[7:9] = 0.04
-            mujoco.mj_step(m, d, nstep=int(0.1 / m.opt.timestep))
+            _advance(world, int(0.1 / m.opt.timestep), cb, phase)
         snapshots[phase] = _body_pose(world, obj)
         if on_phase is not None:
             on_phase(phase)
     d.eq_active[eq] = 0
-    _move(world, q_prev, arm_mod.PANDA_HOME, speed_rad_s, hold=0.05)
-    world.settle(max_time=settle_time)
+    _move(world, q_prev, arm_mod.PANDA_HOME, speed_rad_s, hold=0.05, on_control_step=cb, phase="home")
+    world.settle(max_time=settle_time, on_chunk=None if cb is None else (lambda: cb("settle")))
     return ExecutionResult(
         T_world_obj_final=world.object_pose(), T_grasp_slip=T_slip, max_tracking_err_rad=err,
         sim_seconds=float(d.time - t0), snapshots=snapshots,

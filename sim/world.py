@@ -16,7 +16,7 @@ if sys.platform.startswith("linux"):
 import mujoco
 import numpy as np
 
-from jaxreorient.geometry import check_rigid, quat_wxyz_from_matrix
+from jaxreorient.geometry import check_rigid, matrix_from_quat_wxyz, quat_wxyz_from_matrix
 from jaxreorient.world import Frame
 from sim import arm as arm_mod
 from sim.camera import T_world_cvcam_from_mujoco, intrinsics_from_fovy
@@ -44,6 +44,12 @@ class SimWorld:
 
         self.slip = slip if slip is not None else SlipModel()
         self.record_phases: tuple[str, ...] = ()  # phases whose camera image execute() keeps
+        self.record_trajectory = False
+        """Whether execute() reports the joint angles and the object's pose after every physics step
+        (its report's ``"trajectory"``; for logs: memory grows with it)."""
+        self.image_rate_hz = 0.0
+        """Camera images per simulated second that execute() renders while the arm moves (its report's
+        ``"images"``, beside the phase pictures of ``record_phases``); 0: none."""
         self.rng = np.random.default_rng(seed)
         if not (0.0 < float(timestep) <= 0.01):
             raise ValueError(f"timestep must lie in (0, 0.01] seconds, got {timestep!r}")
@@ -60,6 +66,10 @@ class SimWorld:
         self.object_geom_ids = np.flatnonzero(self.model.geom_bodyid == self._obj_body)
         self.table_geom_id = self.model.geom("table").id
         self._arm_qadr = np.array([self.model.jnt_qposadr[self.model.joint(n).id] for n in arm_mod.joint_names()])
+        self.trajectory_joint_names = (*arm_mod.joint_names(), "finger_left", "finger_right")
+        """Joints of the report's ``"trajectory"``: the arm's, then the fingers' (slides, metres)."""
+        self._traj_qadr = np.array([self.model.jnt_qposadr[self.model.joint(n).id] for n in self.trajectory_joint_names])
+        self._ee_site = self.model.site(arm_mod.EE_SITE).id
         self._renderer: mujoco.Renderer | None = None
         self.K = intrinsics_from_fovy(self.camera.fovy_deg, self.camera.width, self.camera.height)
         self.reset(self.spec.T_world_obj_nominal)
@@ -88,6 +98,11 @@ class SimWorld:
 
     def arm_q(self) -> np.ndarray:
         return self.data.qpos[self._arm_qadr].copy()
+
+    def joint_positions(self) -> np.ndarray:
+        """(9,) the values of :attr:`trajectory_joint_names` now: the arm's angles (radians) and the
+        fingers' openings (metres)."""
+        return self.data.qpos[self._traj_qadr].copy()
 
     def set_arm(self, q: np.ndarray) -> None:
         """Put the arm at joint angles ``q`` (7,) radians and hold it there."""
@@ -163,14 +178,18 @@ class SimWorld:
         """Advance physics by ``n`` steps."""
         mujoco.mj_step(self.model, self.data, nstep=int(n))
 
-    def settle(self, max_time: float = 4.0, lin_tol: float = 2e-3, ang_tol: float = 2e-2, hold_time: float = 0.2) -> float:
+    def settle(self, max_time: float = 4.0, lin_tol: float = 2e-3, ang_tol: float = 2e-2, hold_time: float = 0.2,
+               on_chunk=None) -> float:
         """Step until the object has been still (below both speed tolerances) for ``hold_time``
-        seconds, or ``max_time`` seconds pass. Returns the simulated seconds taken."""
+        seconds, or ``max_time`` seconds pass. Returns the simulated seconds taken. ``on_chunk()``,
+        if given, is called after every 0.02 s of physics."""
         t0 = self.data.time
         dt = self.model.opt.timestep
         still, chunk = 0.0, max(1, int(round(0.02 / dt)))
         while self.data.time - t0 < max_time:
             self.step(chunk)
+            if on_chunk is not None:
+                on_chunk()
             lin, ang = self.object_speed()
             still = still + chunk * dt if (lin < lin_tol and ang < ang_tol) else 0.0
             if still >= hold_time:
@@ -181,20 +200,53 @@ class SimWorld:
     def execute(self, plan, spec=None, record_phases: tuple[str, ...] | None = None) -> dict:
         """Run a :class:`jaxreorient.planning.Plan` with the arm (grasp slip from ``self.slip``) and
         report what happened: ``ok`` is False when the object ends off the table or far (over 30
-        degrees) from the plan's predicted orientation, i.e. it slipped and fell."""
+        degrees) from the plan's predicted orientation, i.e. it slipped and fell.
+
+        The report also holds ``"waypoints"`` (the plan as run: ``phase`` (W,), ``joint_names``,
+        ``q`` (W, 7) radians, ``T_world_ee`` (W, 4, 4) the hand at each waypoint, ``T_obj_grasp``),
+        ``"trajectory"`` when :attr:`record_trajectory` (``t_s`` (N,) simulated seconds since the
+        execution began, ``phase`` (N,), ``joint_names`` (:attr:`trajectory_joint_names`), ``q``
+        (N, 9), ``T_world_obj`` (N, 4, 4), one sample before the first step and one after every
+        physics step) and ``"images"`` (``{"t_s", "phase", "rgb"}`` dicts: the phase pictures and,
+        at :attr:`image_rate_hz`, frames while the arm moves)."""
         from sim.execution import execute_plan
 
         spec = self.spec if spec is None else spec
         record_phases = self.record_phases if record_phases is None else record_phases
         pictures: dict[str, np.ndarray] = {}
+        images: list[dict] = []
+        samples: dict[str, list] = {"t_s": [], "phase": [], "q": [], "T_world_obj": []}
+        t_start = self.data.time
+        image_dt = 1.0 / float(self.image_rate_hz) if self.image_rate_hz and self.image_rate_hz > 0 else None
+        next_image = [0.0]
+
+        def picture(phase: str) -> np.ndarray:
+            rgb = self.render(depth=False, segmentation=False).rgb
+            images.append({"t_s": float(self.data.time - t_start), "phase": phase, "rgb": rgb})
+            return rgb
 
         def on_phase(phase: str) -> None:
             if phase in record_phases:
-                pictures[phase] = self.render(depth=False, segmentation=False).rgb
+                pictures[phase] = picture(phase)
 
-        res = execute_plan(self, plan.q_waypoints, plan.phases, plan.T_obj_grasp, self.rng, self.slip, on_phase=on_phase)
+        def on_control_step(phase: str) -> None:
+            t = float(self.data.time - t_start)
+            if self.record_trajectory:
+                samples["t_s"].append(t)
+                samples["phase"].append(phase)
+                samples["q"].append(self.data.qpos[self._traj_qadr].copy())
+                samples["T_world_obj"].append(self._object_pose_now())
+            if image_dt is not None and t >= next_image[0] - 1e-9:
+                picture(phase)
+                next_image[0] += image_dt
+
+        recording = self.record_trajectory or image_dt is not None
+        if recording:
+            on_control_step("start")
+        res = execute_plan(self, plan.q_waypoints, plan.phases, plan.T_obj_grasp, self.rng, self.slip, on_phase=on_phase,
+                           on_control_step=on_control_step if recording else None)
         if "settled" in record_phases:
-            pictures["settled"] = self.render(depth=False, segmentation=False).rgb
+            pictures["settled"] = picture("settled")
         T_pred = plan.T_world_obj_final
         T_act = res.T_world_obj_final
         dev = float(np.degrees(np.arccos(np.clip((np.trace(T_pred[:3, :3].T @ T_act[:3, :3]) - 1) / 2, -1, 1))))
@@ -203,9 +255,44 @@ class SimWorld:
         reason = None if ok else ("the object left the table" if not on_table else
                                   f"the object fell: it ended {dev:.0f} degrees from the predicted orientation")
         slip_deg = float(np.degrees(np.arctan2(res.T_grasp_slip[2, 1], res.T_grasp_slip[1, 1])))
-        return {"ok": ok, "reason": reason, "deviation_from_prediction_deg": dev, "slip_deg": slip_deg,
-                "slip_mm": float(1000 * res.T_grasp_slip[0, 3]), "max_tracking_err_rad": res.max_tracking_err_rad,
-                "sim_seconds": res.sim_seconds, "snapshots": res.snapshots, "pictures": pictures}
+        report = {"ok": ok, "reason": reason, "deviation_from_prediction_deg": dev, "slip_deg": slip_deg,
+                  "slip_mm": float(1000 * res.T_grasp_slip[0, 3]), "max_tracking_err_rad": res.max_tracking_err_rad,
+                  "sim_seconds": res.sim_seconds, "snapshots": res.snapshots, "pictures": pictures,
+                  "waypoints": {"phase": tuple(plan.phases), "joint_names": tuple(arm_mod.joint_names()),
+                                "q": np.array(plan.q_waypoints, np.float64), "T_world_ee": self._ee_poses(plan.q_waypoints),
+                                "T_obj_grasp": np.array(plan.T_obj_grasp, np.float64)},
+                  "images": images}
+        if self.record_trajectory:
+            report["trajectory"] = {"t_s": np.array(samples["t_s"]), "phase": tuple(samples["phase"]),
+                                    "joint_names": self.trajectory_joint_names, "q": np.array(samples["q"]),
+                                    "T_world_obj": np.array(samples["T_world_obj"])}
+        return report
+
+    def _object_pose_now(self) -> np.ndarray:
+        """(4, 4) the object's pose from its free joint's ``qpos`` (current right after a physics
+        step, where ``xpos``/``xmat`` still hold the step's start)."""
+        a = self._obj_qadr
+        T = np.eye(4)
+        T[:3, :3] = matrix_from_quat_wxyz(self.data.qpos[a + 3:a + 7] / np.linalg.norm(self.data.qpos[a + 3:a + 7]), xp=np)
+        T[:3, 3] = self.data.qpos[a:a + 3]
+        return T
+
+    def _ee_poses(self, q_waypoints) -> np.ndarray:
+        """(W, 4, 4) the end-effector site in the world at each (7,) joint configuration (MuJoCo's
+        forward kinematics on scratch data; the world's own state is untouched)."""
+        if not hasattr(self, "_scratch"):
+            self._scratch = mujoco.MjData(self.model)
+        d = self._scratch
+        out = []
+        for q in np.asarray(q_waypoints, np.float64):
+            d.qpos[:] = self.data.qpos
+            d.qpos[self._arm_qadr] = q
+            mujoco.mj_kinematics(self.model, d)
+            T = np.eye(4)
+            T[:3, :3] = d.site_xmat[self._ee_site].reshape(3, 3)
+            T[:3, 3] = d.site_xpos[self._ee_site]
+            out.append(T)
+        return np.array(out).reshape(-1, 4, 4)
 
     # ---- rendering -------------------------------------------------------------------------------
     def _get_renderer(self) -> mujoco.Renderer:
