@@ -321,7 +321,11 @@ class Arm:
         if T.ndim < 2 or T.shape[-2:] != (4, 4):
             raise ValueError(f"T_base_target must have shape (..., 4, 4), got {T.shape}")
         batch = T.shape[:-2]
-        if not is_traced(T_base_target):
+        B = int(np.prod(batch, dtype=np.int64))
+        T_flat = T.astype(self.T_joint_ee.dtype).reshape(B, 4, 4)
+        # Concrete targets are checked where they are (one reduction, no copy to the host); the
+        # host's check_rigid words the error when one is not a pose.
+        if not is_traced(T_base_target) and B and not bool(_all_poses(T_flat)):
             check_rigid(T, "T_base_target", batch=True)
         if q_init is not None:
             q_init = self._check_q(q_init, "q_init")
@@ -332,8 +336,6 @@ class Arm:
                                  f"{batch} + ({self.num_joints},)") from None
             q_init = q_init.reshape(-1, self.num_joints)
         key = jnp.asarray(key) if not isinstance(key, jax.Array) else key
-        B = int(np.prod(batch, dtype=np.int64))
-        T_flat = T.astype(self.T_joint_ee.dtype).reshape(B, 4, 4)
         out = _ik_flat(self, T_flat, key, q_init, config)
         return jax.tree.map(lambda x: x.reshape(*batch, *x.shape[1:]), out)
 
@@ -645,17 +647,25 @@ def _solve_target(arm: Arm, T_target, seeds, config: IKConfig):
     return q, e, J, cost, done
 
 
-def _target_status(T_target) -> jax.Array:
-    """() int32: OK, or NON_FINITE_TARGET / NOT_RIGID_TARGET for a target that is not a pose."""
+def _target_status(T_target, atol: float = _TRACED_RIGID_ATOL) -> jax.Array:
+    """() int32: OK, or NON_FINITE_TARGET / NOT_RIGID_TARGET for a target that is not a pose
+    (rotation block off orthonormal or last row off [0, 0, 0, 1] by more than ``atol``)."""
     finite = jnp.all(jnp.isfinite(T_target))
     T = jnp.where(finite, T_target, jnp.eye(4, dtype=T_target.dtype))
     R = T[:3, :3]
     ortho = jnp.max(jnp.abs(_mm(R.T, R) - jnp.eye(3, dtype=R.dtype)))
     det = jnp.sum(R[:, 0] * _cross(R[:, 1], R[:, 2]))
     last_row = jnp.max(jnp.abs(T[3] - jnp.array([0.0, 0.0, 0.0, 1.0], T.dtype)))
-    rigid = (ortho <= _TRACED_RIGID_ATOL) & (det > 0) & (last_row <= _TRACED_RIGID_ATOL)
+    rigid = (ortho <= atol) & (det > 0) & (last_row <= atol)
     return jnp.where(~finite, jnp.int32(IKStatus.NON_FINITE_TARGET),
                      jnp.where(rigid, jnp.int32(IKStatus.OK), jnp.int32(IKStatus.NOT_RIGID_TARGET)))
+
+
+@jax.jit
+def _all_poses(T_flat) -> jax.Array:
+    """() bool: every (B, 4, 4) target is a finite rigid transform to the host check's tolerance."""
+    status = jax.vmap(lambda T: _target_status(T, ROTATION_ATOL))(T_flat)
+    return jnp.all(status == IKStatus.OK)
 
 
 def _ik_one_primal(arm: Arm, T_target, seeds, config: IKConfig):
