@@ -18,7 +18,6 @@ callers that have validated their arrays already (the pose estimator) and for ti
 from __future__ import annotations
 
 import dataclasses
-import enum
 import functools
 import math
 
