@@ -225,15 +225,15 @@ def _yaw(a: float) -> np.ndarray:
 
 
 def confirm_resting_poses(shape: ObjectShape, up_axes: np.ndarray, *, drops: int = 4, tilt_deg: float = 3.0,
-                          height_m: float = 0.003, tol_deg: float = 5.0, friction: str = "0.9 0.02 0.002",
+                          height_m: float = 0.003, tol_deg: float = 5.0, friction: str | None = None,
                           seed: int = 0) -> tuple[np.ndarray, int]:
     """Confirm resting poses by physics: ``drops`` times per pose, release the object in the scene's
     physics ``height_m`` above the table, tilted by up to ``tilt_deg`` from the pose at a random
     yaw, and see whether it comes to rest with ``up_axes[m]`` (M, 3) (the shape's frame) within
-    ``tol_deg`` of up. Returns (``rested`` (M,) int, ``drops``): the
-    :data:`jaxreorient.objects.derive.Confirm` protocol."""
+    ``tol_deg`` of up; ``friction`` (MuJoCo's string) defaults to the shape's. Returns (``rested``
+    (M,) int, ``drops``): the :data:`jaxreorient.objects.derive.Confirm` protocol."""
     axes = np.asarray(up_axes, np.float64)
-    dropper = _Dropper(shape, friction)
+    dropper = _Dropper(shape, friction if friction is not None else " ".join(f"{f:g}" for f in shape.friction))
     rng = np.random.default_rng(seed)
     rested = np.zeros(len(axes), int)
     tol = np.deg2rad(tol_deg)
