@@ -441,7 +441,7 @@ def test_mesh_stability_backends(carton_card, carton_c_stability):
 
 def test_other_mesh_formats_and_collision_modes(carton, tmp_path):
     """PLY with vertex colours (baked into a texture), GLB with its texture, an MJCF with visual
-    meshes only (collision built from their hull), coacd where installed."""
+    meshes only (collision built from their hull)."""
     import trimesh
 
     from jaxreorient.objects import VisualMesh
@@ -479,6 +479,13 @@ def test_other_mesh_formats_and_collision_modes(carton, tmp_path):
     assert isinstance(a, VisualMesh) and a.texture.shape == b.texture.shape
     with pytest.raises(ValueError, match="no colliding geoms"):
         load_shape(tmp_path / "carton.xml", collision="given")
+
+
+def test_coacd_collision(carton):
+    """A convex decomposition by coacd (the decompose extra), where it is installed."""
     pytest.importorskip("coacd")
     parts = load_shape(carton, collision="coacd")
     assert len(parts.collisions) >= 1 and all(g.type == "mesh" for g in parts.collisions)
+    pts = parts.collision_points()
+    lo, hi = load_shape(carton).visual_points().min(0), load_shape(carton).visual_points().max(0)
+    assert np.all(pts >= lo - 2e-3) and np.all(pts <= hi + 2e-3)
