@@ -1,4 +1,7 @@
-"""Test configuration: float64 for accuracy checks, a persistent JAX compilation cache, headless GL."""
+"""Test configuration: float32 as users run, float64 only for the tests marked ``float64`` (they
+compare against a float64 reference and say why); a persistent JAX compilation cache; headless GL.
+
+``JAXREORIENT_TEST_X64=1`` runs every test in float64."""
 
 from __future__ import annotations
 
@@ -10,7 +13,8 @@ if sys.platform.startswith("linux"):
 
 import jax
 
-jax.config.update("jax_enable_x64", True)
+# float32, as users run (JAXREORIENT_TEST_X64=1 runs everything in float64).
+jax.config.update("jax_enable_x64", os.environ.get("JAXREORIENT_TEST_X64", "") == "1")
 # Compiles dominate the suite's run time: share them across runs and processes.
 jax.config.update(
     "jax_compilation_cache_dir",
@@ -24,3 +28,36 @@ import hypothesis  # noqa: E402
 hypothesis.settings.register_profile("ci", max_examples=60, deadline=None, derandomize=True)
 hypothesis.settings.register_profile("dev", max_examples=60, deadline=None)
 hypothesis.settings.load_profile("ci" if os.environ.get("CI") else "dev")
+
+import pytest  # noqa: E402
+
+_ALL_X64 = jax.config.jax_enable_x64
+
+
+def _marked_float64(node) -> bool:
+    return node.get_closest_marker("float64") is not None
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _module_precision(request):
+    """float64 for a module marked ``pytestmark = pytest.mark.float64``, before its module fixtures
+    (an autouse fixture comes first in its scope), so that those fixtures build float64 arrays."""
+    marks = getattr(request.module, "pytestmark", [])
+    marks = marks if isinstance(marks, list) else [marks]
+    x64 = _ALL_X64 or any(m.name == "float64" for m in marks)
+    previous = jax.config.jax_enable_x64
+    jax.config.update("jax_enable_x64", x64)
+    yield
+    jax.config.update("jax_enable_x64", previous)
+
+
+@pytest.fixture(autouse=True)
+def _test_precision(request, _module_precision):
+    """float64 for one test marked ``float64`` in a float32 module (its own arrays only: the
+    module's fixtures were built in float32)."""
+    if not _marked_float64(request.node) or jax.config.jax_enable_x64:
+        yield
+        return
+    jax.config.update("jax_enable_x64", True)
+    yield
+    jax.config.update("jax_enable_x64", False)

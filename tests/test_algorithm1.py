@@ -31,6 +31,7 @@ def _feasibility_oracle(seed: int, p_feasible: float):
 
 
 
+@pytest.mark.float64  # the reference halves Python floats: bit-equal angles need float64 on both sides
 def test_vectorised_selection_equals_sequential_reference_on_500_cases():
     rng = np.random.default_rng(0)
     orders = [(0, 1, 2), (2, 0, 1), (2, 1, 0), (1, 2)]
@@ -71,6 +72,7 @@ def test_levels_and_validity():
     np.testing.assert_allclose(np.degrees(np.asarray(angles)[3, 2]), 10.0)
 
 
+@pytest.mark.float64  # against the float64 product R_CN R_EN^T at 1e-12
 def test_reorientation_delta_inverts_the_offset():
     rng = np.random.default_rng(1)
     R_CN = Rotation.random(random_state=2).as_matrix()

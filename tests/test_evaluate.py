@@ -51,7 +51,7 @@ _FOUR_DEVICES = textwrap.dedent(
     import os, sys
     os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
     import jax
-    jax.config.update("jax_enable_x64", True)
+    jax.config.update("jax_enable_x64", sys.argv[5] == "1")  # the parent's precision
     from jaxreorient import enable_compilation_cache
     enable_compilation_cache()
     import numpy as np
@@ -120,7 +120,8 @@ def four_device_run(request, tmp_path_factory, poses):
     np.save(d / "poses.npy", poses)
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     proc = subprocess.Popen([sys.executable, "-c", _FOUR_DEVICES, str(d / "poses.npy"), str(d / "out"), str(SEED),
-                             str(MAX_STEPS)], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                             str(MAX_STEPS), "1" if jax.config.jax_enable_x64 else "0"], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     yield _Subprocess(proc, d)
     if proc.poll() is None:
         proc.kill()
@@ -377,4 +378,5 @@ def test_chunking_does_not_change_results(arm, spec, poses, result, four_device_
     first, steps, outcome, T_final = _sequential(arm, spec, T9[8], 8, jax.random.key(SEED), _no_alternative_grasps(),
                                                  MAX_STEPS)
     assert (part.steps[0], part.outcome[0], part.found[0]) == (steps, outcome, first.plan is not None)
-    np.testing.assert_allclose(part.T_world_obj_final[0], T_final, atol=1e-9)
+    # The evaluator re-orthonormalises its poses in float64; the single-pose plan keeps the float32 ones.
+    np.testing.assert_allclose(part.T_world_obj_final[0], T_final, atol=1e-9 if jax.config.jax_enable_x64 else 1e-6)

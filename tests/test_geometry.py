@@ -12,6 +12,9 @@ from scipy.spatial.transform import Rotation
 
 from jaxreorient import geometry as G
 
+# float64: these tests compare against scipy's float64 rotations at 1e-9 and tighter.
+pytestmark = pytest.mark.float64
+
 BATCH_SHAPES = [(), (1,), (3, 2)]
 
 

@@ -31,6 +31,10 @@ from jaxreorient.planning import PlannerConfig, plan_reorientation, plan_reorien
 from sim.arm import PANDA_HOME, arm_mjcf
 from sim.objects import make_object, pose_from_nominal
 
+# float64: gradients against finite differences, grasp frames against scipy, and the IK's
+# derivative against its own finite differences need float64's resolution.
+pytestmark = pytest.mark.float64
+
 # The chair turned 164 deg about its handle (and 27 deg of yaw) from nominal: neither G_f nor the
 # grasps turned by 90, -90 or 180 deg about the handle give a plan; a grasp found by the search does.
 RESCUE_RPY_DEG = (164.0, 0.0, -27.0)
@@ -312,8 +316,8 @@ def test_plan_cli_reports_a_searched_grasp(tmp_path, chair, rescued, capsys):
     np.testing.assert_allclose([c["grasp_params"]["s_m"], c["grasp_params"]["phi_deg"], c["grasp_params"]["tilt_deg"]],
                                [s, np.degrees(phi), np.degrees(tilt)], atol=1e-9)
     assert "with grasp 4 (s = " in capsys.readouterr().out
-    # Without the flag the same pose has no plan, and the reason says why.
-    assert main(["plan", "chair", "--rpy-deg", rpy, "--json", str(out)]) == 0
+    # Without the flag the same pose has no plan (exit 1, the JSON still written), and the reason says why.
+    assert main(["plan", "chair", "--rpy-deg", rpy, "--json", str(out)]) == 1
     d = json.loads(out.read_text())
     assert d["chosen"] is None and "alternative grasps" in d["reason"]
 

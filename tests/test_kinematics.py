@@ -21,6 +21,9 @@ from jaxreorient import geometry
 from jaxreorient.kinematics import Arm, IKConfig, IKResult, IKStatus
 from sim import arm as sim_arm
 
+# float64: these tests compare against MuJoCo C's float64 kinematics and finite differences of float64 IK.
+pytestmark = pytest.mark.float64
+
 # The acceptance test is >= 99.5% success at 1 mm / 0.5 deg on 10,000 targets; that takes
 # about a minute on a 2-core CPU, so the suite runs 2,000 and scripts/bench_ik.py runs 10,000.
 N_IK_TARGETS = 2_000

@@ -42,6 +42,9 @@ from jaxreorient.perception.epnp import epnp_single
 from jaxreorient.perception.ransac import consensus_batch
 from jaxreorient.spec import ObjectSpec
 
+# float64: these tests compare against OpenCV's float64 solvers at tight tolerances (its float32 tests cast their inputs).
+pytestmark = pytest.mark.float64
+
 K = np.array([[1600.0, 0.0, 511.5], [0.0, 1600.0, 511.5], [0.0, 0.0, 1.0]])  # 1024 x 1024 camera
 IMAGE = 1024
 NPAD = 128  # correspondence slots in every EPnP / RANSAC call

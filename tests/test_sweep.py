@@ -58,11 +58,13 @@ def test_a_resumed_sweep_equals_an_uninterrupted_one(fresh, tmp_path, monkeypatc
 
 
 def test_the_command_refuses_a_folder_of_another_sweep(fresh):
-    # The real command line (it stops before compiling anything, so this process is cheap); float64
-    # as this process, so that the halving factors are the only difference.
+    # The real command line (it stops before compiling anything, so this process is cheap), in this
+    # process's precision, so that the halving factors are the only difference.
+    import jax
+
     args = list(ARGS)
     args[args.index("--halving") + 1] = "0.5,0.6"
-    env = dict(os.environ, JAX_ENABLE_X64="1", JAX_PLATFORMS="cpu")
+    env = dict(os.environ, JAX_ENABLE_X64="1" if jax.config.jax_enable_x64 else "0", JAX_PLATFORMS="cpu")
     proc = subprocess.run([sys.executable, "-m", "experiments.cli", *args, "--out", str(fresh)], env=env, capture_output=True,
                           text=True, timeout=300)
     assert proc.returncode == 2

@@ -23,6 +23,9 @@ from jaxreorient.perception.triangulate import (
 from sim import CameraConfig, SimWorld
 from sim.views import database_view_poses, render_database_views
 
+# float64: these tests compare against cv2.triangulatePoints in float64.
+pytestmark = pytest.mark.float64
+
 K = np.array([[800.0, 0.0, 319.5], [0.0, 800.0, 319.5], [0.0, 0.0, 1.0]])  # 640 x 640
 N_POINTS = 64
 V_SLOTS = 5
