@@ -21,6 +21,7 @@ from tqdm import tqdm
 
 from experiments.common import get_database, warm_up
 from experiments.files import write_json
+from experiments.machine import cpu_info
 from experiments.options import planner_config
 from experiments.paper import PAPER_MS_PER_STEP, PAPER_TABLE2
 from jaxreorient.loop import EpisodeConfig, Goal, run_episode
@@ -90,7 +91,7 @@ def run_table2(objects=OBJECT_NAMES, trials: int = 50, size: int = 640, yaw_step
     out = {"settings": {"trials": trials, "size_px": size, "yaw_step_deg": yaw_step_deg, "max_steps": max_steps,
                         "seed": seed, "evaluate": evaluate, "slip_deg": slip_deg,
                         **({"physics_samples": physics_samples, "physics_threshold": physics_threshold}
-                           if evaluate == "physics" else {})}, "paper": PAPER_TABLE2}
+                           if evaluate == "physics" else {})}, "machine": cpu_info(), "paper": PAPER_TABLE2}
     for case in (1, 2):
         per_object, est_ms, plan_ms, steps_all, outcomes, detail, first_calls = {}, [], [], [], {}, {}, {}
         for name in objects:

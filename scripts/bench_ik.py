@@ -28,7 +28,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from machine_info import cpu_info  # noqa: E402  (beside this script)
+from experiments.machine import cpu_info  # noqa: E402
 
 
 def main() -> None:

@@ -45,7 +45,7 @@ def main() -> None:
     from tqdm import tqdm
 
     from jaxreorient import enable_compilation_cache
-    from machine_info import machine_info
+    from experiments.machine import machine_info
     from jaxreorient.planning import PlannerConfig, plan_reorientation, plan_reorientation_batch, plan_reorientation_reference
     from sim.arm import PANDA_HOME, default_arm
     from sim.objects import make_object, pose_from_nominal

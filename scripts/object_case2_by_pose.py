@@ -24,7 +24,7 @@ def main(argv=None) -> int:
     from experiments.options import planner_config
     from jaxreorient.loop import EpisodeConfig, Goal, run_episode
     from jaxreorient.perception.estimator import PoseEstimator
-    from machine_info import machine_info
+    from experiments.machine import machine_info
     from sim.arm import PANDA_HOME, default_arm
     from sim.execution import SlipModel
     from sim.scene import CameraConfig

@@ -33,7 +33,7 @@ def main(argv=None) -> int:
     p.add_argument("--json", default=None, help="write the results here")
     args = p.parse_args(argv)
     try:
-        from machine_info import machine_info
+        from experiments.machine import machine_info
 
         machine = machine_info()
     except Exception:  # noqa: BLE001 - the record is optional

@@ -53,7 +53,7 @@ def main() -> int:
     from tqdm import tqdm
 
     from experiments.options import planner_config
-    from machine_info import machine_info
+    from experiments.machine import machine_info
     from jaxreorient import enable_compilation_cache
     from jaxreorient.evaluation import StabilityCheck, evaluate_poses
     from sim.arm import PANDA_HOME, default_arm
