@@ -41,7 +41,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return run_demo(object_name=args.object, out=Path(args.out), size=args.size, seed=args.seed, rpy_deg=rpy,
                     condition=args.condition, yaw_deg=args.yaw_deg, yaw_step_deg=args.yaw_step_deg,
                     max_steps=args.max_steps, evaluate=args.evaluate, physics_samples=args.physics_samples,
-                    physics_threshold=args.physics_threshold, live=args.live)
+                    physics_threshold=args.physics_threshold, live=args.live, rebuild=args.rebuild)
 
 
 def _cmd_build_db(args: argparse.Namespace) -> int:
@@ -143,7 +143,7 @@ def _cmd_table2(args: argparse.Namespace) -> int:
     res = run_table2(objects=args.objects.split(","), trials=args.trials, size=args.size,
                      yaw_step_deg=args.yaw_step_deg, max_steps=args.max_steps, seed=args.seed, json_out=args.json,
                      evaluate=args.evaluate, physics_samples=args.physics_samples,
-                     physics_threshold=args.physics_threshold, slip_deg=args.slip_deg)
+                     physics_threshold=args.physics_threshold, slip_deg=args.slip_deg, rebuild=args.rebuild)
     print(format_table2(res))
     if args.json:
         print(f"wrote {args.json}")
@@ -275,6 +275,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--live", action="store_true",
                       help="also serve the log's channels live to Foxglove on ws://127.0.0.1:8765 while the loop runs")
     add_evaluate_flags(demo)
+    demo.add_argument("--rebuild", action="store_true", help="render and build the cached database again")
     demo.set_defaults(func=_cmd_demo)
 
     db = parser.add_command(sub, "build-db",
@@ -315,6 +316,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="std of the hand's slip about the handle at the grasp, degrees (the execution model's; "
                          "with --evaluate physics also the rollouts' release slip)")
     add_evaluate_flags(t2)
+    t2.add_argument("--rebuild", action="store_true", help="render and build the cached databases again")
     t2.set_defaults(func=_cmd_table2)
 
     plan = parser.add_command(sub, "plan",

@@ -67,7 +67,8 @@ RUN_MARKER = ".jaxreorient-demo"
 
 def run_demo(object_name: str, out: Path, size: int = 640, seed: int = 0, rpy_deg=None, condition=None,
              yaw_deg=None, yaw_step_deg: float = 10.0, max_steps: int = 6, evaluate: str = "analytic",
-             physics_samples: int = 8, physics_threshold: float = 0.9, live: bool = False) -> int:
+             physics_samples: int = 8, physics_threshold: float = 0.9, live: bool = False,
+             rebuild: bool = False) -> int:
     """One episode; its filmstrip, MCAP log and JSON go to ``out`` when it succeeds. The run writes
     into a temporary folder beside ``out``: a failed run is kept as ``<out>-failed-<time>`` (its
     log beside its reason) and ``out`` keeps the earlier run; a killed run leaves ``out`` as it was.
@@ -89,7 +90,7 @@ def run_demo(object_name: str, out: Path, size: int = 640, seed: int = 0, rpy_de
     config = EpisodeConfig(max_steps=max_steps, planner=planner)
     run = RunFolder(out, "--out", RUN_MARKER)
     try:
-        db = get_database(object_name, camera, yaw_step_deg=yaw_step_deg)
+        db = get_database(object_name, camera, yaw_step_deg=yaw_step_deg, rebuild=rebuild)
         print(f"database: {len(db.T_cam_obj_views)} views, {len(db)} features ({time.perf_counter() - t0:.1f} s)")
         if len(db) == 0:
             raise CommandFailed(f"the {size} px database of {object_name} has no features; a larger --size "

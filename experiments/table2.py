@@ -71,7 +71,7 @@ def summarise_object(results) -> dict:
 def run_table2(objects=OBJECT_NAMES, trials: int = 50, size: int = 640, yaw_step_deg: float = 10.0,
                max_steps: int = 6, seed: int = 0, json_out: str | None = None, progress: bool = True,
                evaluate: str = "analytic", physics_samples: int = 8, physics_threshold: float = 0.9,
-               slip_deg: float = 2.0) -> dict:
+               slip_deg: float = 2.0, rebuild: bool = False) -> dict:
     """Both cases for ``objects``, ``trials`` episodes each; ``evaluate`` is Algorithm 1's Evaluate
     (``"analytic"`` or ``"physics"`` with ``physics_samples`` rollouts and ``physics_threshold``);
     ``slip_deg`` the std of the hand's slip about the handle (execution, and the rollouts')."""
@@ -95,7 +95,8 @@ def run_table2(objects=OBJECT_NAMES, trials: int = 50, size: int = 640, yaw_step
     for case in (1, 2):
         per_object, est_ms, plan_ms, steps_all, outcomes, detail, first_calls = {}, [], [], [], {}, {}, {}
         for name in objects:
-            db = get_database(name, camera, yaw_step_deg=yaw_step_deg, progress=progress)
+            # Rebuilt once per run when asked (case 1 builds it, case 2 reuses it).
+            db = get_database(name, camera, yaw_step_deg=yaw_step_deg, progress=progress, rebuild=rebuild and case == 1)
             with SimWorld(resolve_object(name), camera=camera, seed=seed, slip=slip) as world:
                 spec = world.spec
                 if case == 2 and len(spec.standing_names) < 2:

@@ -155,3 +155,23 @@ def test_write_json_leaves_no_half_file(tmp_path):
         write_json(target, {"a": object()})  # not serialisable: the earlier file stays whole
     assert target.read_text().replace(" ", "").replace("\n", "") == '{"a":[1,2]}'
     assert not list(tmp_path.glob(".r.json.tmp-*"))
+
+
+@pytest.mark.parametrize("argv, module", [(["demo", "--rebuild"], "experiments.demo"),
+                                          (["table2", "--rebuild", "--objects", "drill", "--trials", "1"],
+                                           "experiments.table2")])
+def test_rebuild_reaches_the_database_cache(tmp_path, capsys, monkeypatch, argv, module):
+    """``--rebuild`` asks the cache for a new database (a corrupt one is rebuilt without it)."""
+    import importlib
+
+    seen = {}
+
+    def fake_get_database(*args, **kwargs):
+        seen.update(kwargs)
+        raise ValueError("stop here")
+
+    monkeypatch.setattr(importlib.import_module(module), "get_database", fake_get_database)
+    out = ["--out", str(tmp_path / "demo")] if argv[0] == "demo" else []
+    assert main(argv + out) == 2
+    assert seen.get("rebuild") is True
+    _one_line_error(capsys, "stop here")
