@@ -12,17 +12,15 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from experiments.files import cache_dir
+
 from jaxreorient.perception.database import BACKPROJECT_METHODS, Database, build_database
 from jaxreorient.perception.triangulate import TriangulateConfig
 from sim.scene import CameraConfig
 from sim.views import database_view_poses, render_database_views
 from sim.world import SimWorld
 
-__all__ = ["database_path", "get_database", "cache_dir", "warm_up"]
-
-
-def cache_dir() -> Path:
-    return Path(os.environ.get("JAXREORIENT_CACHE", Path.home() / ".cache" / "jaxreorient"))
+__all__ = ["database_path", "get_database", "warm_up"]
 
 
 def database_path(object_name: str, size: int, yaw_step_deg: float, backproject: str, num_features: int,

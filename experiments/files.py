@@ -1,4 +1,4 @@
-"""Output files of the experiments: checked before a run starts (a folder where a file is wanted,
+"""Where the experiments keep files (:func:`cache_dir`) and their output files: checked before a run starts (a folder where a file is wanted,
 or the other way round, is one clear line) and written so that a killed run never leaves a half
 file or a half-overwritten folder behind."""
 
@@ -11,7 +11,13 @@ import time
 from pathlib import Path
 from typing import Any
 
-__all__ = ["check_output_file", "check_output_folder", "write_json", "RunFolder"]
+__all__ = ["cache_dir", "check_output_file", "check_output_folder", "write_json", "RunFolder"]
+
+
+def cache_dir() -> Path:
+    """Where the experiments cache what they build (databases, object cards):
+    ``$JAXREORIENT_CACHE``, else ``~/.cache/jaxreorient``."""
+    return Path(os.environ.get("JAXREORIENT_CACHE", Path.home() / ".cache" / "jaxreorient"))
 
 
 def check_output_file(path: str | os.PathLike | None, flag: str) -> Path | None:

@@ -31,7 +31,7 @@ def objects_dir(folder: str | os.PathLike | None = None) -> Path:
         return Path(folder)
     if os.environ.get(OBJECTS_ENV):
         return Path(os.environ[OBJECTS_ENV])
-    from experiments.common import cache_dir
+    from experiments.files import cache_dir
 
     return cache_dir() / "objects"
 
