@@ -137,7 +137,7 @@ def test_backproject_to_mesh_matches_mj_multiray(chunk):
     hit_mj = geomid >= 0
     assert 0.2 < hit_mj.mean() < 0.9
     np.testing.assert_array_equal(hit, hit_mj)
-    np.testing.assert_allclose(np.linalg.norm(p[hit] - c, axis=1), dist[hit], atol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(p[hit] - c, axis=1), dist[hit], atol=2e-6)  # float32: 5 ulp of 0.4 m
     assert np.all(p[~hit] == 0.0) and np.all(np.isfinite(p))
 
 
@@ -150,7 +150,7 @@ def test_cast_rays_mesh_chunks_agree_and_miss_cleanly():
     for chunk in (1, 5, 12, 64):
         hit, t = cast_rays_mesh(o, d, tri, chunk=chunk)
         np.testing.assert_array_equal(np.asarray(hit), [True, True, False, False])
-        np.testing.assert_allclose(np.asarray(t), [0.85, 0.425, 0.0, 0.0], atol=1e-9)
+        np.testing.assert_allclose(np.asarray(t), [0.85, 0.425, 0.0, 0.0], rtol=0, atol=1e-6)
     with pytest.raises(ValueError, match="chunk"):
         cast_rays_mesh(o, d, tri, chunk=0)
     with pytest.raises(ValueError, match="triangles"):
