@@ -171,7 +171,7 @@ def test_pose_helpers_refuse_bad_input(call, match):
 @pytest.mark.parametrize("yaw", [0.0, 1.3, -2.4])
 def test_stand_turns_stand_the_object_on_its_support_face(name, m, yaw):
     """Every turn returned ends with the support axis vertical (checked with scipy's rotations);
-    the object already on it needs none; half turns come both ways; pitch stays below 90 degrees."""
+    the object already on it needs none; half turns come both ways; pitch stays within 90 degrees."""
     spec = make_object(name).spec
     R = spec.resting_rotation(m, yaw=yaw)
     turns = stand_turns(spec, R, np.deg2rad(5.0))
@@ -183,7 +183,7 @@ def test_stand_turns_stand_the_object_on_its_support_face(name, m, yaw):
         R_final = R @ Rotation.from_rotvec(angle * np.eye(3)[axis]).as_matrix()
         up = R_final @ spec.standing_axes_obj[0]
         assert np.degrees(np.arccos(np.clip(up[2], -1, 1))) < 0.1
-        assert axis != 1 or abs(angle) < np.pi / 2
+        assert axis != 1 or abs(angle) <= np.pi / 2 + 1e-9
     half = [a for _, a in turns if abs(a) > np.deg2rad(170)]
     assert len(half) in (0, 2) and sum(np.sign(half)) == 0
     assert [abs(a) for _, a in turns] == sorted(abs(a) for _, a in turns)

@@ -96,8 +96,8 @@ def stand_turns(spec: ObjectSpec, R_world_obj: np.ndarray, tol_rad: float) -> li
     A turn by theta about the object's own axis e (``R_world_obj @ Rot(e, theta)``) brings the
     support axis a to the table normal when ``Rot(e, theta) a = w``, w the normal in the object
     frame; it exists when a and w make the same angle with e (within ``tol_rad``). Pitch turns are
-    kept only below 90 degrees (a larger one decomposes into roll and yaw, so Algorithm 1 could not
-    be asked for it); a half turn comes in both directions (the arm may manage only one of them).
+    kept up to 90 degrees (a larger one decomposes into roll and yaw, so Algorithm 1 could not be
+    asked for it); a half turn comes in both directions (the arm may manage only one of them).
 
     Args:
       R_world_obj: (3, 3) the object's orientation.
@@ -127,7 +127,9 @@ def stand_turns(spec: ObjectSpec, R_world_obj: np.ndarray, tol_rad: float) -> li
         else:
             options = [theta]
         for th in options:
-            if axis == 1 and abs(th) >= np.pi / 2 - 1e-6:
+            # A pitch of exactly 90 degrees decomposes as (0, 90, 0) (pitch lies in [-90, 90]); only
+            # beyond it does a pitch turn become roll and yaw, which Algorithm 1 cannot be asked for.
+            if axis == 1 and abs(th) > np.pi / 2 + 1e-9:
                 continue
             turns.append((axis, float(th)))
     return sorted(turns, key=lambda t: (round(abs(t[1]), 6), t[0]))
