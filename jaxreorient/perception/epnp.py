@@ -101,11 +101,11 @@ class EpnpResult(NamedTuple):
 
 # Control-point pairs whose distances constrain the betas, and the products beta_a beta_b in
 # OpenCV's column order [B11 B12 B22 B13 B23 B33 B14 B24 B34 B44] of L.
-_PAIRS_A = np.array([0, 0, 0, 1, 1, 2])
-_PAIRS_B = np.array([1, 2, 3, 2, 3, 3])
+_PAIRS_A = np.array([0, 0, 0, 1, 1, 2], np.int32)
+_PAIRS_B = np.array([1, 2, 3, 2, 3, 3], np.int32)
 _MONOMIALS = [(a, b) for b in range(4) for a in range(b + 1)]
-_MONO_A = np.array([a for a, _ in _MONOMIALS])
-_MONO_B = np.array([b for _, b in _MONOMIALS])
+_MONO_A = np.array([a for a, _ in _MONOMIALS], np.int32)
+_MONO_B = np.array([b for _, b in _MONOMIALS], np.int32)
 _MONO_FACTOR = np.where(_MONO_A == _MONO_B, 1.0, 2.0)
 # The planar layout drops control point 3: only pairs (0,1), (0,2), (1,2) and three betas remain.
 _PLANAR_PAIRS = np.array([1.0, 1.0, 0.0, 1.0, 0.0, 0.0])
