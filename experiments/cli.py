@@ -367,12 +367,12 @@ a result without a single estimate); 2 bad input (a flag, a file), said in one l
 stopped on purpose (JAXREORIENT_SWEEP_STOP_AFTER), to be resumed."""
 
 # Bounds of the numeric flags, by destination (None: open); floats must also be finite.
+# (eps, halving and the physics settings are checked, with their reasons, where they are used.)
 _BOUNDS: dict[str, tuple[float | None, float | None, str]] = {
     "size": (64, 4096, "pixels"), "trials": (1, None, ""), "max_steps": (1, None, "re-grasps"),
-    "yaw_step_deg": (0.5, 180, "degrees"), "noise_px": (0, None, "8-bit levels"), "eps_deg": (None, None, "degrees"),
-    "halving": (None, None, ""), "seed": (0, None, ""), "features": (1, 100_000, "features"),
-    "poses": (1, None, "poses"), "chunk": (1, None, "poses"), "condition": (0, None, ""),
-    "slip_deg": (0, 90, "degrees"), "physics_samples": (None, None, ""), "physics_threshold": (None, None, ""),
+    "yaw_step_deg": (0.5, 180, "degrees"), "noise_px": (0, None, "8-bit levels"), "seed": (0, None, ""),
+    "features": (1, 100_000, "features"), "poses": (1, None, "poses"), "chunk": (1, None, "poses"),
+    "condition": (0, None, ""), "slip_deg": (0, 90, "degrees"),
 }
 
 
