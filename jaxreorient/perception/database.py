@@ -221,22 +221,7 @@ def rebackproject_to_box(db: Database) -> Database:
     method), from the stored 2-D points and view poses; entries whose ray misses the box are dropped.
     Lets one rendering pass give both a depth and a bounding-box database."""
     triangles = jnp.asarray(db.spec.bbox_triangles_obj())
-    K = jnp.asarray(db.K)
-    keep, points = np.zeros(len(db), bool), np.zeros((len(db), 3), np.float32)
-    n_pad = max(1, int(np.bincount(db.view_index).max())) if len(db) else 1
-    for v, T in enumerate(db.T_cam_obj_views):
-        sel = np.flatnonzero(db.view_index == v)
-        if not len(sel):
-            continue
-        padded = np.full((n_pad, 2), np.nan, np.float32)
-        padded[: len(sel)] = db.points_px[sel]
-        p, ok = backproject_to_box(jnp.asarray(padded), K, jnp.asarray(T), triangles)
-        points[sel] = np.asarray(p)[: len(sel)]
-        keep[sel] = np.asarray(ok, bool)[: len(sel)]
-    return dataclasses.replace(
-        db, descriptors=db.descriptors[keep], points_px=db.points_px[keep], points_obj=points[keep],
-        view_index=db.view_index[keep], backproject="bbox", params={**db.params, "derived_from": db.backproject},
-    )
+    return _rebackproject(db, lambda px, T, n_pad: _box_points(px, db.K, T, triangles, n_pad), "bbox", {})
 
 
 def rebackproject_to_mesh(db: Database, triangles_obj, chunk: int = MESH_CHUNK_TRIANGLES) -> Database:
@@ -245,19 +230,23 @@ def rebackproject_to_mesh(db: Database, triangles_obj, chunk: int = MESH_CHUNK_T
     stored 2-D points and view poses; entries whose ray misses the mesh are dropped. Lets one
     rendering pass give a depth, a bounding-box and a mesh database."""
     triangles = _mesh_triangles(triangles_obj)
+    return _rebackproject(db, lambda px, T, n_pad: _mesh_points(px, db.K, T, triangles, n_pad, chunk), "mesh",
+                          {"mesh_triangles": int(triangles.shape[0])})
+
+
+def _rebackproject(db: Database, view_points, method: str, params: dict) -> Database:
+    """``db`` with its stored pixels back-projected again, view by view, by ``view_points(points_px
+    (n, 2), T_cam_obj (4, 4), n_pad) -> ((n, 3) points, (n,) hits)``; misses are dropped."""
     keep, points = np.zeros(len(db), bool), np.zeros((len(db), 3), np.float32)
     n_pad = max(1, int(np.bincount(db.view_index).max())) if len(db) else 1
     for v, T in enumerate(db.T_cam_obj_views):
         sel = np.flatnonzero(db.view_index == v)
-        if not len(sel):
-            continue
-        p, ok = _mesh_points(db.points_px[sel], db.K, T, triangles, n_pad, chunk)
-        points[sel] = p
-        keep[sel] = ok
+        if len(sel):
+            points[sel], keep[sel] = view_points(db.points_px[sel], T, n_pad)
     return dataclasses.replace(
         db, descriptors=db.descriptors[keep], points_px=db.points_px[keep], points_obj=points[keep],
-        view_index=db.view_index[keep], backproject="mesh",
-        params={**db.params, "derived_from": db.backproject, "mesh_triangles": int(triangles.shape[0])},
+        view_index=db.view_index[keep], backproject=method,
+        params={**db.params, "derived_from": db.backproject, **params},
     )
 
 
