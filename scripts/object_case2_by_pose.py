@@ -9,7 +9,6 @@ camera, 10-degree database, 2-degree grasp slip, 6 re-grasps), the outcome of ea
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -24,6 +23,7 @@ def main(argv=None) -> int:
     from experiments.options import planner_config
     from jaxreorient.loop import EpisodeConfig, Goal, run_episode
     from jaxreorient.perception.estimator import PoseEstimator
+    from experiments.files import write_json
     from experiments.machine import machine_info
     from sim.arm import PANDA_HOME, default_arm
     from sim.execution import SlipModel
@@ -63,9 +63,7 @@ def main(argv=None) -> int:
                       f"({', '.join(r['outcome'] for r in runs)})", flush=True)
         out["objects"][name] = rows
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(out, indent=1) + "\n")
-        print(f"wrote {args.json}")
+        print(f"wrote {write_json(args.json, out)}")
     return 0
 
 

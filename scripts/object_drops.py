@@ -14,7 +14,6 @@ Objects are built-in names, registered card names or card paths. The CPU model i
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -23,6 +22,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
 def main(argv=None) -> int:
+    from experiments.files import write_json
     from experiments.objects import resolve_object
     from sim.mesh_objects import drop_poses
 
@@ -51,9 +51,7 @@ def main(argv=None) -> int:
         print(f"{name}: {100 * res['in_S']:.1f}% of {res['drops']} drops rest in a pose of S ({counts}); "
               f"{res['seconds']:.1f} s")
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(out, indent=1) + "\n")
-        print(f"wrote {args.json}")
+        print(f"wrote {write_json(args.json, out)}")
     return 0
 
 
