@@ -22,6 +22,7 @@ from jaxreorient.loop import (
     run_episode,
     snap_to_rest,
     stand_turns,
+    turns_to_condition,
 )
 from jaxreorient.perception.estimator import EstimateResult, PoseEstimator
 from jaxreorient.perception.ransac import PoseStatus
@@ -187,6 +188,28 @@ def test_stand_turns_stand_the_object_on_its_support_face(name, m, yaw):
     half = [a for _, a in turns if abs(a) > np.deg2rad(170)]
     assert len(half) in (0, 2) and sum(np.sign(half)) == 0
     assert [abs(a) for _, a in turns] == sorted(abs(a) for _, a in turns)
+
+
+@pytest.mark.parametrize("name", ["juice_box", "drill", "hammer", "chair"])
+@pytest.mark.parametrize("yaw", [0.0, -1.1])
+def test_turns_to_condition_reach_every_condition(name, yaw):
+    """From every resting pose to every other condition of S: each turn returned puts that
+    condition's axis vertical (scipy's rotations); pitch stays within 90 degrees."""
+    spec = make_object(name).spec
+    M = len(spec.standing_names)
+    for m_from in range(M):
+        R = spec.resting_rotation(m_from, yaw=yaw)
+        for m_to in range(M):
+            turns = turns_to_condition(spec, R, m_to, np.deg2rad(5.0))
+            if m_to == m_from:
+                assert turns == []
+            for axis, angle in turns:
+                R_final = R @ Rotation.from_rotvec(angle * np.eye(3)[axis]).as_matrix()
+                up = R_final @ spec.standing_axes_obj[m_to]
+                assert np.degrees(np.arccos(np.clip(up[2], -1, 1))) < 0.1
+                assert axis != 1 or abs(angle) <= np.pi / 2 + 1e-9
+    with pytest.raises(ValueError, match="out of range"):
+        turns_to_condition(spec, np.eye(3), M, 0.1)
 
 
 # ---- the loop with an ideal estimator: planning decisions in isolation --------------------------

@@ -489,3 +489,36 @@ def test_coacd_collision(carton):
     pts = parts.collision_points()
     lo, hi = load_shape(carton).visual_points().min(0), load_shape(carton).visual_points().max(0)
     assert np.all(pts >= lo - 2e-3) and np.all(pts <= hi + 2e-3)
+
+
+@needs_hope
+def test_hope_butter_upside_down_goes_over_through_another_resting_pose(hope_butter):
+    """Case 2's look-ahead through another resting pose: no single grasp turns the 18 mm butter box
+    over, so the policy turns it onto a side or an end face from which one re-grasp stands it up;
+    checked by direct geometry of the predicted outcome and a stand-up planned from it settled."""
+    import jax
+
+    from jaxreorient.loop import EpisodeConfig, Goal, PlanKind, nearest_condition, plan_step, snap_to_rest
+    from jaxreorient.loop.policy import _plan_stand
+    from sim.arm import PANDA_HOME, default_arm
+
+    spec, arm = hope_butter.spec, default_arm()
+    m_down = next(m for m, a in enumerate(spec.standing_axes_obj) if a @ spec.standing_axes_obj[0] < -0.99)
+    T = spec.resting_pose(m_down, yaw=0.7)
+    goal = spec.T_world_obj_nominal[:3, :3]
+    config = EpisodeConfig(goal=Goal.SUPPORT_FACE)
+    res, kind = plan_step(arm, spec, T, goal, jax.random.key(0), config, np.eye(4), PANDA_HOME)
+    assert kind == PlanKind.VIA_REST and res.plan is not None, (kind, res.reason)
+    T_end = np.asarray(res.plan.T_world_obj_final)
+    m_end, _ = nearest_condition(spec, T_end[:3, :3])
+    assert m_end not in (0, m_down)
+    up_end = T_end[:3, :3] @ spec.standing_axes_obj[m_end]
+    assert np.degrees(np.arccos(np.clip(up_end[2], -1.0, 1.0))) < 5.0
+    stand = _plan_stand(arm, spec, snap_to_rest(spec, T_end, m_end), jax.random.key(0), config, np.eye(4), PANDA_HOME)
+    assert stand is not None
+    up = np.asarray(stand.plan.T_world_obj_final)[:3, :3] @ spec.standing_axes_obj[0]
+    assert np.degrees(np.arccos(np.clip(up[2], -1.0, 1.0))) < 5.0
+    import dataclasses
+    _, kind_off = plan_step(arm, spec, T, goal, jax.random.key(0), dataclasses.replace(config, via_rest=False),
+                            np.eye(4), PANDA_HOME)
+    assert kind_off != PlanKind.VIA_REST

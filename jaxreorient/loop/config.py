@@ -53,6 +53,10 @@ class EpisodeConfig:
     over turns about the table normal (in steps of this many degrees, smallest first, up to a half
     turn) for one that is executable and after which a single re-grasp does, and take it. 0 turns
     the look-ahead off."""
+    via_rest: bool = True
+    """Support-face goal: when neither a single re-grasp nor a turn about the table normal stands the
+    object up, look ahead over turns onto another resting pose of S after which a single re-grasp
+    does (a thin box upside down, which one grasp cannot turn over, goes over through a side)."""
 
     def __post_init__(self) -> None:
         try:

@@ -25,7 +25,8 @@ from jaxreorient.loop.config import EpisodeConfig, Goal
 from jaxreorient.planning import PlanResult, plan_reorientation
 from jaxreorient.spec import ObjectSpec, rotation_taking
 
-__all__ = ["PlanKind", "goal_error", "nearest_condition", "snap_to_rest", "stand_turns", "plan_step"]
+__all__ = ["PlanKind", "goal_error", "nearest_condition", "snap_to_rest", "stand_turns", "turns_to_condition",
+           "plan_step"]
 
 
 class PlanKind(enum.StrEnum):
@@ -37,6 +38,9 @@ class PlanKind(enum.StrEnum):
     """A single re-grasp that stands the object on its support face."""
     REPOSITION = "reposition"
     """A turn about the table normal after which a stand-up plans (look-ahead)."""
+    VIA_REST = "via_rest"
+    """A turn onto another resting pose of S after which a stand-up plans (look-ahead): a thin box
+    upside down, which no single grasp can turn over, goes over through a side or an end face."""
     HEADING_FALLBACK = "heading_fallback"
     """Algorithm 1 towards a heading of the support face, the first plan found."""
 
@@ -90,18 +94,20 @@ roll-pitch-yaw decomposition, so both directions are asked for explicitly, 0.06 
 
 
 
-def stand_turns(spec: ObjectSpec, R_world_obj: np.ndarray, tol_rad: float) -> list[tuple[int, float]]:
-    """Single-axis turns that stand the object on its support face (condition 0 of S).
+def turns_to_condition(spec: ObjectSpec, R_world_obj: np.ndarray, condition: int,
+                       tol_rad: float) -> list[tuple[int, float]]:
+    """Single-axis turns that put the object on condition ``condition`` of S (its axis vertical).
 
     A turn by theta about the object's own axis e (``R_world_obj @ Rot(e, theta)``) brings the
-    support axis a to the table normal when ``Rot(e, theta) a = w``, w the normal in the object
+    condition's axis a to the table normal when ``Rot(e, theta) a = w``, w the normal in the object
     frame; it exists when a and w make the same angle with e (within ``tol_rad``). Pitch turns are
     kept up to 90 degrees (a larger one decomposes into roll and yaw, so Algorithm 1 could not be
     asked for it); a half turn comes in both directions (the arm may manage only one of them).
 
     Args:
       R_world_obj: (3, 3) the object's orientation.
-      tol_rad: how far (radians) the support axis may end from vertical.
+      condition: index into S (``spec.standing_names``).
+      tol_rad: how far (radians) the condition's axis may end from vertical.
 
     Returns:
       ``[(axis, angle_rad), ...]``, smallest turn first (ties: roll, pitch, yaw).
@@ -109,7 +115,9 @@ def stand_turns(spec: ObjectSpec, R_world_obj: np.ndarray, tol_rad: float) -> li
     R = check_rotation(R_world_obj, "R_world_obj")
     if not (np.isfinite(tol_rad) and 0 <= tol_rad < np.pi / 2):
         raise ValueError(f"tol_rad must lie in [0, pi/2), got {tol_rad!r}")
-    a = spec.standing_axes_obj[0]
+    if not 0 <= int(condition) < len(spec.standing_names):
+        raise ValueError(f"{spec.name}: standing condition {condition!r} out of range 0..{len(spec.standing_names) - 1}")
+    a = spec.standing_axes_obj[int(condition)]
     w = R.T @ np.array([0.0, 0.0, 1.0])
     turns = []
     for axis in range(3):
@@ -118,10 +126,10 @@ def stand_turns(spec: ObjectSpec, R_world_obj: np.ndarray, tol_rad: float) -> li
             continue
         a_p, w_p = a - (e @ a) * e, w - (e @ w) * e
         if np.linalg.norm(a_p) < 1e-6 or np.linalg.norm(w_p) < 1e-6:
-            continue  # the support axis lies along e: turning about e cannot change its tilt
+            continue  # the condition's axis lies along e: turning about e cannot change its tilt
         theta = float(np.arctan2(e @ np.cross(a_p, w_p), a_p @ w_p))
         if abs(theta) < 1e-6:
-            continue  # standing already
+            continue  # on that condition already
         if np.pi - abs(theta) < np.deg2rad(3.0):
             options = [np.copysign(_HALF_TURN, theta), -np.copysign(_HALF_TURN, theta)]
         else:
@@ -133,6 +141,13 @@ def stand_turns(spec: ObjectSpec, R_world_obj: np.ndarray, tol_rad: float) -> li
                 continue
             turns.append((axis, float(th)))
     return sorted(turns, key=lambda t: (round(abs(t[1]), 6), t[0]))
+
+
+
+def stand_turns(spec: ObjectSpec, R_world_obj: np.ndarray, tol_rad: float) -> list[tuple[int, float]]:
+    """Single-axis turns that stand the object on its support face (condition 0 of S):
+    :func:`turns_to_condition` for condition 0. ``R_world_obj`` (3, 3); ``[(axis, angle_rad), ...]``."""
+    return turns_to_condition(spec, R_world_obj, 0, tol_rad)
 
 
 
@@ -168,9 +183,9 @@ def plan_step(arm, spec, T_world_obj, R_world_obj_goal, key, config: EpisodeConf
 def _plan_support_face(arm, spec, T_world_obj, key, config: EpisodeConfig, T_world_base, q_home, *,
                        R_world_obj_goal, headings_deg) -> tuple[PlanResult, PlanKind]:
     """Stand the object on its support face: (1) a single re-grasp that does it; else (2) a turn
-    about the table normal after which one does (look-ahead); else (3) Algorithm 1 towards each
-    heading of the support face, the first plan found (the object moves, and the next image may
-    show a way)."""
+    about the table normal after which one does (look-ahead); else (3) a turn onto another resting
+    pose of S after which one does (look-ahead); else (4) Algorithm 1 towards each heading of the
+    support face, the first plan found (the object moves, and the next image may show a way)."""
     tol = config.success_tol_rad
     stand = _plan_stand(arm, spec, T_world_obj, key, config, T_world_base, q_home)
     if stand is not None:
@@ -179,6 +194,10 @@ def _plan_support_face(arm, spec, T_world_obj, key, config: EpisodeConfig, T_wor
         turn = _plan_reposition(arm, spec, T_world_obj, key, config, T_world_base, q_home)
         if turn is not None:
             return turn, PlanKind.REPOSITION
+    if config.via_rest:
+        over = _plan_via_rest(arm, spec, T_world_obj, key, config, T_world_base, q_home)
+        if over is not None:
+            return over, PlanKind.VIA_REST
     result = _plan_towards(arm, spec, T_world_obj, R_world_obj_goal, key,
                            dataclasses.replace(config, goal=Goal.SUPPORT_FACE), T_world_base, q_home, headings_deg)
     if result.plan is not None and goal_error(result.plan.T_world_obj_final[:3, :3], spec,
@@ -203,6 +222,15 @@ def _plan_turn(arm, spec, T_world_obj, axis: int, angle: float, key, config: Epi
     R_goal = T_world_obj[:3, :3] @ exp_so3_np(angle * np.eye(3)[axis])
     return plan_reorientation(arm, spec, T_world_obj, key, planner, R_world_obj_goal=R_goal,
                               T_world_base=T_world_base, q_start=q_home)
+
+
+
+def _settled(spec, T_world_obj: np.ndarray) -> np.ndarray:
+    """(4, 4) the planner's predicted outcome as the next step will see it: snapped onto its nearest
+    resting pose, on the table. The prediction is released a little above the table (the place
+    clearance); a look-ahead that plans the next re-grasp from there plans for a pose the object
+    never takes, and a stand-up feasible only from a few millimetres up is refused once it lands."""
+    return snap_to_rest(spec, T_world_obj, nearest_condition(spec, T_world_obj[:3, :3])[0])
 
 
 
@@ -242,8 +270,8 @@ def _plan_reposition(arm, spec, T_world_obj, key, config: EpisodeConfig, T_world
     def works(d: float) -> PlanResult | None:
         if d not in memo:
             res = _plan_turn(arm, spec, T_world_obj, axis, sign * d, key, config, T_world_base, q_home)
-            ok = res.plan is not None and _plan_stand(arm, spec, res.plan.T_world_obj_final, key, config,
-                                                      T_world_base, q_home) is not None
+            ok = res.plan is not None and _plan_stand(arm, spec, _settled(spec, res.plan.T_world_obj_final), key,
+                                                      config, T_world_base, q_home) is not None
             memo[d] = res if ok else None
         return memo[d]
 
@@ -254,6 +282,32 @@ def _plan_reposition(arm, spec, T_world_obj, key, config: EpisodeConfig, T_world
         if abs(deeper) < np.pi - 1e-9 and (axis != 1 or abs(deeper) < np.pi / 2 - 1e-6) and works(deeper) is not None:
             return memo[deeper]
         return memo[d]
+    return None
+
+
+
+def _plan_via_rest(arm, spec, T_world_obj, key, config: EpisodeConfig, T_world_base, q_home) -> PlanResult | None:
+    """Look-ahead of two re-grasps through another resting pose: a single-axis turn that puts the
+    object on another condition of S (smallest turn first, over every condition but the support face
+    and the present one), kept when the planner's predicted outcome rests on that condition and a
+    single re-grasp stands the object up from there, or None."""
+    tol = config.success_tol_rad
+    m_now, _ = nearest_condition(spec, T_world_obj[:3, :3])
+    if m_now == 0:
+        return None
+    options = sorted(((abs(angle), m, axis, angle) for m in range(1, len(spec.standing_names)) if m != m_now
+                      for axis, angle in turns_to_condition(spec, T_world_obj[:3, :3], m, tol)),
+                     key=lambda o: (round(o[0], 6), o[1], o[2]))
+    for _, m, axis, angle in options:
+        res = _plan_turn(arm, spec, T_world_obj, axis, angle, key, config, T_world_base, q_home)
+        if res.plan is None:
+            continue
+        m_end, tilt = nearest_condition(spec, res.plan.T_world_obj_final[:3, :3])
+        if m_end != m or tilt > tol:
+            continue
+        if _plan_stand(arm, spec, _settled(spec, res.plan.T_world_obj_final), key, config, T_world_base,
+                       q_home) is not None:
+            return res
     return None
 
 
