@@ -171,7 +171,8 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         summary = run_sweep(args.object, eps_deg, halving,
                             args.poses, args.out, seed=args.seed, chunk=args.chunk, max_steps=args.max_steps,
                             error_model=args.error_model, stability=args.stability, evaluate=args.evaluate,
-                            physics_samples=args.physics_samples, physics_threshold=args.physics_threshold)
+                            physics_samples=args.physics_samples, physics_threshold=args.physics_threshold,
+                            starts=args.starts)
     except SweepStopped as exc:
         print(f"jaxreorient sweep: stopped: {exc}", file=sys.stderr)
         return 3
@@ -338,6 +339,10 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--eps-deg", default="1,2.5,5,10", help="comma-separated epsilons, degrees")
     sw.add_argument("--halving", default="0.5,0.6,0.75", help="comma-separated halving factors in (0, 1)")
     sw.add_argument("--poses", type=int, default=1000, help="start poses (half upright, half arbitrary)")
+    sw.add_argument("--starts", choices=("drops", "rest", "uniform"), default="drops",
+                    help="the arbitrary half: drops (dropped from a random orientation and settled by MuJoCo, "
+                         "cached), rest (resting poses of S at random yaws) or uniform (stress test: uniform "
+                         "rotations lowered onto the table without settling, poses no table holds)")
     sw.add_argument("--out", required=True, help="output folder (resumable: run again with the same arguments)")
     sw.add_argument("--seed", type=int, default=0, help="seed of the start poses and of the planner")
     sw.add_argument("--chunk", type=int, default=None,

@@ -1,16 +1,19 @@
 """``jaxreorient sweep``: Algorithm 1 over many start poses for every (eps, halving) setting.
 
-For one object, ``poses`` start poses are drawn from the seed (half upright and turned about
-the table normal only, the paper's Case 1; half arbitrary rotations from nominal, uniform on
-SO(3); all resting on the table through :func:`sim.objects.pose_from_nominal`) and every
-pose is evaluated by :func:`jaxreorient.evaluation.evaluate_poses`'s chunked, sharded evaluator
+For one object, ``poses`` start poses are drawn from the seed (:func:`start_poses`: half upright
+and turned about the table normal only, the paper's Case 1; half arbitrary of the kind
+``--starts`` names: ``drops`` (the default), the object dropped from a random orientation and
+settled by MuJoCo, cached per (object, seed, count) under the cache folder; ``rest``, resting poses
+of S at random yaws; or ``uniform``, uniform rotations lowered onto the table without settling, a
+stress test of poses no table holds) and every pose is evaluated by :func:`jaxreorient.evaluation.evaluate_poses`'s chunked, sharded evaluator
 under every (eps, halving) pair. All settings share one compiled program: eps and halving are
 traced and one static level count covers them all.
 
 Output in ``DIR``:
 
-* ``manifest.json``: the sweep's parameters. A sweep started again in the same ``DIR`` with the
-  same arguments continues where it stopped; different arguments are refused.
+* ``manifest.json``: the sweep's parameters (``starts`` among them). A sweep started again in the
+  same ``DIR`` with the same arguments continues where it stopped; different arguments (another
+  ``--starts`` too) are refused, naming what differs.
 * ``chunks/``: one ``.npz`` per finished (setting, block of poses), written atomically (temporary
   name, then ``os.replace``) as it finishes, so a killed sweep loses at most the block in flight.
   A block is the smallest whole number of compiled chunks (``--chunk`` poses each) holding at
@@ -38,19 +41,20 @@ from typing import Any
 import numpy as np
 
 __all__ = ["FORMAT_VERSION", "STOP_AFTER_ENV", "RESULT_COLUMNS", "SUMMARY_COLUMNS", "SweepStopped", "start_poses",
-           "run_sweep", "read_results", "summarize", "format_summary", "plot_sweep"]
+           "arbitrary_starts", "run_sweep", "read_results", "summarize", "format_summary", "plot_sweep"]
 
-FORMAT_VERSION = 2
-"""2: the ``evaluate`` column (Algorithm 1's Evaluate, analytic or physics) and its manifest entry."""
+FORMAT_VERSION = 3
+"""2: the ``evaluate`` column (Algorithm 1's Evaluate, analytic or physics) and its manifest entry;
+3: the ``starts`` column and manifest entry (the arbitrary starts' kind: drops, rest or uniform)."""
 STOP_AFTER_ENV = "JAXREORIENT_SWEEP_STOP_AFTER"
 MIN_BLOCK_POSES = 64
 """A block file holds at least this many poses (whole chunks), unless the sweep has fewer."""
 _MANIFEST_KIND = "jaxreorient-sweep"
 
-RESULT_COLUMNS = ("object", "evaluate", "eps_deg", "halving", "pose_id", "start", "roll_deg", "pitch_deg", "yaw_deg", "found",
+RESULT_COLUMNS = ("object", "evaluate", "starts", "eps_deg", "halving", "pose_id", "start", "roll_deg", "pitch_deg", "yaw_deg", "found",
                   "axis", "angle_deg", "level", "steps", "success", "outcome", "final_err_deg", "failure_code",
                   "reasons")
-SUMMARY_COLUMNS = ("object", "evaluate", "eps_deg", "halving", "poses", "success_rate", "success_rate_upright",
+SUMMARY_COLUMNS = ("object", "evaluate", "starts", "eps_deg", "halving", "poses", "success_rate", "success_rate_upright",
                    "success_rate_arbitrary", "first_plan_rate", "mean_steps_success", "no_plan_rate",
                    "step_limit_rate", "top_reason")
 
@@ -64,25 +68,51 @@ class SweepStopped(RuntimeError):
 # ------------------------------------------------------------------------------------------------
 
 
-def start_poses(spec, n: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``n`` start poses of the object, from ``seed``.
+def arbitrary_starts(obj, n: int, seed: int, starts: str = "drops", xy=None, progress: bool = False) -> np.ndarray:
+    """(n, 4, 4) arbitrary start poses of ``obj`` (anything :func:`experiments.objects.resolve_object`
+    takes) of kind ``starts`` (:data:`sim.starts.START_KINDS`: ``drops`` settled by MuJoCo, ``rest``
+    resting poses of S at random yaws, ``uniform`` the stress test), box centres above ``xy``
+    (default: the nominal's); settled drops are cached under ``cache_dir()/starts``. The one
+    sampler of the experiments' arbitrary starts (sweep, Table II's Case 2, the benchmarks)."""
+    from experiments.files import cache_dir
+    from experiments.objects import object_key, resolve_object
+    from sim.starts import start_poses as sim_start_poses
+
+    obj = resolve_object(obj)
+    return sim_start_poses(obj, n, seed, starts, xy=xy, cache_folder=cache_dir() / "starts",
+                           cache_key=object_key(obj), progress=progress)
+
+
+def start_poses(obj, n: int, seed: int, starts: str = "drops",
+                progress: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``n`` start poses of the object (a name, card or :class:`sim.objects.SimObject`), from ``seed``:
+    about half upright and turned about the table normal only (the paper's Case 1), the others
+    arbitrary of kind ``starts`` (:func:`arbitrary_starts`).
 
     Returns:
       ``rpy_deg`` (n, 3) roll, pitch, yaw from nominal (object axes, degrees); ``upright`` (n,)
       bool, True for yaw-only starts; ``T_world_obj`` (n, 4, 4) resting on the table.
     """
+    from experiments.objects import resolve_object
     from sim.objects import pose_from_nominal
+    from sim.starts import START_KINDS, rpy_from_nominal_deg
 
+    if starts not in START_KINDS:
+        raise ValueError(f"--starts must be one of {', '.join(START_KINDS)}, got {starts!r}")
+    obj = resolve_object(obj)
+    spec = obj.spec
     rng = np.random.default_rng(seed)
     upright = rng.random(n) < 0.5
-    u = rng.random((n, 3))
-    # Uniform rotations in Z-Y-X angles: yaw and roll uniform, sin(pitch) uniform (the Haar
-    # measure is cos(pitch) d(yaw) d(pitch) d(roll)).
-    yaw = 360.0 * u[:, 0] - 180.0
-    pitch = np.degrees(np.arcsin(2.0 * u[:, 1] - 1.0))
-    roll = 360.0 * u[:, 2] - 180.0
-    rpy = np.stack([np.where(upright, 0.0, roll), np.where(upright, 0.0, pitch), yaw], axis=1)
-    T = np.stack([pose_from_nominal(spec, r) for r in rpy]) if n else np.zeros((0, 4, 4))
+    yaw = rng.uniform(-180.0, 180.0, n)
+    T = np.zeros((n, 4, 4))
+    rpy = np.zeros((n, 3))
+    rpy[upright, 2] = yaw[upright]
+    for i in np.flatnonzero(upright):
+        T[i] = pose_from_nominal(spec, rpy[i])
+    arbitrary = np.flatnonzero(~upright)
+    if arbitrary.size:
+        T[arbitrary] = arbitrary_starts(obj, arbitrary.size, seed, starts, progress=progress)
+        rpy[arbitrary] = rpy_from_nominal_deg(spec, T[arbitrary])
     return rpy, upright, T
 
 
@@ -184,10 +214,12 @@ def run_sweep(object_name: str, eps_deg: list[float], halving: list[float], pose
               seed: int = 0, chunk: int | None = None, max_steps: int = 6, error_model: str | None = None,
               stability: bool = False, progress: bool = True, stop_after: int | None = None,
               evaluate: str = "analytic", physics_samples: int = 8,
-              physics_threshold: float = 0.9) -> list[dict[str, Any]]:
+              physics_threshold: float = 0.9, starts: str = "drops") -> list[dict[str, Any]]:
     """Run (or resume) a sweep into ``out``; returns the summary rows (process 0; others: []).
     ``evaluate``: Algorithm 1's Evaluate, ``"analytic"`` or ``"physics"`` (``physics_samples``
-    rollouts per feasible candidate, ``physics_threshold`` to pass).
+    rollouts per feasible candidate, ``physics_threshold`` to pass). ``starts``: the kind of the
+    arbitrary half of the start poses (:func:`start_poses`): ``"drops"`` (settled by MuJoCo),
+    ``"rest"`` (poses of S at random yaws) or ``"uniform"`` (the stress test: unsettled rotations).
 
     Raises:
       ValueError: bad arguments, or ``out`` holds a sweep with other arguments.
@@ -217,6 +249,10 @@ def run_sweep(object_name: str, eps_deg: list[float], halving: list[float], pose
         raise ValueError(f"--eps-deg must be distinct positive degrees, got {eps_deg}")
     if not halving or not all(0 < h < 1 for h in halving) or len(set(halving)) != len(halving):
         raise ValueError(f"--halving must be distinct factors in (0, 1), got {halving}")
+    from sim.starts import START_KINDS
+
+    if starts not in START_KINDS:
+        raise ValueError(f"--starts must be one of {', '.join(START_KINDS)}, got {starts!r}")
     if int(poses) < 1 or int(max_steps) < 1:
         raise ValueError(f"--poses and --max-steps must be >= 1, got {poses}, {max_steps}")
     n_dev = jax.local_device_count()
@@ -237,7 +273,7 @@ def run_sweep(object_name: str, eps_deg: list[float], halving: list[float], pose
         **({"object_key": object_key(obj)} if obj.card is not None else {}), "eps_deg": eps_deg,
         "halving": halving, "poses": int(poses), "seed": int(seed), "chunk": chunk, "max_steps": int(max_steps),
         "error_model": None if errors is None else dataclasses.asdict(errors), "stability": bool(stability),
-        "evaluate": evaluate, **({"physics_samples": int(physics_samples), "physics_threshold": float(physics_threshold)}
+        "evaluate": evaluate, "starts": starts, **({"physics_samples": int(physics_samples), "physics_threshold": float(physics_threshold)}
                                  if evaluate == "physics" else {}),
         "static_levels": static_levels, "dtype": "float64" if jax.config.jax_enable_x64 else "float32",
         "block_poses": chunks_per_block * chunk,
@@ -253,7 +289,7 @@ def run_sweep(object_name: str, eps_deg: list[float], halving: list[float], pose
     (out / "chunks").mkdir(parents=True, exist_ok=True)
 
     spec = obj.spec
-    rpy_deg, upright, T_world_obj = start_poses(spec, int(poses), int(seed))
+    rpy_deg, upright, T_world_obj = start_poses(obj, int(poses), int(seed), starts, progress=progress)
     arm = default_arm()
     key = jax.random.key(int(seed))
     check = None
@@ -305,7 +341,7 @@ def run_sweep(object_name: str, eps_deg: list[float], halving: list[float], pose
         for ci, (e, h) in enumerate(settings):
             for b in range(n_blocks):
                 res = _read_block(_block_path(out, ci, b), meta(ci, b))
-                yield from _result_rows(object_name, evaluate, e, h, res, rpy_deg, upright, stability)
+                yield from _result_rows(object_name, evaluate, starts, e, h, res, rpy_deg, upright, stability)
 
     summary = summarize(_write_csv(out / "results.csv", RESULT_COLUMNS + (("stable_fraction",) if stability else ()),
                                    rows()))
@@ -319,14 +355,15 @@ def run_sweep(object_name: str, eps_deg: list[float], halving: list[float], pose
 # ------------------------------------------------------------------------------------------------
 
 
-def _result_rows(object_name, evaluate, eps, halving, res, rpy_deg, upright, stability) -> list[dict[str, str]]:
+def _result_rows(object_name, evaluate, starts, eps, halving, res, rpy_deg, upright,
+                 stability) -> list[dict[str, str]]:
     from jaxreorient.algorithm1 import AXES
 
     rows = []
     reasons, outcomes = res.reasons(), res.outcome_names()
     for j, i in enumerate(res.pose_id):
         row = {
-            "object": object_name, "evaluate": evaluate, "eps_deg": f"{eps:g}", "halving": f"{halving:g}",
+            "object": object_name, "evaluate": evaluate, "starts": starts, "eps_deg": f"{eps:g}", "halving": f"{halving:g}",
             "pose_id": str(int(i)),
             "start": "upright" if upright[i] else "arbitrary",
             "roll_deg": f"{rpy_deg[i, 0]:.3f}", "pitch_deg": f"{rpy_deg[i, 1]:.3f}", "yaw_deg": f"{rpy_deg[i, 2]:.3f}",
@@ -371,7 +408,8 @@ def summarize(rows: Iterable[dict[str, str]]) -> list[dict[str, str]]:
     counters only)."""
     groups: dict[tuple[str, str, str], dict[str, Any]] = {}
     for r in rows:
-        g = groups.setdefault((r["object"], r.get("evaluate", "analytic"), r["eps_deg"], r["halving"]), {
+        g = groups.setdefault((r["object"], r.get("evaluate", "analytic"), r.get("starts", "uniform"), r["eps_deg"],
+                               r["halving"]), {
             "n": 0, "ok": 0, "n_up": 0, "ok_up": 0, "found": 0, "steps_ok": 0, "no_plan": 0, "step_limit": 0,
             "reasons": {}})
         ok, up = r["success"] == "1", r["start"] == "upright"
@@ -390,11 +428,11 @@ def summarize(rows: Iterable[dict[str, str]]) -> list[dict[str, str]]:
         return f"{k / n:.4f}" if n else ""
 
     out = []
-    for (obj, evaluate, eps, h), g in groups.items():
+    for (obj, evaluate, starts, eps, h), g in groups.items():
         n, n_arb = g["n"], g["n"] - g["n_up"]
         reasons = g["reasons"]
         out.append({
-            "object": obj, "evaluate": evaluate, "eps_deg": eps, "halving": h, "poses": str(n), "success_rate": rate(g["ok"], n),
+            "object": obj, "evaluate": evaluate, "starts": starts, "eps_deg": eps, "halving": h, "poses": str(n), "success_rate": rate(g["ok"], n),
             "success_rate_upright": rate(g["ok_up"], g["n_up"]),
             "success_rate_arbitrary": rate(g["ok"] - g["ok_up"], n_arb), "first_plan_rate": rate(g["found"], n),
             "mean_steps_success": f"{g['steps_ok'] / g['ok']:.3f}" if g["ok"] else "",

@@ -4,7 +4,7 @@
                                      [--sequential N] [--repeats 1] [--x64] [--json OUT]
 
 (a) Poses per second through :func:`jaxreorient.evaluation.evaluate_poses`: every start pose
-    (half upright, half arbitrary, as ``jaxreorient sweep`` draws them) iterated with Algorithm 1
+    (half upright, half arbitrary of kind ``--starts``, as ``jaxreorient sweep`` draws them) iterated with Algorithm 1
     to the nominal pose (or no plan, or ``--max-steps``), in chunks sharded over all local
     devices. Timed after a warm-up run that compiles; best of ``--repeats``.
 (b) The peer: the same loop one pose at a time with ``plan_reorientation`` (what a user without
@@ -32,6 +32,8 @@ def main() -> int:
     ap.add_argument("--sequential", type=int, default=None, help="poses for the per-pose loop (default: all; 0: skip it)")
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--starts", choices=("drops", "rest", "uniform"), default="drops",
+                    help="the arbitrary half of the start poses (as jaxreorient sweep's --starts)")
     ap.add_argument("--x64", action="store_true", help="float64 (default: JAX's float32)")
     ap.add_argument("--stability", choices=["none", "mjx", "mujoco", "auto"], default="none",
                     help="score each first plan's placement by physics (auto: the platform's default backend)")
@@ -68,7 +70,7 @@ def main() -> int:
         check = StabilityCheck(model_xml=stability_mjcf(args.object), body=STABILITY_BODY,
                                config=StabilityConfig(samples=args.stability_samples),
                                backend=None if args.stability == "auto" else args.stability)
-    _, _, T = start_poses(spec, args.poses, args.seed)
+    _, _, T = start_poses(args.object, args.poses, args.seed, args.starts)
     key = jax.random.key(args.seed)
 
     def batch():
@@ -88,7 +90,7 @@ def main() -> int:
     out = {
         "device": str(jax.devices()[0].device_kind), "platform": jax.devices()[0].platform,
         "devices": jax.local_device_count(), "dtype": "float64" if args.x64 else "float32", "object": args.object,
-        "poses": args.poses, "chunk": args.chunk, "max_steps": args.max_steps,
+        "starts": args.starts, "poses": args.poses, "chunk": args.chunk, "max_steps": args.max_steps,
         "first_run_s_with_compile": first_s, "batch_s": batch_s, "poses_per_s": args.poses / batch_s,
         "success_rate": float(res.success.mean()), "mean_steps": float(res.steps.mean()),
         "stability": args.stability, "stability_samples": args.stability_samples if check else None,

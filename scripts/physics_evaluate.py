@@ -3,7 +3,10 @@
     python scripts/physics_evaluate.py [--object drill] [--poses 2000] [--samples 8] [--threshold 0.9]
                                        [--slip-deg 5] [--chunk 1] [--max-steps 3] [--json OUT]
 
-Start poses are physical: resting poses of S at random yaws and positions in the arm's workspace.
+Start poses are physical (``--starts``): resting poses of S at random yaws (``rest``, the default)
+or drops settled by MuJoCo (``drops``), at random positions in the arm's workspace; ``uniform``
+rotations lowered onto the table unsettled are the stress test (``experiments.sweep.arbitrary_starts``,
+the sampler the sweep uses).
 Both runs go through :func:`jaxreorient.evaluation.evaluate_poses` (Algorithm 1 iterated on its
 own predicted outcome, max ``--max-steps`` re-grasps), in one process:
 
@@ -39,6 +42,8 @@ def main() -> int:
     ap.add_argument("--chunk", type=int, default=None, help="poses per compiled call (default: the evaluator's)")
     ap.add_argument("--max-steps", type=int, default=3)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--starts", choices=("rest", "drops", "uniform"), default="rest",
+                    help="start poses: resting poses of S at random yaws, settled drops, or the uniform stress test")
     ap.add_argument("--backend", choices=["auto", "mjx", "mujoco"], default="auto")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
@@ -50,9 +55,9 @@ def main() -> int:
 
     import jax
     import numpy as np
-    from tqdm import tqdm
 
     from experiments.options import planner_config
+    from experiments.sweep import arbitrary_starts
     from experiments.machine import machine_info
     from jaxreorient import enable_compilation_cache
     from jaxreorient.evaluation import StabilityCheck, evaluate_poses
@@ -63,12 +68,9 @@ def main() -> int:
     enable_compilation_cache()
     spec = make_object(args.object).spec
     rng = np.random.default_rng(args.seed)
-    T = []
-    for _ in tqdm(range(args.poses), desc="start poses", leave=False):
-        r, bearing = rng.uniform(0.35, 0.70), rng.uniform(-1.0, 1.0)
-        T.append(spec.resting_pose(int(rng.integers(len(spec.standing_names))), rng.uniform(-np.pi, np.pi),
-                                   xy=(r * np.cos(bearing), r * np.sin(bearing))))
-    T = np.stack(T)
+    r, bearing = rng.uniform(0.35, 0.70, args.poses), rng.uniform(-1.0, 1.0, args.poses)
+    T = arbitrary_starts(args.object, args.poses, args.seed, args.starts,
+                         xy=np.stack([r * np.cos(bearing), r * np.sin(bearing)], axis=1), progress=True)
     arm = default_arm()
     physics_cfg = planner_config(args.object, "physics", args.samples, args.threshold, slip_deg=args.slip_deg)
     backend = None if args.backend == "auto" else args.backend
@@ -80,7 +82,7 @@ def main() -> int:
     kw = dict(max_steps=args.max_steps, chunk_size=args.chunk, q_start=PANDA_HOME)
 
     out = {"command": "python scripts/physics_evaluate.py " + " ".join(sys.argv[1:]), "object": args.object,
-           "poses": args.poses, "samples": args.samples, "threshold": args.threshold, "slip_deg": args.slip_deg,
+           "starts": args.starts, "poses": args.poses, "samples": args.samples, "threshold": args.threshold, "slip_deg": args.slip_deg,
            "max_steps": args.max_steps, **machine_info()}
     runs = {}
     for mode, cfg in (("analytic", analytic_cfg), ("physics", physics_cfg)):

@@ -196,6 +196,10 @@ class _Dropper:
     def drop(self, R: np.ndarray, xy, height: float, max_time: float = 4.0) -> np.ndarray:
         """Release the object at orientation R, its lowest collision point ``height`` above the plane;
         returns ``R_world_obj`` once it has been still for 0.2 s (or after ``max_time``)."""
+        return self.drop_pose(R, xy, height, max_time)[:3, :3]
+
+    def drop_pose(self, R: np.ndarray, xy, height: float, max_time: float = 4.0) -> np.ndarray:
+        """:meth:`drop`, returning the whole settled ``T_world_obj`` (4, 4) (the plane is z = 0)."""
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
         d.qpos[:3] = [xy[0], xy[1], height - (self.points @ R.T)[:, 2].min()]
@@ -208,7 +212,10 @@ class _Dropper:
             still = 0.0 if moving else still + chunk * m.opt.timestep
             if still >= 0.2:
                 break
-        return d.xmat[1].reshape(3, 3).copy()
+        T = np.eye(4)
+        T[:3, :3] = d.xmat[1].reshape(3, 3)
+        T[:3, 3] = d.xpos[1]
+        return T
 
 
 def _random_rotation(rng: np.random.Generator) -> np.ndarray:

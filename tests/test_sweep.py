@@ -31,6 +31,14 @@ def _rows(path):
         return list(csv.DictReader(f))
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _drop_cache(tmp_path_factory):
+    """The settled drops of the start poses cached in a folder of this module's, not the user's."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("JAXREORIENT_CACHE", str(tmp_path_factory.mktemp("cache")))
+        yield
+
+
 @pytest.fixture(scope="module")
 def fresh(tmp_path_factory):
     out = tmp_path_factory.mktemp("fresh")
@@ -79,6 +87,7 @@ def test_the_command_refuses_a_folder_of_another_sweep(fresh):
         (["--eps-deg", "5,20"], r"other arguments \(eps_deg: \[5\.0, 10\.0\] there, \[5\.0, 20\.0\] now\)"),
         (["--seed", "4"], r"seed: 3 there, 4 now"),
         (["--error-model", "paper"], r"error_model: None there"),
+        (["--starts", "uniform"], r"starts: 'drops' there, 'uniform' now"),
     ],
 )
 def test_a_folder_of_another_sweep_is_refused(fresh, change, match, capsys):
@@ -118,7 +127,7 @@ def test_tables_and_plots(fresh):
     assert [(r["eps_deg"], r["halving"]) for r in rows] == [s for s in settings for _ in range(8)]
     assert [r["pose_id"] for r in rows] == [str(i) for i in range(8)] * 4
     for r in rows:
-        assert r["object"] == "drill" and r["outcome"] in ("reached", "no_plan", "step_limit")
+        assert r["object"] == "drill" and r["starts"] == "drops" and r["outcome"] in ("reached", "no_plan", "step_limit")
         if r["success"] == "1":
             assert float(r["final_err_deg"]) < float(r["eps_deg"]) and r["outcome"] == "reached"
         if r["found"] == "0":
@@ -139,19 +148,79 @@ def test_tables_and_plots(fresh):
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000
 
 
-def test_start_poses_mix_upright_and_arbitrary_rotations_resting_on_the_table():
+def test_start_poses_mix_upright_and_arbitrary_starts_of_the_kind_asked():
     spec = make_object("hammer").spec
-    rpy, upright, T = start_poses(spec, 600, seed=11)
-    rpy2, upright2, T2 = start_poses(spec, 600, seed=11)
+    rpy, upright, T = start_poses("hammer", 600, seed=11, starts="uniform")
+    rpy2, upright2, T2 = start_poses("hammer", 600, seed=11, starts="uniform")
     assert np.array_equal(T, T2) and np.array_equal(upright, upright2)
-    assert not np.array_equal(start_poses(spec, 10, seed=12)[2], T[:10])
+    assert not np.array_equal(start_poses("hammer", 10, seed=12, starts="uniform")[2], T[:10])
     assert 0.42 < upright.mean() < 0.58
     assert np.all(rpy[upright, :2] == 0.0)
-    # Upright starts only turn about the table normal; arbitrary ones cover SO(3) uniformly, where
-    # sin(pitch) is uniform on [-1, 1] (the Haar measure in Z-Y-X angles).
+    # Upright starts only turn about the table normal; the uniform stress test covers SO(3)
+    # uniformly, where sin(pitch) is uniform on [-1, 1] (the Haar measure in Z-Y-X angles).
     R_nom = spec.T_world_obj_nominal[:3, :3]
     np.testing.assert_allclose((T[upright, :3, :3] @ R_nom.T)[:, 2], np.tile([0, 0, 1.0], (upright.sum(), 1)), atol=1e-12)
     s = np.sin(np.deg2rad(rpy[~upright, 1]))
     assert abs(s.mean()) < 0.1 and abs(np.mean(np.abs(s)) - 0.5) < 0.06
     z_low = np.min(np.einsum("pj,cj->pc", T[:, 2, :3], spec.bbox_corners_obj()), axis=1) + T[:, 2, 3]
     np.testing.assert_allclose(z_low, 0.0, atol=1e-12)
+    # rpy_deg is the rotation from nominal of the pose (pose_from_nominal's angles).
+    from jaxreorient.geometry import rpy_to_matrix
+
+    for i in range(5):
+        np.testing.assert_allclose(R_nom @ np.asarray(rpy_to_matrix(np.deg2rad(rpy[i]))), T[i, :3, :3], atol=1e-5)
+
+
+def test_rest_starts_lie_in_a_pose_of_s_at_spread_yaws():
+    from sim.mesh_objects import classify_up
+
+    spec = make_object("drill").spec
+    _, upright, T = start_poses("drill", 200, seed=5, starts="rest")
+    cls = np.array([classify_up(t[:3, :3], spec.standing_axes_obj, 1e-6) for t in T[~upright]])
+    assert np.all(cls >= 0) and len(set(cls)) == len(spec.standing_names)
+    z_low = np.min(np.einsum("pj,cj->pc", T[:, 2, :3], spec.bbox_corners_obj()), axis=1) + T[:, 2, 3]
+    np.testing.assert_allclose(z_low, 0.0, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", ["drill", "watering_can"])
+def test_drop_starts_are_where_the_world_itself_settles_them_and_are_cached(name, tmp_path, monkeypatch):
+    """The sampler's settled drops against the simulated world: released at the sampler's release
+    pose, the SimWorld (the whole scene: table, arm, the object's own geoms) settles the object
+    within 0.01 degrees and 1 mm of the cached settled pose. A second call reads the cache."""
+    from sim import starts
+    from experiments.sweep import arbitrary_starts
+    from sim.world import SimWorld
+
+    monkeypatch.setenv("JAXREORIENT_CACHE", str(tmp_path))
+    obj = make_object(name)
+    T_release, T_settled = starts.drop_starts(obj, 4, seed=2, cache_folder=tmp_path / "starts", cache_key=name)
+    with SimWorld(obj) as world:
+        for Tr, Ts in zip(T_release, T_settled):
+            world.reset(Tr)
+            world.settle(max_time=starts.DROP_MAX_TIME_S)
+            T = world.object_pose()
+            cos = (np.trace(T[:3, :3].T @ Ts[:3, :3]) - 1) / 2
+            assert np.degrees(np.arccos(np.clip(cos, -1, 1))) < 0.01
+            np.testing.assert_allclose(T[:3, 3], Ts[:3, 3], atol=1e-3)
+            lin, ang = world.object_speed()
+            assert lin < 2e-3 and ang < 2e-2  # at rest
+            assert np.abs(Tr - Ts).max() > 1e-3  # it fell: the settled pose is not the release pose
+    # The sweep's sampler is the same drops, read from the cache folder.
+    monkeypatch.setattr(starts, "_compute_drops", lambda *a: pytest.fail("the cached drops were dropped again"))
+    np.testing.assert_array_equal(arbitrary_starts(obj, 4, 2, "drops"), T_settled)
+
+
+def test_a_foreign_drop_cache_file_is_dropped_again(tmp_path, capsys):
+    from sim import starts
+
+    obj = make_object("juice_box")
+    T = starts.settled_drops(obj, 3, seed=1, cache_folder=tmp_path)[1]
+    (path,) = tmp_path.glob("juice_box-seed1-n3-*.npz")
+    path.write_bytes(b"not a zip")
+    np.testing.assert_array_equal(starts.settled_drops(obj, 3, seed=1, cache_folder=tmp_path)[1], T)
+    assert "unreadable" in capsys.readouterr().err
+    assert not list(tmp_path.glob(".*tmp*"))
+    # Drop i depends on (seed, i) only: the first 2 of 3 are the 2 of 2.
+    np.testing.assert_array_equal(starts.settled_drops(obj, 2, seed=1)[1], T[:2])
+    with pytest.raises(ValueError, match="start kind must be one of drops, rest, uniform, got 'x'"):
+        starts.start_poses(obj, 2, 0, "x")
