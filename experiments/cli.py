@@ -10,6 +10,7 @@ import argparse
 import importlib
 import os
 import re
+import shlex
 import sys
 import time
 from collections.abc import Sequence
@@ -136,6 +137,14 @@ def _cmd_table1(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cases(text: str) -> tuple[int, ...]:
+    """``--cases``: ``1``, ``2`` or ``1,2``."""
+    parts = [p.strip() for p in text.split(",")]
+    if not parts or any(p not in ("1", "2") for p in parts):
+        raise ValueError(f"--cases must be 1, 2 or 1,2, got {text!r}")
+    return tuple(int(p) for p in parts)
+
+
 def _cmd_table2(args: argparse.Namespace) -> int:
     from experiments.table2 import format_table2, run_table2
 
@@ -143,7 +152,9 @@ def _cmd_table2(args: argparse.Namespace) -> int:
     res = run_table2(objects=args.objects.split(","), trials=args.trials, size=args.size,
                      yaw_step_deg=args.yaw_step_deg, max_steps=args.max_steps, seed=args.seed, json_out=args.json,
                      evaluate=args.evaluate, physics_samples=args.physics_samples,
-                     physics_threshold=args.physics_threshold, slip_deg=args.slip_deg, rebuild=args.rebuild)
+                     physics_threshold=args.physics_threshold, slip_deg=args.slip_deg, rebuild=args.rebuild,
+                     cases=_cases(args.cases), case2_starts=args.case2_starts,
+                     command=getattr(args, "command_line", None))
     print(format_table2(res))
     if args.json:
         print(f"wrote {args.json}")
@@ -311,7 +322,12 @@ def build_parser() -> argparse.ArgumentParser:
     t2.add_argument("--size", type=int, default=640, help="camera image size in pixels (square)")
     t2.add_argument("--yaw-step-deg", type=float, default=10.0, help="database yaw step, degrees")
     t2.add_argument("--max-steps", type=int, default=6, help="re-grasps per episode before giving up")
-    t2.add_argument("--seed", type=int, default=0)
+    t2.add_argument("--seed", type=int, default=0, help="seed of the starts (Case 2's drops too) and the episodes")
+    t2.add_argument("--cases", default="1,2", help="the cases to run: 1, 2 or 1,2")
+    t2.add_argument("--case2-starts", choices=("drops", "rest"), default="drops",
+                    help="Case 2 starts from settled drops from random orientations, on every object (the paper's "
+                         "arbitrary positions), or rest: another resting pose of S at a random yaw (easier; no Case 2 "
+                         "where S holds one pose)")
     t2.add_argument("--json", default=None, help="write the results as JSON here")
     t2.add_argument("--slip-deg", type=float, default=2.0,
                     help="std of the hand's slip about the handle at the grasp, degrees (the execution model's; "
@@ -405,6 +421,8 @@ def main(argv: list[str] | None = None) -> int:
 
     parser = build_parser()
     args = parser.parse_args(argv)
+    # The command as typed, for the JSON records of the experiments (what reproduces them).
+    args.command_line = shlex.join(["jaxreorient", *(sys.argv[1:] if argv is None else argv)])
     try:
         _check_numbers(parser, args)
         enable_compilation_cache()
