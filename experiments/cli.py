@@ -126,7 +126,8 @@ def _cmd_table1(args: argparse.Namespace) -> int:
     check_output_file(args.json, "--json")
     res = run_table1(objects=args.objects.split(","), trials=args.trials, size=args.size, yaw_step_deg=args.yaw_step_deg,
                      noise_px=args.noise_px, seed=args.seed, json_out=args.json,
-                     methods=tuple(args.methods.split(",")))
+                     methods=tuple(args.methods.split(",")), yaw_offset=args.yaw_offset,
+                     command=getattr(args, "command_line", None))
     print(format_table1(res))
     if args.json:
         print(f"wrote {args.json}")
@@ -312,6 +313,9 @@ def build_parser() -> argparse.ArgumentParser:
     t1.add_argument("--size", type=int, default=1024, help="image size in pixels (square; the paper's 1024)")
     t1.add_argument("--yaw-step-deg", type=float, default=5.0, help="database yaw step, degrees (the paper's 5)")
     t1.add_argument("--noise-px", type=float, default=3.0, help="Gaussian pixel noise (8-bit levels)")
+    t1.add_argument("--yaw-offset", choices=("random", "none"), default="random",
+                    help="random: each trial's position turned by a random yaw within one database step, off the "
+                         "database's own yaws (default); none: the paper's positions as printed (P2 on a database yaw)")
     t1.add_argument("--seed", type=int, default=0)
     t1.add_argument("--json", default=None, help="write the results as JSON here")
     t1.set_defaults(func=_cmd_table1)

@@ -87,3 +87,83 @@ def test_table2_refuses_bad_cases_in_one_line(argv, message, capsys):
     assert main(["table2", "--objects", "drill", "--trials", "1", *argv]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err == [f"jaxreorient table2: error: {message}"]
+
+
+class _Db:
+    """What Table I reads of a database: the nominal pose's rotation in the camera, and a size."""
+
+    def __init__(self, world):
+        self.R_cam_nominal = (np.linalg.inv(world.T_world_cam) @ world.spec.T_world_obj_nominal)[:3, :3]
+
+    def __len__(self):
+        return 1
+
+
+class _Truth:
+    """An estimator that returns the world's true pose (or fails on every other call)."""
+
+    def __init__(self, world, fail_every_other: bool):
+        self.world, self.fail, self.calls = world, fail_every_other, 0
+
+    def estimate(self, img, K):
+        self.calls += 1
+        T_cam_obj = np.linalg.inv(self.world.T_world_cam) @ self.world.object_pose()
+        ok = not (self.fail and self.calls % 2 == 0)
+        return SimpleNamespace(ok=ok, R=T_cam_obj[:3, :3], timings_ms={"total": 1.0})
+
+
+@pytest.mark.parametrize("fail", [False, True])
+def test_table1_positions_lie_off_the_database_yaws_and_failures_count(monkeypatch, fail):
+    from experiments import table1
+
+    made = {}
+
+    def databases(world):
+        made["est"] = _Truth(world, fail)
+        return {"bbox": _Db(world)}
+
+    monkeypatch.setattr(table1, "PoseEstimator", lambda db: made["est"])
+    step = 10.0
+    res = table1.run_table1(objects=["drill"], trials=4, size=64, yaw_step_deg=step, noise_px=0.0, seed=3,
+                            progress=False, methods=("bbox",), databases=databases)
+    row = res["methods"]["bbox"]["objects"]["drill"]
+    offsets = np.array(list(row["yaw_offset_deg_per_trial"].values()))  # (5, trials)
+    assert np.all(np.abs(offsets) <= step / 2) and len(np.unique(offsets.round(6))) == offsets.size
+    # The test yaws fall between the database's: P2 (50 degrees) meets a database yaw no more.
+    grid_gap = np.abs((np.array([22.5, 50.0, 75.5, 30.0, 30.0])[:, None] + offsets + step / 2) % step - step / 2)
+    assert grid_gap.max() > 1.0
+    m = res["methods"]["bbox"]
+    if not fail:
+        # The truth against each trial's own expected pose: no error (the offset is in the expected).
+        assert m["found_rate"] == 1.0
+        assert m["mean_abs_err_deg_p1_p3"] < 1e-3 and m["mean_abs_err_deg_p4_p5"] < 1e-3
+        assert m["mean_abs_err_deg_p1_p3_failures_counted"] < 1e-3
+    else:
+        # Half the trials fail: the found rate says so and a failure counts 180 degrees per axis.
+        assert m["found_rate"] == 0.5
+        assert m["mean_abs_err_deg_p1_p3"] < 1e-3  # the found ones
+        assert m["mean_abs_err_deg_p1_p3_failures_counted"] == pytest.approx(90.0, abs=1e-3)
+        assert m["mean_abs_err_deg_p4_p5_failures_counted"] == pytest.approx(90.0, abs=1e-3)
+    text = table1.format_table1(res)
+    assert "found" in text and "mean,fail=180" in text and "random yaw offset" in text
+    found_line = next(line for line in text.splitlines() if line.startswith("found "))
+    assert found_line.split()[1:] == ["n/a", "50%" if fail else "100%", "n/a", "50%" if fail else "100%"]
+
+
+def test_table1_without_offsets_keeps_the_papers_positions(monkeypatch):
+    from experiments import table1
+
+    made = {}
+
+    def databases(world):
+        made["est"] = _Truth(world, False)
+        return {"bbox": _Db(world)}
+
+    monkeypatch.setattr(table1, "PoseEstimator", lambda db: made["est"])
+    res = table1.run_table1(objects=["drill"], trials=1, size=64, seed=3, progress=False, methods=("bbox",),
+                            databases=databases, yaw_offset="none")
+    row = res["methods"]["bbox"]["objects"]["drill"]
+    assert all(v == [0.0] for v in row["yaw_offset_deg_per_trial"].values())
+    np.testing.assert_allclose(row["estimated_rpy_deg"]["P2"], [0.0, 0.0, 50.0], atol=1e-2)
+    with pytest.raises(ValueError, match="yaw_offset must be one of random, none, got 'x'"):
+        table1.run_table1(objects=["drill"], trials=1, yaw_offset="x")
