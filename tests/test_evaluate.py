@@ -292,6 +292,7 @@ def test_pose_errors_change_the_outcome_deterministically(arm, spec, poses, resu
 
 
 def test_stability_scores_the_first_placement(arm, spec, poses):
+    from jaxreorient.stability import StabilityConfig
     from sim.stability_model import STABILITY_BODY, stability_mjcf
 
     check = StabilityCheck(model_xml=stability_mjcf("drill"), body=STABILITY_BODY)
@@ -299,7 +300,25 @@ def test_stability_scores_the_first_placement(arm, spec, poses):
                          max_steps=1, q_start=PANDA_HOME, stability=check)
     scored = res.stable_fraction >= 0
     np.testing.assert_array_equal(scored, res.found)
-    assert np.all(res.stable_fraction[scored] <= 1.0)
+    assert scored.sum() >= 3
+    # A share of K release samples: a whole number of them.
+    k = StabilityConfig().samples
+    np.testing.assert_allclose(res.stable_fraction[scored] * k, np.round(res.stable_fraction[scored] * k), atol=1e-9)
+    # Against the simulated world (the whole scene's MuJoCo, not the stability module): each first
+    # placement (max_steps=1: the final pose) released there without noise and settled. Where the
+    # world keeps it standing in the pose of S it was placed in, most release samples stand too;
+    # where the world lets it fall, most fall.
+    from sim.mesh_objects import classify_up
+    from sim.world import SimWorld
+
+    with SimWorld("drill") as world:
+        for i in np.flatnonzero(scored):
+            T = res.T_world_obj_final[i]
+            expected = int(np.argmax(spec.standing_axes_obj @ T[2, :3]))
+            world.reset(T)
+            world.settle()
+            stands = classify_up(world.object_pose()[:3, :3], spec.standing_axes_obj, spec.standing_tol_rad) == expected
+            assert (res.stable_fraction[i] >= 0.5) == stands, (i, res.stable_fraction[i], stands)
     # The yaw-only re-grasp puts the drill down upright on its base: it stays standing.
     assert res.stable_fraction[0] >= 0.75
 

@@ -228,16 +228,19 @@ def test_jax_matcher_finds_the_opencv_matches(databases):
     """Brute-force Hamming in JAX and OpenCV's matcher give the same correspondences (ties aside)."""
     img, _, _ = _resting_view("watering_can", 0, 2.2, np.random.default_rng(3))
     db = databases["watering_can"]
-    sets = []
+    sets = {}
     for matcher in ("jax", "opencv"):
-        for match in (MatchConfig(), MatchConfig(method="bruteforce")):
+        for method, match in (("default", MatchConfig()), ("bruteforce", MatchConfig(method="bruteforce"))):
             est = PoseEstimator(db, EstimatorConfig(matcher=matcher, match=match, roi="none"))
             _, desc, _, _ = est._detect(img)
             q, d = est._match(desc)
-            sets.append({(int(a), int(b)) for a, b in zip(q, d)})
-    jax_set = sets[0]
-    for other in sets[2:]:  # OpenCV with FLANN LSH or brute-force votes
-        assert len(jax_set & other) >= 0.95 * max(len(jax_set), len(other))
+            sets[matcher, method] = {(int(a), int(b)) for a, b in zip(q, d)}
+    # Like for like: each match set of the JAX matcher against OpenCV's with the same MatchConfig
+    # (the default's votes, and brute force), both non-trivial.
+    for method in ("default", "bruteforce"):
+        ours, theirs = sets["jax", method], sets["opencv", method]
+        assert len(ours) >= 20 and len(theirs) >= 20, (method, len(ours), len(theirs))
+        assert len(ours & theirs) >= 0.95 * max(len(ours), len(theirs)), method
     with pytest.raises(ValueError, match="matcher"):
         EstimatorConfig(matcher="faiss")
     with pytest.raises(ValueError, match="roi must be"):

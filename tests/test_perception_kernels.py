@@ -630,7 +630,7 @@ def test_pose_estimate_and_config_are_pytrees_and_config_validates():
     est = PoseEstimate(*[np.zeros(1)] * 8)
     leaves, treedef = jax.tree_util.tree_flatten(est)
     assert isinstance(jax.tree_util.tree_unflatten(treedef, leaves), PoseEstimate) and len(leaves) == 8
-    with pytest.raises(Exception):
+    with pytest.raises(dataclasses.FrozenInstanceError, match="cannot assign to field 'ok'"):
         est.ok = False  # frozen
     # Thresholds are leaves (traced: sweeping them reuses the compiled program), sizes are static.
     cfg = RansacConfig(inlier_px=3.0)

@@ -71,12 +71,32 @@ def test_silhouette_inside_projected_bbox_and_known_points_land_on_object(world)
         dist = np.array([cv2.pointPolygonTest(hull, (float(x), float(y)), True) for x, y in zip(xs[::7], ys[::7])])
         # Every silhouette pixel lies inside (or within a pixel of) the projected box.
         assert dist.min() > -1.0, f"{spec.name}: silhouette pixel {-dist.min():.2f} px outside the projected bbox"
-        # Centres of the geoms' faces facing the camera are object pixels.
+        # Known object points are object pixels: (a) the centres of the box geoms' faces that face
+        # the camera unoccluded; (b) for every geom of the object, where the ray from the camera
+        # through its centre first meets the scene, when that is the object (MuJoCo's ray caster).
+        # A pose always checks at least one such point (the object is in view), so this asserts.
         cam_pos = frame.T_world_cam[:3, 3]
+        checked = 0
+
+        def on_silhouette(p, what):
+            nonlocal checked
+            u, v = np.round(_project(frame.K, T_cam_world, p[None])[0]).astype(int)
+            if not (0 <= u < SMALL.width and 0 <= v < SMALL.height):
+                return  # out of the picture (a tall object's top)
+            win = mask[max(v - 1, 0):v + 2, max(u - 1, 0):u + 2]
+            assert win.any(), f"{spec.name}: {what} projects off the silhouette"
+            checked += 1
+
+        geomid = np.zeros(1, np.int32)
         for gid in world.object_geom_ids:
+            c = world.data.geom_xpos[gid]
+            ray = (c - cam_pos) / np.linalg.norm(c - cam_pos)
+            dist_hit = mujoco.mj_ray(world.model, world.data, cam_pos, ray, None, 1, -1, geomid)
+            if dist_hit > 0 and geomid[0] in world.object_geom_ids:
+                on_silhouette(cam_pos + dist_hit * ray, f"the ray hit on geom {geomid[0]}")
             if world.model.geom_type[gid] != mujoco.mjtGeom.mjGEOM_BOX:
                 continue
-            c, Rg, half = world.data.geom_xpos[gid], world.data.geom_xmat[gid].reshape(3, 3), world.model.geom_size[gid]
+            Rg, half = world.data.geom_xmat[gid].reshape(3, 3), world.model.geom_size[gid]
             for axis in range(3):
                 for sign in (-1, 1):
                     n = sign * Rg[:, axis]
@@ -84,14 +104,12 @@ def test_silhouette_inside_projected_bbox_and_known_points_land_on_object(world)
                     view = cam_pos - p
                     if n @ view / np.linalg.norm(view) < 0.5:
                         continue  # face seen too obliquely or from behind
-                    geomid = np.zeros(1, np.int32)
-                    dist_hit = mujoco.mj_ray(world.model, world.data, cam_pos, -view / np.linalg.norm(view), None, 1, -1, geomid)
+                    dist_hit = mujoco.mj_ray(world.model, world.data, cam_pos, -view / np.linalg.norm(view), None, 1, -1,
+                                             geomid)
                     if dist_hit < np.linalg.norm(view) - 1e-4:
                         continue  # occluded by another part
-                    u, v = np.round(_project(frame.K, T_cam_world, p[None])[0]).astype(int)
-                    if 0 <= u < SMALL.width and 0 <= v < SMALL.height:
-                        win = mask[max(v - 1, 0):v + 2, max(u - 1, 0):u + 2]
-                        assert win.any(), f"{spec.name}: face centre of geom {gid} projects off the silhouette"
+                    on_silhouette(p, f"face centre of geom {gid}")
+        assert checked >= 1, f"{spec.name}: no known object point was checked in this pose"
 
 
 def test_depth_matches_ray_casting(world):
