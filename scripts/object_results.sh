@@ -13,7 +13,7 @@ T1_SIZE=${T1_SIZE:-1024}
 T1_YAW=${T1_YAW:-5}       # the paper's yaw step
 T2_TRIALS=${T2_TRIALS:-20}    # per object and case
 mkdir -p docs/results
-python -c "import sys, json; sys.path.insert(0, 'scripts'); from machine_info import machine_info; print(json.dumps(machine_info()))" > docs/results/objects_machine.json
+python -c "import json; from experiments.machine import machine_info; print(json.dumps(machine_info()))" > docs/results/objects_machine.json
 for n in butter orange_juice popcorn; do
     /usr/bin/time -f "object add hope_$n: %e s wall" jaxreorient object add "$ASSETS/$n/$n.xml" --name "hope_$n" --force
 done 2>&1 | tee docs/results/objects_add.txt
@@ -21,6 +21,8 @@ python scripts/object_drops.py --objects $OBJECTS --drops 200 --json docs/result
 jaxreorient table1 --objects $OBJECTS --methods mesh,bbox,depth --trials $T1_TRIALS --size $T1_SIZE \
     --yaw-step-deg $T1_YAW --json docs/results/objects_table1_${T1_SIZE}px_${T1_YAW}deg.json \
     | tee docs/results/objects_table1_${T1_SIZE}px_${T1_YAW}deg.txt
-jaxreorient table2 --objects $OBJECTS --trials $T2_TRIALS --json docs/results/objects_table2_640px_10deg_${T2_TRIALS}trials.json \
-    | tee docs/results/objects_table2_640px_10deg_${T2_TRIALS}trials.txt
+# Case 2 from another resting pose of S (issue 15's protocol); issue 20's drops are table2's default.
+jaxreorient table2 --objects $OBJECTS --trials $T2_TRIALS --case2-starts rest \
+    --json docs/results/objects_table2_640px_10deg_${T2_TRIALS}trials_rest_starts.json \
+    | tee docs/results/objects_table2_640px_10deg_${T2_TRIALS}trials_rest_starts.txt
 python scripts/object_case2_by_pose.py --objects $OBJECTS --trials 3 --json docs/results/objects_case2_by_start_pose.json
