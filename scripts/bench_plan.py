@@ -4,7 +4,10 @@
                                  [--search-poses 0] [--json OUT]
 
 (a) Latency of one pose (all axes x halving levels at once, after compile) vs the sequential
-    reference loop (one jitted candidate at a time, as Algorithm 1 is written), median of repeats.
+    reference loop (one jitted candidate at a time, as Algorithm 1 is written): both compiled by one
+    warm-up call, then per pose the best of ``--repeats`` calls each, the median over the poses. The
+    ratio includes the planner's pruning: the reference solves the IK of every candidate it tries,
+    the vectorised planner only of those that pass the cheap analytic checks first.
 (b) Throughput of ``plan_reorientation_batch`` on a batch of random poses (poses per second).
 (c) With ``--search-poses K``: latency of the continuous grasp search (``search_grasp``, default
     ``GraspSearchConfig``) after compile, on K poses resting on a random face of S at a random yaw
@@ -75,9 +78,12 @@ def main() -> None:
             t0 = time.perf_counter()
             res = plan_reorientation(arm, spec, T, key, cfg, q_start=PANDA_HOME)
             tv.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        ref = plan_reorientation_reference(arm, spec, T, key, cfg, q_start=PANDA_HOME)
-        lat_ref.append(time.perf_counter() - t0)
+        tr = []
+        for _ in range(args.repeats):  # the same repeats as ours (best of them)
+            t0 = time.perf_counter()
+            ref = plan_reorientation_reference(arm, spec, T, key, cfg, q_start=PANDA_HOME)
+            tr.append(time.perf_counter() - t0)
+        lat_ref.append(min(tr))
         lat_vec.append(min(tv))
         agree += int((res.plan is None and ref is None) or
                      (res.plan is not None and ref is not None and (res.plan.axis, res.plan.angle) == ref))
@@ -91,7 +97,9 @@ def main() -> None:
         out = plan_reorientation_batch(arm, spec, Tb, key, cfg, q_start=PANDA_HOME)
         tb.append(time.perf_counter() - t0)
     res = {
-        **machine_info(), "one_core": bool(args.one_core), "object": args.object,
+        "command": "python scripts/bench_plan.py " + " ".join(sys.argv[1:]),
+        **machine_info(), "one_core": bool(args.one_core), "object": args.object, "repeats": args.repeats,
+        "timing": "both sides: one warm-up call, then per pose the best of the repeats; median over the poses",
         "latency_ms_median_vectorised": 1e3 * float(np.median(lat_vec)),
         "latency_ms_median_sequential_reference": 1e3 * float(np.median(lat_ref)),
         "speedup_vs_sequential": float(np.median(lat_ref) / np.median(lat_vec)),
