@@ -1,14 +1,23 @@
 """Batch evaluation throughput: ``evaluate_poses`` beside the per-pose sequential loop, in one process.
 
-    python scripts/bench_evaluate.py [--object drill] [--poses 24] [--chunk 8] [--max-steps 3]
-                                     [--sequential N] [--repeats 1] [--x64] [--json OUT]
+    python scripts/bench_evaluate.py [--object drill] [--poses 24] [--chunk 256] [--max-steps 3]
+                                     [--sequential N] [--repeats 1] [--stages] [--x64] [--json OUT]
 
 (a) Poses per second through :func:`jaxreorient.evaluation.evaluate_poses`: every start pose
     (half upright, half arbitrary of kind ``--starts``, as ``jaxreorient sweep`` draws them) iterated with Algorithm 1
     to the nominal pose (or no plan, or ``--max-steps``), in chunks sharded over all local
-    devices. Timed after a warm-up run that compiles; best of ``--repeats``.
+    devices. Timed after a warm-up run that compiles; median of ``--repeats``.
 (b) The peer: the same loop one pose at a time with ``plan_reorientation`` (what a user without
-    the batch evaluator writes; the tests' reference), on the first ``--sequential`` poses (all).
+    the batch evaluator writes; the tests' reference), on the first ``--sequential`` poses (all),
+    each repeat right after the batch's (interleaved, so both see the same machine load). Its
+    per-pose results (steps, outcome, first plan, G_f's failure table, final pose) are compared
+    with the batch's: ``identical_to_sequential``.
+(c) ``--stages``: where the batch's time goes (``jaxreorient.evaluation.evaluate.profile_stages``):
+    the planner's inputs, the analytic pass (halving ladder, object waypoints, lift and standing
+    checks of every candidate), the IK rounds of the compacted lazy search (calls, lanes), the
+    host's bookkeeping (the rest), and compilation (JAX's compile events of the first run). The IK
+    rounds are split further by timing, on the lanes of one round, the first waypoint's IK alone,
+    the whole path's IK (first + warm-started ones) and the whole candidate (path + checks).
 
 Runs unchanged on a GPU (or several: ``--chunk`` must be a multiple of the device count; use
 chunks of 1024 or more there).
@@ -23,11 +32,70 @@ import sys
 import time
 
 
+def _split_candidate(arm, spec, config, T, key) -> dict:
+    """Median times of one candidate (the first admissible one of the first poses, one lane per
+    call as the CPU runs them, or all lanes at once elsewhere): its first waypoint's IK alone, its
+    path's IK (first + warm-started), the whole Generate + Evaluate (path + checks)."""
+    import dataclasses
+
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from jaxreorient.planning.inputs import prepare_inputs
+    from jaxreorient.planning.kernel import ObjectGeometry, candidate, candidate_key, ee_waypoints, \
+        object_waypoints, solve_path
+    from sim.arm import PANDA_HOME
+
+    inputs = prepare_inputs(arm, spec, T, None, None, PANDA_HOME, config)
+    static = config.static()
+    _, _, k, path_seeds, ik, _, _ = static
+    geom = ObjectGeometry.from_spec(spec, inputs.T_world_obj.dtype)
+    p, q0, T_wb = inputs.p, inputs.q_start, inputs.T_world_base
+    lanes = min(8, len(T))
+    axis = jnp.asarray(np.abs(inputs.A[:lanes]).argmax(axis=1), jnp.int32)
+    angle = jnp.asarray(inputs.A[np.arange(lanes), np.asarray(axis)], q0.dtype)
+    keys = jax.vmap(lambda i: candidate_key(jax.random.fold_in(key, i), 0, 0))(jnp.arange(lanes))
+
+    def targets(T0, ax, th):
+        T_objs, _, _ = object_waypoints(T0, geom, ax, th, p, k)
+        return jnp.linalg.inv(T_wb) @ ee_waypoints(T_objs, geom, p["approach_m"])
+
+    def first(T0, ax, th, kk):
+        return arm.ik(targets(T0, ax, th)[0], jax.random.split(kk, 1)[0], ik, q_init=q0).q
+
+    def path(T0, ax, th, kk):
+        return solve_path(arm, targets(T0, ax, th), kk, q0, ik, path_seeds)[0]
+
+    def whole(T0, ax, th, kk):
+        return candidate(arm, geom, T_wb, T0, ax, th, kk, q0, p, static)[0]
+
+    one_lane = jax.devices()[0].platform == "cpu"
+    out = {"lanes": lanes, "one_lane_per_call": one_lane}
+    for name, fn in (("first_waypoint_ik", first), ("path_ik", path), ("candidate", whole)):
+        f = jax.jit(jax.vmap(fn))
+        T0 = inputs.T_world_obj[:lanes]
+        calls = [(T0[i:i + 1], axis[i:i + 1], angle[i:i + 1], keys[i:i + 1]) for i in range(lanes)] if one_lane \
+            else [(T0, axis, angle, keys)]
+        jax.block_until_ready([f(*c) for c in calls])
+        ts = []
+        for _ in range(5):
+            t0 = time.perf_counter()
+            jax.block_until_ready([f(*c) for c in calls])
+            ts.append(time.perf_counter() - t0)
+        out[name + "_s"] = float(np.median(ts))
+    whole_s = max(out["candidate_s"], 1e-12)
+    out["first_waypoint_ik_fraction"] = min(1.0, out["first_waypoint_ik_s"] / whole_s)
+    out["warm_started_path_ik_fraction"] = max(0.0, out["path_ik_s"] - out["first_waypoint_ik_s"]) / whole_s
+    out["checks_fraction"] = max(0.0, 1.0 - out["first_waypoint_ik_fraction"] - out["warm_started_path_ik_fraction"])
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--object", default="drill")
     ap.add_argument("--poses", type=int, default=24, help="start poses for the batch evaluation")
-    ap.add_argument("--chunk", type=int, default=8, help="poses per compiled call (a multiple of the device count)")
+    ap.add_argument("--chunk", type=int, default=256, help="poses per chunk (a multiple of the device count)")
     ap.add_argument("--max-steps", type=int, default=3, help="re-grasps per pose before giving up")
     ap.add_argument("--sequential", type=int, default=None, help="poses for the per-pose loop (default: all; 0: skip it)")
     ap.add_argument("--repeats", type=int, default=1)
@@ -38,6 +106,7 @@ def main() -> int:
     ap.add_argument("--stability", choices=["none", "mjx", "mujoco", "auto"], default="none",
                     help="score each first plan's placement by physics (auto: the platform's default backend)")
     ap.add_argument("--stability-samples", type=int, default=4, help="K release samples per placement")
+    ap.add_argument("--stages", action="store_true", help="time the batch per stage (see above)")
     ap.add_argument("--json", default=None, help="write the numbers as JSON here")
     args = ap.parse_args()
     args.sequential = args.poses if args.sequential is None else args.sequential
@@ -53,7 +122,9 @@ def main() -> int:
 
     from experiments.sweep import start_poses
     from jaxreorient import enable_compilation_cache
-    from jaxreorient.evaluation import evaluate_poses, pose_key
+    from experiments.machine import machine_info
+    from jaxreorient.evaluation import Outcome, evaluate_poses, pose_key
+    from jaxreorient.evaluation.evaluate import profile_stages
     from jaxreorient.geometry import geodesic_angle
     from jaxreorient.planning import PlannerConfig, plan_reorientation
     from sim.arm import PANDA_HOME, default_arm
@@ -77,53 +148,98 @@ def main() -> int:
         return evaluate_poses(arm, spec, T, config, key, chunk_size=args.chunk, max_steps=args.max_steps,
                               q_start=PANDA_HOME, stability=check)
 
+    R_nom = spec.T_world_obj_nominal[:3, :3]
+
+    def sequential(i: int) -> dict:
+        """The loop the batch vectorises, one pose and one plan_reorientation call at a time."""
+        Ti, steps, outcome, first = T[i], 0, Outcome.STEP_LIMIT, None
+        for step in range(args.max_steps + 1):
+            if float(geodesic_angle(Ti[:3, :3], R_nom)) < config.search.eps_rad:
+                outcome = Outcome.REACHED
+                break
+            if step == args.max_steps:
+                break
+            r = plan_reorientation(arm, spec, Ti, pose_key(key, i, step), config, q_start=PANDA_HOME)
+            first = r if step == 0 else first
+            if r.plan is None:
+                outcome = Outcome.NO_PLAN
+                break
+            Ti, steps = r.plan.T_world_obj_final, steps + 1
+        plan = None if first is None else first.plan
+        return {"steps": steps, "outcome": int(outcome), "found": plan is not None,
+                "axis": -1 if plan is None else plan.axis, "level": -1 if plan is None else plan.level,
+                "grasp_index": -1 if plan is None else plan.grasp_index,
+                "failure_table": None if first is None else np.asarray(first.table.failure), "T_final": Ti}
+
+    def agrees(res, i: int, s: dict) -> bool:
+        same = (res.steps[i] == s["steps"] and res.outcome[i] == s["outcome"] and res.found[i] == s["found"]
+                and (res.axis[i], res.level[i], res.grasp_index[i]) == (s["axis"], s["level"], s["grasp_index"])
+                and np.allclose(res.T_world_obj_final[i], s["T_final"], atol=1e-6))
+        if s["failure_table"] is not None:
+            same &= bool(np.array_equal(res.failure_table[i], s["failure_table"]))
+        return bool(same)
+
+    compile_s = {"s": 0.0}
+
+    def on_event(name, secs, **_):
+        if name.startswith("/jax/core/compile/"):
+            compile_s["s"] += secs
+
+    jax.monitoring.register_event_duration_secs_listener(on_event)
     t0 = time.perf_counter()
     res = batch()  # compiles
     first_s = time.perf_counter() - t0
-    times = []
+    first_compile_s = compile_s["s"]
+    n = min(args.sequential, args.poses)
+    if n:
+        sequential(0)  # compiles
+    times, seq_times, stage_runs = [], [], []
     for _ in range(args.repeats):
-        t0 = time.perf_counter()
-        res = batch()
-        times.append(time.perf_counter() - t0)
-    batch_s = min(times)
+        with profile_stages() as st:
+            t0 = time.perf_counter()
+            res = batch()
+            times.append(time.perf_counter() - t0)
+        stage_runs.append((st, times[-1]))
+        if n:
+            t0 = time.perf_counter()
+            seq = [sequential(i) for i in range(n)]
+            seq_times.append(time.perf_counter() - t0)
+    batch_s = float(np.median(times))
 
     out = {
         "device": str(jax.devices()[0].device_kind), "platform": jax.devices()[0].platform,
         "devices": jax.local_device_count(), "dtype": "float64" if args.x64 else "float32", "object": args.object,
         "starts": args.starts, "poses": args.poses, "chunk": args.chunk, "max_steps": args.max_steps,
-        "first_run_s_with_compile": first_s, "batch_s": batch_s, "poses_per_s": args.poses / batch_s,
+        "repeats": args.repeats, "first_run_s_with_compile": first_s, "compile_s_first_run": first_compile_s,
+        "batch_s": batch_s, "batch_s_all": times, "poses_per_s": args.poses / batch_s,
         "success_rate": float(res.success.mean()), "mean_steps": float(res.steps.mean()),
         "stability": args.stability, "stability_samples": args.stability_samples if check else None,
         "mean_stable_fraction": float(res.stable_fraction[res.stable_fraction >= 0].mean()) if check else None,
         "load_average_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
+        "machine": machine_info(),
     }
-
-    if args.sequential:
-        R_nom = spec.T_world_obj_nominal[:3, :3]
-
-        def sequential(i: int) -> int:
-            Ti, steps = T[i], 0
-            for step in range(args.max_steps + 1):
-                if float(geodesic_angle(Ti[:3, :3], R_nom)) < config.search.eps_rad or step == args.max_steps:
-                    break
-                r = plan_reorientation(arm, spec, Ti, pose_key(key, i, step), config, q_start=PANDA_HOME)
-                if r.plan is None:
-                    break
-                Ti, steps = r.plan.T_world_obj_final, steps + 1
-            return steps
-
-        n = min(args.sequential, args.poses)
-        sequential(0)  # compiles
-        t0 = time.perf_counter()
-        seq_steps = [sequential(i) for i in range(n)]
-        seq_s = time.perf_counter() - t0
-        out.update({"sequential_poses": n, "sequential_s": seq_s, "sequential_poses_per_s": n / seq_s,
-                    "speedup_vs_sequential": (args.poses / batch_s) / (n / seq_s),
-                    "sequential_steps_agree": bool(np.array_equal(seq_steps, res.steps[:n]))})
+    if n:
+        seq_s = float(np.median(seq_times))
+        out.update({"sequential_poses": n, "sequential_s": seq_s, "sequential_s_all": seq_times,
+                    "sequential_poses_per_s": n / seq_s, "speedup_vs_sequential": (args.poses / batch_s) / (n / seq_s),
+                    "identical_to_sequential": all(agrees(res, i, s) for i, s in enumerate(seq)),
+                    "sequential_steps_agree": bool(np.array_equal([s["steps"] for s in seq], res.steps[:n]))})
+    if args.stages:
+        st, total = stage_runs[int(np.argsort(times)[len(times) // 2])]  # the median run's stages
+        stages = {name: {"s": st.seconds[name], "calls": st.calls[name], "lanes": st.lanes[name]} for name in st.seconds}
+        stages["host_bookkeeping"] = {"s": total - sum(st.seconds.values())}
+        stages["compile_first_run"] = {"s": first_compile_s}
+        out["stages"] = stages
+        out["ik_round_split"] = _split_candidate(arm, spec, config, T, key)
+        if "ik_rounds" in stages:
+            split = out["ik_round_split"]
+            for part in ("first_waypoint_ik", "warm_started_path_ik", "checks"):
+                stages[f"ik_rounds.{part}"] = {"s": stages["ik_rounds"]["s"] * split[part + "_fraction"]}
     print(json.dumps(out, indent=1))
     if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(out, fh, indent=1)
+        from experiments.files import write_json
+
+        write_json(args.json, out)
     return 0
 
 

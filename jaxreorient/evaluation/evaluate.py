@@ -32,10 +32,13 @@ devices, only on the key.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import enum
+import functools
 import math
 import os
+import time
 from collections.abc import Iterable, Iterator, Sequence
 from typing import Any
 
@@ -44,12 +47,14 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from jaxreorient.algorithm1 import SearchConfig, num_levels
+from jaxreorient.algorithm1 import SearchConfig, halving_ladder, num_levels
 from jaxreorient.geometry import check_rigid, project_orthonormal_np
 from jaxreorient.kinematics import Arm
 from jaxreorient.planning import PlanFailure, PlannerConfig, failure_names
 from jaxreorient.planning.cascade import run_cascade
 from jaxreorient.planning.inputs import prepare_inputs
+from jaxreorient.planning.kernel import ObjectGeometry, candidate, candidate_key, in_standing_set, object_waypoints, \
+    phase_names
 from jaxreorient.evaluation.error_model import ErrorModel
 from jaxreorient.spec import ObjectSpec
 
@@ -68,17 +73,16 @@ __all__ = [
     "initialize_distributed",
 ]
 
-ACCELERATOR_CHUNK_PER_DEVICE = 64
-"""Default poses per accelerator (GPU/TPU) and chunk: the lanes of one call run in parallel there."""
+CHUNK_PER_DEVICE = 256
+"""Default poses per device and chunk. Poses that are done leave a chunk between the search's
+rounds (the compacted search), so a large chunk costs no waiting for its slowest pose; it
+amortises the host's bookkeeping per round over more poses."""
 
 
 def default_chunk_size(devices: Sequence[jax.Device] | None = None) -> int:
-    """Poses per compiled call when none is given: 64 per accelerator; on CPUs one per device,
-    because the planner's ``while_loop``s run, under ``vmap``, until the chunk's slowest pose is
-    done, and a CPU runs the lanes one after the other (measured in ``docs/benchmarks.md``)."""
+    """Poses per chunk when none is given: :data:`CHUNK_PER_DEVICE` per device."""
     devices = list(jax.local_devices() if devices is None else devices)
-    per_device = 1 if devices[0].platform == "cpu" else ACCELERATOR_CHUNK_PER_DEVICE
-    return per_device * len(devices)
+    return CHUNK_PER_DEVICE * len(devices)
 
 # Streams of ``key``: each kind of randomness draws from its own branch (observation noise: 1,
 # error_model.NOISE_STREAM).
@@ -336,6 +340,169 @@ def _first_failures(table: np.ndarray, found: np.ndarray, level: np.ndarray, axi
     return np.bitwise_or.reduce(np.where(tried, flat, 0), axis=1).astype(np.int32)
 
 
+# ------------------------------------------------------------------------------------------------
+# The compacted search: Algorithm 1's lazy search driven from the host, round by round
+# ------------------------------------------------------------------------------------------------
+#
+# Under ``vmap`` the kernel's lazy search (``kernel._lazy_search``, a ``while_loop`` per pose) runs
+# every pose of a call until the slowest one is done. Here the same search runs one round (the
+# next ``ik_chunk`` admissible candidates of every pose still searching) per call, over the
+# (pose, candidate) pairs of that round only, packed densely into a bucket of a power-of-two size
+# (so each bucket compiles once): a pose with a plan, or without candidates left, costs nothing
+# from the next round on. Each candidate is the kernel's own Generate + Evaluate
+# (``kernel.candidate`` with ``kernel.candidate_key``), so the failure table, the chosen candidate
+# and its waypoints are those of ``plan_many`` (tested against the per-pose loop).
+
+_MIN_BUCKET = 1
+
+
+def _bucket(n: int, multiple: int) -> int:
+    """The padded batch size for ``n`` lanes: the next power of two (times ``multiple``, the device count)."""
+    per = -(-int(n) // multiple)
+    return multiple * (1 << max(0, (max(per, _MIN_BUCKET) - 1).bit_length()))
+
+
+@functools.partial(jax.jit, static_argnames=("static",))
+def _analytic_many(geom, T_world_obj0, A, p, static):
+    """Per pose (B, ...): the halving ladder's angles (B, L, 3) and validity (B, L, 3), every
+    candidate's object waypoints (B, 3L, W, 4, 4) and analytic flags (B, 3L) (lift range, standing
+    in S), as the kernel's lazy search computes them before any IK."""
+    _, L, k = static[:3]
+    axes = jnp.tile(jnp.arange(3), L)
+
+    def one(T0, a):
+        angles, valid = halving_ladder(a, p["eps"], p["halving"], L)
+        T_objs, _, lift_ok = jax.vmap(lambda ax, th: object_waypoints(T0, geom, ax, th, p, k))(axes, angles.reshape(-1))
+        stands = jax.vmap(lambda T: in_standing_set(T[-1, :3, :3], geom))(T_objs)
+        analytic = (jnp.where(lift_ok, 0, int(PlanFailure.LIFT_OUT_OF_RANGE))
+                    | jnp.where(stands, 0, int(PlanFailure.NOT_STANDING))).astype(jnp.int32)
+        return angles, valid, T_objs, analytic
+
+    return jax.vmap(one)(T_world_obj0, A)
+
+
+@functools.partial(jax.jit, static_argnames=("static",))
+def _candidates_many(arm, geom, T_world_base, T_world_obj0, level, axis, angle, key, q_start, p, static):
+    """Generate + Evaluate of B independent (pose, candidate) pairs -> failure flags (B,) int32."""
+
+    def one(T0, lv, ax, th, k):
+        return candidate(arm, geom, T_world_base, T0, ax, th, candidate_key(k, lv, ax), q_start, p, static)[0]
+
+    return jax.vmap(one)(T_world_obj0, level, axis, angle, key)
+
+
+class _StageTimes:
+    """Wall time per stage of the compacted search (``profile_stages``); each stage ends with the
+    results on the host, so its time includes the device work and the round trip."""
+
+    def __init__(self):
+        self.seconds: dict[str, float] = {}
+        self.calls: dict[str, int] = {}
+        self.lanes: dict[str, int] = {}
+
+    @contextlib.contextmanager
+    def stage(self, name: str, lanes: int = 0):
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - t0
+            self.calls[name] = self.calls.get(name, 0) + 1
+            self.lanes[name] = self.lanes.get(name, 0) + int(lanes)
+
+
+_PROFILE: list[_StageTimes] = []
+
+
+@contextlib.contextmanager
+def profile_stages() -> Iterator[_StageTimes]:
+    """Collect per-stage wall times of :func:`evaluate_poses` inside the block (``scripts/bench_evaluate.py
+    --stages``): ``.seconds``, ``.calls`` and ``.lanes`` (padded lanes computed) per stage name."""
+    t = _StageTimes()
+    _PROFILE.append(t)
+    try:
+        yield t
+    finally:
+        _PROFILE.remove(t)
+
+
+@contextlib.contextmanager
+def _stage(name: str, lanes: int = 0):
+    if not _PROFILE:
+        yield
+        return
+    with _PROFILE[-1].stage(name, lanes):
+        yield
+
+
+def _compact_search(arm, geom, inputs, keys, rows: np.ndarray, put, n_dev: int,
+                    lanes_per_call: int | None) -> dict[str, np.ndarray]:
+    """Algorithm 1 with one grasp for the poses ``rows`` of ``inputs`` (stop at the first feasible
+    candidate), round by round over dense buckets (``lanes_per_call`` None: one call per round
+    padded to a power of two; an int: calls of that many lanes, dispatched together). Returns, for those poses, what ``plan_many`` and
+    ``chosen_candidates`` give: found, level, axis, angle, T_final (chosen ``place`` pose),
+    failure (R, L, 3)."""
+    config, T0, A, T_wb, q0, p = inputs
+    static = config.static()
+    axis_order, L, k, chunk = static[0], static[1], static[2], static[5]
+    place = phase_names(k).index("place")
+    R, N = len(rows), 3 * L
+    B = _bucket(R, n_dev)
+    pad_rows = np.concatenate([rows, np.full(B - R, rows[-1])])
+    with _stage("analytic", B):
+        angles, valid, T_objs, analytic = jax.device_get(
+            _analytic_many(geom, put(T0[pad_rows]), put(jnp.asarray(A[pad_rows], T0.dtype)), p, static=static))
+    angles, valid, T_objs, analytic = angles[:R], valid[:R].reshape(R, N), T_objs[:R], analytic[:R]
+    trial = np.asarray([lv * 3 + a for lv in range(L) for a in axis_order], np.int64)
+    admissible = (valid & (analytic == 0))[:, trial]  # (R, N) in trial order
+    n_adm = admissible.sum(axis=1)
+    # adm[r, j]: flat index of pose r's j-th admissible candidate in trial order (-1 past the last)
+    order = np.argsort(~admissible, axis=1, kind="stable")
+    adm = np.where(np.arange(N)[None] < n_adm[:, None], trial[order], -1)
+    failure = np.where(analytic == 0, int(PlanFailure.NOT_EVALUATED), analytic).astype(np.int32)
+    keys_rows = keys[jnp.asarray(rows)]
+    T0_host = np.asarray(T0)
+    searching = n_adm > 0
+    c = 0
+    while searching.any():
+        sel = np.flatnonzero(searching)
+        slots = c * chunk + np.arange(chunk)
+        live = slots[None, :] < n_adm[sel, None]  # (S, chunk)
+        pose_of = np.repeat(sel, chunk)[live.reshape(-1)]
+        cand = adm[sel][:, slots][live]
+        n = len(pose_of)
+        Bp = _bucket(n, n_dev) if lanes_per_call is None else lanes_per_call * -(-n // lanes_per_call)
+        pose_p = np.concatenate([pose_of, np.full(Bp - n, pose_of[-1])])
+        cand_p = np.concatenate([cand, np.full(Bp - n, cand[-1])])
+        lv, ax = (cand_p // 3).astype(np.int32), (cand_p % 3).astype(np.int32)
+        th = angles.reshape(R, N)[pose_p, cand_p]
+        T_p, keys_p = T0_host[rows[pose_p]], keys_rows[jnp.asarray(pose_p)]
+        step = Bp if lanes_per_call is None else lanes_per_call
+        with _stage("ik_rounds", Bp):
+            # Every call is dispatched before the first result is read (asynchronous dispatch).
+            parts = [_candidates_many(arm, geom, T_wb, put(T_p[s:s + step]), put(lv[s:s + step]), put(ax[s:s + step]),
+                                      put(th[s:s + step]), put(keys_p[s:s + step]), q0, p, static=static)
+                     for s in range(0, Bp, step)]
+            f = np.concatenate(jax.device_get(parts))
+        failure[pose_of, cand] = f[:n]
+        hit = np.zeros(R, bool)
+        np.logical_or.at(hit, pose_of, f[:n] == 0)
+        c += 1
+        searching &= ~hit & (c * chunk < n_adm)
+    failure = np.where(valid, failure, int(PlanFailure.SKIPPED)).astype(np.int32)
+    feasible = (failure == 0).reshape(R, L, 3)[:, :, list(axis_order)].reshape(R, N)
+    found = feasible.any(axis=1)
+    first = np.argmax(feasible, axis=1)
+    level = np.where(found, first // len(axis_order), -1).astype(np.int32)
+    axis = np.where(found, np.asarray(axis_order)[first % len(axis_order)], -1).astype(np.int32)
+    flat = np.maximum(level, 0) * 3 + np.maximum(axis, 0)
+    idx = np.arange(R)
+    T_final = np.where(found[:, None, None], T_objs[idx, flat, place], np.asarray(T0)[rows])
+    return {"found": found, "level": level, "axis": axis,
+            "angle": np.where(found, angles.reshape(R, N)[idx, flat], 0.0), "T_final": T_final,
+            "failure": failure.reshape(R, L, 3)}
+
+
 class _Evaluator:
     """Validated inputs and the device layout of one evaluation; runs chunks."""
 
@@ -384,6 +551,14 @@ class _Evaluator:
         self.devices = devices
         self.mesh = Mesh(np.array(devices), ("poses",))
         self.sharding = NamedSharding(self.mesh, PartitionSpec("poses")) if n_dev > 1 else None
+        # The compacted search serves Algorithm 1 with the discrete grasps and the analytic Evaluate;
+        # physics Evaluate (which rolls out every admissible candidate), the continuous grasp search
+        # and a full table (ik_chunk 0) go through the cascade as one batch.
+        self.compact = not config.uses_physics and config.grasp_search is None and int(config.ik_chunk) > 0
+        # A CPU runs the lanes of a vmapped call one after the other, and every lane of a while_loop
+        # (the IK's iterations) as long as the slowest: there one candidate per device and call costs
+        # each its own iterations (measured in docs/benchmarks.md); accelerators take a round in one call.
+        self.lanes_per_call = n_dev if devices[0].platform == "cpu" else None
         # Checks T_world_base and q_start once, before anything compiles.
         self._delta(T[:1])
 
@@ -410,12 +585,41 @@ class _Evaluator:
             return self._plan_on_devices(T_seen, pose_ids, step, active)
 
     def _plan_on_devices(self, T_seen, pose_ids, step, active) -> dict[str, np.ndarray]:
-        inputs = prepare_inputs(self.arm, self.spec, T_seen, None, self.T_world_base, self.q_start, self.config)
-        keys = _step_keys(self.key, jnp.int32(step), jnp.asarray(pose_ids, jnp.int32))
+        with _stage("inputs"):
+            inputs = prepare_inputs(self.arm, self.spec, T_seen, None, self.T_world_base, self.q_start, self.config)
+            keys = _step_keys(self.key, jnp.int32(step), jnp.asarray(pose_ids, jnp.int32))
+        if self.compact:
+            return self._compact_cascade(inputs, keys, active)
         res = run_cascade(self.arm, self.spec, inputs, keys, active=active, put=self._put)
         return {"found": res.found, "level": res.level, "axis": res.axis, "angle": np.asarray(res.angle, np.float64),
                 "T_final": _rigid_np(res.T_world_obj_final), "grasp_index": res.grasp_index,
                 "A": np.asarray(res.A, np.float64), "failure": np.asarray(res.table_gf.failure, np.int32)}
+
+    def _compact_cascade(self, inputs, keys, active) -> dict[str, np.ndarray]:
+        """:func:`~jaxreorient.planning.cascade.run_cascade`'s discrete grasps (G_f, then each
+        alternative for the poses still without a plan) over the active poses only, each grasp by
+        :func:`_compact_search`; the same results for the active poses."""
+        C, L = len(active), self.config.levels
+        T0 = np.asarray(inputs.T_world_obj)
+        out = {"found": np.zeros(C, bool), "level": np.full(C, -1, np.int32), "axis": np.full(C, -1, np.int32),
+               "angle": np.zeros(C), "T_final": _rigid_np(T0), "grasp_index": np.full(C, -1, np.int32),
+               "A": np.asarray(inputs.A, np.float64), "failure": np.full((C, L, 3), int(PlanFailure.SKIPPED), np.int32)}
+        geom = ObjectGeometry.from_spec(self.spec, T0.dtype)
+        for g, T_obj_grasp in enumerate(self.config.grasps(self.spec)):
+            rows = np.flatnonzero(active & ~out["found"])
+            if rows.size == 0:
+                break
+            geom_g = dataclasses.replace(geom, T_obj_grasp=jnp.asarray(T_obj_grasp, T0.dtype))
+            res = _compact_search(self.arm, geom_g, inputs, keys, rows, self._put, len(self.devices),
+                                  self.lanes_per_call)
+            hit = rows[res["found"]]
+            for name in ("level", "axis", "angle"):
+                out[name][hit] = res[name][res["found"]]
+            out["T_final"][hit] = _rigid_np(res["T_final"][res["found"]])
+            out["found"][hit], out["grasp_index"][hit] = True, g
+            if g == 0:
+                out["failure"][rows] = res["failure"]
+        return out
 
     def _observe(self, T_true: np.ndarray, pose_ids: np.ndarray, step: int) -> np.ndarray:
         if self.error_model is None:
