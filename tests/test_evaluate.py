@@ -399,3 +399,48 @@ def test_chunking_does_not_change_results(arm, spec, poses, result, four_device_
     assert (part.steps[0], part.outcome[0], part.found[0]) == (steps, outcome, first.plan is not None)
     # The evaluator re-orthonormalises its poses in float64; the single-pose plan keeps the float32 ones.
     np.testing.assert_allclose(part.T_world_obj_final[0], T_final, atol=1e-9 if jax.config.jax_enable_x64 else 1e-6)
+
+
+@pytest.mark.parametrize("seed, num_poses, chunk", [(0, 3, 8), (1, 5, 2), (2, 4, 4)])
+def test_the_compacted_batch_equals_the_per_pose_loop(arm, spec, seed, num_poses, chunk):
+    """Random start poses (upright yaws and arbitrary rotations) in chunks that are padded, exact
+    and split: every result array equals the loop's, pose by pose, on the same keys."""
+    rng = np.random.default_rng(seed)
+    rpys = [(0.0, 0.0, rng.uniform(-180, 180)) if i % 2 == 0 else tuple(rng.uniform(-180, 180, 3))
+            for i in range(num_poses)]
+    T = np.stack([pose_from_nominal(spec, rpy) for rpy in rpys])
+    key, config = jax.random.key(100 + seed), PlannerConfig()
+    res = evaluate_poses(arm, spec, T, config, key, chunk_size=chunk, max_steps=2, q_start=PANDA_HOME)
+    for i in range(num_poses):
+        first, steps, outcome, T_final = _sequential(arm, spec, T[i], i, key, config, 2)
+        msg = f"seed {seed} pose {i} rpy {np.round(rpys[i], 1)}"
+        assert (res.steps[i], res.outcome[i]) == (steps, outcome), msg
+        # The evaluator re-orthonormalises carried poses in float64; the loop keeps the float32 ones.
+        np.testing.assert_allclose(res.T_world_obj_final[i], T_final, atol=1e-9 if jax.config.jax_enable_x64 else 1e-6,
+                                   err_msg=msg)
+        if first is None:
+            assert not res.found[i], msg
+            continue
+        plan = first.plan
+        assert res.found[i] == (plan is not None), msg
+        if plan is not None:
+            assert (res.axis[i], res.level[i], res.grasp_index[i]) == (plan.axis, plan.level, plan.grasp_index), msg
+            assert res.angle_rad[i] == pytest.approx(plan.angle, abs=1e-9), msg
+        np.testing.assert_array_equal(res.failure_table[i], first.table.failure, err_msg=msg)
+
+
+def test_done_poses_cost_no_ik(arm, spec, poses):
+    """The IK lanes the compacted search computes are the candidates it reports as evaluated: none
+    for a pose after its plan is found, none for poses already within eps or out of candidates."""
+    from jaxreorient.evaluation.evaluate import _bucket, profile_stages
+
+    assert [_bucket(n, 1) for n in (1, 2, 3, 5, 8, 9)] == [1, 2, 4, 8, 8, 16] and _bucket(5, 4) == 8
+    with profile_stages() as st:
+        res = evaluate_poses(arm, spec, poses, _no_alternative_grasps(), jax.random.key(SEED), chunk_size=CHUNK,
+                             max_steps=1, q_start=PANDA_HOME)
+    f = res.failure_table
+    analytic = int(PlanFailure.LIFT_OUT_OF_RANGE) | int(PlanFailure.NOT_STANDING)
+    evaluated = (f != int(PlanFailure.SKIPPED)) & (f != int(PlanFailure.NOT_EVALUATED)) & ((f & analytic) == 0)
+    assert st.lanes["ik_rounds"] == evaluated.sum() > 0  # one lane per call on a CPU: no padding either
+    # The search stops at the first round with a feasible candidate: a full table would cost more.
+    assert evaluated.sum() < ((f & analytic) == 0).sum()
