@@ -212,6 +212,17 @@ def test_turns_to_condition_reach_every_condition(name, yaw):
         turns_to_condition(spec, np.eye(3), M, 0.1)
 
 
+@pytest.mark.parametrize("tilt_deg", [0.02, 3.0])
+def test_no_stand_turn_for_an_object_on_its_support_face_within_tolerance(tilt_deg):
+    """Tilted less than the tolerance off its support face, the object stands: no turn is asked of
+    Algorithm 1 (a turn that small would need more halving levels than it has; it raised)."""
+    spec = make_object("watering_can").spec
+    R = spec.resting_rotation(0, yaw=0.3) @ Rotation.from_rotvec(np.deg2rad(tilt_deg) * np.array([1.0, 0.0, 0.0])).as_matrix()
+    assert stand_turns(spec, R, np.deg2rad(5.0)) == []
+    (axis, angle), = stand_turns(spec, R, np.deg2rad(0.01))
+    assert axis == 0 and np.degrees(angle) == pytest.approx(-tilt_deg, abs=1e-6)
+
+
 # ---- the loop with an ideal estimator: planning decisions in isolation --------------------------
 
 class _TruthEstimator:

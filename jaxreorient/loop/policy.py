@@ -110,7 +110,8 @@ def turns_to_condition(spec: ObjectSpec, R_world_obj: np.ndarray, condition: int
       tol_rad: how far (radians) the condition's axis may end from vertical.
 
     Returns:
-      ``[(axis, angle_rad), ...]``, smallest turn first (ties: roll, pitch, yaw).
+      ``[(axis, angle_rad), ...]``, smallest turn first (ties: roll, pitch, yaw); empty when the
+      object lies on that condition already (its axis within ``tol_rad`` of vertical).
     """
     R = check_rotation(R_world_obj, "R_world_obj")
     if not (np.isfinite(tol_rad) and 0 <= tol_rad < np.pi / 2):
@@ -119,6 +120,10 @@ def turns_to_condition(spec: ObjectSpec, R_world_obj: np.ndarray, condition: int
         raise ValueError(f"{spec.name}: standing condition {condition!r} out of range 0..{len(spec.standing_names) - 1}")
     a = spec.standing_axes_obj[int(condition)]
     w = R.T @ np.array([0.0, 0.0, 1.0])
+    if a @ w >= np.cos(tol_rad):
+        # On that condition already (within tol): a turn of less than tol_rad is not a re-grasp
+        # Algorithm 1 could be asked for (its eps would need more halving levels than it has).
+        return []
     turns = []
     for axis in range(3):
         e = np.eye(3)[axis]
@@ -128,8 +133,6 @@ def turns_to_condition(spec: ObjectSpec, R_world_obj: np.ndarray, condition: int
         if np.linalg.norm(a_p) < 1e-6 or np.linalg.norm(w_p) < 1e-6:
             continue  # the condition's axis lies along e: turning about e cannot change its tilt
         theta = float(np.arctan2(e @ np.cross(a_p, w_p), a_p @ w_p))
-        if abs(theta) < 1e-6:
-            continue  # on that condition already
         if np.pi - abs(theta) < np.deg2rad(3.0):
             options = [np.copysign(_HALF_TURN, theta), -np.copysign(_HALF_TURN, theta)]
         else:
