@@ -166,7 +166,8 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     if args.distributed:
         from jaxreorient.evaluation import initialize_distributed
 
-        initialize_distributed()
+        pid, nproc = initialize_distributed()
+        print(f"jaxreorient sweep: process {pid} of {nproc}", file=sys.stderr)
     from experiments.sweep import SweepStopped, format_summary, run_sweep
 
     def floats(text: str, flag: str) -> list[float]:
@@ -366,7 +367,7 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--out", required=True, help="output folder (resumable: run again with the same arguments)")
     sw.add_argument("--seed", type=int, default=0, help="seed of the start poses and of the planner")
     sw.add_argument("--chunk", type=int, default=None,
-                    help="poses per compiled call, a multiple of the device count (default: 1 per CPU device, 64 per GPU)")
+                    help="poses per chunk, a multiple of the device count (default: 256 per device)")
     sw.add_argument("--max-steps", type=int, default=6, help="re-grasps per pose before giving up")
     sw.add_argument("--error-model", default="none",
                     help="pose-estimation error the planner sees: none, paper (the paper's Table I) or a JSON "
