@@ -127,7 +127,7 @@ def _cmd_table1(args: argparse.Namespace) -> int:
     res = run_table1(objects=args.objects.split(","), trials=args.trials, size=args.size, yaw_step_deg=args.yaw_step_deg,
                      noise_px=args.noise_px, seed=args.seed, json_out=args.json,
                      methods=tuple(args.methods.split(",")), yaw_offset=args.yaw_offset,
-                     command=getattr(args, "command_line", None))
+                     command=getattr(args, "command_line", None), handle_step_deg=args.handle_step_deg or None)
     print(format_table1(res))
     if args.json:
         print(f"wrote {args.json}")
@@ -313,6 +313,9 @@ def build_parser() -> argparse.ArgumentParser:
     t1.add_argument("--trials", type=int, default=5, help="trials per position, each with new sensor noise")
     t1.add_argument("--size", type=int, default=1024, help="image size in pixels (square; the paper's 1024)")
     t1.add_argument("--yaw-step-deg", type=float, default=5.0, help="database yaw step, degrees (the paper's 5)")
+    t1.add_argument("--handle-step-deg", type=float, default=5.0,
+                    help="database views also turned about the handle axis in these steps, degrees (the paper's "
+                         "protocol, Sec. VI-B: 5); 0: turned about the table normal only")
     t1.add_argument("--noise-px", type=float, default=3.0, help="Gaussian pixel noise (8-bit levels)")
     t1.add_argument("--yaw-offset", choices=("random", "none"), default="random",
                     help="random: each trial's position turned by a random yaw within one database step, off the "
@@ -398,7 +401,7 @@ _BOUNDS: dict[str, tuple[float | None, float | None, str]] = {
     "size": (64, 4096, "pixels"), "trials": (1, None, ""), "max_steps": (1, None, "re-grasps"),
     "yaw_step_deg": (0.5, 180, "degrees"), "noise_px": (0, None, "8-bit levels"), "seed": (0, None, ""),
     "features": (1, 100_000, "features"), "poses": (1, None, "poses"), "chunk": (1, None, "poses"),
-    "condition": (0, None, ""), "slip_deg": (0, 90, "degrees"),
+    "condition": (0, None, ""), "slip_deg": (0, 90, "degrees"), "handle_step_deg": (0, 180, "degrees"),
 }
 
 

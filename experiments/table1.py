@@ -75,10 +75,12 @@ def _paper_mean(key: str, objects) -> float | None:
 
 
 def object_databases(world: SimWorld, yaw_step_deg: float, methods=DEFAULT_METHODS,
-                     triangulate: TriangulateConfig = TriangulateConfig(), progress: bool = True) -> dict:
+                     triangulate: TriangulateConfig = TriangulateConfig(), progress: bool = True,
+                     handle_step_deg: float | None = 5.0) -> dict:
     """One database per method from one rendering pass: the depth database, then the same
-    keypoints back-projected onto the box and triangulated across views."""
-    poses = database_view_poses(world, yaw_step_deg=yaw_step_deg)
+    keypoints back-projected onto the box and triangulated across views. ``handle_step_deg``: the
+    paper's views turned about the handle axis too (:func:`sim.views.database_view_poses`); None: yaw only."""
+    poses = database_view_poses(world, yaw_step_deg=yaw_step_deg, handle_step_deg=handle_step_deg)
     name = world.spec.name
     built = ("depth", "triangulate") if "triangulate" in methods else ("depth",)
     with tqdm(total=len(built) * len(poses), desc=f"{name}: databases", disable=not progress, unit="view") as bar:
@@ -94,7 +96,8 @@ def object_databases(world: SimWorld, yaw_step_deg: float, methods=DEFAULT_METHO
 def run_table1(objects=TABLE1_OBJECTS, trials: int = 5, size: int = 1024, yaw_step_deg: float = 5.0,
                noise_px: float = 3.0, shift_m: float = 0.02, seed: int = 0, json_out: str | None = None,
                progress: bool = True, methods=DEFAULT_METHODS, triangulate: TriangulateConfig = TriangulateConfig(),
-               databases=None, yaw_offset: str = "random", command: str | None = None) -> dict:
+               databases=None, yaw_offset: str = "random", command: str | None = None,
+               handle_step_deg: float | None = 5.0) -> dict:
     """Run the protocol; returns (and optionally writes) the JSON-ready result.
 
     ``databases``: optional callable ``databases(world) -> {method: Database}`` replacing
@@ -118,7 +121,7 @@ def run_table1(objects=TABLE1_OBJECTS, trials: int = 5, size: int = 1024, yaw_st
                                   "shift_m": shift_m, "seed": seed, "yaw_offset": yaw_offset,
                                   "yaw_offset_range_deg": [-0.5 * yaw_step_deg, 0.5 * yaw_step_deg]
                                   if yaw_offset == "random" else [0.0, 0.0],
-                                  "failure_error_deg": FAILURE_ERROR_DEG}}
+                                  "failure_error_deg": FAILURE_ERROR_DEG, "handle_step_deg": handle_step_deg}}
     if "triangulate" in methods:
         results["settings"]["triangulate"] = dataclasses.asdict(triangulate)
     errors = {m: {} for m in methods}
@@ -131,7 +134,7 @@ def run_table1(objects=TABLE1_OBJECTS, trials: int = 5, size: int = 1024, yaw_st
             if databases is not None:
                 dbs = databases(world)
             else:
-                dbs = object_databases(world, yaw_step_deg, methods, triangulate, progress)
+                dbs = object_databases(world, yaw_step_deg, methods, triangulate, progress, handle_step_deg)
             ests = {m: PoseEstimator(dbs[m]) for m in methods}
             R_CN = dbs[methods[0]].R_cam_nominal
             offsets_deg[name] = np.zeros((5, trials))
