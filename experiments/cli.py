@@ -21,7 +21,7 @@ import numpy as np
 from experiments.errors import CommandFailed
 from experiments.files import check_output_file, write_json
 
-__all__ = ["main", "build_parser"]
+__all__ = ["build_parser", "main"]
 
 
 def _floats(text: str, n: int, flag: str) -> list[float]:
@@ -42,20 +42,42 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return run_demo(object_name=args.object, out=Path(args.out), size=args.size, seed=args.seed, rpy_deg=rpy,
                     condition=args.condition, yaw_deg=args.yaw_deg, yaw_step_deg=args.yaw_step_deg,
                     max_steps=args.max_steps, evaluate=args.evaluate, physics_samples=args.physics_samples,
-                    physics_threshold=args.physics_threshold, live=args.live, rebuild=args.rebuild)
+                    physics_threshold=args.physics_threshold, live=args.live, rebuild=args.rebuild, db_file=args.db)
 
 
 def _cmd_build_db(args: argparse.Namespace) -> int:
     from experiments.common import get_database
     from sim.scene import CameraConfig
 
-    check_output_file(args.out, "--out")
+    sources = [f for f, v in (("OBJECT", args.object), ("--views", args.views), ("--bop", args.bop)) if v is not None]
+    if len(sources) != 1:
+        raise ValueError("give one source of views: an OBJECT to render, --views FILE (photos with known poses) or "
+                         f"--bop DATASET (a BOP dataset){'; got ' + ', '.join(sources) if sources else ''}")
+    bop_only = [f for f, v in (("--scene", args.scene), ("--obj", args.obj), ("--images", args.images))
+                if v is not None]
+    if args.bop is None and bop_only:
+        raise ValueError(f"{', '.join(bop_only)} only go with --bop DATASET")
+    if args.views is not None:
+        from experiments.bop import build_views_database
+
+        return build_views_database(args.views, args.out, backproject=args.backproject, features=args.features,
+                                    nominal_view=args.nominal_view)
+    if args.bop is not None:
+        from experiments.bop import build_bop_database
+
+        if args.scene is None or args.obj is None:
+            raise ValueError("--bop DATASET needs --scene S and --obj ID")
+        return build_bop_database(args.bop, args.scene, args.obj, args.out, split=args.split, images=args.images,
+                                  backproject=args.backproject, features=args.features,
+                                  nominal_view=args.nominal_view or 0)
+    out = check_output_file(args.out, "--out")
     t0 = time.perf_counter()
     db = get_database(args.object, CameraConfig(width=args.size, height=args.size), yaw_step_deg=args.yaw_step_deg,
-                      backproject=args.backproject, num_features=args.features, path=args.out, rebuild=True)
+                      backproject=args.backproject, num_features=args.features, path=out, rebuild=True,
+                      handle_step_deg=args.handle_step_deg or None)
     views = len(db.T_cam_obj_views)
     print(f"{args.object}: {views} views, {len(db)} features back-projected ({args.backproject}) "
-          f"in {time.perf_counter() - t0:.1f} s -> {args.out}")
+          f"in {time.perf_counter() - t0:.1f} s -> {out}")
     if len(db) == 0:
         raise CommandFailed(f"no feature was back-projected ({views} views at {args.size} px): the database is "
                             f"empty; more views (a smaller --yaw-step-deg) or a larger --size give features")
@@ -78,14 +100,25 @@ def _search_config(eps_deg: float, halving: float):
 def _cmd_plan(args: argparse.Namespace) -> int:
     import jax
 
+    from experiments.objects import resolve_object
     from experiments.options import planner_config
-    from jaxreorient.planning import GraspSearchConfig, PlannerConfig, plan_reorientation
+    from jaxreorient.planning import (
+        GraspSearchConfig,
+        PlannerConfig,
+        plan_reorientation,
+    )
     from sim.arm import PANDA_HOME, default_arm
     from sim.objects import pose_from_nominal
 
-    from experiments.objects import resolve_object
+    if (args.object is None) == (args.db is None):
+        raise ValueError("give the OBJECT or --db FILE (its database's object), one of them")
+    if args.db is not None:
+        from experiments.common import load_database_file
 
-    spec = resolve_object(args.object).spec
+        spec = load_database_file(args.db).spec
+        args.object = spec.name
+    else:
+        spec = resolve_object(args.object).spec
     rpy = _floats(args.rpy_deg, 3, "--rpy-deg")
     T_world_obj = pose_from_nominal(spec, rpy)
     json_out = check_output_file(args.json, "--json")
@@ -103,7 +136,7 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     for c in d["candidates"]:
         rate = c.get("physics_pass_rate")
         col = (f"  {'' if rate is None else f'{100 * rate:.0f}%':>7}" if physics else "")
-        print(f"{c['level']:>5} {c['axis']:>6} {c['angle_deg']:>10.2f}  {str(c['feasible']):>8}{col}  {c['reason'] or ''}")
+        print(f"{c['level']:>5} {c['axis']:>6} {c['angle_deg']:>10.2f}  {c['feasible']!s:>8}{col}  {c['reason'] or ''}")
     if d["chosen"]:
         c = d["chosen"]
         g = c["grasp_params"]
@@ -120,13 +153,36 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     return 0
 
 
+def _db_files(text: str, size: int | None = None) -> dict[str, dict]:
+    """``--db FILE[,FILE...]``: ``{object: {backproject: Database}}`` in the files' order."""
+    from experiments.common import load_database_file
+
+    out: dict[str, dict] = {}
+    for path in text.split(","):
+        db = load_database_file(path, image_size=None if size is None else (size, size))
+        if db.backproject in out.setdefault(db.spec.name, {}):
+            raise ValueError(f"--db: two files for {db.spec.name} with backproject {db.backproject!r}")
+        out[db.spec.name][db.backproject] = db
+    return out
+
+
 def _cmd_table1(args: argparse.Namespace) -> int:
     from experiments.table1 import format_table1, run_table1
 
     check_output_file(args.json, "--json")
-    res = run_table1(objects=args.objects.split(","), trials=args.trials, size=args.size, yaw_step_deg=args.yaw_step_deg,
+    objects, methods, databases = args.objects.split(","), tuple(args.methods.split(",")), None
+    if args.db is not None:  # the files' objects and back-projections, instead of building
+        files = _db_files(args.db, args.size)
+        objects, methods = list(files), tuple(next(iter(files.values())))
+        if any(tuple(m) != methods for m in files.values()):
+            raise ValueError("--db: give every object the same back-projections, got "
+                             + "; ".join(f"{o}: {', '.join(m)}" for o, m in files.items()))
+
+        def databases(world):
+            return files[world.spec.name]
+    res = run_table1(objects=objects, trials=args.trials, size=args.size, yaw_step_deg=args.yaw_step_deg,
                      noise_px=args.noise_px, seed=args.seed, json_out=args.json,
-                     methods=tuple(args.methods.split(",")), yaw_offset=args.yaw_offset,
+                     methods=methods, yaw_offset=args.yaw_offset, databases=databases,
                      command=getattr(args, "command_line", None), handle_step_deg=args.handle_step_deg or None)
     print(format_table1(res))
     if args.json:
@@ -150,12 +206,22 @@ def _cmd_table2(args: argparse.Namespace) -> int:
     from experiments.table2 import format_table2, run_table2
 
     check_output_file(args.json, "--json")
+    db_files = {}
+    if args.db is not None:  # one file per object; the objects are the files'
+        from experiments.common import load_database_file
+
+        for path in args.db.split(","):
+            name = load_database_file(path).spec.name
+            if name in db_files:
+                raise ValueError(f"--db: two files for {name} ({db_files[name]}, {path})")
+            db_files[name] = path
+        args.objects = ",".join(db_files)
     res = run_table2(objects=args.objects.split(","), trials=args.trials, size=args.size,
                      yaw_step_deg=args.yaw_step_deg, max_steps=args.max_steps, seed=args.seed, json_out=args.json,
                      evaluate=args.evaluate, physics_samples=args.physics_samples,
                      physics_threshold=args.physics_threshold, slip_deg=args.slip_deg, rebuild=args.rebuild,
                      cases=_cases(args.cases), case2_starts=args.case2_starts,
-                     command=getattr(args, "command_line", None))
+                     command=getattr(args, "command_line", None), db_files=db_files)
     print(format_table2(res))
     if args.json:
         print(f"wrote {args.json}")
@@ -290,12 +356,22 @@ def build_parser() -> argparse.ArgumentParser:
                       help="also serve the log's channels live to Foxglove on ws://127.0.0.1:8765 while the loop runs")
     add_evaluate_flags(demo)
     demo.add_argument("--rebuild", action="store_true", help="render and build the cached database again")
+    demo.add_argument("--db", default=None, help="use this database file (jaxreorient build-db) instead of the cache")
     demo.set_defaults(func=_cmd_demo)
 
     db = parser.add_command(sub, "build-db",
-                            help="render the object's training views and build its feature database")
-    db.add_argument("object", help=OBJECT_HELP)
-    db.add_argument("--out", required=True, help="database file (.npz)")
+                            help="build an object's feature database: rendered, from posed photos or from a BOP dataset")
+    db.add_argument("object", nargs="?", default=None, help="render this object's training views: " + OBJECT_HELP)
+    db.add_argument("--views", default=None,
+                    help="or build from photos with known poses: a views file (JSON; README, 'Your own photos')")
+    db.add_argument("--bop", default=None, metavar="DATASET", help="or build from a BOP dataset's folder")
+    db.add_argument("--scene", type=int, default=None, help="with --bop: the scene id")
+    db.add_argument("--obj", type=int, default=None, help="with --bop: the object id")
+    db.add_argument("--split", default="train", help="with --bop: the split folder (default train)")
+    db.add_argument("--images", default=None, help="with --bop: image ids, e.g. 0-99,120 (default: all with the object)")
+    db.add_argument("--nominal-view", type=int, default=None,
+                    help="with --views or --bop: the view that shows the nominal pose (default: the file's, or 0)")
+    db.add_argument("--out", required=True, help="database file, written exactly there (.npz archive)")
     db.add_argument("--size", type=int, default=1024, help="image size in pixels (square)")
     db.add_argument("--yaw-step-deg", type=float, default=5.0, help="yaw step between views, degrees (paper: 5)")
     db.add_argument("--backproject", choices=("bbox", "depth", "triangulate", "mesh"), default="bbox",
@@ -303,6 +379,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "triangulate: matched across neighbouring views and triangulated (no depth sensor); "
                          "mesh: Moller-Trumbore onto the object's own triangles")
     db.add_argument("--features", type=int, default=1000, help="ORB features per image")
+    db.add_argument("--handle-step-deg", type=float, default=0.0,
+                    help="rendered: views also turned about the handle axis in these steps, degrees (the paper's "
+                         "protocol: 5); 0: turned about the table normal only")
     db.set_defaults(func=_cmd_build_db)
 
     t1 = parser.add_command(sub, "table1", help="the paper's Table I (pose estimation error) in simulation")
@@ -322,6 +401,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "database's own yaws (default); none: the paper's positions as printed (P2 on a database yaw)")
     t1.add_argument("--seed", type=int, default=0)
     t1.add_argument("--json", default=None, help="write the results as JSON here")
+    t1.add_argument("--db", default=None,
+                    help="comma-separated database files (jaxreorient build-db) to use instead of building: their "
+                         "objects and back-projections are the table's (--objects, --methods ignored)")
     t1.set_defaults(func=_cmd_table1)
 
     t2 = parser.add_command(sub, "table2", help="the paper's Table II (reorientation success) in simulation")
@@ -342,11 +424,14 @@ def build_parser() -> argparse.ArgumentParser:
                          "with --evaluate physics also the rollouts' release slip)")
     add_evaluate_flags(t2)
     t2.add_argument("--rebuild", action="store_true", help="render and build the cached databases again")
+    t2.add_argument("--db", default=None,
+                    help="comma-separated database files, one per object, instead of the cache (their objects are run)")
     t2.set_defaults(func=_cmd_table2)
 
     plan = parser.add_command(sub, "plan",
                               help="what the robot would do for the object lying at a rotation from nominal")
-    plan.add_argument("object", help=OBJECT_HELP)
+    plan.add_argument("object", nargs="?", default=None, help=OBJECT_HELP)
+    plan.add_argument("--db", default=None, help="or the object of this database file (e.g. one built from a BOP dataset)")
     plan.add_argument("--rpy-deg", required=True, help="roll,pitch,yaw from nominal, degrees (object axes)")
     plan.add_argument("--eps-deg", type=float, default=5.0, help="Algorithm 1's epsilon, degrees")
     plan.add_argument("--halving", type=float, default=0.5, help="halving factor")
@@ -386,7 +471,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-COMMAND_MODULES: tuple[str, ...] = ("experiments.objects",)
+COMMAND_MODULES: tuple[str, ...] = ("experiments.objects", "experiments.bop", "experiments.estimate")
 """Modules that each add their own sub-command: ``add_command(parser, sub)`` builds it with
 ``parser.add_command(sub, NAME, ...)`` (so negative numbers work there too) and sets ``func``."""
 
@@ -401,7 +486,9 @@ _BOUNDS: dict[str, tuple[float | None, float | None, str]] = {
     "size": (64, 4096, "pixels"), "trials": (1, None, ""), "max_steps": (1, None, "re-grasps"),
     "yaw_step_deg": (0.5, 180, "degrees"), "noise_px": (0, None, "8-bit levels"), "seed": (0, None, ""),
     "features": (1, 100_000, "features"), "poses": (1, None, "poses"), "chunk": (1, None, "poses"),
-    "condition": (0, None, ""), "slip_deg": (0, 90, "degrees"), "handle_step_deg": (0, 180, "degrees"),
+    "condition": (0, None, ""), "scene": (0, None, ""), "obj": (1, None, ""), "nominal_view": (0, None, ""),
+    "max_images": (1, None, "images"), "min_inliers": (0, None, "inliers"),
+    "every": (1, None, "frames"), "max_frames": (1, None, "frames"), "slip_deg": (0, 90, "degrees"), "handle_step_deg": (0, 180, "degrees"),
 }
 
 
@@ -445,7 +532,7 @@ def main(argv: list[str] | None = None) -> int:
         where = f"{e.filename}: " if e.filename else ""
         print(f"jaxreorient {args.command}: error: {where}{e.strerror or e}", file=sys.stderr)
         return 2
-    except Exception as e:  # noqa: BLE001 -- MuJoCo's renderer raises its own FatalError
+    except Exception as e:
         import mujoco
 
         if not isinstance(e, mujoco.FatalError):

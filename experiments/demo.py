@@ -23,7 +23,7 @@ from sim.objects import pose_from_nominal
 from sim.scene import OBJECT_BODY, CameraConfig
 from sim.world import SimWorld
 
-__all__ = ["run_demo", "filmstrip"]
+__all__ = ["filmstrip", "run_demo"]
 
 FILM_COLUMNS = (("detect", "detect"), ("grasp", "grasp"), ("rotate", "lift and rotate"), ("place", "lower"),
                 ("settled", "release"))
@@ -68,7 +68,7 @@ RUN_MARKER = ".jaxreorient-demo"
 def run_demo(object_name: str, out: Path, size: int = 640, seed: int = 0, rpy_deg=None, condition=None,
              yaw_deg=None, yaw_step_deg: float = 10.0, max_steps: int = 6, evaluate: str = "analytic",
              physics_samples: int = 8, physics_threshold: float = 0.9, live: bool = False,
-             rebuild: bool = False) -> int:
+             rebuild: bool = False, db_file: str | None = None) -> int:
     """One episode; its filmstrip, MCAP log and JSON go to ``out`` when it succeeds. The run writes
     into a temporary folder beside ``out``: a failed run is kept as ``<out>-failed-<time>`` (its
     log beside its reason) and ``out`` keeps the earlier run; a killed run leaves ``out`` as it was.
@@ -90,7 +90,7 @@ def run_demo(object_name: str, out: Path, size: int = 640, seed: int = 0, rpy_de
     config = EpisodeConfig(max_steps=max_steps, planner=planner)
     run = RunFolder(out, "--out", RUN_MARKER)
     try:
-        db = get_database(object_name, camera, yaw_step_deg=yaw_step_deg, rebuild=rebuild)
+        db = get_database(object_name, camera, yaw_step_deg=yaw_step_deg, rebuild=rebuild, db_file=db_file)
         print(f"database: {len(db.T_cam_obj_views)} views, {len(db)} features ({time.perf_counter() - t0:.1f} s)")
         if len(db) == 0:
             raise CommandFailed(f"the {size} px database of {object_name} has no features; a larger --size "
@@ -145,7 +145,7 @@ def _episode(folder: Path, object_name, db, arm, camera, config, seed, rpy_deg, 
             plan = "" if rec.plan is None else f"{rec.plan['axis']} {rec.plan['angle_deg']:+.1f}"
             est = "" if rec.est_err_deg is None else f"{rec.est_err_deg:.2f}"
             goal = "" if rec.goal_err_true_deg is None else f"{rec.goal_err_true_deg:.1f}"
-            print(f"{rec.step:>4} {str(rec.found):>5} {est:>8} {goal:>8} {A:>27} {plan:>16} "
+            print(f"{rec.step:>4} {rec.found!s:>5} {est:>8} {goal:>8} {A:>27} {plan:>16} "
                   f"{rec.timings_ms.get('estimate', 0):7.1f} {rec.timings_ms.get('plan', 0):8.1f}  {rec.outcome}"
                   + (f" ({rec.reason})" if rec.reason and rec.outcome != "executed" else ""))
             detect = frame.rgb

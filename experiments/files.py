@@ -11,7 +11,15 @@ import time
 from pathlib import Path
 from typing import Any
 
-__all__ = ["cache_dir", "check_output_file", "check_output_folder", "write_json", "RunFolder"]
+__all__ = [
+    "RunFolder",
+    "cache_dir",
+    "check_output_file",
+    "check_output_folder",
+    "write_image",
+    "write_json",
+    "write_text",
+]
 
 
 def cache_dir() -> Path:
@@ -42,15 +50,37 @@ def check_output_folder(path: str | os.PathLike, flag: str) -> Path:
 
 def write_json(path: str | os.PathLike, payload: Any, **dump_kw) -> Path:
     """Write ``payload`` as JSON to ``path`` through a temporary file renamed into place."""
+    return write_text(path, json.dumps(payload, **({"indent": 1} | dump_kw)))
+
+
+def write_text(path: str | os.PathLike, text: str | bytes) -> Path:
+    """Write ``text`` (or bytes) to ``path`` through a temporary file renamed into place."""
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     tmp = p.with_name(f".{p.name}.tmp-{os.getpid()}")
     try:
-        tmp.write_text(json.dumps(payload, **({"indent": 1} | dump_kw)))
+        if isinstance(text, bytes):
+            tmp.write_bytes(text)
+        else:
+            tmp.write_text(text)
         os.replace(tmp, p)
     finally:
         tmp.unlink(missing_ok=True)
     return p
+
+
+def write_image(path: str | os.PathLike, rgb) -> Path:
+    """Write an (H, W, 3) uint8 RGB image to ``path`` (format from its suffix, PNG when it has none
+    OpenCV knows) through a temporary file renamed into place."""
+    import cv2
+    import numpy as np
+
+    p = Path(path)
+    ext = p.suffix.lower() if p.suffix.lower() in (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff") else ".png"
+    ok, buf = cv2.imencode(ext, cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise ValueError(f"{p}: OpenCV cannot encode the image as {ext}")
+    return write_text(p, buf.tobytes())
 
 
 class RunFolder:

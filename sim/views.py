@@ -11,7 +11,7 @@ import numpy as np
 from jaxreorient.perception.database import DatabaseView
 from sim.world import SimWorld
 
-__all__ = ["database_view_poses", "render_database_views", "HANDLE_RANGE_DEG", "HANDLE_YAW_STEP_DEG"]
+__all__ = ["HANDLE_RANGE_DEG", "HANDLE_YAW_STEP_DEG", "database_view_poses", "render_database_views"]
 
 HANDLE_RANGE_DEG = 60.0
 """Default largest turn about the handle axis of the handle views, degrees, each way."""
@@ -22,7 +22,7 @@ HANDLE_YAW_STEP_DEG = 30.0
 def _steps(step_deg: float, name: str) -> int:
     if not (0.0 < step_deg <= 360.0):
         raise ValueError(f"{name} must lie in (0, 360], got {step_deg!r}")
-    return int(round(360.0 / step_deg))
+    return round(360.0 / step_deg)
 
 
 def _handle_turned(spec, condition: int, yaw: float, roll: float) -> np.ndarray:

@@ -22,13 +22,30 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxreorient.perception.features import OrbConfig, detect_orb
-from jaxreorient.perception.raycast import MESH_CHUNK_TRIANGLES, backproject_depth, backproject_to_box, backproject_to_mesh
-from jaxreorient.perception.triangulate import TriangulateConfig, triangulate_view_keypoints
+from jaxreorient.perception.raycast import (
+    MESH_CHUNK_TRIANGLES,
+    backproject_depth,
+    backproject_to_box,
+    backproject_to_mesh,
+)
+from jaxreorient.perception.triangulate import (
+    TriangulateConfig,
+    triangulate_view_keypoints,
+)
 from jaxreorient.spec import ObjectSpec
 
-__all__ = ["DatabaseView", "Database", "build_database", "build_databases", "rebackproject_to_box",
-           "rebackproject_to_mesh", "retriangulate", "DATABASE_FORMAT",
-           "DATABASE_VERSION", "BACKPROJECT_METHODS"]
+__all__ = [
+    "BACKPROJECT_METHODS",
+    "DATABASE_FORMAT",
+    "DATABASE_VERSION",
+    "Database",
+    "DatabaseView",
+    "build_database",
+    "build_databases",
+    "rebackproject_to_box",
+    "rebackproject_to_mesh",
+    "retriangulate",
+]
 
 DATABASE_FORMAT = "jaxreorient.database"
 DATABASE_VERSION = 1
@@ -62,6 +79,9 @@ class DatabaseView:
     extracted from the object')."""
     depth: np.ndarray | None = None
     """(H, W) float32 metric depth, needed for depth back-projection."""
+    K: np.ndarray | None = None
+    """(3, 3) this view's intrinsics when they differ from the database's ``K`` (photos of
+    several cameras or zoom settings); None: the database's."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -121,6 +141,15 @@ class Database:
             raise ValueError("Database points contain NaN or inf")
 
     @property
+    def T_obj_model(self) -> np.ndarray:
+        """(4, 4) maps points of the frame the object's model (a dataset's mesh, metres) is given
+        in to the object frame (``params["T_obj_model"]``, written by builders from such data);
+        the identity for objects defined in the object frame. A pose in the model's frame is
+        ``T_cam_model = T_cam_obj @ T_obj_model``."""
+        T = self.params.get("T_obj_model")
+        return np.eye(4) if T is None else np.asarray(T, np.float64)
+
+    @property
     def R_cam_nominal(self) -> np.ndarray:
         """(3, 3) the paper's R_CN: the nominal pose's rotation in the training camera frame."""
         return self.T_cam_obj_views[self.nominal_view][:3, :3]
@@ -130,10 +159,9 @@ class Database:
 
     # ---- files -------------------------------------------------------------------------------
     def save(self, path: str | os.PathLike) -> Path:
-        """Write the database to ``path`` (``.npz``); returns the path written."""
+        """Write the database to exactly ``path`` (an ``.npz`` archive whatever the name says),
+        through a temporary file renamed into place; returns the path written."""
         path = Path(path)
-        if path.suffix != ".npz":
-            path = path.with_suffix(path.suffix + ".npz") if path.suffix else path.with_suffix(".npz")
         meta = {
             "format": DATABASE_FORMAT,
             "format_version": DATABASE_VERSION,
@@ -153,7 +181,7 @@ class Database:
         return path
 
     @classmethod
-    def load(cls, path: str | os.PathLike, expected_object: str | None = None) -> "Database":
+    def load(cls, path: str | os.PathLike, expected_object: str | None = None) -> Database:
         """Read a database written by :meth:`save`, checking format, version, shapes and object.
 
         Raises:
@@ -237,6 +265,7 @@ def rebackproject_to_mesh(db: Database, triangles_obj, chunk: int = MESH_CHUNK_T
 def _rebackproject(db: Database, view_points, method: str, params: dict) -> Database:
     """``db`` with its stored pixels back-projected again, view by view, by ``view_points(points_px
     (n, 2), T_cam_obj (4, 4), n_pad) -> ((n, 3) points, (n,) hits)``; misses are dropped."""
+    _check_one_camera(db, method)
     keep, points = np.zeros(len(db), bool), np.zeros((len(db), 3), np.float32)
     n_pad = max(1, int(np.bincount(db.view_index).max())) if len(db) else 1
     for v, T in enumerate(db.T_cam_obj_views):
@@ -248,6 +277,12 @@ def _rebackproject(db: Database, view_points, method: str, params: dict) -> Data
         view_index=db.view_index[keep], backproject=method,
         params={**db.params, "derived_from": db.backproject, **params},
     )
+
+
+def _check_one_camera(db: Database, method: str) -> None:
+    if db.params.get("per_view_K"):
+        raise ValueError(f"the database's views were taken with several cameras (their K are not stored); build "
+                         f"it again with backproject={method!r} instead of re-back-projecting it")
 
 
 def _mesh_triangles(triangles_obj) -> jnp.ndarray:
@@ -308,6 +343,7 @@ def retriangulate(db: Database, config: TriangulateConfig = TriangulateConfig(),
     matches are not refined to sub-pixel, so the points are less accurate than those of
     ``build_database(..., backproject="triangulate")``; use :func:`build_databases` to get every
     method from one rendering pass."""
+    _check_one_camera(db, "triangulate")
     V = len(db.T_cam_obj_views)
     order = np.argsort(db.view_index, kind="stable")
     starts = np.searchsorted(db.view_index[order], np.arange(V + 1))
@@ -327,7 +363,7 @@ def retriangulate(db: Database, config: TriangulateConfig = TriangulateConfig(),
 def build_database(
     views: Iterable[DatabaseView],
     spec: ObjectSpec,
-    K: np.ndarray,
+    K: np.ndarray | None,
     *,
     nominal_view: int = 0,
     backproject: str = "bbox",
@@ -343,7 +379,8 @@ def build_database(
       views: the training views (any iterable; consumed once, so a generator that renders on
         demand keeps memory flat; ``"triangulate"`` keeps each view's grey image until the end).
       spec: the object.
-      K: (3, 3) intrinsics of the views' camera.
+      K: (3, 3) intrinsics of the views' camera (a view's own ``K``, when set, overrides it);
+        None: every view brings its own and the first one's is the database's.
       nominal_view: index of the view showing the nominal pose.
       backproject: ``"bbox"`` (Möller–Trumbore onto the 12 triangles of the bounding box, as in the
         paper), ``"depth"`` (the 3-D surface point from the view's depth image) or
@@ -372,7 +409,7 @@ def build_database(
 def build_databases(
     views: Iterable[DatabaseView],
     spec: ObjectSpec,
-    K: np.ndarray,
+    K: np.ndarray | None,
     *,
     methods=("bbox", "depth", "triangulate"),
     nominal_view: int = 0,
@@ -390,13 +427,18 @@ def build_databases(
         raise ValueError(f"methods must be distinct entries of {BACKPROJECT_METHODS}, got {methods!r}")
     if not isinstance(triangulate, TriangulateConfig):
         raise ValueError(f"triangulate must be a TriangulateConfig, got {type(triangulate).__name__}")
-    K = np.asarray(K, np.float64)
-    if K.shape != (3, 3) or not np.all(np.isfinite(K)):
-        raise ValueError(f"K must be a finite (3, 3) matrix, got {K.shape}")
+    def check_K(K, where):
+        K = np.asarray(K, np.float64)
+        if K.shape != (3, 3) or not np.all(np.isfinite(K)):
+            raise ValueError(f"{where} must be a finite (3, 3) matrix, got {K.shape}")
+        return K
+
+    K = None if K is None else check_K(K, "K")
     triangles = jnp.asarray(spec.bbox_triangles_obj())
     mesh_triangles = _mesh_triangles(triangles_obj) if "mesh" in methods else None
     n_pad = int(orb.num_features)
     keypoints, descs, grays, poses, conds, yaws = [], [], [], [], [], []
+    per_view_K = False
     per_method = {m: ([], []) for m in methods if m != "triangulate"}  # method: (points_obj, keep) per view
     size = None
     for v, view in enumerate(views):
@@ -408,18 +450,27 @@ def build_databases(
         T = np.asarray(view.T_cam_obj, np.float64)
         if T.shape != (4, 4) or not np.all(np.isfinite(T)):
             raise ValueError(f"view {v}: T_cam_obj must be a finite (4, 4) matrix")
+        K_v = K if view.K is None else check_K(view.K, f"view {v}: K")
+        if K_v is None:
+            raise ValueError(f"view {v} has no K and no database K was given")
+        if K is None:
+            K = K_v
+        per_view_K |= not np.allclose(K_v, K, rtol=0, atol=1e-9)
+        if "triangulate" in methods and not np.allclose(K_v, K, rtol=0, atol=1e-6):
+            raise ValueError(f"view {v}: its K differs from the first view's; backproject='triangulate' needs "
+                             "one camera for every view")
         points_px, descriptors = detect_orb(rgb, orb, view.mask)
         n = len(points_px)
         for m, (pts, keep) in per_method.items():
             p, ok = np.zeros((n, 3), np.float32), np.zeros(n, bool)
             if n and m == "bbox":
-                p, ok = _box_points(points_px, K, T, triangles, n_pad)
+                p, ok = _box_points(points_px, K_v, T, triangles, n_pad)
             elif n and m == "mesh":
-                p, ok = _mesh_points(points_px, K, T, mesh_triangles, n_pad, MESH_CHUNK_TRIANGLES)
+                p, ok = _mesh_points(points_px, K_v, T, mesh_triangles, n_pad, MESH_CHUNK_TRIANGLES)
             elif n and m == "depth":
                 if view.depth is None:
                     raise ValueError(f"view {v} has no depth image, needed for backproject='depth'")
-                pj, okj = backproject_depth(_padded_px(points_px, n_pad), jnp.asarray(view.depth), jnp.asarray(K),
+                pj, okj = backproject_depth(_padded_px(points_px, n_pad), jnp.asarray(view.depth), jnp.asarray(K_v),
                                             jnp.asarray(T))
                 p, ok = np.asarray(pj)[:n].astype(np.float32), np.asarray(okj, bool)[:n]
             pts.append(p)
@@ -456,6 +507,6 @@ def build_databases(
             view_index=cat([np.full(int(k.sum()), v, np.int32) for v, k in enumerate(keep)], (0,), np.int32),
             T_cam_obj_views=poses_arr, view_condition=conds_arr, view_yaw=np.asarray(yaws),
             nominal_view=int(nominal_view), spec=spec, K=K, image_size=size, backproject=m,
-            params={**dataclasses.asdict(orb), **extra, **(params or {})},
+            params={**dataclasses.asdict(orb), **extra, **(params or {}), **({"per_view_K": True} if per_view_K else {})},
         )
     return out
