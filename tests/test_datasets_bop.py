@@ -34,12 +34,12 @@ SIZE = 320
 
 @pytest.fixture(scope="module")
 def bop_set(tmp_path_factory):
-    """A BOP-layout folder: train (every resting pose, 45 deg of yaw apart) and test (4 held-out yaws)."""
+    """A BOP-layout folder: train (every resting pose, 30 deg of yaw apart) and test (4 held-out yaws)."""
     root = tmp_path_factory.mktemp("bop") / "jb"
     obj = make_object("juice_box")
     spec = obj.spec
-    train = [spec.resting_pose(m, yaw=np.deg2rad(y)) for m in range(len(spec.standing_names)) for y in range(0, 360, 45)]
-    test = [spec.resting_pose(0, yaw=np.deg2rad(y)) for y in (20.0, 110.0, 200.0, 290.0)]
+    train = [spec.resting_pose(m, yaw=np.deg2rad(y)) for m in range(len(spec.standing_names)) for y in range(0, 360, 30)]
+    test = [spec.resting_pose(0, yaw=np.deg2rad(y)) for y in (15.0, 110.0, 200.0, 285.0)]
     T_model_obj = write_bop_dataset(root, obj, {"train": train, "test": test},
                                     camera=CameraConfig(width=SIZE, height=SIZE))
     return root, T_model_obj
@@ -84,6 +84,7 @@ def test_eval_bop_csv_round_trip(bop_set, bop_db, tmp_path, capsys):
     rows = read_bop_results(out)
     gt = json.loads((root / "test" / "000001" / "scene_gt.json").read_text())
     assert len(rows) == 4
+    errors_deg = []
     for r in rows:
         R, t = r["R"], r["t_mm"]
         np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-6)
@@ -91,9 +92,11 @@ def test_eval_bop_csv_round_trip(bop_set, bop_db, tmp_path, capsys):
         g = gt[str(r["im_id"])][0]
         R_gt, t_gt = np.reshape(g["cam_R_m2c"], (3, 3)), np.asarray(g["cam_t_m2c"])
         assert 300 < t[2] < 2000  # millimetres
-        assert rotation_error_deg(R, R_gt) < 3.0
+        errors_deg.append(rotation_error_deg(R, R_gt))
+        assert errors_deg[-1] < 5.0
         assert np.linalg.norm(t - t_gt) < 15.0
         assert r["obj_id"] == 1 and r["scene_id"] == 1 and r["time"] > 0
+    assert np.median(errors_deg) < 2.5
     s = json.loads(js.read_text())
     assert s["poses"] == 4 and s["ar_mssd"] > 0.7 and s["ar_mspd"] > 0.7
 

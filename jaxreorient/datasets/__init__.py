@@ -2,6 +2,7 @@
 results in BOP's CSV out, and the BOP toolkit's pose errors and recalls. Robot-agnostic: reads files,
 builds :class:`jaxreorient.perception.DatabaseView` s, never imports ``sim``."""
 
+from jaxreorient.datasets.build import build_from_entries
 from jaxreorient.datasets.bop import (
                                       BopImage,
                                       BopModel,
@@ -21,6 +22,7 @@ from jaxreorient.datasets.metrics import (
                                       translation_error,
 )
 from jaxreorient.datasets.model import ModelFrame, model_frame
+from jaxreorient.datasets.recorded import RecordedWorld, RecordedWorldCannotExecute, video_frames
 from jaxreorient.datasets.views import (
                                       VIEWS_FORMAT,
                                       VIEWS_VERSION,
