@@ -16,7 +16,7 @@ mkdir -p docs/results
 python -c "import json; from experiments.machine import machine_info; print(json.dumps(machine_info()))" > docs/results/objects_machine.json
 for n in butter orange_juice popcorn; do
     /usr/bin/time -f "object add hope_$n: %e s wall" jaxreorient object add "$ASSETS/$n/$n.xml" --name "hope_$n" --force
-done 2>&1 | tee docs/results/objects_add.txt
+done 2>&1 | sed -e "s#$ASSETS#\$ASSETS#g" -e "s#$HOME#~#g" | tee docs/results/objects_add.txt  # no machine paths in the record
 python scripts/object_drops.py --objects $OBJECTS --drops 200 --json docs/results/objects_drops.json
 jaxreorient table1 --objects $OBJECTS --methods mesh,bbox,depth --trials $T1_TRIALS --size $T1_SIZE \
     --yaw-step-deg $T1_YAW --json docs/results/objects_table1_${T1_SIZE}px_${T1_YAW}deg.json \
