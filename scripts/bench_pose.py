@@ -1,4 +1,4 @@
-"""Pose estimation speed, ours beside OpenCV in one process.
+"""Pose estimation speed, ours beside OpenCV and PoseLib in one process.
 
     python scripts/bench_pose.py [--object drill] [--size 1024] [--frames 10] [--batches 1,64,1024]
                                  [--ransac-batch 32] [--solvers epnp,p3p] [--stages] [--skip-frames]
@@ -6,7 +6,11 @@
 
 (a) Per frame on rendered images: ORB + matching + our jitted RANSAC-EPnP, against ORB + the same
     matching + ``cv2.solvePnPRansac`` (EPnP, 1000 iterations, 2.5 px, 0.95), both single-threaded.
-    Stage times (ORB, matching, RANSAC) are medians over the frames. ``--baseline`` also times, in
+    Stage times (ORB, matching, RANSAC) are medians over the frames. On each frame's
+    correspondences, the RANSAC alone of each, interleaved: ours (RANSAC + refit, one jitted call),
+    ``cv2.solvePnPRansac`` and PoseLib's ``estimate_absolute_pose`` (LO-RANSAC with its P3P and
+    a final bundle adjustment; ``poselib_options``), each with its median rotation error against the true pose.
+    ``--baseline`` also times, in
     the same process on the same frames, the estimator as it was before the ROI crop, the JAX
     matcher, the second attempt and the LM refinement (``EstimatorConfig(matcher="opencv",
     roi="none", retry_min_inliers=0, ransac=RansacConfig())``). ``--one-core`` pins the process to one CPU core and every library to
@@ -17,8 +21,14 @@
     ``cv2.solvePnPRansac`` on every set with ``SOLVEPNP_EPNP`` (the paper's) and ``SOLVEPNP_P3P``:
     a plain loop on one thread (timed on up to 64 sets, extrapolated), and the same calls spread
     over all CPU cores by a thread pool (OpenCV releases the GIL), timed on all B sets; ratios
-    against each. Ours is also timed as one program (``single_program=True``), the hypothesis
-    loop alone, and, with ``--stages``, every stage alone.
+    against each; PoseLib's ``estimate_absolute_pose`` in the same plain loop. Ours is also timed
+    as one program (``single_program=True``), the hypothesis loop alone, and, with ``--stages``,
+    every stage alone.
+PoseLib gets the paper's settings as OpenCV does: 2.5 px (PoseLib takes the threshold in pixels
+with a camera dict ``{"model": "PINHOLE", "params": [fx, fy, cx, cy]}``), at most 1000
+iterations, success probability 0.95 (its own defaults: 1000 to 100,000 iterations at 0.9999).
+It is skipped, and said so, where ``poselib`` is not installed (``pip install poselib``; in the
+``test`` extra). The CPU's model and flags (AVX-512, AVX2) go into the JSON (``machine``).
 Runs on whatever JAX's default device is (GPU when present).
 """
 
@@ -45,6 +55,28 @@ def synthetic_sets(rng, B: int, N: int = 500, outliers: float = 0.4):
     bad = rng.random((B, N)) < outliers
     px[bad] = rng.uniform(0, 1024, (int(bad.sum()), 2))
     return pts, px, K, R, t
+
+
+POSELIB_RANSAC = {"max_reproj_error": 2.5, "max_iterations": 1000, "min_iterations": 0, "success_prob": 0.95}
+"""PoseLib's RANSAC options: the paper's settings, as OpenCV gets them."""
+
+
+def poselib_solver():
+    """``solve(points_obj (N, 3), points_px (N, 2), K (3, 3)) -> R (3, 3) or None``, or None
+    without PoseLib."""
+    try:
+        import poselib
+    except ImportError:
+        return None
+
+    def solve(points_obj, points_px, K):
+        camera = {"model": "PINHOLE", "width": int(2 * K[0, 2] + 1), "height": int(2 * K[1, 2] + 1),
+                  "params": [float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])]}
+        pose, info = poselib.estimate_absolute_pose(np.asarray(points_px, np.float64), np.asarray(points_obj, np.float64),
+                                                    camera, POSELIB_RANSAC, {})
+        return np.asarray(pose.R) if info["num_inliers"] > 0 else None
+
+    return solve
 
 
 def main() -> None:
@@ -75,6 +107,7 @@ def main() -> None:
     import jax
     import jax.numpy as jnp
 
+    from experiments.machine import machine_info
     from jaxreorient import enable_compilation_cache
     from jaxreorient.geometry import geodesic_angle
     from jaxreorient.perception.ransac import RansacConfig, ransac_epnp
@@ -85,7 +118,15 @@ def main() -> None:
     # The command line as run, the output file by name only (no path of the machine in the record).
     argv = [os.path.basename(a) if a == args.json else a for a in sys.argv[1:]]
     out = {"argv": argv, "device": str(jax.devices()[0]), "cv2_threads_default": cv2.getNumThreads(), "one_core": args.one_core,
-           "cpu_affinity": sorted(os.sched_getaffinity(0)), "load_average_start": os.getloadavg()}
+           "cpu_affinity": sorted(os.sched_getaffinity(0)), "load_average_start": os.getloadavg(),
+           "machine": machine_info(), "poselib_options": POSELIB_RANSAC}
+    pl_solve = poselib_solver()
+    if pl_solve is None:
+        print("poselib is not installed (pip install poselib): PoseLib is skipped")
+    else:
+        import poselib
+
+        out["poselib_version"] = poselib.__version__
     rng = np.random.default_rng(0)
 
     if not args.skip_frames:
@@ -124,6 +165,7 @@ def main() -> None:
                                                        reprojectionError=2.5, confidence=0.95, flags=cv2.SOLVEPNP_EPNP)
                 theirs.append(time.perf_counter() - t0)
                 err_cv.append(np.degrees(float(geodesic_angle(cv2.Rodrigues(rvec)[0], T_true[:3, :3]))) if ok else np.nan)
+                ransac_alone(est, px, obj, mask, f.K, T_true, len(ours))
             res = {
                 "ours_ms_median": 1e3 * float(np.median(ours)),
                 "stage_ms_median": dict(zip(("orb", "match", "ransac"), np.median(stages, axis=0).round(3).tolist())),
@@ -134,7 +176,49 @@ def main() -> None:
                 res.update({"opencv_ms_median": 1e3 * float(np.median(theirs)),
                             "ratio_opencv_over_ours": float(np.median(theirs) / np.median(ours)),
                             "opencv_err_deg_median": float(np.nanmedian(err_cv))})
+                alone = {}
+                for name, (ts, es) in ransac_runs.items():
+                    alone[name] = {"ms_median": 1e3 * float(np.median(ts)), "err_deg_median": float(np.nanmedian(es)),
+                                   "err_deg_max": float(np.nanmax(es)), "failures": int(np.isnan(es).sum())}
+                for name in alone:
+                    alone[name]["ratio_over_ours"] = alone[name]["ms_median"] / alone["ours"]["ms_median"]
+                res["ransac_alone"] = alone
             return res
+
+        ransac_runs: dict[str, tuple[list, list]] = {}
+
+        def ransac_alone(est, px, obj, mask, K, T_true, i):
+            """Ours, OpenCV's and PoseLib's RANSAC on the same correspondences, in turns (the order
+            rotates with the frame so none is always first after the frame's ORB)."""
+            from jaxreorient.perception.ransac import ransac_single_program
+
+            cfg = est.config.ransac
+            dtype = jnp.result_type(float)
+
+            def ours():
+                r = ransac_single_program(jnp.asarray(obj[None], dtype), jnp.asarray(px[None], dtype),
+                                          jnp.asarray(K, dtype), jax.random.split(jax.random.key(i), 1),
+                                          jnp.asarray(mask[None]), cfg)
+                return np.asarray(r.R[0], np.float64) if bool(r.ok[0]) else None
+
+            def opencv():
+                ok, rvec, _, _ = cv2.solvePnPRansac(obj[mask], px[mask], K, None, iterationsCount=1000,
+                                                    reprojectionError=2.5, confidence=0.95, flags=cv2.SOLVEPNP_EPNP)
+                return cv2.Rodrigues(rvec)[0] if ok else None
+
+            solvers = {"ours": ours, "opencv": opencv}
+            if pl_solve is not None:
+                solvers["poselib"] = lambda: pl_solve(obj[mask], px[mask], K)
+            if not ransac_runs:
+                ours()  # compile
+            names = list(solvers)
+            for name in names[i % len(names):] + names[:i % len(names)]:
+                t0 = time.perf_counter()
+                R_est = solvers[name]()
+                dt = time.perf_counter() - t0
+                ts, es = ransac_runs.setdefault(name, ([], []))
+                ts.append(dt)
+                es.append(np.degrees(float(geodesic_angle(R_est, T_true[:3, :3]))) if R_est is not None else np.nan)
 
         out["per_frame"] = {"object": args.object, "size_px": args.size, "frames": args.frames,
                             "database_entries": len(db), **run(PoseEstimator(db), True)}
@@ -209,6 +293,14 @@ def main() -> None:
             e_cv = np.degrees(np.asarray(geodesic_angle(np.stack(cv_R_all), R)))
             row["opencv"][name] = {"loop_s": t_loop, "loop_calls_timed": n_cv, "pool_s": t_pool,
                                    "err_deg_median": float(np.median(e_cv))}
+        if pl_solve is not None:
+            n_pl = min(B, 64)
+            t0 = time.perf_counter()
+            pl_R = [pl_solve(pts[b], px[b], K) for b in range(n_pl)]
+            t_pl = (time.perf_counter() - t0) * B / n_pl
+            e_pl = [np.degrees(float(geodesic_angle(r, R[b]))) if r is not None else np.nan for b, r in enumerate(pl_R)]
+            row["poselib"] = {"loop_s": t_pl, "loop_calls_timed": n_pl, "err_deg_median": float(np.nanmedian(e_pl)),
+                              "failures": int(np.isnan(e_pl).sum())}
         for solver in solvers:
             by_batch = {}
             for hb in (int(x) for x in args.ransac_batch.split(",")):
@@ -227,14 +319,16 @@ def main() -> None:
                 "err_deg_median": float(np.median(e_ours)),
                 "hypotheses_mean": float(np.mean(res.num_hypotheses)), "hypotheses_max": int(np.max(res.num_hypotheses)),
                 "ratio_opencv_loop": {k: v["loop_s"] / t_ours for k, v in row["opencv"].items()},
-                "ratio_opencv_pool": {k: v["pool_s"] / t_ours for k, v in row["opencv"].items()}}
+                "ratio_opencv_pool": {k: v["pool_s"] / t_ours for k, v in row["opencv"].items()},
+                "ratio_poselib_loop": row["poselib"]["loop_s"] / t_ours if "poselib" in row else None}
         out["batched"].append(row)
         print(json.dumps(row))
     out["load_average_end"] = os.getloadavg()
     print(json.dumps(out, indent=1))
     if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(out, fh, indent=1)
+        from experiments.files import write_json
+
+        write_json(args.json, out)
 
 
 if __name__ == "__main__":

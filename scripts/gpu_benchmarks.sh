@@ -3,7 +3,8 @@
 #
 #   scripts/gpu_benchmarks.sh OUT_DIR [part ...]
 #
-# Parts: physics_evaluate, ik, stability, evaluate_stability, evaluate, plan, evaluate_stability_big (chunks of 5000),
+# Parts: physics_evaluate, ik, stability, evaluate_stability, evaluate (with --stages), evaluate_one_chunk
+# (all 10,000 poses in one compacted chunk), plan, evaluate_stability_big (chunks of 5000),
 # pose (default: physics_evaluate plan evaluate; pose needs OpenCV). Wheels found in .whl/ (and .cvwhl/) are installed into /tmp/site first, for a
 # machine that has JAX and PyTorch but not MuJoCo or OpenCV (see docs/benchmarks.md).
 set -u
@@ -47,8 +48,10 @@ for p in $parts; do
       --json "$out/bench_plan_gpu.json" ;;
     physics_evaluate) run physics_evaluate 400 python3 scripts/physics_evaluate.py --poses 10000 --chunk 2048 \
       --samples 8 --backend mjx --json "$out/physics_evaluate_gpu.json" ;;
-    evaluate) run evaluate 120 python3 scripts/bench_evaluate.py --poses 10000 --chunk 2048 --sequential 16 \
+    evaluate) run evaluate 400 python3 scripts/bench_evaluate.py --poses 10000 --chunk 2048 --sequential 16 --repeats 3 --stages \
       --json "$out/bench_evaluate_gpu.json" ;;
+    evaluate_one_chunk) run evaluate_one_chunk 400 python3 scripts/bench_evaluate.py --poses 10000 --chunk 10000 \
+      --sequential 16 --repeats 3 --stages --json "$out/bench_evaluate_one_chunk_gpu.json" ;;
     evaluate_stability) run evaluate_stability 170 python3 scripts/bench_evaluate.py --poses 10000 --chunk 2048 \
       --sequential 0 --stability mjx --json "$out/bench_evaluate_stability_gpu.json" ;;
     stability) run stability 150 python3 scripts/bench_stability.py --inputs out/bench_inputs --object juice_box \

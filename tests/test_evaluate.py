@@ -434,7 +434,8 @@ def test_done_poses_cost_no_ik(arm, spec, poses):
     for a pose after its plan is found, none for poses already within eps or out of candidates."""
     from jaxreorient.evaluation.evaluate import _bucket, profile_stages
 
-    assert [_bucket(n, 1) for n in (1, 2, 3, 5, 8, 9)] == [1, 2, 4, 8, 8, 16] and _bucket(5, 4) == 8
+    assert [_bucket(n, 1) for n in (1, 2, 4, 5, 16, 17)] == [1, 4, 4, 16, 16, 64] and _bucket(5, 4) == 16
+    assert _bucket(3, 2, 128) == 256
     with profile_stages() as st:
         res = evaluate_poses(arm, spec, poses, _no_alternative_grasps(), jax.random.key(SEED), chunk_size=CHUNK,
                              max_steps=1, q_start=PANDA_HOME)

@@ -17,8 +17,17 @@ and success is judged on the true pose (the loop stops when the seen pose is wit
 
 Scaling:
 
-* Poses go through fixed-size chunks (the last one padded), so any number of poses runs in
-  bounded memory on one compiled program.
+* Poses go through chunks (:data:`CHUNK_PER_DEVICE` per device by default), so any number of
+  poses runs in bounded memory.
+* Within a chunk no pose waits for the slowest (the compacted search, :func:`_compact_search`):
+  Algorithm 1's lazy search runs round by round from the host, each round over the (pose,
+  candidate) pairs still needed, packed into a dense batch of one of a few sizes (powers of 4, so
+  each compiles once); poses with a plan, without candidates left or already within eps leave
+  between rounds, grasps and steps. On a CPU, which runs a call's lanes one after the other and
+  every lane of the IK's ``while_loop`` as long as its slowest, each candidate is its own call
+  (one lane per device), so it costs its own IK iterations only. Physics Evaluate and the
+  continuous grasp search go through :func:`~jaxreorient.planning.cascade.run_cascade` instead.
+  ``profile_stages`` times the stages (``scripts/bench_evaluate.py --stages``).
 * The pose axis of every chunk is sharded over all local devices (``jax.sharding.Mesh`` with one
   axis ``"poses"`` and ``NamedSharding``); results do not depend on the device count.
 * Across hosts, :func:`initialize_distributed` (opt-in) starts ``jax.distributed`` and every
@@ -347,19 +356,27 @@ def _first_failures(table: np.ndarray, found: np.ndarray, level: np.ndarray, axi
 # Under ``vmap`` the kernel's lazy search (``kernel._lazy_search``, a ``while_loop`` per pose) runs
 # every pose of a call until the slowest one is done. Here the same search runs one round (the
 # next ``ik_chunk`` admissible candidates of every pose still searching) per call, over the
-# (pose, candidate) pairs of that round only, packed densely into a bucket of a power-of-two size
-# (so each bucket compiles once): a pose with a plan, or without candidates left, costs nothing
+# (pose, candidate) pairs of that round only, packed densely into a batch of one of a few sizes
+# (powers of 4, so each compiles once): a pose with a plan, or without candidates left, costs nothing
 # from the next round on. Each candidate is the kernel's own Generate + Evaluate
 # (``kernel.candidate`` with ``kernel.candidate_key``), so the failure table, the chosen candidate
 # and its waypoints are those of ``plan_many`` (tested against the per-pose loop).
 
-_MIN_BUCKET = 1
+BUCKET_GROWTH = 4
+"""Batch sizes of the compacted search's calls are ``minimum * 4**k`` (times the device count):
+few programs to compile (5 cover 1 to 256 poses), at most 4x padding."""
+
+ACCELERATOR_MIN_BUCKET = 128
+"""Smallest batch of a call on an accelerator, whose lanes run in parallel (padding is nearly free
+there, and each size is one more program to compile)."""
 
 
-def _bucket(n: int, multiple: int) -> int:
-    """The padded batch size for ``n`` lanes: the next power of two (times ``multiple``, the device count)."""
-    per = -(-int(n) // multiple)
-    return multiple * (1 << max(0, (max(per, _MIN_BUCKET) - 1).bit_length()))
+def _bucket(n: int, multiple: int, minimum: int = 1) -> int:
+    """The padded batch size for ``n`` lanes over ``multiple`` devices: ``multiple * minimum * 4**k``."""
+    per, size = -(-int(n) // multiple), int(minimum)
+    while size < per:
+        size *= BUCKET_GROWTH
+    return multiple * size
 
 
 @functools.partial(jax.jit, static_argnames=("static",))
@@ -439,7 +456,8 @@ def _compact_search(arm, geom, inputs, keys, rows: np.ndarray, put, n_dev: int,
                     lanes_per_call: int | None) -> dict[str, np.ndarray]:
     """Algorithm 1 with one grasp for the poses ``rows`` of ``inputs`` (stop at the first feasible
     candidate), round by round over dense buckets (``lanes_per_call`` None: one call per round
-    padded to a power of two; an int: calls of that many lanes, dispatched together). Returns, for those poses, what ``plan_many`` and
+    padded to a bucket size (:func:`_bucket`); an int: calls of that many lanes, dispatched
+    together). Returns, for those poses, what ``plan_many`` and
     ``chosen_candidates`` give: found, level, axis, angle, T_final (chosen ``place`` pose),
     failure (R, L, 3)."""
     config, T0, A, T_wb, q0, p = inputs
@@ -447,7 +465,8 @@ def _compact_search(arm, geom, inputs, keys, rows: np.ndarray, put, n_dev: int,
     axis_order, L, k, chunk = static[0], static[1], static[2], static[5]
     place = phase_names(k).index("place")
     R, N = len(rows), 3 * L
-    B = _bucket(R, n_dev)
+    min_bucket = 1 if lanes_per_call is not None else ACCELERATOR_MIN_BUCKET
+    B = _bucket(R, n_dev, min_bucket)
     pad_rows = np.concatenate([rows, np.full(B - R, rows[-1])])
     with _stage("analytic", B):
         angles, valid, T_objs, analytic = jax.device_get(
@@ -471,7 +490,7 @@ def _compact_search(arm, geom, inputs, keys, rows: np.ndarray, put, n_dev: int,
         pose_of = np.repeat(sel, chunk)[live.reshape(-1)]
         cand = adm[sel][:, slots][live]
         n = len(pose_of)
-        Bp = _bucket(n, n_dev) if lanes_per_call is None else lanes_per_call * -(-n // lanes_per_call)
+        Bp = _bucket(n, n_dev, min_bucket) if lanes_per_call is None else lanes_per_call * -(-n // lanes_per_call)
         pose_p = np.concatenate([pose_of, np.full(Bp - n, pose_of[-1])])
         cand_p = np.concatenate([cand, np.full(Bp - n, cand[-1])])
         lv, ax = (cand_p // 3).astype(np.int32), (cand_p % 3).astype(np.int32)
