@@ -6,7 +6,9 @@ Renders the object into a BOP layout (train: every resting pose every ``--yaw-st
 runs ``eval-bop`` on the test split; writes the eval summary (images/s, errors, recalls) with the
 commands and the machine to ``--json``.
 
-    python scripts/bench_eval_bop.py --json docs/results/bop_eval_640x480.json
+    PYTHONPATH=. python scripts/bench_eval_bop.py --json docs/results/bop_eval_640x480.json
+
+The machine's load average is recorded: on shared cores the rate is a lower bound.
 """
 
 from __future__ import annotations
@@ -49,6 +51,7 @@ def main() -> int:
     M = len(spec.standing_names)
     train = [spec.resting_pose(m, yaw=np.deg2rad(y)) for m in range(M) for y in np.arange(0, 360, args.yaw_step_deg)]
     test = [spec.resting_pose(int(rng.integers(M)), yaw=float(rng.uniform(0, 2 * np.pi))) for _ in range(args.images)]
+    load_start = os.getloadavg()
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(args.folder or tmp) / f"{args.object}_bop"
         t0 = time.perf_counter()
@@ -63,13 +66,14 @@ def main() -> int:
             return 1
         t_build = time.perf_counter() - t0
         summary = eval_bop(str(root), 1, str(db), str(root / "results.csv"))
-    out = {"summary": {k: v for k, v in summary.items() if k != "per_image"},
+    out = {"summary": {k: v for k, v in summary.items() if k not in ("per_image", "results_csv")},
            "per_image_time_s": [p_["time_s"] for p_ in summary["per_image"]],
            "settings": vars(args), "render_s": t_render, "build_s": t_build,
            "commands": {"this": "python " + " ".join(sys.argv),
                         "build": "jaxreorient " + " ".join(build[:2] + ["DATASET"] + build[3:8] + ["db.npz"] + build[9:]),
                         "eval": "jaxreorient eval-bop DATASET --obj 1 --db db.npz --out results.csv"},
-           "machine": machine_info()}
+           "machine": machine_info(),
+           "load_average_1_5_15min": {"start": load_start, "end": os.getloadavg()}}
     print(f"eval-bop: {summary['images']} images at {args.width}x{args.height}, {summary['images_per_s']:.1f} "
           f"images/s (render {t_render:.0f} s, database {t_build:.0f} s)")
     if args.json:

@@ -273,3 +273,21 @@ def test_recorded_world(bop_set):
         world.render()
     with pytest.raises(RecordedWorldCannotExecute, match="cannot execute motions"):
         world.execute(None, None)
+
+
+def test_without_masks_the_model_is_projected(broken, capsys):
+    """No mask_visib/: the features come from inside the model's silhouette at the ground-truth pose,
+    which covers what the renderer drew (IoU against the rendered masks the set was written with)."""
+    from jaxreorient.datasets import model_frame
+    from jaxreorient.datasets.views import read_mask, silhouette_mask
+
+    model = model_frame(load_bop_model(broken, 1).path, "m", unit_m=1e-3)
+    for im in bop_images(broken, "train", 1, 1)[::6]:
+        e = im.entry
+        drawn = read_mask(e.mask, (SIZE, SIZE), e.source)
+        projected = silhouette_mask(model.triangles_model, e.K, e.T_cam_frame, (SIZE, SIZE))
+        assert (drawn & projected).sum() / (drawn | projected).sum() > 0.9
+    shutil.rmtree(broken / "train" / "000001" / "mask_visib")
+    out = broken / "nomask.npz"
+    assert main(["build-db", "--bop", str(broken), "--scene", "1", "--obj", "1", "--out", str(out)]) == 0
+    assert len(Database.load(out)) > 1000

@@ -266,8 +266,9 @@ def silhouette_mask(triangles: np.ndarray, K: np.ndarray, T_cam_frame: np.ndarra
     uv = (p[:, :2] / np.maximum(p[:, 2:], 1e-6)) * np.diag(K)[:2] + K[:2, 2]
     polys = np.round(uv.reshape(-1, 3, 2)[front] * 4).astype(np.int32)  # 2 bits of sub-pixel precision
     mask = np.zeros((H, W), np.uint8)
-    if len(polys):
-        cv2.fillPoly(mask, list(polys), 1, lineType=cv2.LINE_8, shift=2)
+    # One triangle at a time: fillPoly given many polygons fills their overlaps by the even-odd rule.
+    for tri in polys:
+        cv2.fillConvexPoly(mask, tri, 1, lineType=cv2.LINE_8, shift=2)
     return mask.astype(bool)
 
 
