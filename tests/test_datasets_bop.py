@@ -291,3 +291,18 @@ def test_without_masks_the_model_is_projected(broken, capsys):
     out = broken / "nomask.npz"
     assert main(["build-db", "--bop", str(broken), "--scene", "1", "--obj", "1", "--out", str(out)]) == 0
     assert len(Database.load(out)) > 1000
+
+
+def test_build_db_out_and_table1_db(tmp_path, capsys):
+    """build-db writes exactly --out and says so; table1 --db runs on that file (no database built)."""
+    out = tmp_path / "jb.database"
+    assert main(["build-db", "juice_box", "--size", "160", "--yaw-step-deg", "180", "--out", str(out)]) == 0
+    assert f"-> {out}" in capsys.readouterr().out and out.is_file()
+    n = len(Database.load(out))
+    js = tmp_path / "t1.json"
+    rc = main(["table1", "--db", str(out), "--size", "160", "--trials", "1", "--json", str(js)])
+    assert rc in (0, 1)  # 1: nothing found at 160 px is a result, not an error
+    res = json.loads(js.read_text())
+    assert list(res["methods"]) == ["bbox"] and res["methods"]["bbox"]["objects"]["juice_box"]["database_entries"] == n
+    assert main(["table1", "--db", str(out), "--size", "320", "--trials", "1"]) == 2
+    assert "pass --size 160" in capsys.readouterr().err
