@@ -168,14 +168,22 @@ def eval_bop(dataset: str, obj_id: int, db_file: str, out: str, split: str = "te
         raise ValueError(f"{db_file}: the database was not built from a model's frame (build it with "
                          f"'jaxreorient build-db --bop' or a views file with a \"model\"), so its poses cannot be "
                          f"given in the dataset's model frame")
-    scene_ids = parse_ids(scenes, "--scenes") or bop_scene_ids(dataset, split)
+    chosen = parse_ids(scenes, "--scenes")
+    scene_ids = chosen or bop_scene_ids(dataset, split)
     if not scene_ids:
         raise ValueError(f"{Path(dataset) / split}: no scenes")
     images = []
     for s in scene_ids:
-        images += bop_images(dataset, split, s, obj_id)
+        try:
+            images += bop_images(dataset, split, s, obj_id)
+        except ValueError as e:
+            # Without --scenes, a scene that does not show the object is not part of the job.
+            if chosen or "no image of object" not in str(e):
+                raise
         if max_images is not None and len(images) >= max_images:
             break
+    if not images:
+        raise ValueError(f"{Path(dataset) / split}: no scene shows object {obj_id} (scene_gt.json)")
     images = images[:max_images] if max_images is not None else images
     pts_mm = _load_model_points_mm(model.eval_path)
     syms = symmetry_transforms(model.info)
