@@ -306,3 +306,15 @@ def test_build_db_out_and_table1_db(tmp_path, capsys):
     assert list(res["methods"]) == ["bbox"] and res["methods"]["bbox"]["objects"]["juice_box"]["database_entries"] == n
     assert main(["table1", "--db", str(out), "--size", "320", "--trials", "1"]) == 2
     assert "pass --size 160" in capsys.readouterr().err
+
+
+def test_eval_skips_scenes_without_the_object(broken, bop_db, tmp_path, capsys):
+    scene2 = broken / "test" / "000002"
+    shutil.copytree(broken / "test" / "000001", scene2)
+    _edit_json(scene2 / "scene_gt.json", lambda d: [v[0].update(obj_id=7) for v in d.values()])
+    out = tmp_path / "r.csv"
+    assert main(["eval-bop", str(broken), "--obj", "1", "--db", str(bop_db), "--out", str(out)]) == 0
+    assert {r["scene_id"] for r in read_bop_results(out)} == {1}
+    # Named with --scenes, a scene without the object is an error.
+    assert main(["eval-bop", str(broken), "--obj", "1", "--db", str(bop_db), "--out", str(out), "--scenes", "2"]) == 2
+    assert "no image of object 1" in capsys.readouterr().err
