@@ -5,8 +5,9 @@ and turned about the table normal only, the paper's Case 1; half arbitrary of th
 ``--starts`` names: ``drops`` (the default), the object dropped from a random orientation and
 settled by MuJoCo, cached per (object, seed, count) under the cache folder; ``rest``, resting poses
 of S at random yaws; or ``uniform``, uniform rotations lowered onto the table without settling, a
-stress test of poses no table holds) and every pose is evaluated by :func:`jaxreorient.evaluation.evaluate_poses`'s chunked, sharded evaluator
-under every (eps, halving) pair. All settings share one compiled program: eps and halving are
+stress test of poses no table holds) and every pose is evaluated by
+:func:`jaxreorient.evaluation.evaluate_poses`'s chunked, sharded evaluator under every (eps,
+halving) pair. All settings share one compiled program: eps and halving are
 traced and one static level count covers them all.
 
 Output in ``DIR``:
