@@ -41,7 +41,7 @@ import numpy as np
 from jaxreorient._jax_setup import full_precision
 from jaxreorient.geometry import ROTATION_ATOL, check_rigid, is_traced, log_so3, make_T
 
-__all__ = ["Arm", "IKConfig", "IKResult", "IKStatus", "fk_frames", "ik_sensitivity"]
+__all__ = ["Arm", "IKConfig", "IKResult", "IKStatus", "fk_frames", "fk_joint_frames", "ik_sensitivity"]
 
 _HINGE, _SLIDE = 3, 2  # mujoco.mjtJoint.mjJNT_HINGE, mjJNT_SLIDE (checked in the tests)
 # Seed range (per side) for joints without limits: a full turn for hinges, metres for slides.
@@ -144,6 +144,7 @@ class Arm:
       joint_names: the n MJCF joint names, base outwards (static).
       base_body: name of the base body (static).
       ee_site: name of the end-effector site (static).
+      spheres: the links' collision spheres, or None.
     """
 
     T_prev_joint: jax.Array
@@ -153,6 +154,10 @@ class Arm:
     joint_names: tuple[str, ...] = dataclasses.field(metadata={"static": True})
     base_body: str = dataclasses.field(metadata={"static": True})
     ee_site: str = dataclasses.field(metadata={"static": True})
+    spheres: Any = None
+    """Collision spheres attached to the joint frames (:class:`jaxreorient.planning.collision.ArmSpheres`,
+    from the same MJCF: :func:`jaxreorient.planning.collision.with_spheres`), or None: the planner
+    then checks no collisions of the links."""
 
     @property
     def num_joints(self) -> int:
@@ -474,13 +479,18 @@ def _joint_unroll() -> int | bool:
     return jax.default_backend() != "cpu"
 
 
-def fk_frames(arm: Arm, q: jax.Array):
-    """Site pose and joint frames for one q (n,): the FK kernel of one configuration (vmap it).
+def fk_joint_frames(arm: Arm, q: jax.Array):
+    """Every joint's moving frame for one q (n,): R_base_joint (n, 3, 3) and p_base_joint (n, 3), the
+    frame of joint i after it moved (the frame the bodies it carries are fixed in), and the site pose
+    R_base_ee (3, 3), p_base_ee (3,). :func:`fk_frames` is this chain's scan too."""
+    R_moved, p_moved, _, _ = _joint_scan(arm, q)
+    T = arm.T_joint_ee.astype(q.dtype)
+    R, p = R_moved[-1], p_moved[-1]
+    return R_moved, p_moved, _mm(R, T[:3, :3]), p + _mv(R, T[:3, 3])
 
-    Returns:
-      R_base_ee (3, 3), p_base_ee (3,), z_base_joint (n, 3) joint axes and p_base_joint (n, 3)
-      joint anchors in the base frame.
-    """
+
+def _joint_scan(arm: Arm, q: jax.Array):
+    """The chain's one scan: moving frames (n, 3, 3), (n, 3), joint axes (n, 3) and anchors (n, 3)."""
 
     def joint(carry, x):
         R, p = carry  # pose of joint i-1's moving frame in the base frame
@@ -493,12 +503,24 @@ def fk_frames(arm: Arm, q: jax.Array):
         R_turned = jnp.stack([c * x_axis + s * y_axis, c * y_axis - s * x_axis, z_axis], axis=1)
         R_moved = jnp.where(slide, R, R_turned)
         p_moved = jnp.where(slide, p + z_axis * q_i, p)
-        return (R_moved, p_moved), (z_axis, p)
+        return (R_moved, p_moved), (R_moved, p_moved, z_axis, p)
 
     init = (jnp.eye(3, dtype=q.dtype), jnp.zeros(3, q.dtype))
     xs = (arm.T_prev_joint.astype(q.dtype), arm.is_slide, q)
-    (R, p), (z_joint, p_joint) = jax.lax.scan(joint, init, xs, unroll=_joint_unroll())
+    _, out = jax.lax.scan(joint, init, xs, unroll=_joint_unroll())
+    return out
+
+
+def fk_frames(arm: Arm, q: jax.Array):
+    """Site pose and joint frames for one q (n,): the FK kernel of one configuration (vmap it).
+
+    Returns:
+      R_base_ee (3, 3), p_base_ee (3,), z_base_joint (n, 3) joint axes and p_base_joint (n, 3)
+      joint anchors in the base frame.
+    """
+    R_moved, p_moved, z_joint, p_joint = _joint_scan(arm, q)
     T = arm.T_joint_ee.astype(q.dtype)
+    R, p = R_moved[-1], p_moved[-1]
     return _mm(R, T[:3, :3]), p + _mv(R, T[:3, 3]), z_joint, p_joint
 
 

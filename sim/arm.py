@@ -10,15 +10,18 @@ z, as Franka's hand does, and the end-effector site ``ee`` is at the fingertip c
 * z = x cross y, the finger closing direction,
 
 so that the grasp frame G_f of an object and the ``ee`` site coincide at the grasp (paper IV-A).
-Arm geoms do not collide (contype = conaffinity = 0): the planner keeps the arm clear of the table
-kinematically, and a held object is attached by a weld constraint, not by finger contact.
+The links, the hand and the fingers collide with the table and the object (``contype`` 2,
+``conaffinity`` 1: not with each other); the base (``link0``), bolted to the table, does not. The
+planner covers the same colliding geoms with spheres (:func:`jaxreorient.planning.collision.with_spheres`),
+and the simulation logs and judges their contacts (:mod:`sim.execution`).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["default_arm", "PANDA_DH", "PANDA_LIMITS", "PANDA_HOME", "BASE_BODY", "EE_SITE", "arm_body_xml", "arm_mjcf", "joint_names"]
+__all__ = ["default_arm", "PANDA_DH", "PANDA_LIMITS", "PANDA_HOME", "BASE_BODY", "EE_SITE", "arm_body_xml", "arm_mjcf", "joint_names",
+           "FINGER_JOINTS", "FINGER_OPEN"]
 
 # (a_{i-1}, d_i, alpha_{i-1}) in metres / radians; the last row is the flange.
 PANDA_DH = np.array(
@@ -47,6 +50,10 @@ PANDA_LIMITS = np.array(
 # A retracted configuration that keeps the arm out of the camera's view of the workspace.
 PANDA_HOME = np.array([0.0, -0.6, 0.0, -2.6, 0.0, 2.0, np.pi / 4])
 HAND_TO_TCP = 0.1034  # metres from the flange to the fingertip centre (Franka hand)
+FINGER_OPEN = 0.04  # metres each finger slides open (an 8 cm gap)
+FINGER_JOINTS = ("finger_left", "finger_right")
+FINGER_FRICTION = "1.2 0.02 0.001"
+ARM_CONTYPE, ARM_CONAFFINITY = 2, 1  # collide with the table and the object (1, 1), not with each other
 BASE_BODY = "link0"
 EE_SITE = "ee"
 
@@ -68,12 +75,14 @@ def _body_frame(a: float, d: float, alpha: float) -> tuple[np.ndarray, np.ndarra
 
 def arm_body_xml(base_pos=(0.0, 0.0, 0.0), rgba_link="0.92 0.92 0.95 1", rgba_joint="0.25 0.25 0.3 1") -> str:
     """The arm as a ``<body name="link0">`` MJCF fragment (to place inside ``<worldbody>``)."""
-    geom = 'contype="0" conaffinity="0" group="1"'
+    base_geom = 'contype="0" conaffinity="0" group="1"'
+    geom = f'contype="{ARM_CONTYPE}" conaffinity="{ARM_CONAFFINITY}" group="1"'
+    finger = f'{geom} condim="4" friction="{FINGER_FRICTION}"'
     lines = [f'<body name="{BASE_BODY}" pos="{_f(base_pos)}">',
-             f'  <geom type="cylinder" size="0.09 0.02" pos="0 0 0.02" rgba="{rgba_joint}" {geom}/>']
+             f'  <geom type="cylinder" size="0.09 0.02" pos="0 0 0.02" rgba="{rgba_joint}" {base_geom}/>']
     child_pos = [_body_frame(*PANDA_DH[i])[0] for i in range(8)]
     # link0 carries the column up to joint 1.
-    lines.append(f'  <geom type="capsule" fromto="0 0 0.02 {_f(child_pos[0])}" size="0.06" rgba="{rgba_link}" {geom}/>')
+    lines.append(f'  <geom type="capsule" fromto="0 0 0.02 {_f(child_pos[0])}" size="0.06" rgba="{rgba_link}" {base_geom}/>')
     depth = 1
     for i in range(7):
         pos, quat = _body_frame(*PANDA_DH[i])
@@ -82,28 +91,29 @@ def arm_body_xml(base_pos=(0.0, 0.0, 0.0), rgba_link="0.92 0.92 0.95 1", rgba_jo
         lines.append(f'{ind}<body name="link{i + 1}" pos="{_f(pos)}" quat="{_f(quat)}" gravcomp="1">')
         lines.append(f'{ind}  <joint name="joint{i + 1}" type="hinge" axis="0 0 1" range="{lo} {hi}" '
                      f'damping="5" armature="0.1"/>')
-        lines.append(f'{ind}  <geom type="cylinder" size="0.055 0.06" rgba="{rgba_joint}" {geom}/>')
+        lines.append(f'{ind}  <geom name="link{i + 1}_housing" type="cylinder" size="0.055 0.06" rgba="{rgba_joint}" {geom}/>')
         nxt = child_pos[i + 1]
         if np.linalg.norm(nxt) > 1e-6:
-            lines.append(f'{ind}  <geom type="capsule" fromto="0 0 0 {_f(nxt)}" size="0.05" rgba="{rgba_link}" {geom}/>')
+            lines.append(f'{ind}  <geom name="link{i + 1}_link" type="capsule" fromto="0 0 0 {_f(nxt)}" size="0.05" '
+                         f'rgba="{rgba_link}" {geom}/>')
         depth += 1
     ind = "  " * depth
     # Flange, then the hand turned -45 degrees about z like Franka's.
     c, s = np.cos(-np.pi / 8), np.sin(-np.pi / 8)
     lines += [
         f'{ind}<body name="hand" pos="{_f(child_pos[7])}" quat="{_f([c, 0, 0, s])}">',
-        f'{ind}  <geom type="cylinder" size="0.04 0.01" pos="0 0 0.01" rgba="{rgba_joint}" {geom}/>',
-        f'{ind}  <geom type="box" size="0.025 0.1 0.03" pos="0 0 0.05" rgba="{rgba_link}" {geom}/>',
+        f'{ind}  <geom name="hand_flange" type="cylinder" size="0.04 0.01" pos="0 0 0.01" rgba="{rgba_joint}" {geom}/>',
+        f'{ind}  <geom name="hand_palm" type="box" size="0.025 0.1 0.03" pos="0 0 0.05" rgba="{rgba_link}" {geom}/>',
         # ee: x = hand x, y = hand z (approach), z = -hand y (closing): RotX(+90 deg).
         f'{ind}  <site name="{EE_SITE}" pos="0 0 {HAND_TO_TCP}" quat="{_f([np.cos(np.pi / 4), np.sin(np.pi / 4), 0, 0])}" '
         f'size="0.01" rgba="1 0 0 1" group="3"/>',
         f'{ind}  <body name="finger_left" pos="0 0 0.0584">',
-        f'{ind}    <joint name="finger_left" type="slide" axis="0 1 0" range="0 0.04" damping="10"/>',
-        f'{ind}    <geom type="box" size="0.01 0.008 0.027" pos="0 0.008 0.027" rgba="{rgba_joint}" {geom}/>',
+        f'{ind}    <joint name="finger_left" type="slide" axis="0 1 0" range="0 {FINGER_OPEN}" damping="10" armature="0.01"/>',
+        f'{ind}    <geom name="finger_left_pad" type="box" size="0.01 0.008 0.027" pos="0 0.008 0.027" rgba="{rgba_joint}" {finger}/>',
         f'{ind}  </body>',
         f'{ind}  <body name="finger_right" pos="0 0 0.0584">',
-        f'{ind}    <joint name="finger_right" type="slide" axis="0 -1 0" range="0 0.04" damping="10"/>',
-        f'{ind}    <geom type="box" size="0.01 0.008 0.027" pos="0 -0.008 0.027" rgba="{rgba_joint}" {geom}/>',
+        f'{ind}    <joint name="finger_right" type="slide" axis="0 -1 0" range="0 {FINGER_OPEN}" damping="10" armature="0.01"/>',
+        f'{ind}    <geom name="finger_right_pad" type="box" size="0.01 0.008 0.027" pos="0 -0.008 0.027" rgba="{rgba_joint}" {finger}/>',
         f'{ind}  </body>',
         f'{ind}</body>',
     ]
@@ -118,16 +128,24 @@ def arm_actuators_xml(kp: float = 4000.0, kv: float = 400.0) -> str:
     for i in range(7):
         lo, hi = PANDA_LIMITS[i]
         out.append(f'<position name="act{i + 1}" joint="joint{i + 1}" kp="{kp}" kv="{kv}" ctrlrange="{lo} {hi}"/>')
-    for f in ("finger_left", "finger_right"):
-        out.append(f'<position name="act_{f}" joint="{f}" kp="200" kv="20" ctrlrange="0 0.04"/>')
+    for f in FINGER_JOINTS:  # about 20 N of squeeze on a 6 cm handle, within the Franka hand's 70 N
+        out.append(f'<position name="act_{f}" joint="{f}" kp="600" kv="20" ctrlrange="0 {FINGER_OPEN}" forcerange="-70 70"/>')
     return "\n".join(out)
 
 
-def default_arm():
-    """The default arm's kinematics (:class:`jaxreorient.Arm`), read from the same MJCF the simulation runs."""
+def default_arm(collision: bool = True):
+    """The default arm's kinematics (:class:`jaxreorient.Arm`), read from the same MJCF the simulation
+    runs, with its collision spheres (:func:`jaxreorient.planning.collision.with_spheres`) unless
+    ``collision`` is False."""
     from jaxreorient.kinematics import Arm
 
-    return Arm.from_mjcf(arm_mjcf(), BASE_BODY, EE_SITE)
+    xml = arm_mjcf()
+    arm = Arm.from_mjcf(xml, BASE_BODY, EE_SITE)
+    if not collision:
+        return arm
+    from jaxreorient.planning.collision import with_spheres
+
+    return with_spheres(arm, xml)
 
 
 def arm_mjcf() -> str:

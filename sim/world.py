@@ -39,10 +39,14 @@ class SimWorld:
     """
 
     def __init__(self, object_name: str | SimObject = DEFAULT_OBJECT, camera: CameraConfig | None = None, timestep: float = 0.002,
-                 slip=None, seed: int = 0):
-        from sim.execution import SlipModel
+                 slip=None, seed: int = 0, grasp=None):
+        from sim.execution import GraspModel, SlipModel
 
         self.slip = slip if slip is not None else SlipModel()
+        self.grasp = grasp if grasp is not None else GraspModel()
+        """How the fingers hold the object (:class:`sim.execution.GraspModel`: gated weld or friction)."""
+        if not isinstance(self.grasp, GraspModel):
+            raise ValueError(f"grasp must be a sim.execution.GraspModel, got {type(self.grasp).__name__}")
         self.record_phases: tuple[str, ...] = ()  # phases whose camera image execute() keeps
         self.record_trajectory = False
         """Whether execute() reports the joint angles and the object's pose after every physics step
@@ -65,6 +69,12 @@ class SimWorld:
         self._cam = self.model.camera(CAMERA_NAME).id
         self.object_geom_ids = np.flatnonzero(self.model.geom_bodyid == self._obj_body)
         self.table_geom_id = self.model.geom("table").id
+        arm_bodies = [b for b in range(self.model.nbody) if self._below(b, self.model.body(arm_mod.BASE_BODY).id)]
+        self.arm_geom_ids = np.array([g for g in range(self.model.ngeom) if self.model.geom_bodyid[g] in arm_bodies
+                                      and (self.model.geom_contype[g] or self.model.geom_conaffinity[g])])
+        """The arm's colliding geoms (the links, the hand and the fingers)."""
+        self.finger_geom_ids = np.array([self.model.body(f).geomadr[0] for f in arm_mod.FINGER_JOINTS])
+        """(2,) the left and the right finger's pad."""
         self._arm_qadr = np.array([self.model.jnt_qposadr[self.model.joint(n).id] for n in arm_mod.joint_names()])
         self.trajectory_joint_names = (*arm_mod.joint_names(), "finger_left", "finger_right")
         """Joints of the report's ``"trajectory"``: the arm's, then the fingers' (slides, metres)."""
@@ -73,6 +83,12 @@ class SimWorld:
         self._renderer: mujoco.Renderer | None = None
         self.K = intrinsics_from_fovy(self.camera.fovy_deg, self.camera.width, self.camera.height)
         self.reset(self.spec.T_world_obj_nominal)
+
+    def _below(self, b: int, root: int) -> bool:
+        """Whether body b lies in the subtree of body ``root`` (itself included)."""
+        while b > 0 and b != root:
+            b = int(self.model.body_parentid[b])
+        return b == root
 
     # ---- state -----------------------------------------------------------------------------------
     @property
@@ -200,7 +216,11 @@ class SimWorld:
     def execute(self, plan, spec=None, record_phases: tuple[str, ...] | None = None) -> dict:
         """Run a :class:`jaxreorient.planning.Plan` with the arm (grasp slip from ``self.slip``) and
         report what happened: ``ok`` is False when the object ends off the table or far (over 30
-        degrees) from the plan's predicted orientation, i.e. it slipped and fell.
+        degrees) from the plan's predicted orientation, i.e. it slipped and fell, or when
+        ``"failure"`` is ``"collision"`` (an unexpected contact of the arm with the table or the
+        object stopped it) or ``"grasp_missed"`` (the fingers did not both close on the handle: the
+        arm backed off; the object may have been pushed). ``"contacts"`` lists the arm's contacts
+        (:attr:`sim.execution.ExecutionResult.contacts`), ``"fingers"`` the fingers' contacts at the grasp.
 
         The report also holds ``"waypoints"`` (the plan as run: ``phase`` (W,), ``joint_names``,
         ``q`` (W, 7) radians, ``T_world_ee`` (W, 4, 4) the hand at each waypoint, ``T_obj_grasp``),
@@ -244,18 +264,22 @@ class SimWorld:
         if recording:
             on_control_step("start")
         res = execute_plan(self, plan.q_waypoints, plan.phases, plan.T_obj_grasp, self.rng, self.slip, on_phase=on_phase,
-                           on_control_step=on_control_step if recording else None)
+                           on_control_step=on_control_step if recording else None, grasp=self.grasp,
+                           handle_depth_m=spec.handle_depth_m)
         if "settled" in record_phases:
             pictures["settled"] = picture("settled")
         T_pred = plan.T_world_obj_final
         T_act = res.T_world_obj_final
         dev = float(np.degrees(np.arccos(np.clip((np.trace(T_pred[:3, :3].T @ T_act[:3, :3]) - 1) / 2, -1, 1))))
         on_table = bool(T_act[2, 3] > -0.05)
-        ok = on_table and dev < 30.0
-        reason = None if ok else ("the object left the table" if not on_table else
+        ok = on_table and dev < 30.0 and res.failure is None
+        reason = None if ok else (res.failure_detail if res.failure is not None else
+                                  "the object left the table" if not on_table else
                                   f"the object fell: it ended {dev:.0f} degrees from the predicted orientation")
         slip_deg = float(np.degrees(np.arctan2(res.T_grasp_slip[2, 1], res.T_grasp_slip[1, 1])))
-        report = {"ok": ok, "reason": reason, "deviation_from_prediction_deg": dev, "slip_deg": slip_deg,
+        report = {"ok": ok, "reason": reason, "failure": res.failure, "contacts": list(res.contacts),
+                  "unexpected_contacts": sum(not c["expected"] for c in res.contacts), "fingers": res.fingers,
+                  "deviation_from_prediction_deg": dev, "slip_deg": slip_deg,
                   "slip_mm": float(1000 * res.T_grasp_slip[0, 3]), "max_tracking_err_rad": res.max_tracking_err_rad,
                   "sim_seconds": res.sim_seconds, "snapshots": res.snapshots, "pictures": pictures,
                   "waypoints": {"phase": tuple(plan.phases), "joint_names": tuple(arm_mod.joint_names()),

@@ -44,6 +44,12 @@ class StepOutcome(enum.StrEnum):
     """No plan exists (a new grasp frame is needed)."""
     EXECUTION_FAILED = "execution_failed"
     """The world reported that the plan's execution failed."""
+    COLLISION = "collision"
+    """The world stopped the arm on an unexpected contact with the table or the object (its report's
+    ``"failure"`` is ``"collision"``); the episode ends."""
+    GRASP_MISSED = "grasp_missed"
+    """The fingers did not close on the handle (the report's ``"failure"`` is ``"grasp_missed"``): the
+    arm backed off, and the loop estimates the pose again and re-plans (the step counts)."""
     STEP_LIMIT = "step_limit"
     """``max_steps`` re-grasps were spent."""
 
@@ -141,7 +147,8 @@ def run_episode(
     on_step=None,
 ) -> EpisodeResult:
     """Run one episode until the goal is reached (by the estimate), no plan exists, the object is lost,
-    or ``max_steps`` re-grasps are spent.
+    an execution fails (a collision ends it; a missed grasp is estimated and planned again), or
+    ``max_steps`` re-grasps are spent.
 
     Args:
       world: implements ``render() -> Frame`` and ``execute(plan, spec) -> dict``; ``object_pose()``
@@ -218,6 +225,17 @@ def run_episode(
         report = world.execute(p, spec)
         rec.timings_ms["execute"] = 1e3 * (time.perf_counter() - t_exec)
         rec.execution = report
+        failure = report.get("failure")
+        if failure == StepOutcome.GRASP_MISSED:
+            rec.outcome, rec.reason = StepOutcome.GRASP_MISSED, report.get("reason", "the grasp missed")
+            reason = rec.reason
+            _emit(logger, on_step, rec, frame)
+            continue
+        if failure == StepOutcome.COLLISION:
+            rec.outcome, rec.reason = StepOutcome.COLLISION, report.get("reason", "the arm collided")
+            reason = rec.reason
+            _emit(logger, on_step, rec, frame)
+            break
         rec.outcome = StepOutcome.EXECUTED
         _emit(logger, on_step, rec, frame)
         if not report.get("ok", True):

@@ -37,6 +37,9 @@ class PlanFailure(enum.IntFlag):
     NOT_EVALUATED = 128
     """The lazy search chose an earlier candidate, so (as in the sequential loop) it never solved
     this one's IK; its analytic checks passed."""
+    COLLISION = 256
+    """The arm's collision spheres (``Arm.spheres``) come within ``collision_margin_m`` of the table or
+    the object's bounding box at a waypoint or between waypoints (:mod:`jaxreorient.planning.collision`)."""
 
 
 
@@ -247,6 +250,12 @@ class PlannerConfig:
     """Largest change of one joint between consecutive waypoints, radians."""
     table_margin_m: float = 0.01
     """Joint anchors must stay this far above the table, metres."""
+    collision_substeps: int = 4
+    """Linear steps in joint space per motion between waypoints (and from and back to q_start) at which
+    the arm's collision spheres are checked against the table and the object's box (static); 0 turns
+    the check off. An arm without spheres (``Arm.spheres`` None) is never checked."""
+    collision_margin_m: float = 0.005
+    """Clearance the arm's spheres must keep from the table and the object's box, metres."""
     ik_chunk: int = 3
     """Lazy search (static): candidates whose analytic checks pass (stands in S, lift in range) are
     IK-solved this many at a time in the loop's trial order, stopping at the first round with a
@@ -270,12 +279,15 @@ class PlannerConfig:
 
     def __post_init__(self) -> None:
         for name in ("approach_m", "lift_min_m", "air_clearance_m", "place_clearance_m", "max_lift_m",
-                     "max_joint_step", "table_margin_m"):
+                     "max_joint_step", "table_margin_m", "collision_margin_m"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"PlannerConfig.{name} must be finite and >= 0, got {v!r}")
         if isinstance(self.ik_chunk, bool) or int(self.ik_chunk) != self.ik_chunk or self.ik_chunk < 0:
             raise ValueError(f"ik_chunk must be an integer >= 0, got {self.ik_chunk!r}")
+        if isinstance(self.collision_substeps, bool) or int(self.collision_substeps) != self.collision_substeps \
+                or self.collision_substeps < 0:
+            raise ValueError(f"collision_substeps must be an integer >= 0, got {self.collision_substeps!r}")
         if int(self.rotation_steps) < 1 or int(self.ik_path_seeds) < 1:
             raise ValueError(f"rotation_steps and ik_path_seeds must be >= 1, got {self.rotation_steps}, {self.ik_path_seeds}")
         if self.max_lift_m < self.lift_min_m:
@@ -320,13 +332,14 @@ class PlannerConfig:
     def traced(self) -> dict[str, Any]:
         return {n: float(getattr(self, n)) for n in ("approach_m", "lift_min_m", "air_clearance_m",
                                                       "place_clearance_m", "max_lift_m", "max_joint_step",
-                                                      "table_margin_m")} | {
+                                                      "table_margin_m", "collision_margin_m")} | {
             "eps": float(self.search.eps_rad), "halving": float(self.search.halving)}
 
     def static(self) -> tuple:
         """The settings that size or shape the compiled program: axis order, levels, rotation steps,
-        path seeds, IK settings, the lazy search's chunk and whether it stops at the first feasible
-        candidate (with physics Evaluate it solves every admissible one, so physics can choose)."""
+        path seeds, IK settings, the lazy search's chunk, whether it stops at the first feasible
+        candidate (with physics Evaluate it solves every admissible one, so physics can choose) and
+        the collision check's sub-steps."""
         return (self.search.axis_order, self.levels, int(self.rotation_steps), int(self.ik_path_seeds), self.ik,
-                int(self.ik_chunk), not self.uses_physics)
+                int(self.ik_chunk), not self.uses_physics, int(self.collision_substeps))
 

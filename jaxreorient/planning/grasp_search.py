@@ -125,7 +125,7 @@ def _cost(theta, key, ctx, q_init=None):
     is (for a redundant arm a path solved afresh from q_start may also drift along the self-motion)."""
 
     arm, geom, depth, T_world_base, T0, axis, angle, q_start, p, sp, static = ctx
-    _, _, k, path_seeds, ik, _, _ = static
+    _, _, k, path_seeds, ik, _, _, _ = static
     T_base_world = jnp.linalg.inv(T_world_base)
     T_b, lift, lift_ok = _targets(arm, geom, depth, T_base_world, T0, axis, angle, theta, p, k)
     if q_init is None:
@@ -235,7 +235,7 @@ def _starts(key, C: int, S: int, lo, hi, periodic: bool):
 def _optimise_pose(arm, geom, depth, T_world_base, T0, A, key, q_start, p, sp, static, sstatic):
     """Candidates, starts and Adam for one pose -> dict of arrays, the problems ranked for verification."""
 
-    axis_order, L, _, _, _, _, _ = static
+    axis_order, L, _, _, _, _, _, _ = static
     C, S, _, V, periodic = sstatic
     dtype = T0.dtype
     angles, valid = halving_ladder(A, p["eps"], p["halving"], L)

@@ -12,7 +12,9 @@ steps, still lifted) -> ``place`` (lowered until its bounding box touches the ta
 Every waypoint is solved by the batched IK, warm-started from the previous one. A plan is
 executable when every waypoint solves inside the joint limits, no joint jumps more than
 ``max_joint_step`` between waypoints (no configuration flips), no joint anchor of the arm goes
-below the table, and the lift needed to turn the object clear of the table is within reach.
+below the table, the lift needed to turn the object clear of the table is within reach, and (for
+an arm with collision spheres) the arm keeps clear of the table and the object's bounding box at
+every waypoint and between them (:mod:`jaxreorient.planning.collision`).
 *Evaluate* accepts it when the object's final orientation stands in the standing set S.
 
 Kernels work on one problem; :func:`plan_many` is the thin ``vmap`` over poses. The settings come
@@ -31,6 +33,7 @@ import numpy as np
 from jaxreorient.algorithm1 import halving_ladder, select_plan
 from jaxreorient.geometry import exp_so3, make_T
 from jaxreorient.kinematics import Arm, IKConfig, fk_frames
+from jaxreorient.planning.collision import path_clearance
 from jaxreorient.planning.config import PlanFailure
 from jaxreorient.spec import ObjectSpec
 
@@ -148,7 +151,7 @@ def solve_path(arm: Arm, T_base_targets, key, q_start, ik: IKConfig, path_seeds:
 
 def candidate(arm, geom, T_world_base, T_world_obj0, axis, angle, key, q_start, p, static):
     """Generate + Evaluate for ONE candidate -> failure flags (), q (W, n), T_world_obj (W, 4, 4), lift ()."""
-    _, _, k, path_seeds, ik, _, _ = static
+    _, _, k, path_seeds, ik, _, _, substeps = static
     T_objs, lift, lift_ok = object_waypoints(T_world_obj0, geom, axis, angle, p, k)
     T_base_ee = jnp.linalg.inv(T_world_base) @ ee_waypoints(T_objs, geom, p["approach_m"])
     q, ok = solve_path(arm, T_base_ee, key, q_start, ik, path_seeds)
@@ -159,6 +162,10 @@ def candidate(arm, geom, T_world_base, T_world_obj0, axis, angle, key, q_start, 
     z_world = pts_base @ T_world_base[2, :3] + T_world_base[2, 3]
     below = jnp.min(z_world) < p["table_margin_m"]
     stands = in_standing_set(T_objs[-1, :3, :3], geom)
+    collides = jnp.bool_(False)
+    if arm.spheres is not None and substeps > 0:
+        table_c, obj_c = path_clearance(arm, T_world_base, q_start, q, T_objs, geom.T_obj_grasp, geom.bbox_size, substeps)
+        collides = jnp.minimum(table_c, obj_c) < p["collision_margin_m"]
     F = PlanFailure
     failure = (
         jnp.where(jnp.all(ok), 0, int(F.IK_FAILED))
@@ -166,6 +173,7 @@ def candidate(arm, geom, T_world_base, T_world_obj0, axis, angle, key, q_start, 
         | jnp.where(below, int(F.ARM_BELOW_TABLE), 0)
         | jnp.where(lift_ok, 0, int(F.LIFT_OUT_OF_RANGE))
         | jnp.where(stands, 0, int(F.NOT_STANDING))
+        | jnp.where(collides, int(F.COLLISION), 0)
     ).astype(jnp.int32)
     return failure, q, T_objs, lift
 
@@ -178,7 +186,7 @@ def candidate_key(key, level, axis):
 
 
 def plan_one(arm, geom, T_world_base, T_world_obj0, A, key, q_start, p, static):
-    axis_order, L, k, _, _, chunk, stop_at_first = static
+    axis_order, L, k, _, _, chunk, stop_at_first, _ = static
     angles, valid = halving_ladder(A, p["eps"], p["halving"], L)
     levels = jnp.repeat(jnp.arange(L), 3)
     axes = jnp.tile(jnp.arange(3), L)
