@@ -257,32 +257,31 @@ def test_a_standing_object_with_a_tilted_estimate_is_done_only_with_the_snap(sna
         assert (res.steps[0].rest_condition == "upright") == done
 
 
-@pytest.mark.parametrize("goal", [Goal.SUPPORT_FACE, Goal.NOMINAL])
-def test_face_down_hammer_is_turned_then_flipped_when_no_single_regrasp_stands_it(goal):
-    """Look-ahead: from this heading no re-grasp flips the hammer (the arm cannot), so the loop first
-    turns it about the table normal to a heading from which one does, then flips it (Case 2); for
-    the nominal goal it then turns it to the nominal, and never turns it towards the nominal while
-    it still lies face down (that would undo the look-ahead's turns)."""
-    from jaxreorient.loop.policy import _plan_stand
+def test_face_down_hammer_cannot_be_flipped_without_touching_the_table():
+    """A 3 cm hammer lying face down stands up only by a turn of 180 degrees about its handle, after
+    which the hand lies under it (grasped from the side, the fingers reach into the table). With the
+    arm's collision spheres the planner finds no such flip at any heading; the planner of a ghost arm
+    (no spheres) does, and the simulation stops that plan on the arm's contact (``collision``)."""
+    from jaxreorient.planning import plan_reorientation
 
-    config = EpisodeConfig(goal=goal, max_steps=5)
-    arm = default_arm()
+    spec = make_object("hammer").spec
+    T0 = [spec.resting_pose(1, yaw=y) for y in np.deg2rad(np.arange(0, 360, 45))]
+    flips = {}
+    for name, arm in (("collision", default_arm()), ("ghost", default_arm(collision=False))):
+        plans = [plan_reorientation(arm, spec, T, jax.random.key(0), R_world_obj_goal=T[:3, :3] @ np.diag([1.0, -1.0, -1.0]),
+                                    q_start=PANDA_HOME).plan for T in T0]  # face up, same heading
+        flips[name] = [i for i, p in enumerate(plans) if p is not None and abs(abs(p.angle) - np.pi) < 1e-3]
+    assert not flips["collision"]
+    assert flips["ghost"]
+    ghost = default_arm(collision=False)
     with SimWorld("hammer", camera=TINY, seed=3) as world:
-        world.reset(world.spec.resting_pose(1, yaw=0.0))
-        world.settle()
-        assert _plan_stand(arm, world.spec, world.object_pose(), jax.random.key(0), config, np.eye(4), PANDA_HOME) is None, \
-            "precondition: no single re-grasp stands the hammer up from this pose"
-        res = run_episode(world, _TruthEstimator(world), arm, world.spec, config, q_home=PANDA_HOME)
-        kinds = [s.plan["kind"] for s in res.steps if s.plan]
-        assert res.success and res.done_by_estimate, (res.reason, kinds)
-        # Turns about the normal, then the flip (a "stand", or Algorithm 1's own towards the nominal).
-        plans = [s.plan for s in res.steps if s.plan]
-        n_turns = next(i for i, k in enumerate(kinds) if k != "reposition")
-        assert n_turns >= 1 and all(p["axis"] == "yaw" for p in plans[:n_turns]), plans
-        assert plans[n_turns]["axis"] == "roll" and abs(plans[n_turns]["angle_deg"]) > 175, plans
-        assert kinds[n_turns] in ("stand", "towards_goal") and set(kinds[n_turns + 1:]) <= {"towards_goal"}, kinds
-        # In float32 (as users run) the IK's rounding can cost one more turn about the normal than in float64.
-        assert res.num_regrasps <= (4 if goal == Goal.SUPPORT_FACE else 5)
+        world.reset(T0[flips["ghost"][0]])
+        config = EpisodeConfig(goal=Goal.SUPPORT_FACE, max_steps=2)
+        res = run_episode(world, _TruthEstimator(world), ghost, world.spec, config, q_home=PANDA_HOME)
+        last = res.steps[-1]
+        assert last.outcome == StepOutcome.COLLISION and "touched the table" in last.reason, (last.outcome, last.reason)
+        assert last.execution["failure"] == "collision" and last.execution["unexpected_contacts"] >= 1
+        assert not res.success
 
 
 def test_demo_command_writes_log_and_pictures(tmp_path):
@@ -322,9 +321,11 @@ def test_object_that_slips_and_falls_ends_the_episode_cleanly(drill_db, arm):
     with SimWorld("drill", camera=CAM, seed=5, slip=SlipModel(rot_std_rad=2.5, shift_std_m=0.0)) as world:
         world.reset(pose_from_nominal(world.spec, (0, 0, 75)))
         res = run_episode(world, PoseEstimator(drill_db), arm, world.spec, EpisodeConfig(max_steps=2), q_home=PANDA_HOME)
-        failed = [s for s in res.steps if s.outcome == "execution_failed"]
+        # Turned that far in the hand, the object falls, or meets the palm first (a collision).
+        failed = [s for s in res.steps if s.outcome in ("execution_failed", "collision")]
         assert failed, [s.outcome for s in res.steps]
-        assert "fell" in failed[0].reason and res.reason == failed[0].reason and not res.success
+        assert ("fell" in failed[0].reason or "touched the object" in failed[0].reason), failed[0].reason
+        assert res.reason == failed[0].reason and not res.success
         assert abs(failed[0].execution["slip_deg"]) > 30
         # The next trial starts clean: no weld, arm at home, object where it is put.
         world.reset(world.spec.T_world_obj_nominal)
