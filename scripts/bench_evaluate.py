@@ -171,13 +171,16 @@ def main() -> int:
                 "grasp_index": -1 if plan is None else plan.grasp_index,
                 "failure_table": None if first is None else np.asarray(first.table.failure), "T_final": Ti}
 
-    def agrees(res, i: int, s: dict) -> bool:
-        same = (res.steps[i] == s["steps"] and res.outcome[i] == s["outcome"] and res.found[i] == s["found"]
-                and (res.axis[i], res.level[i], res.grasp_index[i]) == (s["axis"], s["level"], s["grasp_index"])
-                and np.allclose(res.T_world_obj_final[i], s["T_final"], atol=1e-6))
-        if s["failure_table"] is not None:
-            same &= bool(np.array_equal(res.failure_table[i], s["failure_table"]))
-        return bool(same)
+    def mismatches(res, i: int, s: dict) -> list[str]:
+        """The fields where pose i of the batch differs from the loop's (the final pose to 1e-5:
+        the batch carries its poses re-orthonormalised in float64, the loop the float32 ones)."""
+        bad = [k for k in ("steps", "outcome", "found", "axis", "level", "grasp_index")
+               if getattr(res, k)[i] != s[k]]
+        if not np.allclose(res.T_world_obj_final[i], s["T_final"], atol=1e-5):
+            bad.append("T_world_obj_final")
+        if s["failure_table"] is not None and not np.array_equal(res.failure_table[i], s["failure_table"]):
+            bad.append("failure_table")
+        return bad
 
     compile_s = {"s": 0.0}
 
@@ -222,7 +225,8 @@ def main() -> int:
         seq_s = float(np.median(seq_times))
         out.update({"sequential_poses": n, "sequential_s": seq_s, "sequential_s_all": seq_times,
                     "sequential_poses_per_s": n / seq_s, "speedup_vs_sequential": (args.poses / batch_s) / (n / seq_s),
-                    "identical_to_sequential": all(agrees(res, i, s) for i, s in enumerate(seq)),
+                    "identical_to_sequential": not any(mismatches(res, i, s) for i, s in enumerate(seq)),
+                    "mismatches": {int(i): m for i, s in enumerate(seq) if (m := mismatches(res, i, s))},
                     "sequential_steps_agree": bool(np.array_equal([s["steps"] for s in seq], res.steps[:n]))})
     if args.stages:
         st, total = stage_runs[int(np.argsort(times)[len(times) // 2])]  # the median run's stages
