@@ -226,6 +226,9 @@ def main() -> int:
         out.update({"sequential_poses": n, "sequential_s": seq_s, "sequential_s_all": seq_times,
                     "sequential_poses_per_s": n / seq_s, "speedup_vs_sequential": (args.poses / batch_s) / (n / seq_s),
                     "identical_to_sequential": not any(mismatches(res, i, s) for i, s in enumerate(seq)),
+                    # The plan of every step (all but G_f's failure table of the first step).
+                    "identical_plans": not any(set(mismatches(res, i, s)) - {"failure_table"}
+                                               for i, s in enumerate(seq)),
                     "mismatches": {int(i): m for i, s in enumerate(seq) if (m := mismatches(res, i, s))},
                     "sequential_steps_agree": bool(np.array_equal([s["steps"] for s in seq], res.steps[:n]))})
     if args.stages:
