@@ -2,7 +2,7 @@
 
     python scripts/bench_pose.py [--object drill] [--size 1024] [--frames 10] [--batches 1,64,1024]
                                  [--ransac-batch 32] [--solvers epnp,p3p] [--stages] [--skip-frames]
-                                 [--one-core] [--baseline] [--json OUT]
+                                 [--one-core] [--baseline] [--matchers] [--json OUT]
 
 (a) Per frame on rendered images: ORB + matching + our jitted RANSAC-EPnP, against ORB + the same
     matching + ``cv2.solvePnPRansac`` (EPnP, 1000 iterations, 2.5 px, 0.95), both single-threaded.
@@ -10,7 +10,7 @@
     correspondences, the RANSAC alone of each, interleaved: ours (RANSAC + refit, one jitted call),
     ``cv2.solvePnPRansac`` and PoseLib's ``estimate_absolute_pose`` (LO-RANSAC with its P3P and
     a final bundle adjustment; ``poselib_options``), each with its median rotation error against the true pose.
-    ``--baseline`` also times, in
+    ``--matchers`` times the two coarse-to-fine matchers alone. ``--baseline`` also times, in
     the same process on the same frames, the estimator as it was before the ROI crop, the JAX
     matcher, the second attempt and the LM refinement (``EstimatorConfig(matcher="opencv",
     roi="none", retry_min_inliers=0, ransac=RansacConfig())``). ``--one-core`` pins the process to one CPU core and every library to
@@ -92,6 +92,10 @@ def main() -> None:
     ap.add_argument("--skip-frames", action="store_true", help="only the batched part (b)")
     ap.add_argument("--one-core", action="store_true", help="pin to one CPU core, one thread per library")
     ap.add_argument("--baseline", action="store_true", help="also time the estimator's earlier configuration")
+    ap.add_argument("--matchers", action="store_true",
+                    help="(a): also time the coarse-to-fine matchers alone on each frame's descriptors, interleaved: "
+                         "the JAX popcount program (matcher='jax') and FLANN LSH votes + OpenCV's BFMatcher "
+                         "(matcher='opencv'), with whether their matches agree")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     if args.one_core:
@@ -223,6 +227,22 @@ def main() -> None:
         out["per_frame"] = {"object": args.object, "size_px": args.size, "frames": args.frames,
                             "database_entries": len(db), **run(PoseEstimator(db), True)}
         print("per frame:", out["per_frame"])
+        if args.matchers:
+            ests = {"jax": PoseEstimator(db), "opencv": PoseEstimator(db, EstimatorConfig(matcher="opencv"))}
+            times, agree = {k: [] for k in ests}, []
+            for j, (f, _) in enumerate(frames):
+                _, desc, _, _ = ests["jax"]._detect(f.rgb)
+                got = {}
+                names = list(ests)
+                for name in names[j % 2:] + names[:j % 2]:
+                    ests[name]._match(desc)  # warm (compiles the JAX program once)
+                    t0 = time.perf_counter()
+                    got[name] = ests[name]._match(desc)
+                    times[name].append(time.perf_counter() - t0)
+                agree.append(len(np.intersect1d(got["jax"][0], got["opencv"][0])) / max(1, len(got["jax"][0])))
+            out["matchers"] = {**{f"{k}_ms_median": 1e3 * float(np.median(v)) for k, v in times.items()},
+                               "query_overlap_median": float(np.median(agree))}
+            print("matchers:", out["matchers"])
         if args.baseline:
             before = EstimatorConfig(matcher="opencv", roi="none", retry_min_inliers=0, ransac=RansacConfig())
             out["per_frame_baseline_config"] = run(PoseEstimator(db, before), False)
