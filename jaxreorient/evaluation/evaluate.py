@@ -773,8 +773,8 @@ def evaluate_poses(
       key: ``jax.random`` key; results depend only on it (not on chunking, devices or processes).
       error_model: optional :class:`ErrorModel` perturbing the pose the planner sees each step.
       max_steps: most re-grasps per pose (>= 1).
-      chunk_size: poses per compiled call, a multiple of the number of devices (default
-        :func:`default_chunk_size`: 64 per accelerator, 1 per CPU device); the last chunk is padded.
+      chunk_size: poses per chunk (done poses leave it between rounds), a multiple of the number
+        of devices (default :func:`default_chunk_size`: :data:`CHUNK_PER_DEVICE` per device).
       T_world_base: (4, 4) arm base in the world (identity when None).
       q_start: (n,) joint configuration every first IK is warm-started from.
       devices: devices the pose axis is sharded over (default: all local devices).
