@@ -233,7 +233,8 @@ def main() -> int:
                     "sequential_steps_agree": bool(np.array_equal([s["steps"] for s in seq], res.steps[:n]))})
     if args.stages:
         st, total = stage_runs[int(np.argsort(times)[len(times) // 2])]  # the median run's stages
-        stages = {name: {"s": st.seconds[name], "calls": st.calls[name], "lanes": st.lanes[name]} for name in st.seconds}
+        stages = {name: {"s": st.seconds[name], "calls": st.calls[name], "lanes": st.lanes[name]}
+                  for name in st.seconds}
         stages["host_bookkeeping"] = {"s": total - sum(st.seconds.values())}
         stages["compile_first_run"] = {"s": first_compile_s}
         out["stages"] = stages

@@ -72,8 +72,8 @@ def poselib_solver():
     def solve(points_obj, points_px, K):
         camera = {"model": "PINHOLE", "width": int(2 * K[0, 2] + 1), "height": int(2 * K[1, 2] + 1),
                   "params": [float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])]}
-        pose, info = poselib.estimate_absolute_pose(np.asarray(points_px, np.float64), np.asarray(points_obj, np.float64),
-                                                    camera, POSELIB_RANSAC, {})
+        pose, info = poselib.estimate_absolute_pose(np.asarray(points_px, np.float64),
+                                                    np.asarray(points_obj, np.float64), camera, POSELIB_RANSAC, {})
         return np.asarray(pose.R) if info["num_inliers"] > 0 else None
 
     return solve
