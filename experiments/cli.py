@@ -221,7 +221,7 @@ def _cmd_table2(args: argparse.Namespace) -> int:
                      evaluate=args.evaluate, physics_samples=args.physics_samples,
                      physics_threshold=args.physics_threshold, slip_deg=args.slip_deg, rebuild=args.rebuild,
                      cases=_cases(args.cases), case2_starts=args.case2_starts,
-                     command=getattr(args, "command_line", None), db_files=db_files)
+                     command=getattr(args, "command_line", None), db_files=db_files, rest_views=args.rest_views)
     print(format_table2(res))
     if args.json:
         print(f"wrote {args.json}")
@@ -423,6 +423,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="std of the hand's slip about the handle at the grasp, degrees (the execution model's; "
                          "with --evaluate physics also the rollouts' release slip)")
     add_evaluate_flags(t2)
+    t2.add_argument("--rest-views", action=argparse.BooleanOptionalAction, default=True,
+                    help="the databases also hold views of the resting poses S leaves out, learnt from drops of "
+                         "their own seed (a chair on its side; default), or only the poses of S (the paper's)")
     t2.add_argument("--rebuild", action="store_true", help="render and build the cached databases again")
     t2.add_argument("--db", default=None,
                     help="comma-separated database files, one per object, instead of the cache (their objects are run)")

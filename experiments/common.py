@@ -26,8 +26,16 @@ from sim.world import SimWorld
 __all__ = ["database_path", "get_database", "load_database_file", "warm_up"]
 
 
+REST_VIEW_DROPS = 100
+"""Drops from which a database with ``rest_views`` learns the resting poses beyond S."""
+REST_VIEW_SEED = 2_000_003
+"""Their seed: not one a run's starts use (those count from 0), so a trial never meets its own drop
+in the database."""
+
+
 def database_path(object_name: str, size: int, yaw_step_deg: float, backproject: str, num_features: int,
-                  triangulate: TriangulateConfig | None = None, handle_step_deg: float | None = None) -> Path:
+                  triangulate: TriangulateConfig | None = None, handle_step_deg: float | None = None,
+                  rest_views: bool = False) -> Path:
     """The cache file of a database: the key holds every build setting, the back-projection method
     and, for ``"triangulate"``, its settings (a changed setting never loads a stale file)."""
     # float(): 10 and 10.0 are one setting (json would spell them differently).
@@ -36,6 +44,8 @@ def database_path(object_name: str, size: int, yaw_step_deg: float, backproject:
         key.append(dataclasses.asdict(triangulate if triangulate is not None else TriangulateConfig()))
     if handle_step_deg is not None:  # absent from the key otherwise: earlier cache files stay valid
         key.append({"handle_step_deg": float(handle_step_deg)})
+    if rest_views:
+        key.append({"rest_views": REST_VIEW_DROPS})
     digest = hashlib.sha1(json.dumps(key, sort_keys=True).encode()).hexdigest()[:10]
     return cache_dir() / "db" / f"{object_name}-{size}px-{yaw_step_deg:g}deg-{backproject}-{digest}.npz"
 
@@ -43,7 +53,8 @@ def database_path(object_name: str, size: int, yaw_step_deg: float, backproject:
 def get_database(object_name, camera: CameraConfig, yaw_step_deg: float = 5.0, backproject: str = "bbox",
                  num_features: int = 1000, path: str | os.PathLike | None = None, rebuild: bool = False,
                  progress: bool = True, triangulate: TriangulateConfig | None = None,
-                 handle_step_deg: float | None = None, db_file: str | os.PathLike | None = None) -> Database:
+                 handle_step_deg: float | None = None, db_file: str | os.PathLike | None = None,
+                 rest_views: bool = False) -> Database:
     """Load the object's database from the cache, or render and build it (with a progress bar).
 
     ``object_name``: a built-in name, a registered card's name or a card file
@@ -51,7 +62,10 @@ def get_database(object_name, camera: CameraConfig, yaw_step_deg: float = 5.0, b
     ``backproject``: ``"bbox"`` (the paper's), ``"depth"``, ``"triangulate"`` (no depth sensor;
     ``triangulate`` holds its settings, the defaults when None) or ``"mesh"`` (the object's own
     triangles). ``handle_step_deg``: views also turned about the handle axis
-    (:func:`sim.views.database_view_poses`). ``db_file``: read this database file (a command's
+    (:func:`sim.views.database_view_poses`). ``rest_views``: views also of the physical resting
+    poses that S leaves out (:func:`sim.rest_poses.rest_poses_beyond_s`, learnt from
+    :data:`REST_VIEW_DROPS` drops of their own seed, never a trial's), so that an object dropped
+    anywhere is recognised. ``db_file``: read this database file (a command's
     ``--db``) instead, never build or overwrite it (:func:`load_database_file`).
 
     A cached file that cannot be used (corrupt, truncated, foreign, another format version) is
@@ -70,7 +84,7 @@ def get_database(object_name, camera: CameraConfig, yaw_step_deg: float = 5.0, b
         return load_database_file(db_file, obj.name, (camera.width, camera.height))
     cached = path is None
     path = Path(path) if path is not None else database_path(object_key(obj), camera.width, yaw_step_deg, backproject,
-                                                               num_features, tri, handle_step_deg)
+                                                               num_features, tri, handle_step_deg, rest_views)
     if path.exists() and not rebuild:
         try:
             return Database.load(path, expected_object=obj.name)
@@ -82,13 +96,21 @@ def get_database(object_name, camera: CameraConfig, yaw_step_deg: float = 5.0, b
     path.parent.mkdir(parents=True, exist_ok=True)
     object_name = obj.name
     with SimWorld(obj, camera=camera) as world:
-        poses = database_view_poses(world, yaw_step_deg=yaw_step_deg, handle_step_deg=handle_step_deg)
+        rests = ()
+        if rest_views:
+            from sim.rest_poses import rest_poses_beyond_s
+
+            rests = rest_poses_beyond_s(obj, REST_VIEW_DROPS, REST_VIEW_SEED, cache_folder=cache_dir() / "starts",
+                                        cache_key=object_key(obj), progress=progress)
+        poses = database_view_poses(world, yaw_step_deg=yaw_step_deg, handle_step_deg=handle_step_deg,
+                                    rest_poses=rests)
         passes = 2 if backproject == "triangulate" else 1  # features, then triangulation
         with tqdm(total=passes * len(poses), desc=f"database {object_name}", disable=not progress, unit="view") as bar:
             db = build_database(render_database_views(world, poses, depth=(backproject == "depth")), world.spec,
                                 world.K, backproject=backproject, orb=OrbConfig(num_features=num_features),
                                 triangulate=tri, params={"yaw_step_deg": yaw_step_deg, "image_px": camera.width,
-                                                         "handle_step_deg": handle_step_deg},
+                                                         "handle_step_deg": handle_step_deg,
+                                                         "rest_views": len(rests)},
                                 progress=bar.update,
                                 triangles_obj=obj.triangles_obj() if backproject == "mesh" else None)
     db.save(path)

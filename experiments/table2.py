@@ -105,13 +105,15 @@ def run_table2(objects=OBJECT_NAMES, trials: int = 50, size: int = 640, yaw_step
                max_steps: int = 6, seed: int = 0, json_out: str | None = None, progress: bool = True,
                evaluate: str = "analytic", physics_samples: int = 8, physics_threshold: float = 0.9,
                slip_deg: float = 2.0, rebuild: bool = False, cases=(1, 2), case2_starts: str = "drops",
-               command: str | None = None, db_files: dict | None = None) -> dict:
+               command: str | None = None, db_files: dict | None = None, rest_views: bool = True) -> dict:
     """The ``cases`` (1, 2 or both) for ``objects``, ``trials`` episodes each; ``evaluate`` is
     Algorithm 1's Evaluate (``"analytic"`` or ``"physics"`` with ``physics_samples`` rollouts and
     ``physics_threshold``); ``slip_deg`` the std of the hand's slip about the handle (execution,
     and the rollouts'); ``case2_starts``: :data:`CASE2_STARTS` (``drops`` by default, the paper's);
     ``command``: the command line, recorded in the result; ``db_files``: ``{object: database file}``
-    read instead of the cached databases (``--db``)."""
+    read instead of the cached databases (``--db``); ``rest_views``: the databases also hold views
+    of the resting poses S leaves out (:func:`experiments.common.get_database`), without which a
+    drop that rests outside S is rarely recognised."""
     if trials < 1:
         raise ValueError(f"trials must be >= 1, got {trials}")
     cases = tuple(sorted({int(c) for c in cases}))
@@ -132,7 +134,7 @@ def run_table2(objects=OBJECT_NAMES, trials: int = 50, size: int = 640, yaw_step
                 for name in objects}  # checks the physics settings before anything renders
     out = {"command": command, "settings": {"trials": trials, "size_px": size, "yaw_step_deg": yaw_step_deg, "max_steps": max_steps,
                         "seed": seed, "evaluate": evaluate, "slip_deg": slip_deg, "cases": list(cases),
-                        "case2_starts": case2_starts,
+                        "case2_starts": case2_starts, "rest_views": bool(rest_views),
                         **({"physics_samples": physics_samples, "physics_threshold": physics_threshold}
                            if evaluate == "physics" else {})}, "machine": cpu_info(), "paper": PAPER_TABLE2}
     for case in (1, 2):
@@ -142,7 +144,7 @@ def run_table2(objects=OBJECT_NAMES, trials: int = 50, size: int = 640, yaw_step
         per_object, est_ms, plan_ms, steps_all, outcomes, detail, first_calls = {}, [], [], [], {}, {}, {}
         for name in objects:
             # Rebuilt once per run when asked (the first case run builds it, the other reuses it).
-            db = get_database(name, camera, yaw_step_deg=yaw_step_deg, progress=progress,
+            db = get_database(name, camera, yaw_step_deg=yaw_step_deg, progress=progress, rest_views=rest_views,
                               rebuild=rebuild and case == cases[0], db_file=(db_files or {}).get(name))
             with SimWorld(resolve_object(name), camera=camera, seed=seed, slip=slip) as world:
                 spec = world.spec

@@ -42,7 +42,8 @@ def _handle_turned(spec, condition: int, yaw: float, roll: float) -> np.ndarray:
 
 def database_view_poses(world: SimWorld, yaw_step_deg: float = 5.0, conditions=None, *,
                         handle_step_deg: float | None = None, handle_range_deg: float = HANDLE_RANGE_DEG,
-                        handle_yaw_step_deg: float = HANDLE_YAW_STEP_DEG) -> list[tuple[int, float, np.ndarray]]:
+                        handle_yaw_step_deg: float = HANDLE_YAW_STEP_DEG,
+                        rest_poses=()) -> list[tuple[int, float, np.ndarray]]:
     """``(condition, yaw, T_world_obj)`` for every view; the first is the nominal pose itself.
 
     Every resting pose of S turned about the table normal in ``yaw_step_deg`` steps; with
@@ -50,6 +51,10 @@ def database_view_poses(world: SimWorld, yaw_step_deg: float = 5.0, conditions=N
     headings ``handle_yaw_step_deg`` apart turned about its handle axis (object x) by every
     multiple of ``handle_step_deg`` up to ``handle_range_deg`` each way (0 excluded: those views
     are among the yaw steps). A handle view keeps the condition and heading it was turned from.
+    ``rest_poses`` (:class:`sim.rest_poses.RestPose`, the physical resting poses S leaves out): each
+    turned about the table normal in ``yaw_step_deg`` steps as well, the box centre above the
+    nominal's; the k-th one's views have condition ``len(S) + k`` (not a condition of S: views that
+    share it are neighbours, as triangulation needs).
     """
     n = _steps(yaw_step_deg, "yaw_step_deg")
     spec = world.spec
@@ -71,6 +76,22 @@ def database_view_poses(world: SimWorld, yaw_step_deg: float = 5.0, conditions=N
         for k in range(n_handle):
             yaw = float(np.deg2rad(k * handle_yaw_step_deg))
             out.extend((int(m), yaw, _handle_turned(spec, m, yaw, np.deg2rad(r))) for r in rolls)
+    centre_obj = 0.5 * spec.bbox_size
+    centre_xy = (spec.T_world_obj_nominal[:3, :3] @ centre_obj + spec.T_world_obj_nominal[:3, 3])[:2]
+    for j, rest in enumerate(rest_poses):
+        for k in range(n):
+            yaw = np.deg2rad(k * yaw_step_deg)
+            c, s_ = np.cos(yaw), np.sin(yaw)
+            T = np.eye(4)
+            T[:3, :3] = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]]) @ rest.T_world_obj[:3, :3]
+            T[:2, 3] = centre_xy - (T[:3, :3] @ centre_obj)[:2]
+            # Turning about the normal keeps it resting as physics left it; a pose whose bounding box
+            # reaches below the table (an L-shaped chair leaning on its seat and back) is lifted until
+            # the box clears it: the world refuses such a pose, and a view needs a known pose, not
+            # a physical one (the camera sees it a few centimetres higher).
+            T[2, 3] = rest.T_world_obj[2, 3]
+            T[2, 3] -= min(0.0, float((spec.bbox_corners_obj() @ T[:3, :3].T)[:, 2].min() + T[2, 3]))
+            out.append((len(spec.standing_names) + j, float(yaw), T))
     if not out or out[0][0] != 0:
         out.insert(0, (0, 0.0, spec.T_world_obj_nominal))
     np.testing.assert_allclose(out[0][2], spec.T_world_obj_nominal, atol=1e-9)
