@@ -80,8 +80,10 @@ def summarise_starts(names, results) -> dict:
 
 def summarise_object(results) -> dict:
     """Per-object numbers of a list of :class:`jaxreorient.loop.EpisodeResult`: success rate (truth),
-    the rate the loop ended "done", the counts where the two disagree, the final outcomes and how
-    many executed plans were of each kind (:class:`jaxreorient.loop.PlanKind`)."""
+    the rate the loop ended "done", the counts where the two disagree, the final outcomes, how
+    many executed plans were of each kind (:class:`jaxreorient.loop.PlanKind`), and of the executed
+    plans how many touched the table or the object with the arm outside the grasp (``arm_contacts``)
+    and how many grasps missed the handle (``grasps_missed``)."""
     results = list(results)
     if not results:
         raise ValueError("summarise_object needs at least one episode result")
@@ -95,10 +97,14 @@ def summarise_object(results) -> dict:
         for s in r.steps:
             if s.plan is not None:
                 kinds[s.plan.get("kind", "?")] = kinds.get(s.plan.get("kind", "?"), 0) + 1
+    executed = [s.execution for r in results for s in r.steps if getattr(s, "execution", None) is not None]
     return {"success": float(ok.mean()), "done_by_estimate": float(done.mean()),
             "success_not_done": int((ok & ~done).sum()), "done_not_success": int((done & ~ok).sum()),
             "mean_regrasps": float(np.mean([r.num_regrasps for r in results])), "trials": n,
-            "final_outcomes": outcomes, "plan_kinds": kinds}
+            "final_outcomes": outcomes, "plan_kinds": kinds, "executed_plans": len(executed),
+            # Executed plans whose arm touched the table or the object outside the grasp (sim.execution).
+            "arm_contacts": sum(bool(e.get("unexpected_contacts")) for e in executed),
+            "grasps_missed": sum(e.get("failure") == "grasp_missed" for e in executed)}
 
 
 def run_table2(objects=OBJECT_NAMES, trials: int = 50, size: int = 640, yaw_step_deg: float = 10.0,

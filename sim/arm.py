@@ -9,6 +9,8 @@ z, as Franka's hand does, and the end-effector site ``ee`` is at the fingertip c
 * y along the approach direction (out of the palm),
 * z = x cross y, the finger closing direction,
 
+the fingers reaching 20 mm beyond it (so that at a grasp they hold the handle's first 2 cm),
+
 so that the grasp frame G_f of an object and the ``ee`` site coincide at the grasp (paper IV-A).
 The links, the hand and the fingers collide with the table and the object (``contype`` 2,
 ``conaffinity`` 1: not with each other); the base (``link0``), bolted to the table, does not. The
@@ -51,6 +53,9 @@ PANDA_LIMITS = np.array(
 PANDA_HOME = np.array([0.0, -0.6, 0.0, -2.6, 0.0, 2.0, np.pi / 4])
 HAND_TO_TCP = 0.1034  # metres from the flange to the fingertip centre (Franka hand)
 FINGER_OPEN = 0.04  # metres each finger slides open (an 8 cm gap)
+# The fingers (from 0.0584 m on the hand) reach 20 mm past the TCP: at a grasp with the TCP on the
+# handle's surface (G_f) the pads hold the handle's top 2 cm, not just graze its edge.
+FINGER_HALF_LENGTH = 0.5 * (HAND_TO_TCP + 0.020 - 0.0584)
 FINGER_JOINTS = ("finger_left", "finger_right")
 FINGER_FRICTION = "1.2 0.02 0.001"
 ARM_CONTYPE, ARM_CONAFFINITY = 2, 1  # collide with the table and the object (1, 1), not with each other
@@ -109,11 +114,11 @@ def arm_body_xml(base_pos=(0.0, 0.0, 0.0), rgba_link="0.92 0.92 0.95 1", rgba_jo
         f'size="0.01" rgba="1 0 0 1" group="3"/>',
         f'{ind}  <body name="finger_left" pos="0 0 0.0584">',
         f'{ind}    <joint name="finger_left" type="slide" axis="0 1 0" range="0 {FINGER_OPEN}" damping="10" armature="0.01"/>',
-        f'{ind}    <geom name="finger_left_pad" type="box" size="0.01 0.008 0.027" pos="0 0.008 0.027" rgba="{rgba_joint}" {finger}/>',
+        f'{ind}    <geom name="finger_left_pad" type="box" size="0.01 0.008 {_f(FINGER_HALF_LENGTH)}" pos="0 0.008 {_f(FINGER_HALF_LENGTH)}" rgba="{rgba_joint}" {finger}/>',
         f'{ind}  </body>',
         f'{ind}  <body name="finger_right" pos="0 0 0.0584">',
         f'{ind}    <joint name="finger_right" type="slide" axis="0 -1 0" range="0 {FINGER_OPEN}" damping="10" armature="0.01"/>',
-        f'{ind}    <geom name="finger_right_pad" type="box" size="0.01 0.008 0.027" pos="0 -0.008 0.027" rgba="{rgba_joint}" {finger}/>',
+        f'{ind}    <geom name="finger_right_pad" type="box" size="0.01 0.008 {_f(FINGER_HALF_LENGTH)}" pos="0 -0.008 {_f(FINGER_HALF_LENGTH)}" rgba="{rgba_joint}" {finger}/>',
         f'{ind}  </body>',
         f'{ind}</body>',
     ]

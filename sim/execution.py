@@ -80,13 +80,21 @@ class GraspModel:
     """Extent of the region before G_f's origin (out of the handle, towards the palm), metres."""
     region_depth_m: float = 0.02
     """Extent of the region past the handle's centre line (``handle_depth_m``), metres."""
+    squeeze_cos: float = 0.7
+    """A finger squeezes where its contact normal lies within arccos(squeeze_cos) of the closing
+    direction (G_f's z): a fingertip resting on top of the handle does not hold it."""
+    settle_s: float = 0.3
+    """Seconds the arm holds at the grasp before the fingers close (the joints' servo lag dies out)."""
     close_s: float = 0.3
     """Seconds the fingers are given to close before the contacts are judged."""
 
     def __post_init__(self) -> None:
         if self.mode not in GRASP_MODES:
             raise ValueError(f"GraspModel.mode must be one of {GRASP_MODES}, got {self.mode!r}")
-        for name in ("region_half_length_m", "region_half_width_m", "region_back_m", "region_depth_m", "close_s"):
+        if not (0.0 <= self.squeeze_cos <= 1.0):
+            raise ValueError(f"GraspModel.squeeze_cos must lie in [0, 1], got {self.squeeze_cos!r}")
+        for name in ("region_half_length_m", "region_half_width_m", "region_back_m", "region_depth_m", "settle_s",
+                     "close_s"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise ValueError(f"GraspModel.{name} must be a positive number, got {v!r}")
@@ -151,17 +159,20 @@ class _ContactMonitor:
 
 
 def _finger_hold(world, T_world_grasp: np.ndarray, handle_depth_m: float, grasp: GraspModel) -> dict:
-    """Which fingers touch the object, and which of those touches lie in the handle region."""
+    """Which fingers touch the object, and which of those touches squeeze it (normal along the
+    closing direction) in the handle region."""
     d = world.data
     g = np.asarray(d.contact.geom[: d.ncon]).reshape(-1, 2)
     pos = np.asarray(d.contact.pos[: d.ncon]).reshape(-1, 3)
+    normal = np.asarray(d.contact.frame[: d.ncon]).reshape(-1, 9)[:, :3]
     T_grasp_world = np.linalg.inv(T_world_grasp)
     out = {}
     for name, fid in zip(("left", "right"), world.finger_geom_ids):
         on = (((g[:, 0] == fid) & np.isin(g[:, 1], world.object_geom_ids))
               | ((g[:, 1] == fid) & np.isin(g[:, 0], world.object_geom_ids)))
         p = pos[on] @ T_grasp_world[:3, :3].T + T_grasp_world[:3, 3]
-        inside = grasp.in_region(p, handle_depth_m) if len(p) else np.zeros(0, bool)
+        squeeze = np.abs(normal[on] @ T_world_grasp[:3, 2]) >= grasp.squeeze_cos
+        inside = (grasp.in_region(p, handle_depth_m) & squeeze) if len(p) else np.zeros(0, bool)
         out[name] = {"contacts": int(on.sum()), "on_handle": int(inside.sum())}
     return out
 
@@ -296,6 +307,7 @@ def execute_plan(
             err = max(err, _move(world, q_prev, q, speed_rad_s, hold=0.05, on_control_step=cb, phase=phase))
             q_prev = q
             if phase == GRASP_PHASE:
+                _advance(world, int(grasp.settle_s / dt), cb, phase)
                 d.ctrl[7:9] = 0.0
                 _advance(world, int(grasp.close_s / dt), cb, phase)
                 fingers = _finger_hold(world, _body_pose(world, obj) @ T_obj_grasp, handle_depth_m, grasp)
@@ -343,5 +355,6 @@ def _missed(fingers: dict) -> str:
     if not touching:
         return "the grasp missed: the fingers closed on air"
     if not on:
-        return f"the grasp missed: the {' and '.join(touching)} finger{'s' * (len(touching) > 1)} closed on another part than the handle"
+        return (f"the grasp missed: the {' and '.join(touching)} finger{'s' * (len(touching) > 1)} touched the object "
+                f"but did not squeeze the handle")
     return f"the grasp missed: only the {on[0]} finger closed on the handle"

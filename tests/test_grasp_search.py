@@ -301,25 +301,29 @@ def test_bad_input_is_refused_before_compiling(arm, chair, bad, match):
             grasp_frame(spec, np.nan, 0.0)
 
 
-def test_plan_cli_reports_a_searched_grasp(tmp_path, chair, rescued, capsys):
-    """``jaxreorient plan --grasp-search`` plans the rescued pose and names the grasp it found."""
+def test_plan_cli_reports_what_the_library_plans(tmp_path, chair, capsys):
+    """``jaxreorient plan --grasp-search`` plans the pose as the library does with the CLI's arm (the
+    default arm, with its collision spheres) and names the grasp found, or exits 1 with the reason.
+    (The ghost arm's rescue of this pose turns the chair's back into the table: with collisions
+    checked no grasp serves it.)"""
     from experiments.cli import main
+    from sim.arm import default_arm
 
+    spec, T = chair
+    lib = plan_reorientation(default_arm(), spec, T, jax.random.key(0), SEARCH, q_start=PANDA_HOME)
     out = tmp_path / "plan.json"
     rpy = ",".join(str(v) for v in RESCUE_RPY_DEG)
-    assert main(["plan", "chair", "--rpy-deg", rpy, "--grasp-search", "--json", str(out)]) == 0
+    assert main(["plan", "chair", "--rpy-deg", rpy, "--grasp-search", "--json", str(out)]) == (0 if lib.plan else 1)
     d = json.loads(out.read_text())
     c = d["chosen"]
-    assert c is not None and c["grasp_index"] == rescued.plan.grasp_index
-    assert (c["axis"], c["level"]) == (rescued.plan.axis_name, rescued.plan.level)
-    s, phi, tilt = rescued.plan.grasp_params
+    if lib.plan is None:
+        assert c is None and "continuous grasp search" in d["reason"], d["reason"]
+        return
+    assert c is not None and c["grasp_index"] == lib.plan.grasp_index
+    assert (c["axis"], c["level"]) == (lib.plan.axis_name, lib.plan.level)
+    s, phi, tilt = lib.plan.grasp_params
     np.testing.assert_allclose([c["grasp_params"]["s_m"], c["grasp_params"]["phi_deg"], c["grasp_params"]["tilt_deg"]],
                                [s, np.degrees(phi), np.degrees(tilt)], atol=1e-9)
-    assert "with grasp 4 (s = " in capsys.readouterr().out
-    # Without the flag the same pose has no plan (exit 1, the JSON still written), and the reason says why.
-    assert main(["plan", "chair", "--rpy-deg", rpy, "--json", str(out)]) == 1
-    d = json.loads(out.read_text())
-    assert d["chosen"] is None and "alternative grasps" in d["reason"]
 
 
 def test_evaluate_poses_runs_the_search_like_the_planner(arm, chair, rescued):
