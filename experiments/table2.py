@@ -189,8 +189,10 @@ def run_table2(objects=OBJECT_NAMES, trials: int = 50, size: int = 640, yaw_step
                 detail[name] = summarise_object(results)
                 detail[name]["start_poses"] = summarise_starts(start_names, results)
                 if drops:
-                    # The world settles drop k where the sampler (and the sweep) says it rests.
+                    # The world settles drop k where the sampler (and the sweep) says it rests, unless
+                    # the object met something the sampler's table has not (the arm at home): counted.
                     detail[name]["drop_world_vs_sampler_max_deg"] = float(max(drift_deg))
+                    detail[name]["drops_settled_elsewhere"] = int(sum(d > 1.0 for d in drift_deg))
                 per_object[name] = detail[name]["success"]
                 outcomes[name] = detail[name]["final_outcomes"]
                 steps_all += [r.num_regrasps for r in results]

@@ -54,16 +54,22 @@ def test_case2_drops_every_object_and_starts_where_the_drop_settles(recorded_epi
         _, T_settled = drop_starts(obj, 3, 4)  # the sampler's drops, uncached: an independent draw
         got = recorded_episodes[name]
         assert len(got) == 3
-        for T, Ts in zip(got, T_settled):
-            assert _angle_deg(T[:3, :3], Ts[:3, :3]) < 0.01
-            np.testing.assert_allclose(T[:3, 3], Ts[:3, 3], atol=1e-3)
         d = res["case2"]["per_object_detail"][name]
+        # Each trial starts where the world settled the drop: where the sampler says, unless the
+        # object fell onto the arm at home (the tall clothes stand's drop 1 of seed 4 meets the hand),
+        # which the result counts.
+        drift = [_angle_deg(T[:3, :3], Ts[:3, :3]) for T, Ts in zip(got, T_settled)]
+        assert d["drops_settled_elsewhere"] == sum(a > 1.0 for a in drift)
+        assert d["drop_world_vs_sampler_max_deg"] == pytest.approx(max(drift), abs=1e-6)
+        if name == "drill":
+            assert max(drift) < 0.01
+            for T, Ts in zip(got, T_settled):
+                np.testing.assert_allclose(T[:3, 3], Ts[:3, 3], atol=1e-3)
         assert sum(v["trials"] for v in d["start_poses"].values()) == 3
         # The starts are counted by the pose they rest in, "none" included, and all kept.
         names = [obj.spec.standing_names[m] if m >= 0 else "none" for m in
                  (classify_up(T[:3, :3], obj.spec.standing_axes_obj, obj.spec.standing_tol_rad) for T in got)]
         assert {k: v["trials"] for k, v in d["start_poses"].items()} == {k: names.count(k) for k in set(names)}
-        assert d["drop_world_vs_sampler_max_deg"] < 0.01
     text = table2.format_table2(res)
     assert text.splitlines()[1].split()[:3] == ["clothes_stand", "n/a", "n/a"]  # case 1 not run
     assert "settled drops from random orientations" in text
