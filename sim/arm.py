@@ -9,7 +9,7 @@ z, as Franka's hand does, and the end-effector site ``ee`` is at the fingertip c
 * y along the approach direction (out of the palm),
 * z = x cross y, the finger closing direction,
 
-the fingers reaching 20 mm beyond it (so that at a grasp they hold the handle's first 2 cm),
+the fingers reaching 15 mm beyond it (so that at a grasp they hold the handle's first 15 mm),
 
 so that the grasp frame G_f of an object and the ``ee`` site coincide at the grasp (paper IV-A).
 The links, the hand and the fingers collide with the table and the object (``contype`` 2,
@@ -53,9 +53,10 @@ PANDA_LIMITS = np.array(
 PANDA_HOME = np.array([0.0, -0.6, 0.0, -2.6, 0.0, 2.0, np.pi / 4])
 HAND_TO_TCP = 0.1034  # metres from the flange to the fingertip centre (Franka hand)
 FINGER_OPEN = 0.04  # metres each finger slides open (an 8 cm gap)
-# The fingers (from 0.0584 m on the hand) reach 20 mm past the TCP: at a grasp with the TCP on the
-# handle's surface (G_f) the pads hold the handle's top 2 cm, not just graze its edge.
-FINGER_HALF_LENGTH = 0.5 * (HAND_TO_TCP + 0.020 - 0.0584)
+# The fingers (from 0.0584 m on the hand) reach 15 mm past the TCP: at a grasp with the TCP on the
+# handle's surface (G_f) the pads hold the handle's top 15 mm, not just graze its edge (and a 3 cm handle
+# lying on the table keeps them 15 mm clear of it).
+FINGER_HALF_LENGTH = 0.5 * (HAND_TO_TCP + 0.015 - 0.0584)
 FINGER_JOINTS = ("finger_left", "finger_right")
 FINGER_FRICTION = "1.2 0.02 0.001"
 ARM_CONTYPE, ARM_CONAFFINITY = 2, 1  # collide with the table and the object (1, 1), not with each other
