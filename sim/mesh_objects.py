@@ -24,7 +24,7 @@ from sim.objects import SimObject
 
 __all__ = ["sim_object_from_card", "load_card_object", "shape_body_xml", "shape_physics_xml", "stability_body_xml",
            "hull_points", "confirm_resting_poses", "drop_poses", "classify_up", "PHYSICS_OPTIONS", "STABILITY_HULL_POINTS",
-           "STABILITY_SPHERE_M"]
+           "STABILITY_SPHERE_M", "Dropper", "random_rotation", "primitive_shape"]
 
 PHYSICS_OPTIONS = 'timestep="0.002" integrator="implicitfast" cone="elliptic" impratio="10"'
 """The scene's solver options (:mod:`sim.scene`), used for the drops too."""
@@ -185,7 +185,7 @@ def classify_up(R_world_obj: np.ndarray, axes_obj: np.ndarray, tol_rad: float) -
     return m if ang[m] <= tol_rad else -1
 
 
-class _Dropper:
+class Dropper:
     """One physics model of a shape on the plane, dropped from given orientations until it rests."""
 
     def __init__(self, shape: ObjectShape, friction: str):
@@ -218,7 +218,7 @@ class _Dropper:
         return T
 
 
-def _random_rotation(rng: np.random.Generator) -> np.ndarray:
+def random_rotation(rng: np.random.Generator) -> np.ndarray:
     q = rng.normal(size=4)
     q /= np.linalg.norm(q)
     R = np.zeros(9)
@@ -240,7 +240,7 @@ def confirm_resting_poses(shape: ObjectShape, up_axes: np.ndarray, *, drops: int
     ``tol_deg`` of up; ``friction`` (MuJoCo's string) defaults to the shape's. Returns (``rested``
     (M,) int, ``drops``): the :data:`jaxreorient.objects.derive.Confirm` protocol."""
     axes = np.asarray(up_axes, np.float64)
-    dropper = _Dropper(shape, friction if friction is not None else " ".join(f"{f:g}" for f in shape.friction))
+    dropper = Dropper(shape, friction if friction is not None else " ".join(f"{f:g}" for f in shape.friction))
     rng = np.random.default_rng(seed)
     rested = np.zeros(len(axes), int)
     tol = np.deg2rad(tol_deg)
@@ -267,14 +267,14 @@ def drop_poses(obj: SimObject, n: int, *, seed: int = 0, height_range_m=(0.01, 0
     (counts by name, ``"none"`` for the rest) and ``settings``. Built-in objects are dropped as
     their geoms.
     """
-    shape = obj.shape if obj.shape is not None else _primitive_shape(obj)
-    dropper = _Dropper(shape, obj.friction)
+    shape = obj.shape if obj.shape is not None else primitive_shape(obj)
+    dropper = Dropper(shape, obj.friction)
     rng = np.random.default_rng(seed)
     spec = obj.spec
     counts = {name: 0 for name in spec.standing_names}
     counts["none"] = 0
     for _ in range(int(n)):
-        R = _random_rotation(rng)
+        R = random_rotation(rng)
         R_end = dropper.drop(R, (0.0, 0.0), float(rng.uniform(*height_range_m)))
         m = classify_up(R_end, spec.standing_axes_obj, spec.standing_tol_rad)
         counts[spec.standing_names[m] if m >= 0 else "none"] += 1
@@ -283,7 +283,7 @@ def drop_poses(obj: SimObject, n: int, *, seed: int = 0, height_range_m=(0.01, 0
                          "tol_deg": float(np.degrees(spec.standing_tol_rad)), "physics": PHYSICS_OPTIONS}}
 
 
-def _primitive_shape(obj: SimObject) -> ObjectShape:
+def primitive_shape(obj: SimObject) -> ObjectShape:
     """A built-in object's geoms as an :class:`ObjectShape` (collision primitives, mass properties)."""
     from jaxreorient.objects import CollisionGeom, VisualMesh, geom_triangles
 

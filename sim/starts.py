@@ -4,7 +4,7 @@ Three kinds (:data:`START_KINDS`):
 
 * ``"drops"``: the object released from a uniformly random orientation, its bounding box's lowest
   corner 1 to 5 cm above the table, and left to settle by MuJoCo (the scene's solver options and
-  friction: :class:`sim.mesh_objects._Dropper`, the drop of ``scripts/object_drops.py``), then
+  friction: :class:`sim.mesh_objects.Dropper`, the drop of ``scripts/object_drops.py``), then
   moved sideways so that its box centre lies above ``xy`` (a flat table: a translation keeps it at
   rest). The settled pose is physical, not boxed: an irregular object's bounding box may reach
   below the table top (a tilted drill rests on its geoms, not on its box).
@@ -53,15 +53,15 @@ def _compute_drops(obj, n: int, seed: int, progress: bool) -> np.ndarray:
     origin released above the table's origin)."""
     from tqdm import tqdm
 
-    from sim.mesh_objects import _Dropper, _primitive_shape, _random_rotation
+    from sim.mesh_objects import Dropper, primitive_shape, random_rotation
 
-    shape = obj.shape if obj.shape is not None else _primitive_shape(obj)
-    dropper = _Dropper(shape, obj.friction)
+    shape = obj.shape if obj.shape is not None else primitive_shape(obj)
+    dropper = Dropper(shape, obj.friction)
     corners = obj.spec.bbox_corners_obj()
     out = np.zeros((n, 2, 4, 4))
     for i in tqdm(range(n), desc=f"drops {obj.name}", unit="drop", disable=not progress, leave=False):
         rng = np.random.default_rng([int(seed), i])
-        R = _random_rotation(rng)
+        R = random_rotation(rng)
         # The bounding box's lowest corner starts this high (the world accepts a pose by its box).
         z0 = float(rng.uniform(*DROP_HEIGHT_RANGE_M)) - (corners @ R.T)[:, 2].min()
         out[i, 0] = np.eye(4)
