@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -383,3 +384,38 @@ def test_table2_summary_separates_truth_from_the_loops_belief(episodes, expected
     assert out["plan_kinds"] == {"stand": len(episodes)} and out["mean_regrasps"] == 1.0
     with pytest.raises(ValueError, match="at least one"):
         summarise_object([])
+
+
+class _ShiftedOnceEstimator(_TruthEstimator):
+    """The true pose, shifted by ``shift_m`` (3,) in the world on the first estimate only."""
+
+    def __init__(self, world, shift_m):
+        super().__init__(world)
+        self.shift_m, self.calls = np.asarray(shift_m, float), 0
+
+    def estimate(self, rgb, K):
+        res = super().estimate(rgb, K)
+        self.calls += 1
+        if self.calls == 1:
+            T = self.world.T_world_cam @ res.T_cam_obj
+            T[:3, 3] += self.shift_m
+            res = dataclasses.replace(res, T_cam_obj=np.linalg.inv(self.world.T_world_cam) @ T)
+        return res
+
+
+@pytest.mark.parametrize("mode", ["gated_weld", "friction"])
+def test_a_grasp_that_misses_the_handle_is_estimated_and_planned_again(mode):
+    """An estimate 6 cm off puts the fingers beside the drill: they close on air or on another part,
+    the step fails with ``grasp_missed``, the arm backs off, and the next (right) estimate's plan
+    succeeds."""
+    from sim.execution import GraspModel
+
+    with SimWorld("drill", camera=TINY, seed=1, grasp=GraspModel(mode=mode)) as world:
+        world.reset(pose_from_nominal(world.spec, (0, 0, 60)))
+        res = run_episode(world, _ShiftedOnceEstimator(world, (0.0, 0.06, 0.0)), default_arm(), world.spec,
+                          EpisodeConfig(max_steps=3), q_home=PANDA_HOME)
+        outcomes = [s.outcome for s in res.steps]
+        assert outcomes[0] == StepOutcome.GRASP_MISSED and "missed" in res.steps[0].reason, outcomes
+        assert res.steps[0].execution["failure"] == "grasp_missed"
+        assert StepOutcome.EXECUTED in outcomes[1:] and res.success, (outcomes, res.reason)
+        assert all(not s.execution["unexpected_contacts"] for s in res.steps if s.execution)
