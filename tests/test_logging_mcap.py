@@ -1030,7 +1030,6 @@ def test_sim_execution_reports_every_control_step_and_the_log_shows_it(tmp_path)
     each, the arm's and fingers' joint angles and the object's pose as MuJoCo has them; images at
     the configured rate; the plan's hand path by MuJoCo's kinematics. Logged with the world's
     scene model, the last sample's link frames are the world's bodies where the execution ended."""
-    from jaxreorient.planning.results import Plan
     from sim.arm import BASE_BODY, PANDA_HOME
     from sim.scene import CameraConfig, OBJECT_BODY
     from sim.world import SimWorld
@@ -1039,11 +1038,19 @@ def test_sim_execution_reports_every_control_step_and_the_log_shows_it(tmp_path)
         world.record_trajectory, world.image_rate_hz = True, 5.0
         world.record_phases = ("grasp",)
         T0 = world.object_pose()
-        offsets = np.zeros((5, 7))
-        offsets[1:4, 0], offsets[2, 3] = 0.15, 0.1
-        phases = ("pregrasp", "grasp", "lift", "place", "retreat")
-        plan = Plan(axis=2, angle=0.0, level=0, q_waypoints=PANDA_HOME + offsets, phases=phases,
-                    T_world_obj_waypoints=np.stack([T0] * 5), T_obj_grasp=world.spec.T_obj_grasp)
+        # A real plan (a turn about the table normal): since the grasp is gated, a made-up joint
+        # path closes on air and backs off before lift, place and retreat.
+        import jax
+
+        from jaxreorient.geometry import exp_so3_np
+        from jaxreorient.planning import PlannerConfig, plan_reorientation
+        from sim.arm import default_arm
+
+        res = plan_reorientation(default_arm(), world.spec, T0, jax.random.key(0), PlannerConfig(),
+                                 R_world_obj_goal=exp_so3_np(np.array([0.0, 0.0, 0.6])) @ T0[:3, :3], q_start=PANDA_HOME)
+        assert res.plan is not None, res.reason
+        plan = res.plan
+        phases = tuple(plan.phases)
         steps = [0]
         import mujoco
 
@@ -1074,18 +1081,22 @@ def test_sim_execution_reports_every_control_step_and_the_log_shows_it(tmp_path)
         np.testing.assert_array_equal(traj["q"][-1], world.joint_positions())
         np.testing.assert_allclose(traj["T_world_obj"][-1], world.object_pose(), atol=1e-12)
         np.testing.assert_allclose(traj["t_s"][-1], report["sim_seconds"], atol=1e-9)
-        # The fingers, closed until the place, open there.
+        # The fingers, closed on the box until the place, open there.
+        from sim.arm import FINGER_OPEN
+
         place = [i for i, p in enumerate(traj["phase"]) if p == "place"]
-        assert traj["q"][place[0], 7] < 0.005 and traj["q"][place[-1], 7] > 0.01
+        assert traj["q"][place[0], 7] < FINGER_OPEN - 0.005 and traj["q"][place[-1], 7] > traj["q"][place[0], 7] + 0.005
         frames = [im for im in report["images"] if im["phase"] != "grasp" or im["rgb"] is not report["pictures"]["grasp"]]
         assert len(report["images"]) >= int(report["sim_seconds"] * 5.0) and frames
         assert report["images"][0]["rgb"].shape == (96, 96, 3)
         wp = report["waypoints"]
-        assert wp["phase"] == phases and wp["T_world_ee"].shape == (5, 4, 4)
+        assert wp["phase"] == phases and wp["T_world_ee"].shape == (len(phases), 4, 4)
         scene = SceneModel(world.model, BASE_BODY, object_body=OBJECT_BODY)
         names = list(traj["joint_names"])
-        T_ee_home = scene.link_poses(traj["q"][0], names)[scene.link_names.index("hand")]
-        assert np.linalg.norm(T_ee_home[:3, 3] - wp["T_world_ee"][0, :3, 3]) < 0.2  # hand near the first waypoint
+        q_first = np.array(traj["q"][0], np.float64)
+        q_first[:7] = plan.q_waypoints[0]
+        T_hand_first = scene.link_poses(q_first, names)[scene.link_names.index("hand")]
+        assert np.linalg.norm(T_hand_first[:3, 3] - wp["T_world_ee"][0, :3, 3]) < 0.2  # the hand at the first waypoint's TCP
         with EpisodeMcapWriter(tmp_path / "sim.mcap", world.spec, scene=scene, q_start=traj["q"][0]) as writer:
             rec = _step(0, 0.5, found=True, plan=PLAN, execution=report,
                         timings={"estimate": 5.0, "plan": 50.0, "execute": 3000.0})

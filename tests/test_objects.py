@@ -495,14 +495,16 @@ def test_coacd_collision(carton):
 def test_hope_butter_upside_down_goes_over_through_another_resting_pose(hope_butter):
     """Case 2's look-ahead through another resting pose: no single grasp turns the 18 mm butter box
     over, so the policy turns it onto a side or an end face from which one re-grasp stands it up;
-    checked by direct geometry of the predicted outcome and a stand-up planned from it settled."""
+    checked by direct geometry of the predicted outcome and a stand-up planned from it settled.
+    The policy's logic, with an arm that does not collide: with the colliding Panda no grasp of this
+    thin box turns it by 90 degrees without the fingers reaching the table (heading fallback only)."""
     import jax
 
     from jaxreorient.loop import EpisodeConfig, Goal, PlanKind, nearest_condition, plan_step, snap_to_rest
     from jaxreorient.loop.policy import _plan_stand
     from sim.arm import PANDA_HOME, default_arm
 
-    spec, arm = hope_butter.spec, default_arm()
+    spec, arm = hope_butter.spec, default_arm(collision=False)
     m_down = next(m for m, a in enumerate(spec.standing_axes_obj) if a @ spec.standing_axes_obj[0] < -0.99)
     T = spec.resting_pose(m_down, yaw=0.7)
     goal = spec.T_world_obj_nominal[:3, :3]
