@@ -18,6 +18,8 @@ import os
 
 import numpy as np
 
+from jaxreorient.geometry import exp_so3_np
+
 __all__ = ["RestPose", "rest_poses_beyond_s"]
 
 
@@ -39,10 +41,8 @@ def _heading_removed(T_world_obj: np.ndarray, spec) -> np.ndarray:
     (or, when x is vertical, its y axis) points along world x; the box centre above the origin."""
     R = T_world_obj[:3, :3]
     ref = R[:, 0] if np.linalg.norm(R[:2, 0]) > 0.2 else R[:, 1]
-    c = -np.arctan2(ref[1], ref[0])
-    Rz = np.array([[np.cos(c), -np.sin(c), 0.0], [np.sin(c), np.cos(c), 0.0], [0.0, 0.0, 1.0]])
     out = np.eye(4)
-    out[:3, :3] = Rz @ R
+    out[:3, :3] = exp_so3_np(np.array([0.0, 0.0, -np.arctan2(ref[1], ref[0])])) @ R
     centre_obj = 0.5 * spec.bbox_size
     centre = out[:3, :3] @ centre_obj
     out[:3, 3] = np.array([-centre[0], -centre[1], T_world_obj[2, 3]])

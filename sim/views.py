@@ -8,6 +8,8 @@ from collections.abc import Iterator
 
 import numpy as np
 
+from jaxreorient.geometry import exp_so3_np
+
 from jaxreorient.perception.database import DatabaseView
 from sim.world import SimWorld
 
@@ -81,9 +83,8 @@ def database_view_poses(world: SimWorld, yaw_step_deg: float = 5.0, conditions=N
     for j, rest in enumerate(rest_poses):
         for k in range(n):
             yaw = np.deg2rad(k * yaw_step_deg)
-            c, s_ = np.cos(yaw), np.sin(yaw)
             T = np.eye(4)
-            T[:3, :3] = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]]) @ rest.T_world_obj[:3, :3]
+            T[:3, :3] = exp_so3_np(np.array([0.0, 0.0, yaw])) @ rest.T_world_obj[:3, :3]
             T[:2, 3] = centre_xy - (T[:3, :3] @ centre_obj)[:2]
             # Turning about the normal keeps it resting as physics left it; a pose whose bounding box
             # reaches below the table (an L-shaped chair leaning on its seat and back) is lifted until
