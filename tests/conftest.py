@@ -61,3 +61,21 @@ def _test_precision(request, _module_precision):
     jax.config.update("jax_enable_x64", True)
     yield
     jax.config.update("jax_enable_x64", False)
+
+
+@pytest.fixture(scope="session")
+def bbox_scene_model():
+    """Factory ``make(spec) -> mujoco.MjModel``: the scene with the object replaced by one box, its
+    bounding box (what the planner's collision check sees), for tests against MuJoCo's geometry."""
+    import mujoco
+
+    from sim.objects import Geom, SimObject
+    from sim.scene import CameraConfig, build_scene_xml
+
+    def make(spec):
+        half = tuple(0.5 * spec.bbox_size)
+        box = SimObject(spec.name + "_bbox", (Geom("bbox", "box", 0.5, size=half, pos=half),), spec)
+        xml, assets = build_scene_xml(box, CameraConfig(width=64, height=64))
+        return mujoco.MjModel.from_xml_string(xml, assets)
+
+    return make

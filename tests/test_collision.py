@@ -11,7 +11,7 @@ from jaxreorient.geometry import quat_wxyz_from_matrix
 from jaxreorient.planning import collision
 from jaxreorient.planning.collision import ArmSpheres, clearances_jit
 from sim import arm as arm_mod
-from sim.objects import Geom, SimObject, make_object
+from sim.objects import make_object
 from sim.scene import CameraConfig, build_scene_xml
 
 TOL_M = 2e-4  # float32 sphere centres through seven joints, and MuJoCo's convex-pair solver
@@ -20,14 +20,6 @@ TOL_M = 2e-4  # float32 sphere centres through seven joints, and MuJoCo's convex
 @pytest.fixture(scope="module")
 def arm():
     return arm_mod.default_arm()
-
-
-def _box_scene(spec):
-    """The scene with the object replaced by one box: its bounding box (what the planner checks)."""
-    half = tuple(0.5 * spec.bbox_size)
-    box = SimObject(spec.name + "_bbox", (Geom("bbox", "box", 0.5, size=half, pos=half),), spec)
-    xml, assets = build_scene_xml(box, CameraConfig(width=64, height=64))
-    return mujoco.MjModel.from_xml_string(xml, assets)
 
 
 def test_geom_type_constants():
@@ -49,12 +41,12 @@ def test_spheres_cover_the_colliding_geoms(arm):
 
 
 @pytest.mark.parametrize("seed", [0, 1])
-def test_clearances_agree_with_mujoco(arm, seed):
+def test_clearances_agree_with_mujoco(arm, bbox_scene_model, seed):
     """Each geom's smallest sphere clearance lies between MuJoCo's signed distance minus the geom's
     stated excess and that distance: conservative, by at most the model's margin."""
     rng = np.random.default_rng(seed)
     spec = make_object("drill").spec
-    m = _box_scene(spec)
+    m = bbox_scene_model(spec)
     d = mujoco.MjData(m)
     table, box = m.geom("table").id, m.geom("bbox").id
     obj_body = m.body("object").id

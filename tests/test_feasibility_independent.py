@@ -13,8 +13,7 @@ import pytest
 
 from jaxreorient.planning import PlanFailure, PlannerConfig, plan_reorientation
 from sim import arm as arm_mod
-from sim.objects import Geom, SimObject, make_object
-from sim.scene import CameraConfig, build_scene_xml
+from sim.objects import make_object
 
 F = PlanFailure
 TOL_M = 2e-4
@@ -23,13 +22,6 @@ TOL_M = 2e-4
 @pytest.fixture(scope="module")
 def arm():
     return arm_mod.default_arm()
-
-
-def _scene(spec):
-    half = tuple(0.5 * spec.bbox_size)
-    box = SimObject(spec.name + "_bbox", (Geom("bbox", "box", 0.5, size=half, pos=half),), spec)
-    xml, assets = build_scene_xml(box, CameraConfig(width=64, height=64))
-    return mujoco.MjModel.from_xml_string(xml, assets)
 
 
 def _rot_err(R_a, R_b) -> float:
@@ -47,12 +39,12 @@ def _stands(spec, R_world_obj) -> bool:
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_feasibility_decisions_agree_with_mujoco(arm, seed):
+def test_feasibility_decisions_agree_with_mujoco(arm, bbox_scene_model, seed):
     rng = np.random.default_rng(seed)
     obj = make_object("drill")
     spec = obj.spec
     cfg = PlannerConfig()
-    m = _scene(spec)
+    m = bbox_scene_model(spec)
     d = mujoco.MjData(m)
     qadr = np.array([m.jnt_qposadr[m.joint(n).id] for n in arm_mod.joint_names()])
     fadr = [m.jnt_qposadr[m.joint(n).id] for n in arm_mod.FINGER_JOINTS]
