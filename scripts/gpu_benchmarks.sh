@@ -32,8 +32,8 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader 2>
 echo "cpus: $(nproc)"
 python3 -c "import jax; print('jax', jax.__version__, jax.devices())"
 
-run() {  # run NAME LIMIT_S CMD...
-  local name=$1 limit=$2
+run() {  # run NAME LIMIT_S CMD...  (PART_LIMIT_S overrides every part's limit)
+  local name=$1 limit=${PART_LIMIT_S:-$2}
   shift 2
   echo "=== $name (limit ${limit} s)"
   local t0=$SECONDS
