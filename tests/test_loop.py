@@ -419,3 +419,101 @@ def test_a_grasp_that_misses_the_handle_is_estimated_and_planned_again(mode):
         assert res.steps[0].execution["failure"] == "grasp_missed"
         assert StepOutcome.EXECUTED in outcomes[1:] and res.success, (outcomes, res.reason)
         assert all(not s.execution["unexpected_contacts"] for s in res.steps if s.execution)
+
+
+def _unit_quaternions():
+    from hypothesis import strategies as st
+
+    return st.tuples(*[st.floats(-1.0, 1.0, allow_nan=False)] * 4).filter(lambda q: np.linalg.norm(q) > 0.2)
+
+
+@pytest.mark.parametrize("name", ["juice_box", "chair", "drill"])
+def test_pivot_grasps_turn_the_support_axis_up_between_level_fingers(name):
+    """For any orientation: every pivot grasp approaches straight down, closes along a horizontal
+    axis, and turning the object about that axis by its angle (scipy's rotation vector, the
+    independent reference) puts the support axis vertical; its point lies in the box, under the box's
+    top; none beyond 100 degrees, none within the tolerance."""
+    from hypothesis import given, settings
+
+    from jaxreorient.loop import pivot_grasps
+
+    spec = make_object(name).spec
+    tol = np.deg2rad(5.0)
+
+    @settings(max_examples=40, deadline=None)
+    @given(_unit_quaternions())
+    def check(q):
+        R = Rotation.from_quat(np.asarray(q) / np.linalg.norm(q)).as_matrix()
+        w = R.T @ np.array([0.0, 0.0, 1.0])
+        a = spec.standing_axes_obj[0]
+        angle = np.arccos(np.clip(a @ w, -1, 1))
+        grasps = pivot_grasps(spec, R, 0, tol)
+        if angle <= tol or angle > np.deg2rad(100.0):
+            assert grasps == []
+        for g in grasps:
+            R_g = g.T_obj_grasp[:3, :3]
+            np.testing.assert_allclose(R_g.T @ R_g, np.eye(3), atol=1e-9)
+            assert np.linalg.det(R_g) > 0
+            np.testing.assert_allclose(R @ R_g[:, 1], [0.0, 0.0, -1.0], atol=1e-9)  # approach: straight down
+            assert abs(abs(R_g[:, 2] @ g.axis_obj) - 1.0) < 1e-9 and abs((R @ g.axis_obj)[2]) < 1e-9
+            R_after = R @ Rotation.from_rotvec(g.angle * g.axis_obj).as_matrix()
+            np.testing.assert_allclose(R_after @ a, [0.0, 0.0, 1.0], atol=1e-9)
+            assert np.all(g.T_obj_grasp[:3, 3] >= -1e-9) and np.all(g.T_obj_grasp[:3, 3] <= spec.bbox_size + 1e-9)
+            # The point is 15 mm (at most half the box's height) under where its vertical leaves the box.
+            p_top = g.T_obj_grasp[:3, 3] + min(0.015, 0.5 * np.abs(w) @ spec.bbox_size) * w
+            assert np.all(p_top >= -1e-9) and np.all(p_top <= spec.bbox_size + 1e-9)
+            assert min(np.abs(p_top).min(), np.abs(p_top - spec.bbox_size).min()) < 1e-9
+            assert g.width_m <= 0.08
+            np.testing.assert_allclose(g.turn_axes_obj[0], g.axis_obj)
+
+    check()
+
+
+def test_pivot_grasps_refuse_bad_input():
+    from jaxreorient.loop import pivot_grasps
+
+    spec = make_object("juice_box").spec
+    R = Rotation.from_rotvec([0.0, np.pi / 2, 0.0]).as_matrix()
+    for kwargs, match in [({"condition": 3}, "out of range"), ({"tol_rad": -1.0}, "tol_rad"),
+                          ({"depth_m": np.nan}, "depth_m"), ({"offsets": (1.0,)}, "offsets")]:
+        args = {"condition": 0, "tol_rad": 0.1} | kwargs
+        with pytest.raises(ValueError, match=match):
+            pivot_grasps(spec, R, args.pop("condition"), args.pop("tol_rad"), **args)
+
+
+def _on_its_end(spec, yaw_deg, xy=(0.45, 0.05)):
+    """The juice box lying on its -x end face (a resting pose outside S), turned by yaw about the normal."""
+    from jaxreorient.spec import rotation_taking
+
+    R = Rotation.from_rotvec(np.deg2rad(yaw_deg) * np.array([0.0, 0.0, 1.0])).as_matrix() @ rotation_taking(
+        np.array([-1.0, 0.0, 0.0]), np.array([0.0, 0.0, 1.0]))
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:2, 3] = np.asarray(xy) - (R @ (0.5 * spec.bbox_size))[:2]
+    T[2, 3] = -(spec.bbox_corners_obj() @ R.T)[:, 2].min()
+    return T
+
+
+@pytest.mark.parametrize("yaw_deg", [0.0, 150.0])
+def test_a_box_on_its_end_is_stood_up_by_pivots_in_the_simulation(yaw_deg):
+    """A juice box on its end face (not in S) has no single-axis turn of its handle grasps that
+    stands it up (the handle is vertical: every such grasp comes from the side). A pivot re-grasp
+    (from above, closing across its 65 mm) does, after a turn about the table normal where the
+    heading needs it; MuJoCo's physics, not the planner's prediction, says it ends upright, with no
+    arm contact outside the grasp. Without pivots the loop finds no plan."""
+    from jaxreorient.loop import PlanKind
+
+    with SimWorld("juice_box", camera=TINY, seed=0) as world:
+        spec = world.spec
+        for pivot in (True, False):
+            world.reset(_on_its_end(spec, yaw_deg))
+            world.settle()
+            res = run_episode(world, _TruthEstimator(world), default_arm(), spec,
+                              EpisodeConfig(goal=Goal.SUPPORT_FACE, max_steps=3, pivot=pivot), q_home=PANDA_HOME)
+            kinds = [s.plan["kind"] for s in res.steps if s.plan is not None]
+            if pivot:
+                assert res.success and PlanKind.PIVOT in kinds, (kinds, res.reason)
+                assert res.final_goal_err_deg < 5.0
+                assert all(not s.execution["unexpected_contacts"] for s in res.steps if s.execution)
+            else:
+                assert not res.success and res.steps[-1].outcome == StepOutcome.NO_PLAN, (kinds, res.reason)

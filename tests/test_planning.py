@@ -161,3 +161,37 @@ def test_bad_input_is_refused_before_compiling(arm, bad, match):
                        standing_names=(), T_world_obj_nominal=spec.T_world_obj_nominal)
         elif bad == "batch":
             plan_reorientation(arm, spec, T[None], jax.random.key(0))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_turn_axes_turn_every_candidate_about_the_given_axes(arm, seed):
+    """With ``turn_axes_obj`` B, A is roll/pitch/yaw about B's rows and every candidate of the table
+    turns the object about its row (checked with scipy's rotation vectors), through the grasp point."""
+    spec = make_object("drill").spec
+    T0, _ = _pose_from_nominal(spec, (0, 0, 30))
+    B = Rotation.random(random_state=seed).as_matrix()  # rows: orthonormal, right-handed
+    theta = np.deg2rad(40.0)
+    R_goal = T0[:3, :3] @ Rotation.from_rotvec(theta * B[1]).as_matrix()
+    config = PlannerConfig(turn_axes_obj=tuple(map(tuple, B)))
+    res = plan_reorientation(arm, spec, T0, jax.random.key(seed), config, R_world_obj_goal=R_goal, q_start=PANDA_HOME)
+    np.testing.assert_allclose(res.A, [0.0, theta, 0.0], atol=2e-5)
+    place = list(res.table.T_world_obj.shape)[2] - 2
+    p_grasp = T0[:3, :3] @ spec.T_obj_grasp[:3, 3] + T0[:3, 3]
+    for lv in range(res.table.angle.shape[0]):
+        for ax in range(3):
+            R_exp = T0[:3, :3] @ Rotation.from_rotvec(float(res.table.angle[lv, ax]) * B[ax]).as_matrix()
+            T_place = np.asarray(res.table.T_world_obj[lv, ax, place], np.float64)
+            np.testing.assert_allclose(T_place[:3, :3], R_exp, atol=2e-5)
+            # Turned about the grasp point: it is where it was, up to the vertical lift and place.
+            p_now = T_place[:3, :3] @ spec.T_obj_grasp[:3, 3] + T_place[:3, 3]
+            np.testing.assert_allclose(p_now[:2], p_grasp[:2], atol=2e-5)
+    identity = plan_reorientation(arm, spec, T0, jax.random.key(seed), PlannerConfig(turn_axes_obj=tuple(map(tuple, np.eye(3)))),
+                                  R_world_obj_goal=R_goal, q_start=PANDA_HOME)
+    default = plan_reorientation(arm, spec, T0, jax.random.key(seed), R_world_obj_goal=R_goal, q_start=PANDA_HOME)
+    np.testing.assert_array_equal(identity.table.failure, default.table.failure)
+
+
+@pytest.mark.parametrize("B", [np.diag([1.0, 1.0, 2.0]), np.diag([1.0, 1.0, -1.0]), np.full((3, 3), np.nan), np.eye(2)])
+def test_turn_axes_must_be_a_rotation(B):
+    with pytest.raises(ValueError, match="turn_axes_obj must be three orthonormal right-handed rows"):
+        PlannerConfig(turn_axes_obj=tuple(map(tuple, B)))

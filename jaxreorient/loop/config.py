@@ -58,6 +58,11 @@ class EpisodeConfig:
     object up, look ahead over turns onto another resting pose of S after which a single re-grasp
     does (a thin box upside down, which one grasp cannot turn over, goes over through a side)."""
 
+    pivot: bool = True
+    """Support-face goal: when no single-axis turn of Algorithm 1 stands the object up, try pivot
+    re-grasps (:func:`~jaxreorient.loop.policy.pivot_grasps`: a grasp from above made for the pose at
+    hand, turning the object about its closing axis) before the look-aheads. Beyond the paper."""
+
     def __post_init__(self) -> None:
         try:
             object.__setattr__(self, "goal", Goal(self.goal))

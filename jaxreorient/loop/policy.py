@@ -5,9 +5,12 @@ support-face planning of Case 2.
   :func:`snap_to_rest`): the object has settled between re-grasps, so a tilt off a resting face is
   estimation error, not something to correct.
 * For the support-face goal (Case 2) the policy enumerates the single-axis turns that stand the
-  object on its support face (:func:`stand_turns`) and asks the planner for each; when the arm can
-  do none of them from here, it looks one re-grasp ahead for a turn about the table normal after
-  which it can (the face-down hammer, say, can be flipped only from a few headings).
+  object on its support face (:func:`stand_turns`) and asks the planner for each; then pivot
+  re-grasps (:func:`pivot_grasps`: a grasp from above chosen for the pose at hand, closing along
+  the one horizontal axis whose turn stands the object up, so that the fingers stay level while
+  the object turns between them); when the arm can do none of them from here, it looks one
+  re-grasp ahead for a turn about the table normal after which it can (the face-down hammer, say,
+  can be flipped only from a few headings).
 
 :func:`plan_step` picks a step's plan and says what it is for (:class:`PlanKind`). Every pose and
 goal here is in the world frame.
@@ -22,11 +25,12 @@ import numpy as np
 
 from jaxreorient.geometry import check_rigid, check_rotation, exp_so3_np, geodesic_angle
 from jaxreorient.loop.config import EpisodeConfig, Goal
+from jaxreorient.objects.derive import Gripper
 from jaxreorient.planning import PlanResult, plan_reorientation
 from jaxreorient.spec import ObjectSpec, rotation_taking
 
-__all__ = ["PlanKind", "goal_error", "nearest_condition", "snap_to_rest", "stand_turns", "turns_to_condition",
-           "plan_step"]
+__all__ = ["PlanKind", "PivotGrasp", "goal_error", "nearest_condition", "snap_to_rest", "stand_turns",
+           "turns_to_condition", "pivot_grasps", "plan_step"]
 
 
 class PlanKind(enum.StrEnum):
@@ -36,6 +40,9 @@ class PlanKind(enum.StrEnum):
     """Algorithm 1 towards the nominal."""
     STAND = "stand"
     """A single re-grasp that stands the object on its support face."""
+    PIVOT = "pivot"
+    """A single re-grasp that stands the object on its support face with a grasp chosen for the pose
+    at hand (:func:`pivot_grasps`), turning it about the grasp's closing axis."""
     REPOSITION = "reposition"
     """A turn about the table normal after which a stand-up plans (look-ahead)."""
     VIA_REST = "via_rest"
@@ -154,6 +161,113 @@ def stand_turns(spec: ObjectSpec, R_world_obj: np.ndarray, tol_rad: float) -> li
 
 
 
+@dataclasses.dataclass(frozen=True)
+class PivotGrasp:
+    """A grasp from above, for one resting pose, that turns the object about its closing axis."""
+
+    T_obj_grasp: np.ndarray
+    """(4, 4) the grasp in the object frame: y (approach) straight down, z (closing) along ``axis_obj``."""
+    axis_obj: np.ndarray
+    """(3,) unit, object frame: the turn's axis (horizontal in the world), through the grasp point."""
+    angle: float
+    """The turn about ``axis_obj``, radians (in (0, pi))."""
+    turn_axes_obj: np.ndarray
+    """(3, 3) rows: ``axis_obj`` first; the planner's turn axes (:attr:`PlannerConfig.turn_axes_obj`)."""
+    width_m: float
+    """What the fingers must span along the closing axis, metres: the bounding box's extent (at most
+    the hand's opening for a grasp across the handle, whose width the box does not tell)."""
+
+
+def pivot_grasps(spec: ObjectSpec, R_world_obj: np.ndarray, condition: int, tol_rad: float, *,
+                 gripper: Gripper = Gripper(), depth_m: float = 0.015, max_turn_rad: float = float(np.deg2rad(100.0)),
+                 offsets: tuple[float, ...] = (0.0, 0.5)) -> list[PivotGrasp]:
+    """Pivot re-grasps that put condition ``condition`` of S up, from the resting pose ``R_world_obj``.
+
+    With w the table normal and a the condition's axis (both in the object frame), the smallest turn
+    that takes a to the normal is by angle(a, w) about h = a x w, which is horizontal. A hand that
+    approaches from above and closes along h keeps its fingers level through that turn: the object
+    swings between them and its lower side, not the hand, comes down to the table. Such a grasp
+    exists for any resting pose, not only for those whose table normal is an object axis. Where
+    h lies along G_f's closing axis (within 15 degrees) the fingers can close across the handle as
+    G_f does, and the first grasps sit on the vertical through the handle's centre (the chair on its
+    side, held by its backrest's edge); the others, where the box is narrow enough along h, on the
+    vertical through the box centre moved by ``offset`` times the box's half-extent towards where a
+    will point (which raises the grasp above the table after the turn). Each point lies
+    ``depth_m`` under the bounding box's top (at most half the box's height); both
+    directions of the closing axis are listed (the arm may reach only one).
+
+    Args:
+      R_world_obj: (3, 3) the object's orientation (resting).
+      condition: index into S.
+      tol_rad: no grasp when the condition's axis is already within this of vertical, radians.
+      gripper: the hand; a box wider than ``gripper.max_opening_m`` along h gives no box-centred grasp.
+      depth_m: how far under the box's top the fingertips' centre goes, metres (the palm of the
+        Franka hand of ``sim/arm.py`` sits 23 mm above it, and must stay off the object).
+      max_turn_rad: turns above this are not pivots (past 90 degrees the hand ends under the object).
+      offsets: fractions in [0, 1) of the box's half-extent along a's horizontal part.
+
+    Returns:
+      ``[PivotGrasp, ...]``: the handle's, then per offset; per direction; empty when none applies.
+    """
+    R = check_rotation(R_world_obj, "R_world_obj")
+    if not 0 <= int(condition) < len(spec.standing_names):
+        raise ValueError(f"{spec.name}: standing condition {condition!r} out of range 0..{len(spec.standing_names) - 1}")
+    if not (np.isfinite(tol_rad) and 0 <= tol_rad < np.pi / 2):
+        raise ValueError(f"tol_rad must lie in [0, pi/2), got {tol_rad!r}")
+    if not (np.isfinite(depth_m) and depth_m >= 0):
+        raise ValueError(f"depth_m must be a finite number >= 0, got {depth_m!r}")
+    if any(not (np.isfinite(o) and 0 <= o < 1) for o in offsets):
+        raise ValueError(f"offsets must lie in [0, 1), got {offsets!r}")
+    a = spec.standing_axes_obj[int(condition)]
+    w = R.T @ np.array([0.0, 0.0, 1.0])
+    angle = float(np.arccos(np.clip(a @ w, -1.0, 1.0)))
+    h = np.cross(a, w)
+    if angle <= tol_rad or angle > max_turn_rad or np.linalg.norm(h) < 1e-6:
+        return []
+    h = h / np.linalg.norm(h)
+    d = a - (a @ w) * w
+    d = d / np.linalg.norm(d)
+    size = spec.bbox_size
+    B = np.stack([h, -w, np.cross(h, -w)])
+    return [PivotGrasp(T_obj_grasp=T, axis_obj=h, angle=angle, turn_axes_obj=B, width_m=span)
+            for T, span in _grasps_from_above(spec, w, h, gripper, depth_m,
+                                              [off * 0.5 * float(np.abs(d) @ size) * d for off in offsets])]
+
+
+def _grasps_from_above(spec: ObjectSpec, w: np.ndarray, closing: np.ndarray, gripper: Gripper, depth_m: float,
+                       shifts: list[np.ndarray]) -> list[tuple[np.ndarray, float]]:
+    """Grasps (4, 4) in the object frame that approach along -w (w: the table normal in the object
+    frame) and close along ``closing`` (unit, perpendicular to w), with the span of the fingers:
+    first across the handle (where ``closing`` lies within 15 degrees of G_f's closing axis: the
+    handle fits the hand by design), on the vertical through its centre; then, where the bounding
+    box fits the hand along ``closing``, on the vertical through the box centre moved by each of
+    ``shifts`` (3,). Each grasp's point lies ``depth_m`` under the box's top (at most half the box's
+    height along w); each comes with both directions of the closing axis."""
+    size = spec.bbox_size
+    width = float(np.abs(closing) @ size)
+    depth = min(float(depth_m), 0.5 * float(np.abs(w) @ size))
+    sites = []  # (point inside the box whose vertical the grasp is on, width the fingers span)
+    R_g = spec.T_obj_grasp[:3, :3]
+    if abs(closing @ R_g[:, 2]) >= np.cos(np.deg2rad(15.0)):
+        handle = np.clip(spec.T_obj_grasp[:3, 3] + spec.handle_depth_m * R_g[:, 1], 0.0, size)
+        sites.append((handle, min(width, gripper.max_opening_m)))
+    if width <= gripper.max_opening_m:
+        sites += [(0.5 * size + shift, width) for shift in shifts]
+    out = []
+    for q, span in sites:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_exit = np.where(w > 1e-9, (size - q) / w, np.where(w < -1e-9, -q / w, np.inf))
+        origin = q + (float(np.min(t_exit)) - depth) * w  # the box's top along w, then down into it
+        for sign in (1.0, -1.0):
+            y, z = -w, sign * closing
+            T = np.eye(4)
+            T[:3, :3] = np.stack([np.cross(y, z), y, z], axis=1)
+            T[:3, 3] = origin
+            out.append((T, span))
+    return out
+
+
+
 def plan_step(arm, spec, T_world_obj, R_world_obj_goal, key, config: EpisodeConfig, T_world_base,
               q_home) -> tuple[PlanResult, PlanKind]:
     """The step's plan and its kind, for the object at ``T_world_obj`` (4, 4) (estimated, snapped)
@@ -188,11 +302,16 @@ def _plan_support_face(arm, spec, T_world_obj, key, config: EpisodeConfig, T_wor
     """Stand the object on its support face: (1) a single re-grasp that does it; else (2) a turn
     about the table normal after which one does (look-ahead); else (3) a turn onto another resting
     pose of S after which one does (look-ahead); else (4) Algorithm 1 towards each heading of the
-    support face, the first plan found (the object moves, and the next image may show a way)."""
+    support face, the first plan found (the object moves, and the next image may show a way). With
+    ``config.pivot``, pivot re-grasps (:func:`pivot_grasps`) come between (1) and (2)."""
     tol = config.success_tol_rad
     stand = _plan_stand(arm, spec, T_world_obj, key, config, T_world_base, q_home)
     if stand is not None:
         return stand, PlanKind.STAND
+    if config.pivot:
+        pivot = _plan_pivot(arm, spec, T_world_obj, key, config, T_world_base, q_home)
+        if pivot is not None:
+            return pivot, PlanKind.PIVOT
     if config.reposition_step_deg > 0:
         turn = _plan_reposition(arm, spec, T_world_obj, key, config, T_world_base, q_home)
         if turn is not None:
@@ -228,12 +347,78 @@ def _plan_turn(arm, spec, T_world_obj, axis: int, angle: float, key, config: Epi
 
 
 
-def _settled(spec, T_world_obj: np.ndarray) -> np.ndarray:
+def _plan_about(arm, spec, T_world_obj, T_obj_grasp, axis_obj, angle: float, key, config: EpisodeConfig,
+                T_world_base, q_home, *, rests_as_now: bool = False) -> PlanResult:
+    """Algorithm 1 asked for exactly one turn, by ``angle`` (radians) about the unit object-frame
+    axis ``axis_obj`` (3,) through the grasp point, with ``T_obj_grasp`` (4, 4) as G_f and no other
+    grasp (it is made for this turn); as in :func:`_plan_turn`, no halving and no recompiling. With
+    ``rests_as_now``, Evaluate also accepts the way the object rests now (its present up axis joins
+    S): a turn about the table normal leaves it resting as it does, in S or not."""
+    planner = config.planner
+    n = np.asarray(axis_obj, np.float64)
+    helper = np.eye(3)[int(np.argmin(np.abs(n)))]
+    u = np.cross(n, helper)
+    u = u / np.linalg.norm(u)
+    B = np.stack([n, u, np.cross(n, u)])  # roll about axis_obj
+    search = dataclasses.replace(planner.search, eps_rad=0.5 * (1.0 + planner.search.halving) * abs(angle))
+    planner = dataclasses.replace(planner, search=search, static_levels=planner.levels, alternative_grasps_deg=(),
+                                  grasp_search=None, turn_axes_obj=tuple(map(tuple, B)))
+    R_goal = T_world_obj[:3, :3] @ exp_so3_np(angle * n)
+    spec_turn = dataclasses.replace(spec, T_obj_grasp=T_obj_grasp)
+    if rests_as_now:
+        w = T_world_obj[:3, :3].T @ np.array([0.0, 0.0, 1.0])
+        spec_turn = dataclasses.replace(spec_turn, standing_axes_obj=np.vstack([spec.standing_axes_obj, w]),
+                                        standing_names=(*spec.standing_names, "as_now"))
+    return plan_reorientation(arm, spec_turn, T_world_obj, key, planner, R_world_obj_goal=R_goal,
+                              T_world_base=T_world_base, q_start=q_home)
+
+
+
+def _plan_pivot(arm, spec, T_world_obj, key, config: EpisodeConfig, T_world_base, q_home) -> PlanResult | None:
+    """The first executable pivot re-grasp (:func:`pivot_grasps`) that ends on the support face, or None."""
+    tol = config.success_tol_rad
+    for g in pivot_grasps(spec, T_world_obj[:3, :3], 0, tol):
+        result = _plan_about(arm, spec, T_world_obj, g.T_obj_grasp, g.axis_obj, g.angle, key, config, T_world_base,
+                             q_home)
+        if result.plan is not None and goal_error(result.plan.T_world_obj_final[:3, :3], spec,
+                                                   Goal.SUPPORT_FACE) < np.degrees(tol):
+            return result
+    return None
+
+
+
+def _plan_spin(arm, spec, T_world_obj, angle: float, key, config: EpisodeConfig, T_world_base,
+               q_home) -> PlanResult | None:
+    """A turn by ``angle`` (radians) about the table normal with a grasp from above
+    (:func:`_grasps_from_above`, closing along each horizontal axis of the object that fits), for a
+    pose whose handle family approaches only from the side (a box lying on its end), or None."""
+    w = T_world_obj[:3, :3].T @ np.array([0.0, 0.0, 1.0])
+    for i in np.argsort(spec.bbox_size):  # narrowest first
+        c = np.eye(3)[i]
+        if abs(c @ w) > np.sin(np.deg2rad(10.0)):
+            continue
+        c = c - (c @ w) * w
+        for T_obj_grasp, _ in _grasps_from_above(spec, w, c / np.linalg.norm(c), Gripper(), 0.015, [np.zeros(3)]):
+            result = _plan_about(arm, spec, T_world_obj, T_obj_grasp, w, angle, key, config, T_world_base, q_home,
+                                 rests_as_now=True)
+            if result.plan is not None:
+                return result
+    return None
+
+
+
+def _settled(spec, T_world_obj: np.ndarray, snap_deg: float) -> np.ndarray:
     """(4, 4) the planner's predicted outcome as the next step will see it: snapped onto its nearest
-    resting pose, on the table. The prediction is released a little above the table (the place
-    clearance); a look-ahead that plans the next re-grasp from there plans for a pose the object
-    never takes, and a stand-up feasible only from a few millimetres up is refused once it lands."""
-    return snap_to_rest(spec, T_world_obj, nearest_condition(spec, T_world_obj[:3, :3])[0])
+    resting pose of S when within ``snap_deg`` of it (as the loop snaps an estimate), else as it is,
+    on the table. The prediction is released a little above the table (the place clearance); a
+    look-ahead that plans the next re-grasp from there plans for a pose the object never takes, and a
+    stand-up feasible only from a few millimetres up is refused once it lands."""
+    m, tilt = nearest_condition(spec, T_world_obj[:3, :3])
+    if np.degrees(tilt) < snap_deg:
+        return snap_to_rest(spec, T_world_obj, m)
+    out = np.array(T_world_obj, np.float64)  # a resting pose outside S (a turn about the normal keeps it)
+    out[2, 3] -= (spec.bbox_corners_obj() @ out[:3, :3].T + out[:3, 3])[:, 2].min()
+    return out
 
 
 
@@ -249,8 +434,18 @@ def _plan_stand(arm, spec, T_world_obj, key, config: EpisodeConfig, T_world_base
 
 
 
+def _stands_next(arm, spec, T_world_obj, key, config: EpisodeConfig, T_world_base, q_home) -> bool:
+    """Whether one re-grasp stands the object up from ``T_world_obj``: a single-axis turn, or (with
+    ``config.pivot``) a pivot re-grasp."""
+    if _plan_stand(arm, spec, T_world_obj, key, config, T_world_base, q_home) is not None:
+        return True
+    return bool(config.pivot) and _plan_pivot(arm, spec, T_world_obj, key, config, T_world_base, q_home) is not None
+
+
+
 def _plan_reposition(arm, spec, T_world_obj, key, config: EpisodeConfig, T_world_base, q_home) -> PlanResult | None:
-    """Look-ahead of two re-grasps: a turn about the table normal, then one that stands the object up.
+    """Look-ahead of two re-grasps: a turn about the table normal, then one that stands the object up
+    (:func:`_stands_next`: a pivot re-grasp counts; which headings allow one depends on where the arm is).
 
     The table normal must be an object axis (true of a snapped resting pose of a box-aligned S);
     turns are tried smallest first, each with the planner's own predicted outcome checked for a
@@ -273,8 +468,10 @@ def _plan_reposition(arm, spec, T_world_obj, key, config: EpisodeConfig, T_world
     def works(d: float) -> PlanResult | None:
         if d not in memo:
             res = _plan_turn(arm, spec, T_world_obj, axis, sign * d, key, config, T_world_base, q_home)
-            ok = res.plan is not None and _plan_stand(arm, spec, _settled(spec, res.plan.T_world_obj_final), key,
-                                                      config, T_world_base, q_home) is not None
+            if res.plan is None and config.pivot:
+                res = _plan_spin(arm, spec, T_world_obj, d, key, config, T_world_base, q_home) or res
+            ok = res.plan is not None and _stands_next(arm, spec, _settled(spec, res.plan.T_world_obj_final, config.rest_snap_deg), key,
+                                                       config, T_world_base, q_home)
             memo[d] = res if ok else None
         return memo[d]
 
@@ -308,8 +505,7 @@ def _plan_via_rest(arm, spec, T_world_obj, key, config: EpisodeConfig, T_world_b
         m_end, tilt = nearest_condition(spec, res.plan.T_world_obj_final[:3, :3])
         if m_end != m or tilt > tol:
             continue
-        if _plan_stand(arm, spec, _settled(spec, res.plan.T_world_obj_final), key, config, T_world_base,
-                       q_home) is not None:
+        if _stands_next(arm, spec, _settled(spec, res.plan.T_world_obj_final, config.rest_snap_deg), key, config, T_world_base, q_home):
             return res
     return None
 

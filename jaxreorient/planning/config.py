@@ -272,6 +272,11 @@ class PlannerConfig:
     """Evaluate by physics (beyond the paper): every kinematically feasible candidate's placement is
     rolled out with release noise and must come to rest in its predicted condition of S often
     enough (:class:`PhysicsEvaluate`). None (the default): the paper's analytic check of S alone."""
+    turn_axes_obj: tuple[tuple[float, float, float], ...] | None = None
+    """The axes Algorithm 1 turns about, as rows in the object frame (orthonormal, right-handed):
+    roll, pitch and yaw are turns about rows 0, 1 and 2 through the grasp point. None: the object's
+    own x, y, z (the paper). Beyond the paper: a pivot re-grasp turns about the closing axis of a
+    grasp chosen for the pose at hand (:mod:`jaxreorient.loop.policy`). Traced."""
     static_levels: int | None = None
     """Halving levels evaluated at once (static: it sizes the compiled program). None: the fewest
     that cover |A| <= pi for this eps and halving, which change with them; a sweep over eps and
@@ -306,6 +311,12 @@ class PlannerConfig:
             raise ValueError(f"grasp_search must be a GraspSearchConfig or None, got {type(self.grasp_search).__name__}")
         if self.physics is not None and not isinstance(self.physics, PhysicsEvaluate):
             raise ValueError(f"physics must be a PhysicsEvaluate or None, got {type(self.physics).__name__}")
+        if self.turn_axes_obj is not None:
+            B = np.asarray(self.turn_axes_obj, dtype=np.float64)
+            if B.shape != (3, 3) or not np.all(np.isfinite(B)) or not np.allclose(B @ B.T, np.eye(3), atol=1e-6) \
+                    or np.linalg.det(B) < 0:
+                raise ValueError(f"turn_axes_obj must be three orthonormal right-handed rows (3, 3), got {self.turn_axes_obj!r}")
+            object.__setattr__(self, "turn_axes_obj", tuple(tuple(float(v) for v in row) for row in B))
 
     @property
     def uses_physics(self) -> bool:
@@ -329,11 +340,16 @@ class PlannerConfig:
             return int(self.static_levels)
         return max(1, num_levels(np.pi, self.search.eps_rad, self.search.halving))
 
+    @property
+    def turn_axes(self) -> np.ndarray:
+        """(3, 3) the turn axes as rows in the object frame (identity unless ``turn_axes_obj``)."""
+        return np.eye(3) if self.turn_axes_obj is None else np.asarray(self.turn_axes_obj, dtype=np.float64)
+
     def traced(self) -> dict[str, Any]:
         return {n: float(getattr(self, n)) for n in ("approach_m", "lift_min_m", "air_clearance_m",
                                                       "place_clearance_m", "max_lift_m", "max_joint_step",
                                                       "table_margin_m", "collision_margin_m")} | {
-            "eps": float(self.search.eps_rad), "halving": float(self.search.halving)}
+            "eps": float(self.search.eps_rad), "halving": float(self.search.halving), "turn_axes": self.turn_axes}
 
     def static(self) -> tuple:
         """The settings that size or shape the compiled program: axis order, levels, rotation steps,

@@ -242,7 +242,7 @@ def _optimise_pose(arm, geom, depth, T_world_base, T0, A, key, q_start, p, sp, s
     flat_angles = angles.reshape(-1)
     axes = jnp.tile(jnp.arange(3), L)
     R0 = T0[:3, :3]
-    stands = jax.vmap(lambda ax, th: in_standing_set(R0 @ exp_so3(th * jax.nn.one_hot(ax, 3, dtype=dtype)), geom))(
+    stands = jax.vmap(lambda ax, th: in_standing_set(R0 @ exp_so3(th * p["turn_axes"].astype(dtype)[ax]), geom))(
         axes, flat_angles)
     trial = jnp.asarray([lv * 3 + a for lv in range(L) for a in axis_order], jnp.int32)
     admissible = (valid.reshape(-1) & stands)[trial]

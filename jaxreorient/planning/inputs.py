@@ -79,7 +79,9 @@ def prepare_inputs(arm, spec, T_world_obj, R_world_obj_goal, T_world_base, q_sta
         raise ValueError(f"q_start must be {n} finite joint values, got {q_start.shape}")
     dtype = arm.T_joint_ee.dtype
     R_EN = np.swapaxes(T_world_obj[..., :3, :3], -1, -2) @ R_goal
-    A = np.asarray(_rpy_of(np.asarray(R_EN, dtype)))
+    # Roll, pitch and yaw about the planner's turn axes B (rows): R_EN = B^T R' B, A = rpy(R').
+    B = config.turn_axes
+    A = np.asarray(_rpy_of(np.asarray(B @ R_EN @ B.T, dtype)))
     conv = (lambda x: np.asarray(x, dtype)) if host else (lambda x: jnp.asarray(x, dtype))
     p = {k: conv(v) for k, v in config.traced().items()}
     return PlanInputs(config, conv(T_world_obj), A, conv(T_world_base), conv(q_start), p)

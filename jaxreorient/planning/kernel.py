@@ -99,7 +99,7 @@ def object_waypoints(T_world_obj0, geom: ObjectGeometry, axis, angle, p, k: int)
     R0, t0 = T_world_obj0[:3, :3], T_world_obj0[:3, 3]
     g = geom.T_obj_grasp[:3, 3]
     p_grasp = R0 @ g + t0  # the pivot: the hand turns the object about its own axis through G_f
-    e = jax.nn.one_hot(axis, 3, dtype=dtype)
+    e = p["turn_axes"].astype(dtype)[axis]  # the object's own axis (rows of PlannerConfig.turn_axes)
     thetas = angle * jnp.arange(k + 1, dtype=dtype) / k
     R_turn = exp_so3(thetas[:, None] * e)  # (k+1, 3, 3) about the object's own axis
     R_k = R0 @ R_turn
