@@ -29,8 +29,8 @@ from jaxreorient.objects.derive import Gripper
 from jaxreorient.planning import PlanResult, plan_reorientation
 from jaxreorient.spec import ObjectSpec, rotation_taking
 
-__all__ = ["PlanKind", "PivotGrasp", "goal_error", "nearest_condition", "snap_to_rest", "stand_turns",
-           "turns_to_condition", "pivot_grasps", "plan_step"]
+__all__ = ["PivotGrasp", "PlanKind", "goal_error", "nearest_condition", "pivot_grasps", "plan_step", "snap_to_rest",
+           "stand_turns", "turns_to_condition"]
 
 
 class PlanKind(enum.StrEnum):
@@ -179,7 +179,7 @@ class PivotGrasp:
 
 
 def pivot_grasps(spec: ObjectSpec, R_world_obj: np.ndarray, condition: int, tol_rad: float, *,
-                 gripper: Gripper = Gripper(), depth_m: float = 0.015, max_turn_rad: float = float(np.deg2rad(100.0)),
+                 gripper: Gripper | None = None, depth_m: float = 0.015, max_turn_rad: float = float(np.deg2rad(100.0)),
                  offsets: tuple[float, ...] = (0.0, 0.5)) -> list[PivotGrasp]:
     """Pivot re-grasps that put condition ``condition`` of S up, from the resting pose ``R_world_obj``.
 
@@ -200,7 +200,8 @@ def pivot_grasps(spec: ObjectSpec, R_world_obj: np.ndarray, condition: int, tol_
       R_world_obj: (3, 3) the object's orientation (resting).
       condition: index into S.
       tol_rad: no grasp when the condition's axis is already within this of vertical, radians.
-      gripper: the hand; a box wider than ``gripper.max_opening_m`` along h gives no box-centred grasp.
+      gripper: the hand (``Gripper()``, the Franka hand, when None); a box wider than
+        ``gripper.max_opening_m`` along h gives no box-centred grasp.
       depth_m: how far under the box's top the fingertips' centre goes, metres (the palm of the
         Franka hand of ``sim/arm.py`` sits 23 mm above it, and must stay off the object).
       max_turn_rad: turns above this are not pivots (past 90 degrees the hand ends under the object).
@@ -210,6 +211,7 @@ def pivot_grasps(spec: ObjectSpec, R_world_obj: np.ndarray, condition: int, tol_
       ``[PivotGrasp, ...]``: the handle's, then per offset; per direction; empty when none applies.
     """
     R = check_rotation(R_world_obj, "R_world_obj")
+    gripper = Gripper() if gripper is None else gripper
     if not 0 <= int(condition) < len(spec.standing_names):
         raise ValueError(f"{spec.name}: standing condition {condition!r} out of range 0..{len(spec.standing_names) - 1}")
     if not (np.isfinite(tol_rad) and 0 <= tol_rad < np.pi / 2):
