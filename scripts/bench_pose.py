@@ -7,9 +7,12 @@
 (a) Per frame on rendered images: ORB + matching + our jitted RANSAC-EPnP, against ORB + the same
     matching + ``cv2.solvePnPRansac`` (EPnP, 1000 iterations, 2.5 px, 0.95), both single-threaded.
     Stage times (ORB, matching, RANSAC) are medians over the frames. On each frame's
-    correspondences, the RANSAC alone of each, interleaved: ours (RANSAC + refit, one jitted call),
-    ``cv2.solvePnPRansac`` and PoseLib's ``estimate_absolute_pose`` (LO-RANSAC with its P3P and
-    a final bundle adjustment; ``poselib_options``), each with its median rotation error against the true pose.
+    correspondences, the RANSAC alone of each, interleaved (the order rotating per frame): ours
+    (``EstimatorConfig().ransac``: RANSAC + refit, one jitted call: arrays to the device, the call,
+    the result back; the key made beforehand), ours with the other minimal solver (``ours_epnp``
+    or ``ours_p3p``), ``cv2.solvePnPRansac`` and PoseLib's ``estimate_absolute_pose`` (LO-RANSAC
+    with its P3P and a final bundle adjustment; ``poselib_options``), each with its median
+    rotation error against the true pose, and the hypotheses ours drew per frame.
     ``--matchers`` times the two coarse-to-fine matchers alone. ``--baseline`` also times, in
     the same process on the same frames, the estimator as it was before the ROI crop, the JAX
     matcher, the second attempt and the LM refinement (``EstimatorConfig(matcher="opencv",
@@ -35,6 +38,7 @@ Runs on whatever JAX's default device is (GPU when present).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -186,23 +190,28 @@ def main() -> None:
                                    "err_deg_max": float(np.nanmax(es)), "failures": int(np.isnan(es).sum())}
                 for name in alone:
                     alone[name]["ratio_over_ours"] = alone[name]["ms_median"] / alone["ours"]["ms_median"]
+                alone["ours"]["minimal_solver"] = est.config.ransac.minimal_solver
+                alone["ours_hypotheses"] = {k: v for k, v in hypotheses.items()}
                 res["ransac_alone"] = alone
             return res
 
         ransac_runs: dict[str, tuple[list, list]] = {}
+        hypotheses: dict[str, list[int]] = {}  # ours: hypotheses drawn per call, by minimal solver
 
         def ransac_alone(est, px, obj, mask, K, T_true, i):
             """Ours, OpenCV's and PoseLib's RANSAC on the same correspondences, in turns (the order
             rotates with the frame so none is always first after the frame's ORB)."""
             from jaxreorient.perception.ransac import ransac_single_program
 
-            cfg = est.config.ransac
             dtype = jnp.result_type(float)
+            key = jax.random.split(jax.random.key(i), 1)  # made before the clock starts, as OpenCV's seed is
 
-            def ours():
-                r = ransac_single_program(jnp.asarray(obj[None], dtype), jnp.asarray(px[None], dtype),
-                                          jnp.asarray(K, dtype), jax.random.split(jax.random.key(i), 1),
-                                          jnp.asarray(mask[None]), cfg)
+            def ours(cfg):
+                """The estimator's call: arrays to the device, one program, the result back to the host."""
+                r = jax.device_get(ransac_single_program(
+                    jnp.asarray(obj[None], dtype), jnp.asarray(px[None], dtype), jnp.asarray(K, dtype), key,
+                    jnp.asarray(mask[None]), cfg))
+                hypotheses.setdefault(cfg.minimal_solver, []).append(int(r.num_hypotheses[0]))
                 return np.asarray(r.R[0], np.float64) if bool(r.ok[0]) else None
 
             def opencv():
@@ -210,11 +219,15 @@ def main() -> None:
                                                     reprojectionError=2.5, confidence=0.95, flags=cv2.SOLVEPNP_EPNP)
                 return cv2.Rodrigues(rvec)[0] if ok else None
 
-            solvers = {"ours": ours, "opencv": opencv}
+            cfg = est.config.ransac
+            other = "epnp" if cfg.minimal_solver == "p3p" else "p3p"
+            cfg_other = dataclasses.replace(cfg, minimal_solver=other)
+            solvers = {"ours": lambda: ours(cfg), f"ours_{other}": lambda: ours(cfg_other), "opencv": opencv}
             if pl_solve is not None:
                 solvers["poselib"] = lambda: pl_solve(obj[mask], px[mask], K)
             if not ransac_runs:
-                ours()  # compile
+                ours(cfg), ours(cfg_other)  # compile
+                hypotheses.clear()
             names = list(solvers)
             for name in names[i % len(names):] + names[:i % len(names)]:
                 t0 = time.perf_counter()

@@ -248,8 +248,10 @@ def test_jax_matcher_finds_the_opencv_matches(databases):
 
 
 def test_single_program_ransac_and_second_attempts(databases):
-    """``ransac_epnp(single_program=True)`` (the estimator's) equals the staged program; a forced
-    second attempt (more views, every descriptor voting) keeps a pose at least as well supported."""
+    """``ransac_epnp(single_program=True)`` (the estimator's) equals the staged program (the same
+    inliers; poses to float32 rounding, since the single program runs one problem unbatched and
+    the staged one vmapped); a forced second attempt (more views, every descriptor voting) keeps
+    a pose at least as well supported."""
     import jax
 
     from jaxreorient.perception.ransac import RansacConfig, ransac_epnp
@@ -260,8 +262,8 @@ def test_single_program_ransac_and_second_attempts(databases):
     key = jax.random.key(3)
     staged = ransac_epnp(obj, px, frame.K, key, RansacConfig(), mask=mask)
     single = ransac_epnp(obj, px, frame.K, key, RansacConfig(), mask=mask, single_program=True)
-    np.testing.assert_allclose(np.asarray(single.R), np.asarray(staged.R), atol=1e-9)
-    np.testing.assert_allclose(np.asarray(single.t), np.asarray(staged.t), atol=1e-9)
+    np.testing.assert_allclose(np.asarray(single.R), np.asarray(staged.R), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(single.t), np.asarray(staged.t), atol=1e-6)
     np.testing.assert_array_equal(np.asarray(single.inliers), np.asarray(staged.inliers))
     assert int(single.status) == int(staged.status) == 0
     first = est.estimate(img, frame.K, key=key)

@@ -194,7 +194,7 @@ def test_accelerator_kernel_forms_give_the_same_poses(monkeypatch):
     fusible products and sums. Forced here on the CPU: the programs have no loop, P3P no matmul,
     and the poses are those of the CPU forms."""
     from jaxreorient import _jax_setup
-    from jaxreorient.perception.epnp import _refine_single
+    from jaxreorient.perception.epnp import refine_single
     from jaxreorient.perception.p3p import _p3p_px_single
     s = make_scene(np.random.default_rng(21), 40, noise_px=1.0)
     args = (s["P_pad"], s["uv_pad"], K, epnp_weights(s))
@@ -205,7 +205,7 @@ def test_accelerator_kernel_forms_give_the_same_poses(monkeypatch):
         monkeypatch.setattr(_jax_setup, "FUSED_SMALL_PRODUCTS", accel)
         # Fresh functions, so nothing comes from the jit cache of the other form.
         solve = jax.jit(lambda P, uv, K_, w: epnp_single(P, uv, K_, w))
-        refine = jax.jit(lambda R, t, P, uv, K_, w: _refine_single(R, t, P, uv, K_, w, 5))
+        refine = jax.jit(lambda R, t, P, uv, K_, w: refine_single(R, t, P, uv, K_, w, 5))
         solve3 = jax.jit(lambda P, uv, K_: _p3p_px_single(P, uv, K_))
         for fn, a in ((solve, args), (refine, (s["R"], s["t"], *args))):
             assert ("stablehlo.while" in fn.lower(*a).as_text()) != accel

@@ -18,7 +18,8 @@ also inside ``jit``); the kernels leave the status to their callers (RANSAC comp
 
 Besides the public entry points, the kernels that :mod:`jaxreorient.perception.p3p`,
 :mod:`~jaxreorient.perception.ransac` and :mod:`~jaxreorient.perception.triangulate` build on are
-public here (:func:`epnp_single`, :func:`epnp_batch`, :func:`refine_batch`, :func:`pixel_errors`,
+public here (:func:`epnp_single`, :func:`epnp_batch`, :func:`refine_single`, :func:`refine_batch`,
+:func:`pixel_errors`, :func:`camera_coords`,
 :func:`normalise_pixels`, :func:`tiny_divisor`) together with the input checks
 (:func:`check_correspondences`, :func:`check_intrinsics`, :func:`float_dtype`); the package face
 :mod:`jaxreorient.perception` exports only the entry points.
@@ -37,7 +38,6 @@ import numpy as np
 from jaxreorient import _jax_setup
 from jaxreorient._jax_setup import full_precision
 from jaxreorient.geometry import exp_so3, project_orthonormal
-from jaxreorient.geometry import skew as skew_matrix
 
 __all__ = [
     "PoseStatus",
@@ -51,7 +51,10 @@ __all__ = [
     "epnp_single",
     "epnp_batch",
     "refine_batch",
+    "refine_single",
     "pixel_errors",
+    "camera_coords",
+    "mean_pixel_error",
     "normalise_pixels",
     "tiny_divisor",
     "is_degenerate",
@@ -120,25 +123,26 @@ def tiny_divisor(dtype) -> float:
     return float(np.finfo(dtype).tiny) ** 0.5
 
 
-def _spd_solve(A: jax.Array, b: jax.Array) -> jax.Array:
-    """Solve ``A x = b`` for a small symmetric positive-definite (n, n) ``A`` (Gauss–Jordan, no
-    pivoting, which SPD matrices do not need). A ``fori_loop`` over pivots keeps the compiled
-    program tiny on a CPU, unlike LAPACK's ``solve`` or an unrolled factorisation (unrolled on
-    accelerators: :func:`jaxreorient._jax_setup.unroll_small_loops`); non-positive pivots are
-    clamped so the result stays finite."""
+def _cholesky_solve(A: jax.Array, b: jax.Array) -> jax.Array:
+    """Solve ``A x = b`` for a small symmetric positive-definite (n, n) ``A`` by an unrolled
+    Cholesky factorisation (scalar arithmetic XLA fuses into a few kernels: cheaper on a CPU than
+    a LAPACK call or a loop over pivots for n = 6); pivots are clamped positive, so the result
+    stays finite."""
     n = A.shape[-1]
     tiny = tiny_divisor(A.dtype)
-    Ab = jnp.concatenate([A, b[:, None]], axis=1)  # (n, n + 1)
-    rows = jnp.arange(n)
-
-    def eliminate(k, Ab):
-        row = jax.lax.dynamic_index_in_dim(Ab, k, axis=0, keepdims=False)
-        pivot = jax.lax.dynamic_index_in_dim(row, k, keepdims=False)
-        row = row / jnp.where(pivot > tiny, pivot, tiny)
-        col = jax.lax.dynamic_index_in_dim(Ab, k, axis=1, keepdims=False)
-        return jnp.where((rows == k)[:, None], row[None, :], Ab - col[:, None] * row[None, :])
-
-    return jax.lax.fori_loop(0, n, eliminate, Ab, unroll=_jax_setup.unroll_small_loops())[:, n]
+    L = [[None] * n for _ in range(n)]
+    for j in range(n):
+        d = jnp.sqrt(jnp.maximum(A[j, j] - sum(L[j][k] * L[j][k] for k in range(j)), tiny))
+        L[j][j] = d
+        for i in range(j + 1, n):
+            L[i][j] = (A[i, j] - sum(L[i][k] * L[j][k] for k in range(j))) / d
+    y = []
+    for i in range(n):
+        y.append((b[i] - sum(L[i][k] * y[k] for k in range(i))) / L[i][i])
+    x = [None] * n
+    for i in reversed(range(n)):
+        x[i] = (y[i] - sum(L[k][i] * x[k] for k in range(i + 1, n))) / L[i][i]
+    return jnp.stack(x)
 
 
 def _solve_ls(A: jax.Array, b: jax.Array) -> jax.Array:
@@ -148,7 +152,7 @@ def _solve_ls(A: jax.Array, b: jax.Array) -> jax.Array:
     AtA = A.T @ A
     eps = jnp.finfo(A.dtype).eps
     ridge = eps * jnp.trace(AtA) + tiny_divisor(A.dtype)
-    x = _spd_solve(AtA + ridge * jnp.eye(A.shape[1], dtype=A.dtype), A.T @ b)
+    x = _cholesky_solve(AtA + ridge * jnp.eye(A.shape[1], dtype=A.dtype), A.T @ b)
     return jnp.where(jnp.isfinite(x), x, 0.0)
 
 
@@ -218,6 +222,30 @@ def pixel_errors(points_obj, points_px, R, t, K):
     d = proj - points_px
     sq = jnp.sum(d * d, axis=-1)
     return jnp.sqrt(jnp.where(jnp.isfinite(sq), sq, jnp.finfo(sq.dtype).max)), z
+
+
+def camera_coords(points_obj, R, t):
+    """The (N,) x, y, z camera coordinates of (N, 3) object points under ``R`` (3, 3), ``t`` (3,),
+    as three elementwise sums (a kernel). Unlike ``points_obj @ R.T``, a thin product that a CPU
+    runs as a separate library call, these fuse with whatever follows (the projection, a
+    threshold, a sum), on every backend: 8-9x faster for RANSAC's scoring on a CPU
+    (``docs/benchmarks.md``, single frame)."""
+    P0, P1, P2 = points_obj[..., 0], points_obj[..., 1], points_obj[..., 2]
+    return [R[i, 0] * P0 + R[i, 1] * P1 + R[i, 2] * P2 + t[i] for i in range(3)]
+
+
+def mean_pixel_error(points_obj, points_px, R, t, K, w, W_safe):
+    """Weighted mean Euclidean reprojection error (pixels) of one pose (a kernel): (N, 3) metres,
+    (N, 2) pixels, R (3, 3), t (3,) metres, K (3, 3), weights w (N,) summing to ``W_safe`` -> ().
+    The value of :func:`pixel_errors` averaged, elementwise (:func:`camera_coords`)."""
+    X, Y, Z = camera_coords(points_obj, R, t)
+    z = jnp.maximum(Z, tiny_divisor(Z.dtype))
+    x, y = X / z, Y / z
+    du = K[0, 0] * x + K[0, 1] * y + K[0, 2] - points_px[:, 0]
+    dv = K[1, 1] * y + K[1, 2] - points_px[:, 1]
+    sq = du * du + dv * dv
+    err = jnp.sqrt(jnp.where(jnp.isfinite(sq), sq, jnp.finfo(sq.dtype).max))
+    return (err @ w) / W_safe  # a dot: XLA's CPU reductions over N are slower
 
 
 # ----------------------------------------------------------------------------------------------
@@ -312,11 +340,18 @@ def _layout(planar, P, xy, w, W, c0, axes, scales, points_px, K, two_betas_only:
     alphas = jnp.concatenate([1.0 - jnp.sum(a_rest, axis=-1, keepdims=True), a_rest], axis=-1)
     alphas = jnp.where(w[:, None] > 0, alphas, 0.0)
 
-    # Each correspondence gives two rows of M: alpha_j * [1, 0, -x] and alpha_j * [0, 1, -y].
-    one, zero = jnp.ones_like(xy[:, 0]), jnp.zeros_like(xy[:, 0])
-    B = jnp.stack([jnp.stack([one, zero, -xy[:, 0]], -1), jnp.stack([zero, one, -xy[:, 1]], -1)], 1)
-    M = jnp.einsum("nj,nrk->nrjk", alphas, B).reshape(P.shape[0], 2, 12)
-    MtM = jnp.einsum("n,nri,nrj->ij", w, M, M)
+    # Each correspondence gives two rows of M: alpha_j * [1, 0, -x] and alpha_j * [0, 1, -y], so
+    # M^T M = sum_n w_n (alpha_n alpha_n^T) kron Q_n with Q_n = [[1, 0, -x], [0, 1, -y], [-x, -y,
+    # x^2 + y^2]]: four weighted sums of alpha alpha^T (one (4, N) x (N, 16) product) instead of
+    # the 2N x 12 matrix M (which dominated EPnP's time on N points on a CPU).
+    x, y = xy[:, 0], xy[:, 1]
+    n = P.shape[0]
+    q = jnp.stack([w, w * x, w * y, w * (x * x + y * y)])  # (4, N)
+    qa = (q[:, None, :] * alphas.T[None, :, :]).reshape(16, n)  # [(q, j), n], n contiguous
+    S1, Sx, Sy, Sr = (qa @ alphas).reshape(4, 4, 4)
+    Z4 = jnp.zeros_like(S1)
+    blocks = jnp.stack([jnp.stack([S1, Z4, -Sx]), jnp.stack([Z4, S1, -Sy]), jnp.stack([-Sx, -Sy, Sr])])
+    MtM = blocks.transpose(2, 0, 3, 1).reshape(12, 12)  # [(j, a), (k, b)] = sum w a_j a_k Q[a, b]
     penalty = jnp.where(planar, 2.0 * jnp.trace(MtM) + 1.0, 0.0)
     MtM = MtM + penalty * jnp.diag(jnp.repeat(1.0 - beta_w, 3))
     _, evecs = jnp.linalg.eigh(MtM)  # ascending: the first columns span the null space
@@ -337,18 +372,22 @@ def _layout(planar, P, xy, w, W, c0, axes, scales, points_px, K, two_betas_only:
     refine_betas = jax.vmap(_gauss_newton_betas, in_axes=(0, None, None, None, None))
     betas = refine_betas(betas0, dv, rho, pair_w, beta_w)
     W_safe = jnp.where(W > 0, W, 1.0)
+    # The camera points are linear in the control points, p_cam = alphas @ c_cam, so the sums the
+    # pose needs are sums over the alphas, taken once for all beta solutions.
+    D = jnp.where(w[:, None] > 0, P - c0, 0.0)
+    w_alpha = w @ alphas  # (4,) sum_n w_n alpha_n
+    G = alphas.T @ (w[:, None] * D)  # (4, 3) sum_n w_n alpha_n (P_n - c0)^T
+    w_D = w @ D  # (3,) zero up to rounding (c0 is the weighted centroid)
 
     def pose(b):
         c_cam = jnp.einsum("k,kcd->cd", b, V)  # (4, 3) control points in the camera
-        p_cam = alphas @ c_cam  # (N, 3)
         # The null space fixes c_cam up to sign: take the one that puts the points in front.
-        p_cam = jnp.where(jnp.sum(w * p_cam[:, 2]) < 0, -p_cam, p_cam)
-        pc0 = jnp.sum(w[:, None] * p_cam, axis=0) / W_safe
-        H = jnp.einsum("n,ni,nj->ij", w, p_cam - pc0, P - c0)
+        c_cam = jnp.where(w_alpha @ c_cam[:, 2] < 0, -c_cam, c_cam)
+        pc0 = (w_alpha @ c_cam) / W_safe
+        H = c_cam.T @ G - pc0[:, None] * w_D[None, :]  # sum_n w_n (p_cam_n - pc0) (P_n - c0)^T
         R = project_orthonormal(H)  # Kabsch: argmax_R tr(R^T H) over SO(3)
         t = pc0 - R @ c0
-        err, _ = pixel_errors(P, points_px, R, t, K)
-        return R, t, jnp.sum(w * err) / W_safe
+        return R, t, mean_pixel_error(P, points_px, R, t, K, w, W_safe)
 
     return jax.vmap(pose)(betas)
 
@@ -479,57 +518,85 @@ def epnp_batch(points_obj, points_px, K, weights):
 # Levenberg–Marquardt on the reprojection error.
 
 
-def _refine_single(R, t, points_obj, points_px, K, weights, iters: int):
+_LM_STEP_TOL = 1e-6
+"""Levenberg–Marquardt stops once a step moves the rotation by at most this many radians and
+the translation by at most this fraction of its length (converged: Gauss–Newton's next step
+would be far smaller still)."""
+
+
+def refine_single(R, t, points_obj, points_px, K, weights, iters: int):
     """LM over (rotation increment omega, translation) with R <- exp(omega) R. Steps that do not
-    lower the weighted squared pixel error are rejected (damping x10), accepted ones relax it."""
+    lower the weighted squared pixel error are rejected (damping x10), accepted ones relax it; at
+    most ``iters`` steps, fewer once a step is below :data:`_LM_STEP_TOL` (on a CPU a
+    ``while_loop`` ends there; on accelerators the unrolled steps after it change nothing, so the
+    result is the same). The normal equations are summed from elementwise Jacobian rows (no
+    2N x 6 matrix product through a library call)."""
     dtype = points_obj.dtype
     finite = (
         jnp.all(jnp.isfinite(points_obj), -1) & jnp.all(jnp.isfinite(points_px), -1) & jnp.isfinite(weights)
     )
-    sw = jnp.sqrt(jnp.where(finite, jnp.maximum(weights, 0.0), 0.0)).astype(dtype)
+    w = jnp.where(finite, jnp.maximum(weights, 0.0), 0.0).astype(dtype)
     P = jnp.where(finite[:, None], points_obj, 0.0)
     uv = jnp.where(finite[:, None], points_px, 0.0)
+    fx, fy, skew, cx, cy = K[0, 0], K[1, 1], K[0, 1], K[0, 2], K[1, 2]
+    tiny = tiny_divisor(dtype)
 
     def residuals(R0, t0):
-        proj, _ = _project(P, R0, t0, K)
-        r = (sw[:, None] * (proj - uv)).reshape(-1)
-        c = jnp.sum(r * r)
-        return r, jnp.where(jnp.isfinite(c), c, jnp.inf)
+        X, Y, Z = camera_coords(P, R0, t0)
+        front = Z > tiny
+        iz = 1.0 / jnp.maximum(Z, tiny)  # behind the camera: far away, large but finite
+        x, y = X * iz, Y * iz
+        return fx * x + skew * y + cx - uv[:, 0], fy * y + cy - uv[:, 1], x, y, iz, front
 
-    def jacobian(R0, t0):
-        """(2N, 6) d residual / d (omega, dt) at zero for X = exp(omega) R0 P + t0 + dt."""
-        X_rot = P @ R0.T  # dX/domega = -[X_rot]x, dX/ddt = I
-        X = X_rot + t0
-        # Points at or behind the camera (clamped in the projection) contribute no gradient; the
-        # double where keeps 0 * inf out of padded or junk rows.
-        in_front = X[:, 2] > tiny_divisor(dtype)
-        z = jnp.where(in_front, X[:, 2], 1.0)
-        fx, fy, skew = K[0, 0], K[1, 1], K[0, 1]
-        zero_n = jnp.zeros_like(z)
-        du = jnp.stack([fx / z, skew / z, -(fx * X[:, 0] + skew * X[:, 1]) / z**2], -1)
-        dv = jnp.stack([zero_n, fy / z, -fy * X[:, 1] / z**2], -1)
-        d_proj = jnp.stack([du, dv], axis=1)  # (N, 2, 3)
-        eye = jnp.broadcast_to(jnp.eye(3, dtype=dtype), (P.shape[0], 3, 3))
-        dX = jnp.concatenate([-skew_matrix(X_rot), eye], -1)
-        return (jnp.where(in_front, sw, 0.0)[:, None, None] * (d_proj @ dX)).reshape(-1, 6)
+    def cost(R0, t0):
+        ru, rv = residuals(R0, t0)[:2]
+        # where, not a product: a zero-weight row's residual may overflow (junk padding).
+        c = jnp.sum(jnp.where(w > 0, w * (ru * ru + rv * rv), 0.0))
+        return jnp.where(jnp.isfinite(c), c, jnp.inf)
 
-    def step(_, state):
-        R0, t0, lam, c0 = state
-        r, _ = residuals(R0, t0)
-        J = jacobian(R0, t0)
-        JtJ = J.T @ J
-        g = J.T @ r
-        A = JtJ + lam * jnp.diag(jnp.diag(JtJ)) + tiny_divisor(dtype) * jnp.eye(6, dtype=dtype)
-        dx = -_spd_solve(A, g)
+    def normal_equations(R0, t0):
+        """J^T W J (6, 6) and J^T W r (6,) at zero for X = exp(omega) R0 P + t0 + dt."""
+        ru, rv, x, y, iz, front = residuals(R0, t0)
+        Xr = camera_coords(P, R0, jnp.zeros(3, dtype))  # dX/domega = -[X_rot]x, dX/ddt = I
+        # Points at or behind the camera (clamped in the projection) contribute no gradient.
+        iz = jnp.where(front, iz, 0.0)
+        zero = jnp.zeros_like(iz)
+        du = [fx * iz, skew * iz, -(fx * x + skew * y) * iz]  # d u / d X
+        dv = [zero, fy * iz, -fy * y * iz]
+
+        def rows(a):  # d residual / d (omega, dt): (X_rot x a, a)
+            return [Xr[1] * a[2] - Xr[2] * a[1], Xr[2] * a[0] - Xr[0] * a[2], Xr[0] * a[1] - Xr[1] * a[0], *a]
+
+        J = jnp.concatenate([jnp.stack(rows(du)), jnp.stack(rows(dv))], axis=1)  # (6, 2N)
+        use = jnp.concatenate([w > 0, w > 0])
+        J = jnp.where(use[None, :], J, 0.0)
+        r = jnp.where(use & jnp.isfinite(jnp.concatenate([ru, rv])), jnp.concatenate([ru, rv]), 0.0)
+        Jw = J * jnp.concatenate([w, w])[None, :]
+        return Jw @ J.T, Jw @ r
+
+    def step(state):
+        R0, t0, lam, c0, done = state
+        JtJ, g = normal_equations(R0, t0)
+        A = JtJ + lam * jnp.diag(jnp.diag(JtJ)) + tiny * jnp.eye(6, dtype=dtype)
+        dx = -_cholesky_solve(A, g)
         dx = jnp.where(jnp.all(jnp.isfinite(dx)), dx, 0.0)
         R1, t1 = exp_so3(dx[:3]) @ R0, t0 + dx[3:]
-        _, c1 = residuals(R1, t1)
-        accept = c1 < c0
+        c1 = cost(R1, t1)
+        accept = (c1 < c0) & ~done
         lam = jnp.clip(jnp.where(accept, lam * 0.1, lam * 10.0), 1e-12, 1e12)
-        return jnp.where(accept, R1, R0), jnp.where(accept, t1, t0), lam, jnp.where(accept, c1, c0)
+        small = (jnp.max(jnp.abs(dx[:3])) <= _LM_STEP_TOL) & (
+            jnp.max(jnp.abs(dx[3:])) <= _LM_STEP_TOL * jnp.sqrt(jnp.sum(t0 * t0)))
+        return (jnp.where(accept, R1, R0), jnp.where(accept, t1, t0), jnp.where(done, state[2], lam),
+                jnp.where(accept, c1, c0), done | small)
 
-    state = (R, t, jnp.asarray(1e-3, dtype), residuals(R, t)[1])
-    R, t, _, _ = jax.lax.fori_loop(0, iters, step, state, unroll=_jax_setup.unroll_small_loops() and iters <= 16)
+    state = (R, t, jnp.asarray(1e-3, dtype), cost(R, t), jnp.bool_(False))
+    if _jax_setup.unroll_small_loops() and iters <= 16:
+        for _ in range(iters):
+            state = step(state)
+    else:
+        state = jax.lax.while_loop(lambda s: (s[5] < iters) & ~s[4], lambda s: (*step(s[:5]), s[5] + 1),
+                                   (*state, jnp.int32(0)))
+    R, t = state[0], state[1]
     return project_orthonormal(R), t
 
 
@@ -539,7 +606,7 @@ def refine_batch(R, t, points_obj, points_px, K, weights, iters):
     :func:`refine_pose` without its validation: R (B, 3, 3), t (B, 3) metres, points_obj
     (B, N, 3) metres, points_px (B, N, 2) pixels, (3, 3) shared ``K``, weights (B, N), ``iters``
     (static) -> refined R (B, 3, 3) (orthonormalised), t (B, 3)."""
-    return jax.vmap(_refine_single, in_axes=(0, 0, 0, 0, None, 0, None))(
+    return jax.vmap(refine_single, in_axes=(0, 0, 0, 0, None, 0, None))(
         R, t, points_obj, points_px, K, weights, iters
     )
 
@@ -660,7 +727,8 @@ def refine_pose(R_cam_obj, t_cam_obj, points_obj, points_px, K, weights=None, it
       R_cam_obj: (..., 3, 3) initial rotation; t_cam_obj: (..., 3) initial translation (metres).
       points_obj: (..., N, 3) metres; points_px: (..., N, 2) pixels; K: (3, 3).
       weights: (..., N) per-correspondence weights or 0/1 inlier mask (``None``: all ones).
-      iters: number of LM iterations (static).
+      iters: most LM iterations (static); fewer once a step moves the pose by under 1e-6 (radians,
+        and that fraction of ``|t|``).
 
     Returns:
       Refined ``(R_cam_obj (..., 3, 3), t_cam_obj (..., 3))``; never worse in weighted squared

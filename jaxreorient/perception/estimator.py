@@ -70,11 +70,12 @@ class EstimatorConfig:
     """ORB on the test image."""
     match: MatchConfig = MatchConfig()
     """Descriptor matching (FLANN LSH by default)."""
-    ransac: RansacConfig = RansacConfig(refits=0, refine=True, refine_iters=5)
-    """EPnP-in-RANSAC with the paper's settings (1000 iterations, 2.5 px, 0.95 confidence, 12
-    correspondences), then, beyond the paper, 5 Levenberg–Marquardt steps on the inliers instead of
-    an EPnP re-fit: as fast, and more accurate (``docs/benchmarks.md``, pose estimation).
-    ``RansacConfig()`` is EPnP alone."""
+    ransac: RansacConfig = RansacConfig(refits=0, refine=True, refine_iters=5, minimal_solver="p3p")
+    """RANSAC with the paper's settings (1000 iterations, 2.5 px, 0.95 confidence, 12
+    correspondences) and EPnP on the consensus set, then, beyond the paper, at most 5
+    Levenberg–Marquardt steps on the inliers instead of an EPnP re-fit (more accurate), and P3P
+    hypotheses instead of EPnP's (a third faster on one CPU core at the same error; both in
+    ``docs/benchmarks.md``, pose estimation). ``RansacConfig()`` is the paper's EPnP alone."""
     coarse_views: int = 2
     """Coarse-to-fine matching: vote for the ``coarse_views`` database views that share the most
     features with the image (against a per-view subsample of the database), then match the image

@@ -3,7 +3,9 @@
 Each round draws ``batch`` minimal samples, solves them all at once (vmap; EPnP as the paper,
 or Lambda Twist P3P with ``minimal_solver="p3p"``) and scores every hypothesis against all
 correspondences; rounds run in a ``lax.while_loop`` that stops by the standard confidence rule
-or at ``max_iters`` hypotheses. EPnP on the consensus set (weights = inlier mask), ``refits``
+(checked after every round on the best inlier ratio so far) or at ``max_iters`` hypotheses. The
+samples are a fixed function of the key (a counter-based hash of its words, drawn inside the
+loop), so results are deterministic per key. EPnP on the consensus set (weights = inlier mask), ``refits``
 re-fits on the re-scored inliers and an optional Levenberg–Marquardt refinement follow. Many
 problems (padded to one N with a mask) run in one call, vmapped; note that a batch runs as many
 rounds as its slowest problem needs. Failure is data: a :class:`PoseStatus` code and ``ok``
@@ -29,15 +31,18 @@ from jaxreorient._jax_setup import full_precision
 from jaxreorient.geometry import project_orthonormal
 from jaxreorient.perception.epnp import (
     PoseStatus,
+    camera_coords,
     check_correspondences,
     check_intrinsics,
     epnp_batch,
     epnp_single,
     float_dtype,
     is_degenerate,
+    mean_pixel_error,
     normalise_pixels,
     pixel_errors,
     refine_batch,
+    refine_single,
 )
 from jaxreorient.perception.p3p import p3p_single, pixel_bearings
 
@@ -203,6 +208,36 @@ def _sample_distinct(u: jax.Array, n: jax.Array) -> jax.Array:
     return jnp.stack(chosen)
 
 
+def _mix32(h: jax.Array) -> jax.Array:
+    """MurmurHash3's 32-bit finaliser (a bijection of uint32 with full avalanche)."""
+    h = h ^ (h >> 16)
+    h = h * jnp.uint32(0x85EBCA6B)
+    h = h ^ (h >> 13)
+    h = h * jnp.uint32(0xC2B2AE35)
+    return h ^ (h >> 16)
+
+
+def _key_words(key: jax.Array) -> jax.Array:
+    """(2,) uint32 seed words from a typed PRNG key's data (any implementation's word count)."""
+    words = jax.random.key_data(key).reshape(-1).astype(jnp.uint32)
+    k0, k1 = words[0], words[-1]
+    for i in range(1, words.shape[0] - 1):
+        k1 = _mix32(k1 ^ words[i])
+    return jnp.stack([k0, _mix32(k1 + jnp.uint32(0x9E3779B9))])
+
+
+def _uniform_draws(seed: jax.Array, rnd: jax.Array, shape: tuple[int, ...], dtype) -> jax.Array:
+    """Uniform [0, 1) draws (24-bit resolution) for round ``rnd``: a counter-based hash of the
+    key's words and each draw's index (two MurmurHash3 finalisers), so the draws of any round are
+    a fixed function of the key, computed inside the loop by elementwise integer arithmetic. A
+    PRNG call (threefry) costs a CPU a loop of its own, 0.1 ms per single-frame call (``docs/
+    benchmarks.md``, single frame), and sampling needs no cryptographic quality."""
+    size = math.prod(shape)
+    counter = jnp.asarray(rnd, jnp.uint32) * jnp.uint32(size) + jnp.arange(size, dtype=jnp.uint32)
+    h = _mix32(_mix32(counter ^ seed[0]) + seed[1])
+    return ((h >> 8).astype(dtype) * (1.0 / (1 << 24))).reshape(shape)
+
+
 def _needed_hypotheses(confidence, inlier_ratio, sample_size: int, max_iters: int):
     """The standard RANSAC bound ``log(1 - confidence) / log(1 - w^s)``, capped at ``max_iters``."""
     dtype = jnp.result_type(inlier_ratio, float)
@@ -238,9 +273,18 @@ jax.tree_util.register_dataclass(
 
 
 def _inliers(P, uv, K, valid, R, t, inlier_px):
-    """(N,) bool: valid, in front of the camera and within ``inlier_px`` after reprojection."""
-    err, z = pixel_errors(P, uv, R, t, K)
-    return valid & (err <= inlier_px) & (z > 0)
+    """(N,) bool: valid, in front of the camera and within ``inlier_px`` after reprojection.
+
+    Tested squared and multiplied through by the depth ``z`` (the last row of ``K`` is [0, 0, 1]):
+    ``|K (R P + t) - z [u, v, 1]|^2 <= (inlier_px z)^2`` with ``z > 0``, which is ``|proj - uv| <=
+    inlier_px``, with neither division nor square root, and elementwise (:func:`camera_coords`),
+    so scoring a round of hypotheses is one fused loop (on a CPU 8x faster than the projection
+    through ``pixel_errors``: ``docs/benchmarks.md``, single frame)."""
+    X, Y, Z = camera_coords(P, R, t)
+    du = K[0, 0] * X + K[0, 1] * Y + (K[0, 2] - uv[:, 0]) * Z
+    dv = K[1, 1] * Y + (K[1, 2] - uv[:, 1]) * Z
+    reach = inlier_px * Z
+    return valid & (Z > 0) & (du * du + dv * dv <= reach * reach)
 
 
 def _p3p_hypothesis(P_s, uv_s, K, ones):
@@ -249,7 +293,7 @@ def _p3p_hypothesis(P_s, uv_s, K, ones):
     The sample comes from the consensus loop's sanitised points and ``K`` (finite), so the public
     kernel's finiteness checks are not repeated per hypothesis."""
     Rs, ts, valid = p3p_single(P_s[:3], pixel_bearings(uv_s[:3], K))
-    err = jax.vmap(lambda R, t: jnp.sum(pixel_errors(P_s[3:], uv_s[3:], R, t, K)[0]))(Rs, ts)
+    err = jax.vmap(lambda R, t: mean_pixel_error(P_s[3:], uv_s[3:], R, t, K, ones[3:], 1.0))(Rs, ts)
     err = jnp.where(valid, err, jnp.inf)
     best = jnp.argmin(err)
     return Rs[best], ts[best], valid[best]
@@ -284,7 +328,9 @@ def _consensus_single(points_obj, points_px, K, key, mask, cfg: RansacConfig) ->
 
     inlier_px = jnp.asarray(cfg.inlier_px, dtype)
     confidence = jnp.asarray(cfg.confidence, dtype)
-    order = jnp.argsort(~valid, stable=True).astype(jnp.int32)  # valid slots first
+    # The valid slots in order (a sample index k < n_valid names the k-th); a stable argsort of
+    # ~valid gives the same and cost a single frame's program 0.13 ms on a CPU.
+    order = jnp.nonzero(valid, size=n_slots, fill_value=0)[0].astype(jnp.int32)
     max_rounds = -(-cfg.max_iters // cfg.batch)
     ones = jnp.ones((s,), dtype)
     if cfg.minimal_solver == "p3p":
@@ -293,8 +339,7 @@ def _consensus_single(points_obj, points_px, K, key, mask, cfg: RansacConfig) ->
         # 5-point samples have an exactly two-dimensional null space: the two-beta solution alone.
         solve = jax.vmap(functools.partial(_epnp_hypothesis, two_betas_only=s == 5), in_axes=(0, 0, None, 0))
     score = jax.vmap(_inliers, in_axes=(None, None, None, None, 0, 0, None))
-    # All draws up front: one PRNG call outside the loop compiles far faster than one per round.
-    u_all = jax.random.uniform(key, (max_rounds, cfg.batch, s), dtype)
+    seed = _key_words(key)
 
     def cond(state):
         rnd, _, _, _, _, needed = state
@@ -302,7 +347,7 @@ def _consensus_single(points_obj, points_px, K, key, mask, cfg: RansacConfig) ->
 
     def body(state):
         rnd, best_count, best_inl, best_R, best_t, _ = state
-        u = jax.lax.dynamic_index_in_dim(u_all, rnd, keepdims=False)
+        u = _uniform_draws(seed, rnd, (cfg.batch, s), dtype)
         rows = order[jnp.clip(jax.vmap(_sample_distinct, in_axes=(0, None))(u, n_valid), 0, n_slots - 1)]
         Rs, ts, solved = solve(P[rows], uv[rows], K, jnp.broadcast_to(ones, rows.shape))  # (batch, ...)
         inl = score(P, uv, K, valid, Rs, ts, inlier_px)  # (batch, N)
@@ -463,15 +508,48 @@ def _ransac_flat(points_obj, points_px, K, keys, mask, cfg: RansacConfig) -> Pos
     return finalize_batch(c, R1, t1, cfg.inlier_px, cfg.min_correspondences)
 
 
+def _fit_single(c: Consensus, cfg: RansacConfig):
+    """The fits after the hypothesis loop, for one problem: EPnP on the consensus set, ``refits``
+    EPnP re-fits on re-scored inliers, then Levenberg–Marquardt on the re-scored inliers when
+    ``refine``: R (3, 3), t (3,) metres. The kernels of :func:`_ransac_flat`'s stages."""
+    dtype = c.P.dtype
+    inlier_px = jnp.asarray(cfg.inlier_px, dtype)
+    R1, t1, _ = epnp_single(c.P, c.uv, c.K, c.best_inliers.astype(dtype))
+    for _ in range(cfg.refits):
+        w = _inliers(c.P, c.uv, c.K, c.valid, R1, t1, inlier_px).astype(dtype)
+        R1, t1, _ = epnp_single(c.P, c.uv, c.K, w)
+    if cfg.refine:
+        w = _inliers(c.P, c.uv, c.K, c.valid, R1, t1, inlier_px).astype(dtype)
+        R1, t1 = refine_single(R1, t1, c.P, c.uv, c.K, w, cfg.refine_iters)
+    return R1, t1
+
+
+def _ransac_problem(points_obj, points_px, K, key, mask, cfg: RansacConfig) -> PoseEstimate:
+    """The whole of RANSAC for one problem: (N, 3), (N, 2), (3, 3), one key, (N,) -> PoseEstimate."""
+    c = _consensus_single(points_obj, points_px, K, key, mask, cfg)
+    R1, t1 = _fit_single(c, cfg)
+    return _finalize_single(c, R1, t1, cfg.inlier_px, cfg.min_correspondences)
+
+
+def _ransac_program(points_obj, points_px, K, keys, mask, cfg: RansacConfig) -> PoseEstimate:
+    """(B, N, ...) problems -> PoseEstimate with leading B, in one program. One problem (a single
+    frame) runs unbatched: a vmapped loop of one lane still pays for the batching (per-round
+    selects on its whole state)."""
+    if points_obj.shape[0] == 1:
+        est = _ransac_problem(points_obj[0], points_px[0], K, keys[0], mask[0], cfg)
+        return jax.tree_util.tree_map(lambda x: x[None], est)
+    return jax.vmap(_ransac_problem, in_axes=(0, 0, None, 0, 0, None))(points_obj, points_px, K, keys, mask, cfg)
+
+
 # The same stages as one program: one dispatch instead of five (faster per call on a CPU, where
 # dispatches dominate a single problem; docs/benchmarks.md) at the price of its own compile.
 # RansacConfig is a pytree whose sizes are static, so it is an ordinary argument here.
-ransac_single_program = jax.jit(_ransac_flat)
+ransac_single_program = jax.jit(_ransac_program)
 """The stages of :func:`ransac_epnp` as one jit-compiled program, without its validation or
 reshapes: ``(points_obj (B, N, 3) metres, points_px (B, N, 2) pixels, K (3, 3), keys (B,) typed
 PRNG keys, mask (B, N) bool, config: RansacConfig)`` -> :class:`PoseEstimate` with a leading B
 axis. The arrays must already have one floating dtype (``ransac_epnp(..., single_program=True)``
-calls it after its checks)."""
+calls it after its checks). B = 1 runs unbatched (the pose estimator's single frame)."""
 
 
 # ----------------------------------------------------------------------------------------------
@@ -514,7 +592,8 @@ def ransac_epnp(points_obj, points_px, K, key, config: RansacConfig | None = Non
       mask: (..., N) bool, false for padding; ``None``: all true.
       single_program: run RANSAC, the final fits and the status as one compiled program (one
         dispatch: faster per call for few problems on a CPU; a separate compile per shape),
-        instead of stages shared with :func:`epnp`. The results are the same.
+        instead of stages shared with :func:`epnp`. The results are the same (poses to rounding:
+        a single problem runs unbatched there).
 
     Returns:
       :class:`PoseEstimate` with batch shape ``...``. Never raises inside the computation: too few
