@@ -10,6 +10,7 @@ import jax
 import mujoco
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from jaxreorient.planning import PlanFailure, PlannerConfig, plan_reorientation
 from sim import arm as arm_mod
@@ -38,10 +39,34 @@ def _stands(spec, R_world_obj) -> bool:
     return bool(in_s and tilt <= spec.standing_tol_rad)
 
 
+def _pivot_problem(spec, rng):
+    """A juice box on its end face at a random heading and place, with its pivot grasp as G_f and the
+    pivot's axis as the roll axis (what the loop's policy plans): spec, config, pose, goal."""
+    import dataclasses
+
+    from jaxreorient.loop import pivot_grasps
+    from jaxreorient.spec import rotation_taking
+
+    R = Rotation.from_rotvec(rng.uniform(-np.pi, np.pi) * np.array([0.0, 0.0, 1.0])).as_matrix() @ rotation_taking(
+        np.array([rng.choice([-1.0, 1.0]), 0.0, 0.0]), np.array([0.0, 0.0, 1.0]))
+    T0 = np.eye(4)
+    T0[:3, :3] = R
+    T0[:2, 3] = np.array([rng.uniform(0.42, 0.62), rng.uniform(-0.15, 0.15)]) - (R @ (0.5 * spec.bbox_size))[:2]
+    T0[2, 3] = -(spec.bbox_corners_obj() @ R.T)[:, 2].min()
+    grasps = pivot_grasps(spec, R, 0, np.deg2rad(5.0))
+    g = grasps[int(rng.integers(len(grasps)))]
+    cfg = PlannerConfig(turn_axes_obj=tuple(map(tuple, g.turn_axes_obj)), alternative_grasps_deg=())
+    R_goal = R @ Rotation.from_rotvec(g.angle * g.axis_obj).as_matrix()
+    return dataclasses.replace(spec, T_obj_grasp=g.T_obj_grasp), cfg, T0, R_goal
+
+
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_feasibility_decisions_agree_with_mujoco(arm, bbox_scene_model, seed):
+@pytest.mark.parametrize("problem", ["handle", "pivot"])
+def test_feasibility_decisions_agree_with_mujoco(arm, bbox_scene_model, seed, problem):
+    """``handle``: the drill from resting poses of S with G_f and the object's axes; ``pivot``: the
+    juice box on an end face with a pivot grasp, Algorithm 1 turning about the pivot's axes."""
     rng = np.random.default_rng(seed)
-    obj = make_object("drill")
+    obj = make_object("drill" if problem == "handle" else "juice_box")
     spec = obj.spec
     cfg = PlannerConfig()
     m = bbox_scene_model(spec)
@@ -62,9 +87,14 @@ def test_feasibility_decisions_agree_with_mujoco(arm, bbox_scene_model, seed):
     S = cfg.collision_substeps
     checked = {f: 0 for f in ("ik", "collision", "standing", "flagged")}
     for trial in range(2):
-        cond = int(rng.integers(len(spec.standing_axes_obj)))
-        T0 = spec.resting_pose(cond, yaw=rng.uniform(-np.pi, np.pi), xy=(rng.uniform(0.42, 0.62), rng.uniform(-0.15, 0.15)))
-        res = plan_reorientation(arm, spec, T0, jax.random.key(seed * 10 + trial), q_start=arm_mod.PANDA_HOME)
+        if problem == "handle":
+            cond = int(rng.integers(len(spec.standing_axes_obj)))
+            T0 = spec.resting_pose(cond, yaw=rng.uniform(-np.pi, np.pi), xy=(rng.uniform(0.42, 0.62), rng.uniform(-0.15, 0.15)))
+            R_goal = None
+        else:
+            spec, cfg, T0, R_goal = _pivot_problem(obj.spec, rng)
+        res = plan_reorientation(arm, spec, T0, jax.random.key(seed * 10 + trial), cfg, R_world_obj_goal=R_goal,
+                                 q_start=arm_mod.PANDA_HOME)
         tab = res.table
         for lv, ax in np.ndindex(tab.failure.shape):
             f = int(tab.failure[lv, ax])
