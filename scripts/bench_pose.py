@@ -12,7 +12,8 @@
     the result back; the key made beforehand), ours with the other minimal solver (``ours_epnp``
     or ``ours_p3p``), ``cv2.solvePnPRansac`` and PoseLib's ``estimate_absolute_pose`` (LO-RANSAC
     with its P3P and a final bundle adjustment; ``poselib_options``), each with its median
-    rotation error against the true pose, and the hypotheses ours drew per frame.
+    rotation error against the true pose, and the hypotheses ours drew per frame; each is called
+    ``--ransac-repeats`` times per frame in turns and the frame's time is the median of those.
     ``--matchers`` times the two coarse-to-fine matchers alone. ``--baseline`` also times, in
     the same process on the same frames, the estimator as it was before the ROI crop, the JAX
     matcher, the second attempt and the LM refinement (``EstimatorConfig(matcher="opencv",
@@ -100,6 +101,8 @@ def main() -> None:
                     help="(a): also time the coarse-to-fine matchers alone on each frame's descriptors, interleaved: "
                          "the JAX popcount program (matcher='jax') and FLANN LSH votes + OpenCV's BFMatcher "
                          "(matcher='opencv'), with whether their matches agree")
+    ap.add_argument("--ransac-repeats", type=int, default=5,
+                    help="(a): calls of each RANSAC per frame, in turns; the frame's time is their median")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     if args.one_core:
@@ -191,12 +194,12 @@ def main() -> None:
                 for name in alone:
                     alone[name]["ratio_over_ours"] = alone[name]["ms_median"] / alone["ours"]["ms_median"]
                 alone["ours"]["minimal_solver"] = est.config.ransac.minimal_solver
-                alone["ours_hypotheses"] = {k: v for k, v in hypotheses.items()}
+                alone["ours_hypotheses"] = {k: [v[f] for f in sorted(v)] for k, v in hypotheses.items()}
                 res["ransac_alone"] = alone
             return res
 
         ransac_runs: dict[str, tuple[list, list]] = {}
-        hypotheses: dict[str, list[int]] = {}  # ours: hypotheses drawn per call, by minimal solver
+        hypotheses: dict[str, dict[int, int]] = {}  # ours: hypotheses drawn, by minimal solver and frame
 
         def ransac_alone(est, px, obj, mask, K, T_true, i):
             """Ours, OpenCV's and PoseLib's RANSAC on the same correspondences, in turns (the order
@@ -211,7 +214,7 @@ def main() -> None:
                 r = jax.device_get(ransac_single_program(
                     jnp.asarray(obj[None], dtype), jnp.asarray(px[None], dtype), jnp.asarray(K, dtype), key,
                     jnp.asarray(mask[None]), cfg))
-                hypotheses.setdefault(cfg.minimal_solver, []).append(int(r.num_hypotheses[0]))
+                hypotheses.setdefault(cfg.minimal_solver, {})[i] = int(r.num_hypotheses[0])
                 return np.asarray(r.R[0], np.float64) if bool(r.ok[0]) else None
 
             def opencv():
@@ -229,13 +232,18 @@ def main() -> None:
                 ours(cfg), ours(cfg_other)  # compile
                 hypotheses.clear()
             names = list(solvers)
-            for name in names[i % len(names):] + names[:i % len(names)]:
-                t0 = time.perf_counter()
-                R_est = solvers[name]()
-                dt = time.perf_counter() - t0
+            per_frame = {name: [] for name in names}
+            for rep in range(args.ransac_repeats):  # in turns: each call follows another library's
+                j = i + rep
+                for name in names[j % len(names):] + names[:j % len(names)]:
+                    t0 = time.perf_counter()
+                    R_est = solvers[name]()
+                    per_frame[name].append(time.perf_counter() - t0)
+            for name in names:
                 ts, es = ransac_runs.setdefault(name, ([], []))
-                ts.append(dt)
-                es.append(np.degrees(float(geodesic_angle(R_est, T_true[:3, :3]))) if R_est is not None else np.nan)
+                ts.append(float(np.median(per_frame[name])))  # the same key or seed each time: the same pose
+                es.append(np.degrees(float(geodesic_angle(R_est, T_true[:3, :3]))) if (R_est := solvers[name]()) is not None
+                          else np.nan)
 
         out["per_frame"] = {"object": args.object, "size_px": args.size, "frames": args.frames,
                             "database_entries": len(db), **run(PoseEstimator(db), True)}

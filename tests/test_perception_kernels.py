@@ -640,7 +640,8 @@ def test_pose_estimate_and_config_are_pytrees_and_config_validates():
     bad_configs = (
         dict(inlier_px=-1.0), dict(confidence=1.0), dict(max_iters=0), dict(sample_size=3), dict(batch=2.5),
         dict(refits=-1), dict(refine=1), dict(min_correspondences=3), dict(minimal_solver="P3P"),
-        dict(minimal_solver="p3p", sample_size=3),
+        dict(minimal_solver="p3p", sample_size=3), dict(fit="LM"), dict(fit="lm", refits=1),
+        dict(fit="lm", refits=0, refine_iters=0),
     )
     for bad in bad_configs:
         with pytest.raises(ValueError):

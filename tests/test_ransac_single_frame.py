@@ -8,6 +8,8 @@ milliseconds."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import cv2
 import jax
 import numpy as np
@@ -15,6 +17,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from jaxreorient.perception import RansacConfig, ransac_epnp
+from jaxreorient.perception.estimator import EstimatorConfig
 
 K = np.array([[800.0, 0.0, 319.5], [0.0, 800.0, 239.5], [0.0, 0.0, 1.0]])
 IMAGE = (640, 480)
@@ -56,16 +59,19 @@ N = 120
 
 
 def config(solver: str = "p3p", **kw) -> RansacConfig:
-    """The pose estimator's RANSAC (LM-refined) with a minimal solver; ``kw``: traced fields only
-    (they do not recompile)."""
+    """The pose estimator's RANSAC (``EstimatorConfig().ransac``: P3P hypotheses, LM from the best
+    one and again on the re-scored inliers), or with EPnP hypotheses and EPnP on the consensus set
+    (then LM); ``kw``: traced fields only (they do not recompile)."""
+    if solver == "p3p":
+        return dataclasses.replace(EstimatorConfig().ransac, **kw)
     return RansacConfig(refits=0, refine=True, refine_iters=5, minimal_solver=solver, **kw)
 
 
 @pytest.mark.parametrize("solver", ["p3p", "epnp"])
 @pytest.mark.parametrize("outlier_frac", [0.1, 0.3, 0.5])
 def test_single_frame_matches_opencv_solvepnpransac(solver, outlier_frac):
-    """Over 6 seeds per outlier ratio: ours (early-terminating, LM-refined, as the pose estimator
-    runs it) and ``cv2.solvePnPRansac`` (EPnP, 2.5 px, 1000 iterations, 0.95) find the same
+    """Over 6 seeds per outlier ratio: ours (early-terminating, LM-refined; "p3p" as the pose
+    estimator runs it, "epnp" with EPnP hypotheses and fit) and ``cv2.solvePnPRansac`` (EPnP, 2.5 px, 1000 iterations, 0.95) find the same
     inlier set (Jaccard >= 0.9; points near the 2.5 px edge may go either way), ours contains
     >= 95% of the true inliers and no true outlier, both poses are within 1 deg of the truth and
     within 1 deg of each other, and ours is no worse than OpenCV's on the median over the seeds."""
@@ -119,15 +125,18 @@ def test_confidence_is_honoured():
 
 
 def test_single_frame_equals_the_batched_path_and_is_deterministic():
-    """The unbatched single-frame program and the vmapped one (the same problem in a batch of 3,
-    with the same key) give the same inliers and hypothesis count and poses equal to float32
-    rounding; a second call with the same key gives identical arrays."""
+    """The unbatched single-frame program, the vmapped one (the same problem in a batch of 3, with
+    the same key) and the staged one give the same inliers and hypothesis count and poses equal
+    to float32 rounding; a second call with the same key gives identical arrays."""
     cfg = config()
     sets = [scene(10 + i, N, 0.3) for i in range(3)]
     keys = jax.random.split(jax.random.key(7), 3)
     P = np.stack([s[0] for s in sets]).astype(np.float32)
     uv = np.stack([s[1] for s in sets]).astype(np.float32)
     batched = ransac_epnp(P, uv, K.astype(np.float32), keys, cfg, single_program=True)
+    staged = ransac_epnp(P, uv, K.astype(np.float32), keys, cfg)  # the stages shared with epnp/refine_pose
+    np.testing.assert_array_equal(np.asarray(staged.inliers), np.asarray(batched.inliers))
+    np.testing.assert_allclose(np.asarray(staged.R), np.asarray(batched.R), atol=2e-5)
     for i in range(3):
         one = ours(sets[i][0], sets[i][1], keys[i], cfg)
         np.testing.assert_array_equal(np.asarray(one.inliers), np.asarray(batched.inliers[i]))

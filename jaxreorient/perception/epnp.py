@@ -19,7 +19,7 @@ also inside ``jit``); the kernels leave the status to their callers (RANSAC comp
 Besides the public entry points, the kernels that :mod:`jaxreorient.perception.p3p`,
 :mod:`~jaxreorient.perception.ransac` and :mod:`~jaxreorient.perception.triangulate` build on are
 public here (:func:`epnp_single`, :func:`epnp_batch`, :func:`refine_single`, :func:`refine_batch`,
-:func:`pixel_errors`, :func:`camera_coords`,
+:func:`pixel_errors`, :func:`camera_coords`, :func:`squared_pixel_errors`, :func:`mean_pixel_error`,
 :func:`normalise_pixels`, :func:`tiny_divisor`) together with the input checks
 (:func:`check_correspondences`, :func:`check_intrinsics`, :func:`float_dtype`); the package face
 :mod:`jaxreorient.perception` exports only the entry points.
@@ -55,6 +55,7 @@ __all__ = [
     "pixel_errors",
     "camera_coords",
     "mean_pixel_error",
+    "squared_pixel_errors",
     "normalise_pixels",
     "tiny_divisor",
     "is_degenerate",
@@ -234,17 +235,24 @@ def camera_coords(points_obj, R, t):
     return [R[i, 0] * P0 + R[i, 1] * P1 + R[i, 2] * P2 + t[i] for i in range(3)]
 
 
-def mean_pixel_error(points_obj, points_px, R, t, K, w, W_safe):
-    """Weighted mean Euclidean reprojection error (pixels) of one pose (a kernel): (N, 3) metres,
-    (N, 2) pixels, R (3, 3), t (3,) metres, K (3, 3), weights w (N,) summing to ``W_safe`` -> ().
-    The value of :func:`pixel_errors` averaged, elementwise (:func:`camera_coords`)."""
+def squared_pixel_errors(points_obj, points_px, R, t, K):
+    """(N,) squared reprojection errors (pixels^2) of one pose (a kernel): the squares of
+    :func:`pixel_errors`, elementwise (:func:`camera_coords`); a non-finite one becomes the dtype's
+    largest value."""
     X, Y, Z = camera_coords(points_obj, R, t)
     z = jnp.maximum(Z, tiny_divisor(Z.dtype))
     x, y = X / z, Y / z
     du = K[0, 0] * x + K[0, 1] * y + K[0, 2] - points_px[:, 0]
     dv = K[1, 1] * y + K[1, 2] - points_px[:, 1]
     sq = du * du + dv * dv
-    err = jnp.sqrt(jnp.where(jnp.isfinite(sq), sq, jnp.finfo(sq.dtype).max))
+    return jnp.where(jnp.isfinite(sq), sq, jnp.finfo(sq.dtype).max)
+
+
+def mean_pixel_error(points_obj, points_px, R, t, K, w, W_safe):
+    """Weighted mean Euclidean reprojection error (pixels) of one pose (a kernel): (N, 3) metres,
+    (N, 2) pixels, R (3, 3), t (3,) metres, K (3, 3), weights w (N,) summing to ``W_safe`` -> ().
+    The value of :func:`pixel_errors` averaged, elementwise (:func:`camera_coords`)."""
+    err = jnp.sqrt(squared_pixel_errors(points_obj, points_px, R, t, K))
     return (err @ w) / W_safe  # a dot: XLA's CPU reductions over N are slower
 
 

@@ -70,12 +70,13 @@ class EstimatorConfig:
     """ORB on the test image."""
     match: MatchConfig = MatchConfig()
     """Descriptor matching (FLANN LSH by default)."""
-    ransac: RansacConfig = RansacConfig(refits=0, refine=True, refine_iters=5, minimal_solver="p3p")
+    ransac: RansacConfig = RansacConfig(refits=0, refine=True, refine_iters=5, minimal_solver="p3p", fit="lm")
     """RANSAC with the paper's settings (1000 iterations, 2.5 px, 0.95 confidence, 12
-    correspondences) and EPnP on the consensus set, then, beyond the paper, at most 5
-    Levenberg–Marquardt steps on the inliers instead of an EPnP re-fit (more accurate), and P3P
-    hypotheses instead of EPnP's (a third faster on one CPU core at the same error; both in
-    ``docs/benchmarks.md``, pose estimation). ``RansacConfig()`` is the paper's EPnP alone."""
+    correspondences); beyond the paper, P3P hypotheses and, instead of EPnP on the consensus set,
+    Levenberg–Marquardt on it from the best hypothesis and again on the re-scored inliers (at most
+    5 steps each): more accurate than EPnP alone and, on one CPU core, faster than EPnP hypotheses
+    and fit at the same error (``docs/benchmarks.md``, pose estimation and single frame).
+    ``RansacConfig()`` is the paper's EPnP alone."""
     coarse_views: int = 2
     """Coarse-to-fine matching: vote for the ``coarse_views`` database views that share the most
     features with the image (against a per-view subsample of the database), then match the image

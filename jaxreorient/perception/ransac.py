@@ -40,9 +40,9 @@ from jaxreorient.perception.epnp import (
     is_degenerate,
     mean_pixel_error,
     normalise_pixels,
-    pixel_errors,
     refine_batch,
     refine_single,
+    squared_pixel_errors,
 )
 from jaxreorient.perception.p3p import p3p_single, pixel_bearings
 
@@ -96,6 +96,13 @@ class RansacConfig:
     """Static. Hypotheses drawn and scored in parallel per round; the stopping rule is checked
     between rounds, so up to ``batch - 1`` more hypotheses than needed may be drawn. Small
     batches waste least on a CPU; on an accelerator with few problems per call, raise it."""
+    fit: str = "epnp"
+    """Static. The fit on the best hypothesis's consensus set: ``"epnp"`` (EPnP on it, the paper's
+    and OpenCV's), or ``"lm"``: Levenberg–Marquardt (at most ``refine_iters`` steps) from the best
+    hypothesis on it, LO-RANSAC's local optimisation as PoseLib does it, without EPnP (a third
+    fewer kernels: faster for a single frame on a CPU at the same error, ``docs/benchmarks.md``,
+    single frame); ``refine`` then re-scores and refines once more. ``"lm"`` takes no EPnP
+    ``refits``."""
     refits: int = 1
     """Static. EPnP re-fits after the fit on the RANSAC inliers, each on the inliers of the
     previous fit (a local optimisation step, as in LO-RANSAC: the best minimal sample
@@ -118,6 +125,8 @@ class RansacConfig:
     def __post_init__(self) -> None:
         if self.minimal_solver not in ("epnp", "p3p"):
             raise ValueError(f'RansacConfig.minimal_solver must be "epnp" or "p3p", got {self.minimal_solver!r}')
+        if self.fit not in ("epnp", "lm"):
+            raise ValueError(f'RansacConfig.fit must be "epnp" or "lm", got {self.fit!r}')
         if self.sample_size is not None and (not isinstance(self.sample_size, (int, np.integer))
                                              or isinstance(self.sample_size, bool)):
             raise ValueError(f"RansacConfig.sample_size is static and must be an int or None, got {self.sample_size!r}")
@@ -135,6 +144,9 @@ class RansacConfig:
             raise ValueError(
                 f"RansacConfig.refits and refine_iters must be >= 0, got {self.refits}, {self.refine_iters}"
             )
+        if self.fit == "lm" and (self.refits or self.refine_iters < 1):
+            raise ValueError(f'RansacConfig(fit="lm") needs refits=0 and refine_iters >= 1, got {self.refits}, '
+                             f"{self.refine_iters}")
         if not isinstance(self.refine, bool):
             raise ValueError(f"RansacConfig.refine is static and must be a bool, got {self.refine!r}")
         # Traced fields are checked only when they are plain numbers (not while jax rebuilds the
@@ -154,7 +166,7 @@ class RansacConfig:
 jax.tree_util.register_dataclass(
     RansacConfig,
     data_fields=["inlier_px", "confidence", "min_correspondences"],
-    meta_fields=["max_iters", "minimal_solver", "sample_size", "batch", "refits", "refine", "refine_iters"],
+    meta_fields=["max_iters", "minimal_solver", "sample_size", "batch", "fit", "refits", "refine", "refine_iters"],
 )
 
 
@@ -320,7 +332,11 @@ def _consensus_single(points_obj, points_px, K, key, mask, cfg: RansacConfig) ->
     wv = valid.astype(dtype)
     n_valid = jnp.sum(valid, dtype=jnp.int32)
     too_few = (n_valid < jnp.asarray(cfg.min_correspondences)) | (n_valid < s)
-    degenerate = is_degenerate(P, wv) | is_degenerate(normalise_pixels(uv, K), wv)
+    # Both checks in one batched call (the pixels as 3-vectors with a zero third coordinate: the
+    # same spreads), which halves their cost on a CPU.
+    xy = normalise_pixels(uv, K)
+    points = jnp.stack([P, jnp.concatenate([xy, jnp.zeros_like(xy[:, :1])], axis=-1)])
+    degenerate = jnp.any(jax.vmap(is_degenerate, in_axes=(0, None))(points, wv))
     flags = jnp.int32(PoseStatus.OK)
     flags = jnp.where(degenerate, jnp.int32(PoseStatus.DEGENERATE), flags)
     flags = jnp.where(too_few, jnp.int32(PoseStatus.TOO_FEW_CORRESPONDENCES), flags)
@@ -330,7 +346,10 @@ def _consensus_single(points_obj, points_px, K, key, mask, cfg: RansacConfig) ->
     confidence = jnp.asarray(cfg.confidence, dtype)
     # The valid slots in order (a sample index k < n_valid names the k-th); a stable argsort of
     # ~valid gives the same and cost a single frame's program 0.13 ms on a CPU.
-    order = jnp.nonzero(valid, size=n_slots, fill_value=0)[0].astype(jnp.int32)
+    # Callers that pack the valid slots first (the pose estimator does) skip the compaction.
+    packed = jnp.all(valid == (jnp.arange(n_slots) < n_valid))
+    order = jax.lax.cond(packed, lambda v: jnp.arange(n_slots, dtype=jnp.int32),
+                         lambda v: jnp.nonzero(v, size=n_slots, fill_value=0)[0].astype(jnp.int32), valid)
     max_rounds = -(-cfg.max_iters // cfg.batch)
     ones = jnp.ones((s,), dtype)
     if cfg.minimal_solver == "p3p":
@@ -406,8 +425,8 @@ def _finalize_single(c: Consensus, R1, t1, inlier_px, min_correspondences) -> Po
     t = jnp.where(use_final, t1, c.best_t)
     inliers = jnp.where(use_final, inl1, c.best_inliers)
     num_inliers = jnp.sum(inliers, dtype=jnp.int32)
-    err, _ = pixel_errors(c.P, c.uv, R, t, c.K)
-    rms = jnp.sqrt(jnp.sum(jnp.where(inliers, err * err, 0.0)) / jnp.maximum(num_inliers, 1))
+    sq = squared_pixel_errors(c.P, c.uv, R, t, c.K)
+    rms = jnp.sqrt(jnp.where(inliers, sq, 0.0).sum() / jnp.maximum(num_inliers, 1))
     status = jnp.where(
         (c.flags == PoseStatus.OK) & (num_inliers < jnp.asarray(min_correspondences)),
         jnp.int32(PoseStatus.NO_CONSENSUS),
@@ -498,7 +517,10 @@ def _ransac_flat(points_obj, points_px, K, keys, mask, cfg: RansacConfig) -> Pos
     )
     K_used = c.K[0]  # shared K; sanitised (identity if non-finite, then the status says so)
     dtype = c.P.dtype
-    R1, t1, _ = epnp_batch(c.P, c.uv, K_used, c.best_inliers.astype(dtype))
+    if cfg.fit == "lm":
+        R1, t1 = refine_batch(c.best_R, c.best_t, c.P, c.uv, K_used, c.best_inliers.astype(dtype), cfg.refine_iters)
+    else:
+        R1, t1, _ = epnp_batch(c.P, c.uv, K_used, c.best_inliers.astype(dtype))
     for _ in range(cfg.refits):
         w = rescore_batch(c.P, c.uv, K_used, c.valid, R1, t1, cfg.inlier_px).astype(dtype)
         R1, t1, _ = epnp_batch(c.P, c.uv, K_used, w)
@@ -509,12 +531,15 @@ def _ransac_flat(points_obj, points_px, K, keys, mask, cfg: RansacConfig) -> Pos
 
 
 def _fit_single(c: Consensus, cfg: RansacConfig):
-    """The fits after the hypothesis loop, for one problem: EPnP on the consensus set, ``refits``
+    """The fits after the hypothesis loop, for one problem: EPnP (or LM, ``fit="lm"``) on the consensus set, ``refits``
     EPnP re-fits on re-scored inliers, then Levenberg–Marquardt on the re-scored inliers when
     ``refine``: R (3, 3), t (3,) metres. The kernels of :func:`_ransac_flat`'s stages."""
     dtype = c.P.dtype
     inlier_px = jnp.asarray(cfg.inlier_px, dtype)
-    R1, t1, _ = epnp_single(c.P, c.uv, c.K, c.best_inliers.astype(dtype))
+    if cfg.fit == "lm":
+        R1, t1 = refine_single(c.best_R, c.best_t, c.P, c.uv, c.K, c.best_inliers.astype(dtype), cfg.refine_iters)
+    else:
+        R1, t1, _ = epnp_single(c.P, c.uv, c.K, c.best_inliers.astype(dtype))
     for _ in range(cfg.refits):
         w = _inliers(c.P, c.uv, c.K, c.valid, R1, t1, inlier_px).astype(dtype)
         R1, t1, _ = epnp_single(c.P, c.uv, c.K, w)
