@@ -517,3 +517,34 @@ def test_a_box_on_its_end_is_stood_up_by_pivots_in_the_simulation(yaw_deg):
                 assert all(not s.execution["unexpected_contacts"] for s in res.steps if s.execution)
             else:
                 assert not res.success and res.steps[-1].outcome == StepOutcome.NO_PLAN, (kinds, res.reason)
+
+
+@pytest.mark.parametrize("name", ["juice_box", "hammer"])
+@pytest.mark.parametrize("short_deg", [20.0, 35.0])
+def test_topple_lays_a_tilted_box_on_the_face_it_leans_over(name, short_deg):
+    """A box placed tilted by ``short_deg`` off its support face, on that face's edge, falls onto it:
+    the fallen pose is the placed one turned by that angle about the edge (scipy's rotation vector
+    about the world axis through the lowest corner: the edge stays where it is), with the support
+    face flat on the table; the critical angle is the box's atan(half-width / half-height)."""
+    from jaxreorient.loop import topple, topple_limit_rad
+
+    spec = make_object(name).spec
+    a = spec.standing_axes_obj[0]
+    h = np.array([1.0, 0.0, 0.0])
+    T_flat = spec.resting_pose(0, yaw=0.7)
+    R_place = T_flat[:3, :3] @ Rotation.from_rotvec(-np.deg2rad(short_deg) * h).as_matrix()
+    T_place = np.eye(4)
+    T_place[:3, :3] = R_place
+    T_place[:2, 3] = [0.5, 0.1]
+    T_place[2, 3] = 0.002 - (spec.bbox_corners_obj() @ R_place.T)[:, 2].min()
+    T_fallen = topple(spec, T_place, h, np.deg2rad(short_deg))
+    np.testing.assert_allclose(T_fallen[:3, :3], T_flat[:3, :3], atol=1e-9)
+    z = (spec.bbox_corners_obj() @ T_fallen[:3, :3].T + T_fallen[:3, 3])[:, 2]
+    assert abs(z.min()) < 1e-9 and np.sum(z < 1e-9) == 4  # flat on a face
+    corners_place = spec.bbox_corners_obj() @ R_place.T + T_place[:3, 3]
+    corners_fallen = spec.bbox_corners_obj() @ T_fallen[:3, :3].T + T_fallen[:3, 3]
+    low = np.argsort(corners_place[:, 2])[:2]  # the edge it leans on (two corners along h)
+    np.testing.assert_allclose(corners_fallen[low, :2], corners_place[low, :2], atol=1e-9)
+    c = np.cross(a, h)
+    expected = np.arctan2(0.5 * np.abs(c) @ spec.bbox_size, 0.5 * np.abs(a) @ spec.bbox_size)
+    assert abs(topple_limit_rad(spec, a, h) - expected) < 1e-12

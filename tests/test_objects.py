@@ -524,3 +524,33 @@ def test_hope_butter_upside_down_goes_over_through_another_resting_pose(hope_but
     _, kind_off = plan_step(arm, spec, T, goal, jax.random.key(0), dataclasses.replace(config, via_rest=False),
                             np.eye(4), PANDA_HOME)
     assert kind_off != PlanKind.VIA_REST
+
+
+@needs_hope
+def test_hope_butter_on_its_end_is_toppled_onto_its_face_in_the_simulation(hope_butter):
+    """The 18 mm butter box standing on an end face: a full 90-degree pivot would put the
+    horizontal hand on the table, so the policy pivots it short of flat and releases it on an edge
+    of its big face, over which it falls. MuJoCo's physics, not the prediction, says it lies flat,
+    and no arm geom touched anything outside the grasp."""
+    import sys
+
+    from jaxreorient.loop import EpisodeConfig, Goal, PlanKind, run_episode
+    from sim.arm import PANDA_HOME, default_arm
+    from sim.scene import CameraConfig
+    from sim.world import SimWorld
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_loop import _TruthEstimator
+
+    spec = hope_butter.spec
+    m_end = next(m for m, a in enumerate(spec.standing_axes_obj) if abs(a[0]) > 0.99)
+    with SimWorld(hope_butter, camera=CameraConfig(width=64, height=64), seed=0) as world:
+        world.reset(spec.resting_pose(m_end, yaw=0.5))
+        world.settle()
+        res = run_episode(world, _TruthEstimator(world), default_arm(), spec,
+                          EpisodeConfig(goal=Goal.SUPPORT_FACE, max_steps=2), q_home=PANDA_HOME)
+    step = res.steps[0]
+    assert step.plan is not None and step.plan["kind"] == PlanKind.PIVOT, (step.plan, step.reason)
+    assert 0 < abs(step.plan["angle_deg"]) < 85.0  # released short of flat
+    assert res.success and res.final_goal_err_deg < 5.0, res.reason
+    assert all(not s.execution["unexpected_contacts"] for s in res.steps if s.execution)

@@ -62,6 +62,11 @@ class EpisodeConfig:
     """Support-face goal: when no single-axis turn of Algorithm 1 stands the object up, try pivot
     re-grasps (:func:`~jaxreorient.loop.policy.pivot_grasps`: a grasp from above made for the pose at
     hand, turning the object about its closing axis) before the look-aheads. Beyond the paper."""
+    topple_deg: tuple[float, ...] = (30.0, 45.0, 60.0)
+    """Pivots that stop this many degrees short of the support face, tried where no full pivot is
+    executable (a thin box, whose full turn would put the hand on the table): the object is released
+    on an edge of its support face and falls onto it, when the tilt is at least 10 degrees inside
+    the box's critical angle (its centre over the face). ``()`` turns them off."""
 
     def __post_init__(self) -> None:
         try:
@@ -72,6 +77,9 @@ class EpisodeConfig:
             raise ValueError(f"success_tol_rad must lie in (0, pi), got {self.success_tol_rad!r}")
         if int(self.max_steps) < 1:
             raise ValueError(f"max_steps must be >= 1, got {self.max_steps!r}")
+        if any(not (np.isfinite(t) and 0 < t < 90) for t in self.topple_deg):
+            raise ValueError(f"topple_deg must lie in (0, 90) degrees, got {self.topple_deg!r}")
+        object.__setattr__(self, "topple_deg", tuple(float(t) for t in self.topple_deg))
         if not (np.isfinite(self.rest_snap_deg) and 0 <= self.rest_snap_deg < 45):
             raise ValueError(f"rest_snap_deg must lie in [0, 45) degrees, got {self.rest_snap_deg!r}")
         if not (np.isfinite(self.reposition_step_deg) and (self.reposition_step_deg == 0

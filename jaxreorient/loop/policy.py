@@ -30,7 +30,7 @@ from jaxreorient.planning import PlanResult, plan_reorientation
 from jaxreorient.spec import ObjectSpec, rotation_taking
 
 __all__ = ["PivotGrasp", "PlanKind", "goal_error", "nearest_condition", "pivot_grasps", "plan_step", "snap_to_rest",
-           "stand_turns", "turns_to_condition"]
+           "stand_turns", "topple", "topple_limit_rad", "turns_to_condition"]
 
 
 class PlanKind(enum.StrEnum):
@@ -350,12 +350,13 @@ def _plan_turn(arm, spec, T_world_obj, axis: int, angle: float, key, config: Epi
 
 
 def _plan_about(arm, spec, T_world_obj, T_obj_grasp, axis_obj, angle: float, key, config: EpisodeConfig,
-                T_world_base, q_home, *, rests_as_now: bool = False) -> PlanResult:
+                T_world_base, q_home, *, rests_as_now: bool = False, placed_up_obj=None) -> PlanResult:
     """Algorithm 1 asked for exactly one turn, by ``angle`` (radians) about the unit object-frame
     axis ``axis_obj`` (3,) through the grasp point, with ``T_obj_grasp`` (4, 4) as G_f and no other
     grasp (it is made for this turn); as in :func:`_plan_turn`, no halving and no recompiling. With
     ``rests_as_now``, Evaluate also accepts the way the object rests now (its present up axis joins
-    S): a turn about the table normal leaves it resting as it does, in S or not."""
+    S): a turn about the table normal leaves it resting as it does, in S or not; ``placed_up_obj``
+    (3,) likewise accepts a placement with that axis up (a topple's, released short of a face)."""
     planner = config.planner
     n = np.asarray(axis_obj, np.float64)
     helper = np.eye(3)[int(np.argmin(np.abs(n)))]
@@ -367,25 +368,70 @@ def _plan_about(arm, spec, T_world_obj, T_obj_grasp, axis_obj, angle: float, key
                                   grasp_search=None, turn_axes_obj=tuple(map(tuple, B)))
     R_goal = T_world_obj[:3, :3] @ exp_so3_np(angle * n)
     spec_turn = dataclasses.replace(spec, T_obj_grasp=T_obj_grasp)
-    if rests_as_now:
-        w = T_world_obj[:3, :3].T @ np.array([0.0, 0.0, 1.0])
-        spec_turn = dataclasses.replace(spec_turn, standing_axes_obj=np.vstack([spec.standing_axes_obj, w]),
-                                        standing_names=(*spec.standing_names, "as_now"))
+    extra = ([T_world_obj[:3, :3].T @ np.array([0.0, 0.0, 1.0])] if rests_as_now else []) + (
+        [] if placed_up_obj is None else [np.asarray(placed_up_obj, np.float64)])
+    if extra:
+        spec_turn = dataclasses.replace(spec_turn, standing_axes_obj=np.vstack([spec.standing_axes_obj, *extra]),
+                                        standing_names=(*spec.standing_names, *[f"accepted_{i}" for i in range(len(extra))]))
     return plan_reorientation(arm, spec_turn, T_world_obj, key, planner, R_world_obj_goal=R_goal,
                               T_world_base=T_world_base, q_start=q_home)
 
 
 
 def _plan_pivot(arm, spec, T_world_obj, key, config: EpisodeConfig, T_world_base, q_home) -> PlanResult | None:
-    """The first executable pivot re-grasp (:func:`pivot_grasps`) that ends on the support face, or None."""
+    """The first executable pivot re-grasp (:func:`pivot_grasps`) that ends on the support face, or
+    None; where no full pivot is executable, the first topple (``config.topple_deg``)."""
     tol = config.success_tol_rad
-    for g in pivot_grasps(spec, T_world_obj[:3, :3], 0, tol):
+    grasps = pivot_grasps(spec, T_world_obj[:3, :3], 0, tol)
+    for g in grasps:
         result = _plan_about(arm, spec, T_world_obj, g.T_obj_grasp, g.axis_obj, g.angle, key, config, T_world_base,
                              q_home)
         if result.plan is not None and goal_error(result.plan.T_world_obj_final[:3, :3], spec,
                                                    Goal.SUPPORT_FACE) < np.degrees(tol):
             return result
+    a = spec.standing_axes_obj[0]
+    for short_deg in config.topple_deg:
+        short = np.deg2rad(short_deg)
+        for g in grasps:
+            if short >= g.angle or short > topple_limit_rad(spec, a, g.axis_obj) - np.deg2rad(10.0):
+                continue
+            turn = g.angle - short
+            R_place = T_world_obj[:3, :3] @ exp_so3_np(turn * g.axis_obj)
+            result = _plan_about(arm, spec, T_world_obj, g.T_obj_grasp, g.axis_obj, turn, key, config, T_world_base,
+                                 q_home, placed_up_obj=R_place.T @ np.array([0.0, 0.0, 1.0]))
+            if result.plan is None:
+                continue
+            T_fallen = topple(spec, result.plan.T_world_obj_final, g.axis_obj, short)
+            if goal_error(T_fallen[:3, :3], spec, Goal.SUPPORT_FACE) < np.degrees(tol):
+                return dataclasses.replace(result, plan=dataclasses.replace(result.plan, T_world_obj_settled=T_fallen))
     return None
+
+
+
+def topple_limit_rad(spec: ObjectSpec, up_obj: np.ndarray, axis_obj: np.ndarray) -> float:
+    """The box's critical angle, radians: tilted about ``axis_obj`` (3,) by less than this off resting
+    with ``up_obj`` (3,) up, on an edge of that face, its centre lies over the face and it falls back
+    onto it (the centre of mass taken at the box centre: the spec knows no other)."""
+    c = np.cross(up_obj, axis_obj)
+    half_w = 0.5 * float(np.abs(c) @ spec.bbox_size) / max(float(np.linalg.norm(c)), 1e-12)
+    half_h = 0.5 * float(np.abs(up_obj) @ spec.bbox_size)
+    return float(np.arctan2(half_w, half_h))
+
+
+def topple(spec: ObjectSpec, T_world_obj: np.ndarray, axis_obj: np.ndarray, angle: float) -> np.ndarray:
+    """(4, 4) where a box placed at ``T_world_obj`` (4, 4) comes to rest when it falls by ``angle``
+    (radians) about ``axis_obj`` (3, object frame, horizontal) over its lowest edge: turned about the
+    line through its lowest corner along that axis, then on the table."""
+    T = check_rigid(T_world_obj, "T_world_obj")
+    R = T[:3, :3]
+    corners = spec.bbox_corners_obj() @ R.T + T[:3, 3]
+    pivot = corners[int(np.argmin(corners[:, 2]))]
+    R_fall = R @ exp_so3_np(float(angle) * np.asarray(axis_obj, np.float64)) @ R.T  # world-frame turn
+    out = np.eye(4)
+    out[:3, :3] = R_fall @ R
+    out[:3, 3] = pivot + R_fall @ (T[:3, 3] - pivot)
+    out[2, 3] -= (spec.bbox_corners_obj() @ out[:3, :3].T + out[:3, 3])[:, 2].min()
+    return out
 
 
 
@@ -492,7 +538,8 @@ def _plan_via_rest(arm, spec, T_world_obj, key, config: EpisodeConfig, T_world_b
     """Look-ahead of two re-grasps through another resting pose: a single-axis turn that puts the
     object on another condition of S (smallest turn first, over every condition but the support face
     and the present one), kept when the planner's predicted outcome rests on that condition and a
-    single re-grasp stands the object up from there, or None."""
+    single re-grasp stands the object up from there (:func:`_stands_next`); then, with
+    ``config.pivot``, pivot re-grasps onto those conditions the same way; or None."""
     tol = config.success_tol_rad
     m_now, _ = nearest_condition(spec, T_world_obj[:3, :3])
     if m_now == 0:
@@ -508,6 +555,21 @@ def _plan_via_rest(arm, spec, T_world_obj, key, config: EpisodeConfig, T_world_b
         if m_end != m or tilt > tol:
             continue
         if _stands_next(arm, spec, _settled(spec, res.plan.T_world_obj_final, config.rest_snap_deg), key, config, T_world_base, q_home):
+            return res
+    if not config.pivot:
+        return None
+    # Then pivots onto the other conditions (a thin box upside down goes onto its end, smallest turn first).
+    pivots = sorted(((g.angle, m, i, g) for m in range(1, len(spec.standing_names)) if m != m_now
+                     for i, g in enumerate(pivot_grasps(spec, T_world_obj[:3, :3], m, tol))), key=lambda o: o[:3])
+    for _, m, _, g in pivots:
+        res = _plan_about(arm, spec, T_world_obj, g.T_obj_grasp, g.axis_obj, g.angle, key, config, T_world_base, q_home)
+        if res.plan is None:
+            continue
+        m_end, tilt = nearest_condition(spec, res.plan.T_world_obj_final[:3, :3])
+        if m_end != m or tilt > tol:
+            continue
+        if _stands_next(arm, spec, _settled(spec, res.plan.T_world_obj_final, config.rest_snap_deg), key, config,
+                        T_world_base, q_home):
             return res
     return None
 

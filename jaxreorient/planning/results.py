@@ -41,6 +41,10 @@ class Plan:
     """(3,) (s metres, phi radians, tilt radians) of the grasp around the handle
     (:func:`jaxreorient.planning.grasp_frame`): (0, 0, 0) for G_f, (0, alternative, 0) for an
     alternative, the search's optimum for a searched grasp."""
+    T_world_obj_settled: np.ndarray | None = None
+    """(4, 4) where the object comes to rest after release when that is not where it is placed (a
+    placement short of a face, from which it falls onto it: :mod:`jaxreorient.loop.policy`'s
+    topples); None: it rests where it is placed."""
 
     @property
     def axis_name(self) -> str:
@@ -48,7 +52,10 @@ class Plan:
 
     @property
     def T_world_obj_final(self) -> np.ndarray:
-        """(4, 4) predicted object pose after release."""
+        """(4, 4) predicted object pose after release: where it settles (``T_world_obj_settled``) or,
+        by default, the place waypoint."""
+        if self.T_world_obj_settled is not None:
+            return self.T_world_obj_settled
         return self.T_world_obj_waypoints[self.phases.index("place")]
 
 
