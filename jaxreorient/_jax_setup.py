@@ -34,8 +34,8 @@ def full_precision(fn: F) -> F:
 
 
 UNROLL_SMALL_LOOPS: bool | None = None
-"""Whether kernels unroll their short fixed-length loops (a few Gauss–Newton steps, the pivots of
-a 6 x 6 solve); ``None``: on accelerators only. There every iteration of a compiled loop costs
+"""Whether kernels unroll their short fixed-length loops (a few Gauss–Newton or Levenberg–Marquardt
+steps); ``None``: on accelerators only. There every iteration of a compiled loop costs
 kernel launches and a read of the loop predicate by the host, which dominated the latency of
 batched RANSAC (``docs/benchmarks.md``, pose estimation on the GPU); on a CPU a loop costs little
 and unrolling lengthens compiles. The results are the same either way. Read at trace time: set it
