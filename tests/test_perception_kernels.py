@@ -189,10 +189,10 @@ def test_minimal_sample_two_beta_epnp_recovers_the_pose(seed, planar):
 
 
 def test_accelerator_kernel_forms_give_the_same_poses(monkeypatch):
-    """On accelerators EPnP's Gauss–Newton and LM loops are unrolled (a loop iteration there
-    costs a host round trip) and the projection's small products are written as fusible products
-    and sums. Forced here on the CPU: the programs have no loop, and the poses are those of the
-    CPU forms. P3P writes its small products as products and sums on every backend (no matmul)."""
+    """On accelerators EPnP's Gauss–Newton, pivot and LM loops are unrolled (a loop iteration
+    there costs a host round trip) and P3P's and the projection's small products are written as
+    fusible products and sums. Forced here on the CPU: the programs have no loop, P3P no matmul,
+    and the poses are those of the CPU forms."""
     from jaxreorient import _jax_setup
     from jaxreorient.perception.epnp import refine_single
     from jaxreorient.perception.p3p import _p3p_px_single
@@ -209,7 +209,7 @@ def test_accelerator_kernel_forms_give_the_same_poses(monkeypatch):
         solve3 = jax.jit(lambda P, uv, K_: _p3p_px_single(P, uv, K_))
         for fn, a in ((solve, args), (refine, (s["R"], s["t"], *args))):
             assert ("stablehlo.while" in fn.lower(*a).as_text()) != accel
-        assert "dot_general" not in str(jax.make_jaxpr(solve3)(*tri))
+        assert ("dot_general" in str(jax.make_jaxpr(solve3)(*tri))) != accel
         R, t, _ = solve(*args)
         results[accel] = (R, t, *refine(R, t, *args), *solve3(*tri))
     for a, b in zip(results[False], results[True]):

@@ -70,8 +70,7 @@ def test_pose_entry_points_trace_at_highest():
     uv = cam[:, :2] / cam[:, 2:] * 600.0 + [320, 240]
     _assert_highest(lambda p, x: epnp(p, x, K)[0], P, uv)
     _assert_highest(lambda p, x, k: ransac_epnp(p, x, K, k, RansacConfig(max_iters=64)).R, P, uv, jax.random.key(0))
-    # P3P is written without matmuls (products and sums), so TF32 cannot touch it.
-    assert _dot_precisions(jax.make_jaxpr(lambda p, x: p3p(p, x, K)[0])(P[:3], uv[:3]).jaxpr) == []
+    _assert_highest(lambda p, x: p3p(p, x, K)[0], P[:3], uv[:3])
     _assert_highest(lambda p, x, k: ransac_epnp(p, x, K, k, RansacConfig(max_iters=64, minimal_solver="p3p")).R,
                     P, uv, jax.random.key(0))
     # Outside the entry points the caller's setting is left alone.

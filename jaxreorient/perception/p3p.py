@@ -25,6 +25,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from jaxreorient import _jax_setup
 from jaxreorient._jax_setup import full_precision
 from jaxreorient.perception.epnp import (
     check_correspondences,
@@ -49,21 +50,25 @@ def _safe_div(a, b):
 
 
 def _vdot(a, b):
-    """Dot product over the last axis as products and sums (no ``dot_general``) on every backend:
-    on accelerators XLA fuses it with its neighbours; on a CPU the dozens of 3-vector products of
-    a P3P solve would each be a library call of their own, which, cold, cost a single-frame RANSAC
-    12% more time (``docs/benchmarks.md``, single frame); warm the two forms run alike."""
-    return jnp.sum(a * b, axis=-1)
+    """Dot product over the last axis: products and sums on accelerators (no ``dot_general``, so
+    XLA fuses it with its neighbours; :func:`jaxreorient._jax_setup.fused_small_products`)."""
+    if _jax_setup.fused_small_products():
+        return jnp.sum(a * b, axis=-1)
+    return jnp.einsum("...i,...i->...", a, b)
 
 
 def _matmul3(A, B):
-    """(..., 3, 3) @ (..., 3, 3) as products and sums (see :func:`_vdot`)."""
-    return jnp.sum(A[..., :, :, None] * B[..., None, :, :], axis=-2)
+    """(..., 3, 3) @ (..., 3, 3), in the form :func:`_vdot` chooses."""
+    if _jax_setup.fused_small_products():
+        return jnp.sum(A[..., :, :, None] * B[..., None, :, :], axis=-2)
+    return A @ B
 
 
 def _matvec(M, v):
-    """(..., 3, 3) @ (..., 3) as products and sums (see :func:`_vdot`)."""
-    return jnp.sum(M * v[..., None, :], axis=-1)
+    """(..., 3, 3) @ (..., 3), in the form :func:`_vdot` chooses."""
+    if _jax_setup.fused_small_products():
+        return jnp.sum(M * v[..., None, :], axis=-1)
+    return jnp.einsum("...ij,...j->...i", M, v)
 
 
 def _det3(M):
