@@ -5,8 +5,9 @@ or Lambda Twist P3P with ``minimal_solver="p3p"``) and scores every hypothesis a
 correspondences; rounds run in a ``lax.while_loop`` that stops by the standard confidence rule
 (checked after every round on the best inlier ratio so far) or at ``max_iters`` hypotheses. The
 samples are a fixed function of the key (a counter-based hash of its words, drawn inside the
-loop), so results are deterministic per key. EPnP on the consensus set (weights = inlier mask), ``refits``
-re-fits on the re-scored inliers and an optional Levenberg–Marquardt refinement follow. Many
+loop), so results are deterministic per key. EPnP on the consensus set (weights = inlier mask; or
+Levenberg–Marquardt from the best hypothesis, ``fit="lm"``), ``refits`` re-fits on the re-scored
+inliers and an optional Levenberg–Marquardt refinement follow. Many
 problems (padded to one N with a mask) run in one call, vmapped; note that a batch runs as many
 rounds as its slowest problem needs. Failure is data: a :class:`PoseStatus` code and ``ok``
 mask, finite outputs always.
@@ -112,7 +113,8 @@ class RansacConfig:
     """Static. Levenberg–Marquardt on the reprojection error over the final inliers after EPnP
     (the paper uses EPnP alone)."""
     refine_iters: int = 10
-    """Static. Levenberg–Marquardt iterations when ``refine``."""
+    """Static. Most Levenberg–Marquardt iterations (of ``refine``, and of ``fit="lm"``); fewer once
+    a step moves the pose by under 1e-6 (radians, and that fraction of ``|t|``)."""
 
     @property
     def samples(self) -> int:
