@@ -539,7 +539,13 @@ def _fit_single(c: Consensus, cfg: RansacConfig):
     dtype = c.P.dtype
     inlier_px = jnp.asarray(cfg.inlier_px, dtype)
     if cfg.fit == "lm":
-        R1, t1 = refine_single(c.best_R, c.best_t, c.P, c.uv, c.K, c.best_inliers.astype(dtype), cfg.refine_iters)
+        def session(i, Rt):
+            # The first on the best hypothesis's consensus set, the second (refine) on the inliers
+            # of the first: one loop, so the LM program is compiled (and cached by the CPU) once.
+            w = jnp.where(i == 0, c.best_inliers, _inliers(c.P, c.uv, c.K, c.valid, *Rt, inlier_px))
+            return refine_single(*Rt, c.P, c.uv, c.K, w.astype(dtype), cfg.refine_iters)
+
+        return jax.lax.fori_loop(0, 2 if cfg.refine else 1, session, (c.best_R, c.best_t))
     else:
         R1, t1, _ = epnp_single(c.P, c.uv, c.K, c.best_inliers.astype(dtype))
     for _ in range(cfg.refits):
