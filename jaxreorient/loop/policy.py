@@ -356,7 +356,9 @@ def _plan_about(arm, spec, T_world_obj, T_obj_grasp, axis_obj, angle: float, key
     grasp (it is made for this turn); as in :func:`_plan_turn`, no halving and no recompiling. With
     ``rests_as_now``, Evaluate also accepts the way the object rests now (its present up axis joins
     S): a turn about the table normal leaves it resting as it does, in S or not; ``placed_up_obj``
-    (3,) likewise accepts a placement with that axis up (a topple's, released short of a face)."""
+    (3,) likewise accepts a placement with that axis up (a topple's, released short of a face; its
+    fall is judged by the critical angle, so Evaluate by physics, which would expect it to rest as
+    placed, is off for that call)."""
     planner = config.planner
     n = np.asarray(axis_obj, np.float64)
     helper = np.eye(3)[int(np.argmin(np.abs(n)))]
@@ -365,7 +367,8 @@ def _plan_about(arm, spec, T_world_obj, T_obj_grasp, axis_obj, angle: float, key
     B = np.stack([n, u, np.cross(n, u)])  # roll about axis_obj
     search = dataclasses.replace(planner.search, eps_rad=0.5 * (1.0 + planner.search.halving) * abs(angle))
     planner = dataclasses.replace(planner, search=search, static_levels=planner.levels, alternative_grasps_deg=(),
-                                  grasp_search=None, turn_axes_obj=tuple(map(tuple, B)))
+                                  grasp_search=None, turn_axes_obj=tuple(map(tuple, B)),
+                                  physics=None if placed_up_obj is not None else planner.physics)
     R_goal = T_world_obj[:3, :3] @ exp_so3_np(angle * n)
     spec_turn = dataclasses.replace(spec, T_obj_grasp=T_obj_grasp)
     extra = ([T_world_obj[:3, :3].T @ np.array([0.0, 0.0, 1.0])] if rests_as_now else []) + (
