@@ -82,8 +82,9 @@ def summarise_object(results) -> dict:
     """Per-object numbers of a list of :class:`jaxreorient.loop.EpisodeResult`: success rate (truth),
     the rate the loop ended "done", the counts where the two disagree, the final outcomes, how
     many executed plans were of each kind (:class:`jaxreorient.loop.PlanKind`), and of the executed
-    plans how many touched the table or the object with the arm outside the grasp (``arm_contacts``)
-    and how many grasps missed the handle (``grasps_missed``)."""
+    plans how many touched the table or the object with the arm outside the grasp (``arm_contacts``;
+    ``arm_contacts_where``: per "phase: arm geom - what it touched", how many plans) and how many
+    grasps missed the handle (``grasps_missed``)."""
     results = list(results)
     if not results:
         raise ValueError("summarise_object needs at least one episode result")
@@ -98,12 +99,19 @@ def summarise_object(results) -> dict:
             if s.plan is not None:
                 kinds[s.plan.get("kind", "?")] = kinds.get(s.plan.get("kind", "?"), 0) + 1
     executed = [s.execution for r in results for s in r.steps if getattr(s, "execution", None) is not None]
+    # Where each unexpected contact happened: "phase: arm geom - what it touched" -> executed plans.
+    where: dict[str, int] = {}
+    for e in executed:
+        for key in sorted({f"{c['phase']}: {c['arm_geom']} - {c['with']}" for c in e.get("contacts", ())
+                           if not c.get("expected", True)}):
+            where[key] = where.get(key, 0) + 1
     return {"success": float(ok.mean()), "done_by_estimate": float(done.mean()),
             "success_not_done": int((ok & ~done).sum()), "done_not_success": int((done & ~ok).sum()),
             "mean_regrasps": float(np.mean([r.num_regrasps for r in results])), "trials": n,
             "final_outcomes": outcomes, "plan_kinds": kinds, "executed_plans": len(executed),
             # Executed plans whose arm touched the table or the object outside the grasp (sim.execution).
             "arm_contacts": sum(bool(e.get("unexpected_contacts")) for e in executed),
+            "arm_contacts_where": where,
             "grasps_missed": sum(e.get("failure") == "grasp_missed" for e in executed)}
 
 

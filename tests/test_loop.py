@@ -386,6 +386,24 @@ def test_table2_summary_separates_truth_from_the_loops_belief(episodes, expected
         summarise_object([])
 
 
+def test_table2_summary_says_where_the_arm_touched():
+    """Each executed plan's unexpected contacts are counted once per (phase, arm geom, other), the
+    expected ones (the fingers on the handle) not at all."""
+    from experiments.table2 import summarise_object
+
+    def contact(phase, geom, other, expected):
+        return {"phase": phase, "arm_geom": geom, "with": other, "expected": expected}
+
+    res = _result(True, "done", kinds=("stand", "pivot"))
+    res.steps[0].execution = {"unexpected_contacts": 2, "contacts": [
+        contact("pregrasp", "hand_palm", "object", False), contact("pregrasp", "hand_palm", "object", False),
+        contact("grasp", "finger_left_pad", "object", True)]}
+    res.steps[1].execution = {"unexpected_contacts": 1, "contacts": [contact("place", "link6", "table", False)]}
+    out = summarise_object([res])
+    assert out["arm_contacts"] == 2 and out["executed_plans"] == 2
+    assert out["arm_contacts_where"] == {"pregrasp: hand_palm - object": 1, "place: link6 - table": 1}
+
+
 class _ShiftedOnceEstimator(_TruthEstimator):
     """The true pose, shifted by ``shift_m`` (3,) in the world on the first estimate only."""
 
