@@ -23,6 +23,23 @@ K = np.array([[800.0, 0.0, 319.5], [0.0, 800.0, 239.5], [0.0, 0.0, 1.0]])
 IMAGE = (640, 480)
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _no_persistent_compilation_cache():
+    """This module compiles its programs without the persistent cache. In two full runs of the
+    suite from a cold cache (and in none of this module alone, twice in a row, or after
+    test_precision, the perception tests or the command-line tests) the process aborted inside
+    JAX's cache read (``compilation_cache.get_executable_and_time``) at this module's first
+    single-frame program; the cause is not found yet. Its three programs compile in about 30 s."""
+    from jax.experimental.compilation_cache import compilation_cache
+
+    was = jax.config.jax_enable_compilation_cache
+    jax.config.update("jax_enable_compilation_cache", False)
+    compilation_cache.reset_cache()
+    yield
+    jax.config.update("jax_enable_compilation_cache", was)
+    compilation_cache.reset_cache()
+
+
 def scene(seed: int, n: int, outlier_frac: float, noise_px: float = 0.5):
     """``n`` points in a 0.2 m box at 0.6-0.9 m, seen by ``K``; a fraction ``outlier_frac`` of
     them (exactly) moved to uniform pixels at least 20 px from their true projection."""
