@@ -39,6 +39,16 @@ def _marked_float64(node) -> bool:
 
 
 @pytest.fixture(autouse=True, scope="module")
+def _free_compiled_programs():
+    """After each module, drop JAX's in-memory compiled programs (the persistent cache keeps them on
+    disk). One process holding every program of the whole suite died inside XLA's compile or cache
+    read after some 800 tests, in three full runs, at different tests each time (each XLA CPU
+    program maps memory of its own; the kernel allows 65530 maps per process)."""
+    yield
+    jax.clear_caches()
+
+
+@pytest.fixture(autouse=True, scope="module")
 def _module_precision(request):
     """float64 for a module marked ``pytestmark = pytest.mark.float64``, before its module fixtures
     (an autouse fixture comes first in its scope), so that those fixtures build float64 arrays."""
