@@ -90,7 +90,14 @@ def snap_to_rest(spec: ObjectSpec, T_world_obj: np.ndarray, condition: int) -> n
     out = np.eye(4)
     out[:3, :3] = R_new
     out[:3, 3] = centre_world - R_new @ centre_obj
-    out[2, 3] -= (spec.bbox_corners_obj() @ R_new.T + out[:3, 3])[:, 2].min()
+    return _on_table(spec, out)
+
+
+
+def _on_table(spec: ObjectSpec, T_world_obj: np.ndarray) -> np.ndarray:
+    """(4, 4) ``T_world_obj`` moved along the table normal so that its lowest box corner is at z = 0."""
+    out = np.array(T_world_obj, np.float64)
+    out[2, 3] -= (spec.bbox_corners_obj() @ out[:3, :3].T + out[:3, 3])[:, 2].min()
     return out
 
 
@@ -257,7 +264,7 @@ def _grasps_from_above(spec: ObjectSpec, w: np.ndarray, closing: np.ndarray, gri
         sites += [(0.5 * size + shift, width) for shift in shifts]
     out = []
     for q, span in sites:
-        with np.errstate(divide="ignore", invalid="ignore"):
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # w's tiny components are masked
             t_exit = np.where(w > 1e-9, (size - q) / w, np.where(w < -1e-9, -q / w, np.inf))
         origin = q + (float(np.min(t_exit)) - depth) * w  # the box's top along w, then down into it
         for sign in (1.0, -1.0):
@@ -433,8 +440,7 @@ def topple(spec: ObjectSpec, T_world_obj: np.ndarray, axis_obj: np.ndarray, angl
     out = np.eye(4)
     out[:3, :3] = R_fall @ R
     out[:3, 3] = pivot + R_fall @ (T[:3, 3] - pivot)
-    out[2, 3] -= (spec.bbox_corners_obj() @ out[:3, :3].T + out[:3, 3])[:, 2].min()
-    return out
+    return _on_table(spec, out)
 
 
 
@@ -467,9 +473,7 @@ def _settled(spec, T_world_obj: np.ndarray, snap_deg: float) -> np.ndarray:
     m, tilt = nearest_condition(spec, T_world_obj[:3, :3])
     if np.degrees(tilt) < snap_deg:
         return snap_to_rest(spec, T_world_obj, m)
-    out = np.array(T_world_obj, np.float64)  # a resting pose outside S (a turn about the normal keeps it)
-    out[2, 3] -= (spec.bbox_corners_obj() @ out[:3, :3].T + out[:3, 3])[:, 2].min()
-    return out
+    return _on_table(spec, T_world_obj)  # a resting pose outside S (a turn about the normal keeps it)
 
 
 
