@@ -197,6 +197,36 @@ def test_hamming_kernel_matches_opencv(seed):
         descriptor_words(np.zeros((3, 16), np.uint8))
 
 
+
+@pytest.mark.parametrize("seed,entries,queries", [(0, 64, 40), (1, 96, 7), (2, 32, 1)])
+def test_running_two_minimum_matches_opencv_knn(seed, entries, queries):
+    """The matcher's blocked running minimum (first and second nearest, padding and ties) against
+    OpenCV's brute-force 2-NN on the valid entries."""
+    import jax
+
+    from jaxreorient.perception.estimator import _ROWS, _nearest
+    from jaxreorient.perception.features import descriptor_words
+
+    rng = np.random.default_rng(seed)
+    db = rng.integers(0, 256, (entries, 32), np.uint8)
+    db[1::7] = db[::7][: len(db[1::7])]  # duplicated entries: equal distances, the lower index first
+    valid = rng.random(entries) > 0.2
+    valid[:2] = True
+    q = db[rng.integers(0, entries, queries)] ^ (rng.random((queries, 32)) < 0.05).astype(np.uint8)
+    assert entries % _ROWS == 0
+    stride, big = 1 << 7, np.int32(2**31 - 1)
+    k1, k2 = jax.jit(lambda w, v, qt: _nearest(w, v, qt, stride, big, second=True))(
+        descriptor_words(db), valid, descriptor_words(q).T.copy())
+    k1, k2 = np.asarray(k1), np.asarray(k2)
+    idx = np.flatnonzero(valid)
+    for i, row in enumerate(cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(q, db[idx], k=2)):
+        ref = sorted(int(m.distance) * stride + int(idx[m.trainIdx]) for m in row)
+        # OpenCV orders equal distances arbitrarily: compare distances, and the index of the first
+        # against the lowest index at that distance.
+        assert [k1[i] // stride, k2[i] // stride] == [r // stride for r in ref]
+        d = np.array([cv2.norm(q[i], db[j], cv2.NORM_HAMMING) for j in idx])
+        assert k1[i] % stride == idx[np.flatnonzero(d == d.min())[0]]
+
 @pytest.mark.parametrize("name,condition,yaw", [("drill", 0, 0.9), ("hammer", 1, -2.0)])
 def test_texture_roi_holds_the_object_and_the_estimate_agrees_with_the_whole_image(databases, name, condition, yaw):
     from jaxreorient.perception.features import detect_orb, texture_roi

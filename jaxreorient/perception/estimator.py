@@ -163,23 +163,63 @@ class EstimateResult:
         return self.T_cam_obj[:3, 3]
 
 
-def _min_two(key: jax.Array, big) -> tuple[jax.Array, jax.Array]:
-    """Smallest and second-smallest entry along axis 0 of packed ``distance * stride + index``
-    keys (M, Q) -> (Q,), (Q,); a reduction over the leading axis vectorises along Q."""
-    k1 = jnp.min(key, axis=0)
-    k2 = jnp.min(jnp.where(key == k1[None, :], big, key), axis=0)
-    return k1, k2
+_ROWS = 32
+"""Database entries per step of the matcher's running minimum; the coarse entries and every view's
+entries are padded to a multiple of it."""
 
 
-@functools.partial(jax.jit, static_argnames=("top_views", "vote_stride"))
-def _coarse_to_fine(query_words_t, query_valid, coarse_words, coarse_view, view_words, view_valid, ratio, max_distance,
-                    *, top_views: int, vote_stride: int = 1):
+def _nearest(words: jax.Array, valid: jax.Array, query_words_t: jax.Array, stride: int, big,
+             second: bool) -> tuple[jax.Array, jax.Array | None]:
+    """The smallest (and, with ``second``, second-smallest) packed ``distance * stride + index``
+    key of each query over a set of database entries.
+
+    Args:
+      words: (M, 8) uint32 entry words, M a multiple of ``_ROWS``; valid: (M,) bool.
+      query_words_t: (8, Q) uint32 query words, transposed and contiguous.
+
+    Returns:
+      k1, k2: (Q,) int32 (``big`` where there are fewer valid entries; k2 None without ``second``).
+    """
+    M, Q = words.shape[0], query_words_t.shape[1]
+    blocks_w = words.reshape(M // _ROWS, _ROWS, words.shape[1])
+    blocks_v = valid.reshape(M // _ROWS, _ROWS)
+    rows = jnp.arange(_ROWS, dtype=jnp.int32)
+
+    # A running (first, second) minimum over blocks of rows: one pass over the distances. Two
+    # reductions over the (M, Q) keys (min, then min of the rest) cost twice the popcounts, fused
+    # or materialised, and XLA's variadic reduce does not vectorise on the CPU; one jnp.min over
+    # all rows is slower than this loop too (docs/benchmarks.md, single frame).
+    def block(i, carry):
+        k1, k2 = carry
+        key = jnp.where(blocks_v[i][:, None], hamming_distances(blocks_w[i], query_words_t) * stride
+                        + (i * _ROWS + rows)[:, None], big)
+        for r in range(_ROWS):
+            if second:
+                k2 = jnp.minimum(k2, jnp.maximum(k1, key[r]))
+            k1 = jnp.minimum(k1, key[r])
+        return k1, k2
+
+    init = (jnp.full((Q,), big, jnp.int32), jnp.full((Q,), big, jnp.int32) if second else jnp.zeros((), jnp.int32))
+    k1, k2 = jax.lax.fori_loop(0, M // _ROWS, block, init)
+    return k1, (k2 if second else None)
+
+
+def _pad_rows(n: int) -> int:
+    return max(_ROWS, -(-n // _ROWS) * _ROWS)
+
+
+@functools.partial(jax.jit, static_argnames=("top_views",))
+def _coarse_to_fine(query_words_t, query_valid, vote_words_t, vote_valid, coarse_words, coarse_valid, coarse_view,
+                    view_words, view_valid, ratio, max_distance, *, top_views: int):
     """Coarse-to-fine matching of one image's descriptors against the database, in one program.
 
     Args:
       query_words_t: (8, Q) uint32 query descriptor words, transposed; query_valid: (Q,) bool.
-      coarse_words: (C, 8) words of the voting subsample; coarse_view: (C,) int32 their views.
-      view_words: (V, M, 8) every view's words, padded to M; view_valid: (V, M) bool.
+      vote_words_t: (8, P) uint32 the queries that vote (a contiguous subset); vote_valid: (P,) bool.
+      coarse_words: (C, 8) words of the voting subsample, padded to a multiple of ``_ROWS``;
+        coarse_valid: (C,) bool; coarse_view: (C,) int32 their views.
+      view_words: (V, M, 8) every view's words, padded to M (a multiple of ``_ROWS``);
+        view_valid: (V, M) bool.
       ratio, max_distance: the ratio test and the largest Hamming distance (traced).
 
     Returns:
@@ -192,18 +232,16 @@ def _coarse_to_fine(query_words_t, query_valid, coarse_words, coarse_view, view_
     # Pack (distance, index) into one int32 so a single min finds both (distance <= 256).
     stride_c = 1 << max(1, (C - 1).bit_length())
     stride_m = 1 << max(1, (M - 1).bit_length())
-    # Votes: the coarse entry nearest each query (every vote_stride-th), if close enough, votes for its view.
-    k = jnp.min(hamming_distances(coarse_words, query_words_t[:, ::vote_stride]) * stride_c
-                + jnp.arange(C, dtype=jnp.int32)[:, None], axis=0)
-    good = query_valid[::vote_stride] & ((k // stride_c) <= max_distance)
-    votes = jax.ops.segment_sum(good.astype(jnp.int32), coarse_view[k % stride_c], num_segments=V)
+    # Votes: the coarse entry nearest each voter, if close enough, votes for its view.
+    k, _ = _nearest(coarse_words, coarse_valid, vote_words_t, stride_c, big, second=False)
+    good = vote_valid & (k < big) & ((k // stride_c) <= max_distance)
+    votes = jax.ops.segment_sum(good.astype(jnp.int32), coarse_view[jnp.where(good, k % stride_c, 0)], num_segments=V)
     # The most-voted views, ties to the lower index (as a stable sort would); none without votes.
     _, top = jax.lax.top_k(votes * V + (V - 1 - jnp.arange(V)), top_views)
     top_ok = votes[top] > 0
     # Fine: each top view's two nearest entries per query, the ratio test per view.
-    d = jax.vmap(lambda w: hamming_distances(w, query_words_t))(view_words[top])  # (T, M, Q)
-    key = jnp.where(view_valid[top][:, :, None], d * stride_m + jnp.arange(M, dtype=jnp.int32)[None, :, None], big)
-    k1, k2 = jax.vmap(_min_two, in_axes=(0, None))(key, big)  # (T, Q)
+    k1, k2 = jax.vmap(functools.partial(_nearest, stride=stride_m, big=big, second=True), in_axes=(0, 0, None))(
+        view_words[top], view_valid[top], query_words_t)  # (T, Q)
     d1, d2 = k1 // stride_m, k2 // stride_m
     ok = ((k1 < big) & (k2 < big) & (d1 <= max_distance) & (d1.astype(jnp.float32) < ratio * d2.astype(jnp.float32))
           & query_valid[None, :] & top_ok[:, None])
@@ -238,7 +276,7 @@ class PoseEstimator:
             self._bf = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=False)
             return
         # The database on the device once: coarse words, every view's words padded to M.
-        M = max(1, max((len(e) for e in self._view_entries), default=1))
+        M = _pad_rows(max((len(e) for e in self._view_entries), default=1))
         words = np.zeros((V, M, 8), np.uint32)
         valid = np.zeros((V, M), bool)
         self._slot_entry = np.zeros((V, M), np.int64)
@@ -247,8 +285,13 @@ class PoseEstimator:
             valid[v, : len(e)] = True
             self._slot_entry[v, : len(e)] = e
         self._view_words, self._view_valid = jnp.asarray(words), jnp.asarray(valid)
-        self._coarse_words = jnp.asarray(descriptor_words(database.descriptors[self._coarse_entries]))
-        self._coarse_view = jnp.asarray(database.view_index[self._coarse_entries].astype(np.int32))
+        C = len(self._coarse_entries)
+        coarse_words = np.zeros((_pad_rows(C), 8), np.uint32)
+        coarse_words[:C] = descriptor_words(database.descriptors[self._coarse_entries])
+        coarse_view = np.zeros(len(coarse_words), np.int32)
+        coarse_view[:C] = database.view_index[self._coarse_entries]
+        self._coarse_words, self._coarse_view = jnp.asarray(coarse_words), jnp.asarray(coarse_view)
+        self._coarse_valid = jnp.asarray(np.arange(len(coarse_words)) < C)
         self._top_views = min(int(cfg.coarse_views), V)
         # Queries padded to one count so a single program serves every frame.
         self._q_pad = max(1, int(cfg.orb.num_features))
@@ -296,9 +339,12 @@ class PoseEstimator:
         words_t[:, :Q] = descriptor_words(desc).T
         valid = np.zeros(q_pad, bool)
         valid[:Q] = True
-        view, slot = _coarse_to_fine(words_t, valid, self._coarse_words, self._coarse_view, self._view_words,
-                                     self._view_valid, np.float32(cfg.match.ratio), np.int32(cfg.match.max_distance),
-                                     top_views=top_views, vote_stride=vote_stride)
+        # Voters as their own contiguous array: a strided slice inside the program keeps XLA from
+        # vectorising the vote's popcounts (1.5x slower).
+        vote_t, vote_valid = np.ascontiguousarray(words_t[:, ::vote_stride]), np.ascontiguousarray(valid[::vote_stride])
+        view, slot = _coarse_to_fine(words_t, valid, vote_t, vote_valid, self._coarse_words, self._coarse_valid,
+                                     self._coarse_view, self._view_words, self._view_valid,
+                                     np.float32(cfg.match.ratio), np.int32(cfg.match.max_distance), top_views=top_views)
         view, slot = np.asarray(view)[:Q], np.asarray(slot)[:Q]
         q_idx = np.flatnonzero(view >= 0)
         return q_idx, self._slot_entry[view[q_idx], slot[q_idx]]
