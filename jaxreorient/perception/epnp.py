@@ -46,6 +46,7 @@ __all__ = [
     "project_points",
     "refine_pose",
     "check_correspondences",
+    "check_intrinsic_values",
     "check_intrinsics",
     "float_dtype",
     "epnp_single",
@@ -631,6 +632,18 @@ def _concrete(x) -> np.ndarray | None:
         return None
 
 
+def check_intrinsic_values(K: np.ndarray) -> None:
+    """Raise a ``ValueError`` unless the (3, 3) float64 ``K`` is a finite pinhole matrix: upper
+    triangular, positive focal lengths, last row [0, 0, 1] (numpy only: no device transfer, which
+    costs a per-frame caller noticeable time)."""
+    if not np.all(np.isfinite(K)):
+        raise ValueError(f"K contains NaN or inf: {K.tolist()}")
+    if K[0, 0] <= 0 or K[1, 1] <= 0 or np.any(K[1, 0] != 0) or np.any(K[2] != [0, 0, 1]):
+        raise ValueError(
+            f"K must be upper-triangular with positive focal lengths and last row [0, 0, 1], got {K.tolist()}"
+        )
+
+
 def check_intrinsics(K) -> jax.Array:
     """Validate a (3, 3) pinhole ``K`` (shape always; values when concrete) and return it as an array."""
     K_given = K
@@ -641,12 +654,7 @@ def check_intrinsics(K) -> jax.Array:
         raise ValueError(f"K must be real-valued, got dtype {K.dtype}")
     Kn = _concrete(K_given)  # the given values, not rounded to JAX's default precision
     if Kn is not None:
-        if not np.all(np.isfinite(Kn)):
-            raise ValueError(f"K contains NaN or inf: {Kn.tolist()}")
-        if Kn[0, 0] <= 0 or Kn[1, 1] <= 0 or np.any(Kn[1, 0] != 0) or np.any(Kn[2] != [0, 0, 1]):
-            raise ValueError(
-                f"K must be upper-triangular with positive focal lengths and last row [0, 0, 1], got {Kn.tolist()}"
-            )
+        check_intrinsic_values(Kn)
     return K
 
 

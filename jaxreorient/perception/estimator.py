@@ -24,7 +24,7 @@ from jaxreorient.perception.features import (
     match_descriptors,
     texture_roi,
 )
-from jaxreorient.perception.epnp import check_intrinsics
+from jaxreorient.perception.epnp import check_intrinsic_values
 from jaxreorient.perception.ransac import PoseStatus, RansacConfig, ransac_single_program
 
 __all__ = ["EstimatorConfig", "EstimateResult", "PoseEstimator", "check_image", "check_camera_matrix", "MIN_IMAGE_PX"]
@@ -58,7 +58,7 @@ def check_camera_matrix(K) -> np.ndarray:
         raise ValueError(f"K must have shape (3, 3), got {K.shape}")
     if not np.all(np.isfinite(K)):
         raise ValueError(f"K must be finite, got {K.tolist()}")
-    check_intrinsics(K)  # positive focal lengths, last row [0, 0, 1]
+    check_intrinsic_values(K)  # positive focal lengths, last row [0, 0, 1]
     return K
 
 
@@ -252,6 +252,17 @@ def _coarse_to_fine(query_words_t, query_valid, vote_words_t, vote_valid, coarse
     return jnp.where(found, top[t], -1).astype(jnp.int32), (k1[t, q] % stride_m).astype(jnp.int32)
 
 
+@functools.partial(jax.jit, static_argnames=("n",))
+def _split_keys(key: jax.Array, *, n: int) -> jax.Array:
+    return jax.random.split(key, n)
+
+
+@functools.partial(jax.jit, static_argnames=("n",))
+def _call_keys(seed: jax.Array, calls: jax.Array, *, n: int) -> jax.Array:
+    # One program for what were three eager dispatches per frame (key, fold_in, split).
+    return jax.random.split(jax.random.fold_in(jax.random.key(seed), calls), n)
+
+
 class PoseEstimator:
     """Estimate an object's pose from images against one :class:`Database`."""
 
@@ -393,11 +404,13 @@ class PoseEstimator:
         px, obj, mask, M, t_match = self._pairs(points_px, desc)
         return px, obj, mask, len(points_px), M, {"orb": t_orb, "match": t_match}
 
-    def _key(self, key):
-        if key is None:
-            key = jax.random.fold_in(jax.random.key(self.config.seed), self._calls)
+    def _keys(self, key, n: int) -> jax.Array:
+        """(n,) RANSAC keys: split from ``key``, or from the seed and the call count when None."""
+        calls = self._calls
         self._calls += 1
-        return key
+        if key is None:
+            return _call_keys(np.int32(self.config.seed), np.int32(calls), n=n)
+        return _split_keys(key, n=n)
 
     @full_precision
     def estimate(self, image: np.ndarray, K: np.ndarray, key: jax.Array | None = None) -> EstimateResult:
@@ -416,10 +429,11 @@ class PoseEstimator:
         # The arrays are ours (shapes, dtypes, a finite K checked by the caller): the compiled
         # single-program RANSAC directly, without ransac_epnp's validation and reshapes
         # (a dozen small dispatches, which cost a CPU noticeable time per frame; docs/benchmarks.md).
-        dtype = jnp.result_type(float)
+        # numpy arrays straight into the program (each jnp.asarray is a dispatch of its own).
+        dtype = np.dtype(jnp.result_type(float))
         est = ransac_single_program(
-            jnp.asarray(np.stack([f["obj"] for f in frames]), dtype), jnp.asarray(np.stack([f["px"] for f in frames]), dtype),
-            jnp.asarray(K, dtype), keys, jnp.asarray(np.stack([f["mask"] for f in frames])), self.config.ransac)
+            np.stack([f["obj"] for f in frames]).astype(dtype), np.stack([f["px"] for f in frames]).astype(dtype),
+            np.asarray(K, dtype), keys, np.stack([f["mask"] for f in frames]), self.config.ransac)
         return jax.tree_util.tree_map(np.array, est)  # writable copies (a second attempt fills rows in)
 
     def _attempt(self, frames, idx, K, keys, est, redo):
@@ -464,7 +478,7 @@ class PoseEstimator:
             px, obj, mask, M, t_match = self._pairs(points_px, desc)
             frames.append({"points_px": points_px, "desc": desc, "cropped": cropped, "px": px, "obj": obj,
                            "mask": mask, "matches": M, "times": {"orb": t_orb, "match": t_match}})
-        keys = jax.random.split(self._key(key), len(images))
+        keys = self._keys(key, len(images))
         t0 = time.perf_counter()
         est = self._ransac(frames, K, keys)
         t_ransac = 1e3 * (time.perf_counter() - t0) / len(images)
