@@ -8,8 +8,9 @@
     matching + ``cv2.solvePnPRansac`` (EPnP, 1000 iterations, 2.5 px, 0.95), both single-threaded.
     Stage times (ORB, matching, RANSAC) are medians over the frames. On each frame's
     correspondences, the RANSAC alone of each, interleaved (the order rotating per frame): ours
-    (``EstimatorConfig().ransac``: RANSAC + refit, one jitted call: arrays to the device, the call,
-    the result back; the key made beforehand), ours with the other minimal solver (``ours_epnp``
+    (``EstimatorConfig().ransac``: RANSAC + refit through the estimator's own call,
+    ``PoseEstimator._ransac``: numpy arrays into one jitted program, the result back; the key made
+    beforehand), ours with the other minimal solver (``ours_epnp``
     or ``ours_p3p``), ``cv2.solvePnPRansac`` and PoseLib's ``estimate_absolute_pose`` (LO-RANSAC
     with its P3P and a final bundle adjustment; ``poselib_options``), each with its median
     rotation error against the true pose, and the hypotheses ours drew per frame; each is called
@@ -90,6 +91,8 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=1024)
     ap.add_argument("--yaw-step-deg", type=float, default=10.0)
     ap.add_argument("--frames", type=int, default=10)
+    ap.add_argument("--orb-features", type=int, default=None,
+                    help="(a): OrbConfig.num_features of the estimator timed (default: EstimatorConfig()'s)")
     ap.add_argument("--batches", default="1,64,1024")
     ap.add_argument("--ransac-batch", default="32", help="RansacConfig.batch values to time (comma-separated)")
     ap.add_argument("--solvers", default="epnp,p3p", help="RansacConfig.minimal_solver values to time")
@@ -147,6 +150,10 @@ def main() -> None:
         from sim.world import SimWorld
 
         cam = CameraConfig(width=args.size, height=args.size)
+        from jaxreorient.perception.features import OrbConfig
+
+        est_config = EstimatorConfig() if args.orb_features is None else EstimatorConfig(
+            orb=OrbConfig(num_features=args.orb_features))
         db = get_database(args.object, cam, yaw_step_deg=args.yaw_step_deg)
         cv2.setNumThreads(1)
         with SimWorld(args.object, camera=cam) as world:
@@ -200,20 +207,20 @@ def main() -> None:
 
         ransac_runs: dict[str, tuple[list, list]] = {}
         hypotheses: dict[str, dict[int, int]] = {}  # ours: hypotheses drawn, by minimal solver and frame
+        ransac_estimators: dict = {}  # RansacConfig -> a PoseEstimator with it (the same database)
 
         def ransac_alone(est, px, obj, mask, K, T_true, i):
             """Ours, OpenCV's and PoseLib's RANSAC on the same correspondences, in turns (the order
             rotates with the frame so none is always first after the frame's ORB)."""
-            from jaxreorient.perception.ransac import ransac_single_program
-
-            dtype = jnp.result_type(float)
             key = jax.random.split(jax.random.key(i), 1)  # made before the clock starts, as OpenCV's seed is
+            frame = [{"obj": obj, "px": px, "mask": mask}]
 
             def ours(cfg):
-                """The estimator's call: arrays to the device, one program, the result back to the host."""
-                r = jax.device_get(ransac_single_program(
-                    jnp.asarray(obj[None], dtype), jnp.asarray(px[None], dtype), jnp.asarray(K, dtype), key,
-                    jnp.asarray(mask[None]), cfg))
+                """The estimator's own RANSAC call (``PoseEstimator._ransac``: arrays in, one program, the
+                result back on the host)."""
+                if cfg not in ransac_estimators:
+                    ransac_estimators[cfg] = PoseEstimator(est.database, dataclasses.replace(est.config, ransac=cfg))
+                r = ransac_estimators[cfg]._ransac(frame, K, key)
                 hypotheses.setdefault(cfg.minimal_solver, {})[i] = int(r.num_hypotheses[0])
                 return np.asarray(r.R[0], np.float64) if bool(r.ok[0]) else None
 
@@ -246,7 +253,8 @@ def main() -> None:
                           else np.nan)
 
         out["per_frame"] = {"object": args.object, "size_px": args.size, "frames": args.frames,
-                            "database_entries": len(db), **run(PoseEstimator(db), True)}
+                            "database_entries": len(db), "orb_features": est_config.orb.num_features,
+                            **run(PoseEstimator(db, est_config), True)}
         print("per frame:", out["per_frame"])
         if args.matchers:
             ests = {"jax": PoseEstimator(db), "opencv": PoseEstimator(db, EstimatorConfig(matcher="opencv"))}
