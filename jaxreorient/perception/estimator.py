@@ -257,9 +257,10 @@ def _split_keys(key: jax.Array, *, n: int) -> jax.Array:
     return jax.random.split(key, n)
 
 
-@functools.partial(jax.jit, static_argnames=("n",))
-def _call_keys(seed: jax.Array, calls: jax.Array, *, n: int) -> jax.Array:
-    # One program for what were three eager dispatches per frame (key, fold_in, split).
+@functools.partial(jax.jit, static_argnames=("seed", "n"))
+def _call_keys(calls: jax.Array, *, seed: int, n: int) -> jax.Array:
+    # One program for what were three eager dispatches per frame (key, fold_in, split); the seed
+    # static as it was a Python int before (any int jax.random.key takes), one per estimator.
     return jax.random.split(jax.random.fold_in(jax.random.key(seed), calls), n)
 
 
@@ -409,7 +410,7 @@ class PoseEstimator:
         calls = self._calls
         self._calls += 1
         if key is None:
-            return _call_keys(np.int32(self.config.seed), np.int32(calls), n=n)
+            return _call_keys(np.uint32(calls), seed=int(self.config.seed), n=n)
         return _split_keys(key, n=n)
 
     @full_precision
