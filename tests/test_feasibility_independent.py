@@ -84,7 +84,7 @@ def test_feasibility_decisions_agree_with_mujoco(arm, bbox_scene_model, seed, pr
               for n in geoms}
     joints = [m.joint(n).id for n in arm_mod.joint_names()]
     W = cfg.num_waypoints
-    S = cfg.collision_substeps
+    S, S_transit = cfg.collision_substeps, cfg.collision_transit_substeps
     checked = {f: 0 for f in ("ik", "collision", "standing", "flagged")}
     for trial in range(2):
         if problem == "handle":
@@ -132,13 +132,14 @@ def test_feasibility_decisions_agree_with_mujoco(arm, bbox_scene_model, seed, pr
             if abs(min(low) - cfg.table_margin_m) > 1e-4:
                 assert (min(low) < cfg.table_margin_m) == bool(f & F.ARM_BELOW_TABLE)
             # Collisions along the joint path, as the docs state it: from PANDA_HOME through every
-            # waypoint and back, S linear steps a segment; the object before the grasp as it lies,
+            # waypoint and back, S linear steps a segment (S_transit from home and back home); the object before the grasp as it lies,
             # carried with the hand from the grasp to the place, as placed after; the gripper meets
             # the box only from home to the pregrasp and from the retreat home.
             nodes = np.concatenate([arm_mod.PANDA_HOME[None], q, arm_mod.PANDA_HOME[None]])
             hit, nearest = False, np.inf
             for seg in range(W + 1):
-                for t in ([0.0] if seg == 0 else []) + list(np.arange(1, S + 1) / S):
+                n = S_transit if seg in (0, W) else S
+                for t in ([0.0] if seg == 0 else []) + list(np.arange(1, n + 1) / n):
                     qc = nodes[seg] + t * (nodes[seg + 1] - nodes[seg])
                     d.qpos[:] = m.qpos0
                     d.qpos[qadr] = qc
@@ -173,3 +174,41 @@ def test_feasibility_decisions_agree_with_mujoco(arm, bbox_scene_model, seed, pr
             checked["flagged"] += bool(f & F.COLLISION)
     print(checked)
     assert checked["standing"] > 0 and checked["collision"] > 0 and checked["ik"] > 0
+
+
+# The pregrasp of an executed plan of Table II Case 2 (juice box, drop 38) whose transit from home
+# brought the hand's palm onto the table, with the planner's check then at 4 steps per transit.
+_PREGRASP_TOUCHING = np.array([-1.34598, 1.65316, 1.69641, -2.21805, -1.56103, 1.42102, -1.00286])
+
+
+def test_transits_are_checked_densely_enough(arm, bbox_scene_model):
+    """MuJoCo's distances along 256 linear steps of that transit find an arm geom below the table;
+    the planner's check at the default transit steps flags it (at the former 4 it did not)."""
+    import jax.numpy as jnp
+
+    from jaxreorient.planning.collision import path_clearance
+
+    spec = make_object("juice_box").spec
+    m = bbox_scene_model(spec)
+    d = mujoco.MjData(m)
+    qadr = np.array([m.jnt_qposadr[m.joint(n).id] for n in arm_mod.joint_names()])
+    table = m.geom("table").id
+    geoms = [m.geom(n).id for n in dict.fromkeys(arm.spheres.geom_names)]
+    nearest = np.inf
+    for t in np.linspace(0.0, 1.0, 257):
+        d.qpos[:] = m.qpos0
+        d.qpos[qadr] = arm_mod.PANDA_HOME + t * (_PREGRASP_TOUCHING - arm_mod.PANDA_HOME)
+        mujoco.mj_forward(m, d)
+        nearest = min(nearest, min(mujoco.mj_geomDistance(m, d, g, table, 10.0, None) for g in geoms))
+    assert nearest < 0.0, nearest
+    cfg = PlannerConfig()
+    W = cfg.num_waypoints
+    # Every waypoint at the pregrasp (only the transits move), the object far away (only the table counts).
+    q = jnp.asarray(np.tile(_PREGRASP_TOUCHING, (W, 1)), jnp.float32)
+    T_objs = np.tile(np.eye(4), (W, 1, 1))
+    T_objs[:, 0, 3] = 5.0
+    args = (arm, jnp.eye(4), jnp.asarray(arm_mod.PANDA_HOME, jnp.float32), q, jnp.asarray(T_objs, jnp.float32),
+            jnp.asarray(spec.T_obj_grasp, jnp.float32), jnp.asarray(spec.bbox_size, jnp.float32), cfg.collision_substeps)
+    table_now, _ = path_clearance(*args, cfg.collision_transit_substeps)
+    table_before, _ = path_clearance(*args, 4)
+    assert float(table_now) < cfg.collision_margin_m < float(table_before), (float(table_now), float(table_before))

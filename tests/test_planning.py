@@ -3,6 +3,8 @@ feasibility against physical intuition (yaw-only offsets, unreachable objects), 
 
 from __future__ import annotations
 
+import re
+
 import jax
 import numpy as np
 import pytest
@@ -195,3 +197,14 @@ def test_turn_axes_turn_every_candidate_about_the_given_axes(arm, seed):
 def test_turn_axes_must_be_a_rotation(B):
     with pytest.raises(ValueError, match="turn_axes_obj must be three orthonormal right-handed rows"):
         PlannerConfig(turn_axes_obj=tuple(map(tuple, B)))
+
+
+@pytest.mark.parametrize("field, value, match", [
+    ("collision_transit_substeps", 0, "collision_transit_substeps must be an integer >= 1, got 0"),
+    ("collision_transit_substeps", 2.5, "collision_transit_substeps must be an integer >= 1, got 2.5"),
+    ("collision_transit_substeps", True, "collision_transit_substeps must be an integer >= 1, got True"),
+    ("collision_substeps", -1, "collision_substeps must be an integer >= 0, got -1"),
+])
+def test_collision_steps_are_validated(field, value, match):
+    with pytest.raises(ValueError, match=re.escape(match)):
+        PlannerConfig(**{field: value})

@@ -12,8 +12,9 @@ cover every finger opening. The spheres of the end-effector site's body and its 
 gripper) are marked ``gripper``.
 
 *The check* (:func:`path_clearance`): the plan's joint path from ``q_start`` through every waypoint
-and back to ``q_start`` (the arm comes from and returns to it), each segment in ``substeps`` linear
-steps in joint space, is checked against the table plane z = 0 (every sphere) and the object's
+and back to ``q_start`` (the arm comes from and returns to it), each segment between waypoints in
+``substeps`` linear steps in joint space and the two long transits (from ``q_start`` and back) in
+``transit_substeps``, is checked against the table plane z = 0 (every sphere) and the object's
 bounding box at its pose (the object as it lies before the grasp, carried with the hand from the
 grasp to the place, as placed after). The gripper is exempt from the object's box from the approach
 to the retreat, where it is at the handle by design (a handle lies inside its own box; the
@@ -304,22 +305,27 @@ def clearances_jit(arm: Arm, q, T_world_base, T_world_obj, bbox_size):
     return jax.vmap(lambda qq, T: clearances(arm, qq, T_world_base, T, bbox_size))(q, T_world_obj)
 
 
-def path_configs(num_waypoints: int, substeps: int):
+def path_configs(num_waypoints: int, substeps: int, transit_substeps: int | None = None):
     """The checked configurations of a path of W waypoints: segment (C,) and fraction (C,) along it
     (segment 0 from q_start to waypoint 0, segment i from waypoint i - 1 to i, segment W back to
-    q_start; C = 1 + (W + 1) * substeps, the first being q_start itself), numpy."""
-    seg = np.concatenate([[0], np.repeat(np.arange(num_waypoints + 1), substeps)])
-    t = np.concatenate([[0.0], np.tile(np.arange(1, substeps + 1) / substeps, num_waypoints + 1)])
+    q_start; ``substeps`` steps per segment, ``transit_substeps`` (default ``substeps``) for
+    segments 0 and W; the first configuration is q_start itself), numpy."""
+    transit = substeps if transit_substeps is None else int(transit_substeps)
+    counts = [transit] + [substeps] * (num_waypoints - 1) + [transit]
+    seg = np.concatenate([[0]] + [np.full(n, i) for i, n in enumerate(counts)])
+    t = np.concatenate([[0.0]] + [np.arange(1, n + 1) / n for n in counts])
     return seg, t
 
 
-def path_clearance(arm: Arm, T_world_base, q_start, q, T_world_objs, T_obj_grasp, bbox_size, substeps: int):
+def path_clearance(arm: Arm, T_world_base, q_start, q, T_world_objs, T_obj_grasp, bbox_size, substeps: int,
+                   transit_substeps: int | None = None):
     """Smallest clearance () of the arm's spheres to the table and () to the object's box along one
     plan: waypoints q (W, n) (pregrasp, grasp, ..., place, retreat), the object at T_world_objs
-    (W, 4, 4), held from the grasp (waypoint 1) to the place (waypoint W - 2); see the module's
-    docstring for which spheres meet which obstacle where."""
+    (W, 4, 4), held from the grasp (waypoint 1) to the place (waypoint W - 2); ``substeps`` and
+    ``transit_substeps`` as in :func:`path_configs`; see the module's docstring for which spheres
+    meet which obstacle where."""
     W = q.shape[0]
-    seg, t = path_configs(W, substeps)
+    seg, t = path_configs(W, substeps, transit_substeps)
     nodes = jnp.concatenate([q_start[None].astype(q.dtype), q, q_start[None].astype(q.dtype)])
     tt = jnp.asarray(t, q.dtype)[:, None]
     q_cfg = nodes[seg] * (1 - tt) + nodes[np.minimum(seg + 1, W + 1)] * tt  # (C, n)

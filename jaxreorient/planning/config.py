@@ -254,6 +254,13 @@ class PlannerConfig:
     """Linear steps in joint space per motion between waypoints (and from and back to q_start) at which
     the arm's collision spheres are checked against the table and the object's box (static); 0 turns
     the check off. An arm without spheres (``Arm.spheres`` None) is never checked."""
+    collision_transit_substeps: int = 16
+    """Linear steps in joint space of the two transits, from q_start to the pregrasp and from the
+    retreat back to q_start (static; used where ``collision_substeps`` > 0). They are the path's long
+    motions: checked at ``collision_substeps`` a transit's dip to the table or past the object fell
+    between the checked configurations (all three arm contacts of 50 Case 2 juice-box episodes from
+    drops; each is flagged from 8 steps on, its clearance within 1.5 mm of 256 steps' at 16;
+    ``docs/collisions.md``)."""
     collision_margin_m: float = 0.005
     """Clearance the arm's spheres must keep from the table and the object's box, metres."""
     ik_chunk: int = 3
@@ -293,6 +300,9 @@ class PlannerConfig:
         if isinstance(self.collision_substeps, bool) or int(self.collision_substeps) != self.collision_substeps \
                 or self.collision_substeps < 0:
             raise ValueError(f"collision_substeps must be an integer >= 0, got {self.collision_substeps!r}")
+        if isinstance(self.collision_transit_substeps, bool) \
+                or int(self.collision_transit_substeps) != self.collision_transit_substeps or self.collision_transit_substeps < 1:
+            raise ValueError(f"collision_transit_substeps must be an integer >= 1, got {self.collision_transit_substeps!r}")
         if int(self.rotation_steps) < 1 or int(self.ik_path_seeds) < 1:
             raise ValueError(f"rotation_steps and ik_path_seeds must be >= 1, got {self.rotation_steps}, {self.ik_path_seeds}")
         if self.max_lift_m < self.lift_min_m:
@@ -355,7 +365,8 @@ class PlannerConfig:
         """The settings that size or shape the compiled program: axis order, levels, rotation steps,
         path seeds, IK settings, the lazy search's chunk, whether it stops at the first feasible
         candidate (with physics Evaluate it solves every admissible one, so physics can choose) and
-        the collision check's sub-steps."""
+        the collision check's sub-steps (between waypoints, of the transits)."""
         return (self.search.axis_order, self.levels, int(self.rotation_steps), int(self.ik_path_seeds), self.ik,
-                int(self.ik_chunk), not self.uses_physics, int(self.collision_substeps))
+                int(self.ik_chunk), not self.uses_physics,
+                (int(self.collision_substeps), int(self.collision_transit_substeps)))
 

@@ -151,7 +151,7 @@ def solve_path(arm: Arm, T_base_targets, key, q_start, ik: IKConfig, path_seeds:
 
 def candidate(arm, geom, T_world_base, T_world_obj0, axis, angle, key, q_start, p, static):
     """Generate + Evaluate for ONE candidate -> failure flags (), q (W, n), T_world_obj (W, 4, 4), lift ()."""
-    _, _, k, path_seeds, ik, _, _, substeps = static
+    _, _, k, path_seeds, ik, _, _, (substeps, transit_substeps) = static
     T_objs, lift, lift_ok = object_waypoints(T_world_obj0, geom, axis, angle, p, k)
     T_base_ee = jnp.linalg.inv(T_world_base) @ ee_waypoints(T_objs, geom, p["approach_m"])
     q, ok = solve_path(arm, T_base_ee, key, q_start, ik, path_seeds)
@@ -164,7 +164,8 @@ def candidate(arm, geom, T_world_base, T_world_obj0, axis, angle, key, q_start, 
     stands = in_standing_set(T_objs[-1, :3, :3], geom)
     collides = jnp.bool_(False)
     if arm.spheres is not None and substeps > 0:
-        table_c, obj_c = path_clearance(arm, T_world_base, q_start, q, T_objs, geom.T_obj_grasp, geom.bbox_size, substeps)
+        table_c, obj_c = path_clearance(arm, T_world_base, q_start, q, T_objs, geom.T_obj_grasp, geom.bbox_size, substeps,
+                                        transit_substeps)
         collides = jnp.minimum(table_c, obj_c) < p["collision_margin_m"]
     F = PlanFailure
     failure = (
