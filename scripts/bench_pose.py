@@ -108,6 +108,8 @@ def main() -> None:
                     help="(a): calls of each RANSAC per frame, in turns; the frame's time is their median")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
+    if args.orb_features is not None and args.orb_features < 1:
+        ap.error(f"--orb-features must be >= 1, got {args.orb_features}")
     if args.one_core:
         # Before JAX is imported: XLA reads its flags once.
         core = sorted(os.sched_getaffinity(0))[0]

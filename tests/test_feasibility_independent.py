@@ -132,9 +132,10 @@ def test_feasibility_decisions_agree_with_mujoco(arm, bbox_scene_model, seed, pr
             if abs(min(low) - cfg.table_margin_m) > 1e-4:
                 assert (min(low) < cfg.table_margin_m) == bool(f & F.ARM_BELOW_TABLE)
             # Collisions along the joint path, as the docs state it: from PANDA_HOME through every
-            # waypoint and back, S linear steps a segment (S_transit from home and back home); the object before the grasp as it lies,
-            # carried with the hand from the grasp to the place, as placed after; the gripper meets
-            # the box only from home to the pregrasp and from the retreat home.
+            # waypoint and back, S linear steps a segment (S_transit from home and back home); the
+            # object before the grasp as it lies, carried with the hand from the grasp to the place,
+            # as placed after; the gripper meets the box only from home to the pregrasp and from the
+            # retreat home.
             nodes = np.concatenate([arm_mod.PANDA_HOME[None], q, arm_mod.PANDA_HOME[None]])
             hit, nearest = False, np.inf
             for seg in range(W + 1):
