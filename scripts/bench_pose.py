@@ -147,13 +147,12 @@ def main() -> None:
 
     if not args.skip_frames:
         from jaxreorient.perception.estimator import EstimatorConfig, PoseEstimator
+        from jaxreorient.perception.features import OrbConfig
         from experiments.common import get_database
         from sim.scene import CameraConfig
         from sim.world import SimWorld
 
         cam = CameraConfig(width=args.size, height=args.size)
-        from jaxreorient.perception.features import OrbConfig
-
         est_config = EstimatorConfig() if args.orb_features is None else EstimatorConfig(
             orb=OrbConfig(num_features=args.orb_features))
         db = get_database(args.object, cam, yaw_step_deg=args.yaw_step_deg)
