@@ -234,7 +234,7 @@ def _coarse_to_fine(query_words_t, query_valid, vote_words_t, vote_valid, coarse
     stride_m = 1 << max(1, (M - 1).bit_length())
     # Votes: the coarse entry nearest each voter, if close enough, votes for its view.
     k, _ = _nearest(coarse_words, coarse_valid, vote_words_t, stride_c, big, second=False)
-    good = vote_valid & ((k // stride_c) <= max_distance)  # k = big (no valid entry) is far above
+    good = vote_valid & (k < big) & ((k // stride_c) <= max_distance)
     votes = jax.ops.segment_sum(good.astype(jnp.int32), coarse_view[jnp.where(good, k % stride_c, 0)], num_segments=V)
     # The most-voted views, ties to the lower index (as a stable sort would); none without votes.
     _, top = jax.lax.top_k(votes * V + (V - 1 - jnp.arange(V)), top_views)
