@@ -37,7 +37,14 @@ def test_spheres_cover_the_colliding_geoms(arm):
     names = np.array(s.geom_names)
     gripper = np.asarray(s.gripper)
     assert set(names[gripper]) == {"hand_flange", "hand_palm", "finger_left_pad", "finger_right_pad"}
-    assert np.all(np.asarray(s.radii) > 0) and np.all(np.asarray(s.excess_m) >= 0)
+    radii, table = np.asarray(s.radii), np.asarray(s.table)
+    corner = radii == 0
+    assert np.all(radii[~corner] > 0) and np.all(np.asarray(s.excess_m) >= 0)
+    # Boxes meet the table by their corners (points of radius 0), every other geom by its spheres.
+    boxes = {m.geom(g).name for g in range(m.ngeom) if m.geom(g).name in colliding and m.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX}
+    assert boxes == {"hand_palm", "finger_left_pad", "finger_right_pad"}
+    assert set(names[corner]) == boxes and np.all(table[corner]) and not np.any(table[~corner & np.isin(names, list(boxes))])
+    assert np.all(table[~np.isin(names, list(boxes))])
 
 
 @pytest.mark.parametrize("seed", [0, 1])
@@ -97,6 +104,10 @@ def test_clearances_agree_with_mujoco(arm, bbox_scene_model, seed):
     ex = ex + np.where(finger, arm_mod.FINGER_OPEN, 0.0)
     apart = dist >= 0
     assert np.all(ours[apart] <= dist[apart] + TOL_M)
+    # The palm, a box, meets the table by its corners: exactly MuJoCo's distance (the fingers' points
+    # cover their whole stroke, so theirs is a bound).
+    palm = (np.array(list(geoms)) == "hand_palm")[None, :].repeat(B, 0)
+    np.testing.assert_allclose(ours[..., 0][palm], dist[..., 0][palm], atol=TOL_M)
     assert np.all(ours[apart] >= (dist - ex - TOL_M)[apart])
     assert np.all(ours[~apart] < TOL_M)  # touching in MuJoCo: colliding here
     assert np.all(ours[contacts] < TOL_M)

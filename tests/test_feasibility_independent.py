@@ -210,6 +210,6 @@ def test_transits_are_checked_densely_enough(arm, bbox_scene_model):
     T_objs[:, 0, 3] = 5.0
     args = (arm, jnp.eye(4), jnp.asarray(arm_mod.PANDA_HOME, jnp.float32), q, jnp.asarray(T_objs, jnp.float32),
             jnp.asarray(spec.T_obj_grasp, jnp.float32), jnp.asarray(spec.bbox_size, jnp.float32), cfg.collision_substeps)
-    table_now, _ = path_clearance(*args, cfg.collision_transit_substeps)
-    table_before, _ = path_clearance(*args, 4)
+    table_now, _, _ = path_clearance(*args, cfg.collision_transit_substeps)
+    table_before, _, _ = path_clearance(*args, 4)
     assert float(table_now) < cfg.collision_margin_m < float(table_before), (float(table_now), float(table_before))

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -154,6 +155,16 @@ def test_snap_undoes_a_tilt_about_a_horizontal_axis(name, m, tilt_deg, yaw):
     m_near, tilt = nearest_condition(spec, T[:3, :3])
     assert m_near == m and np.degrees(tilt) == pytest.approx(tilt_deg, abs=1e-6)
     np.testing.assert_allclose(snap_to_rest(spec, T, m), T_rest, atol=1e-9)
+
+
+@pytest.mark.parametrize("depths, match", [
+    ((), "topple_depths_mm must be one or more finite depths >= 0 mm, got ()"),
+    ((15.0, -1.0), "topple_depths_mm must be one or more finite depths >= 0 mm, got (15.0, -1.0)"),
+    ((float("inf"),), "topple_depths_mm must be one or more finite depths >= 0 mm, got (inf,)"),
+])
+def test_topple_depths_are_validated(depths, match):
+    with pytest.raises(ValueError, match=re.escape(match)):
+        EpisodeConfig(topple_depths_mm=depths)
 
 
 @pytest.mark.parametrize("call, match", [

@@ -554,3 +554,52 @@ def test_hope_butter_on_its_end_is_toppled_onto_its_face_in_the_simulation(hope_
     assert 0 < abs(step.plan["angle_deg"]) < 85.0  # released short of flat
     assert res.success and res.final_goal_err_deg < 5.0, res.reason
     assert all(not s.execution["unexpected_contacts"] for s in res.steps if s.execution)
+
+
+@needs_hope
+def test_hope_butter_is_grasped_with_its_fingertips_millimetres_above_the_table(hope_butter):
+    """Case 1 on the 18 mm butter box: G_f holds it at its top, so the fingertips end 2-3 mm above
+    the table, inside the arm's 5 mm collision margin. The planner checks the boxes of the hand
+    against the table by their corners (exact; their covering spheres reach 6 mm past the
+    fingertips) and keeps the gripper 2 mm off the table from the pregrasp to the retreat, so a plan
+    exists; MuJoCo's distances at its waypoints say the fingers come that near and touch nothing,
+    and the simulated episode ends at the nominal with no unexpected contact."""
+    import sys
+
+    import jax
+    import mujoco
+
+    from jaxreorient.loop import EpisodeConfig, run_episode
+    from jaxreorient.planning import PlannerConfig, plan_reorientation
+    from sim import arm as arm_mod
+    from sim.arm import PANDA_HOME, default_arm
+    from sim.objects import NOMINAL_YAW
+    from sim.scene import CameraConfig, build_scene_xml
+    from sim.world import SimWorld
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_loop import _TruthEstimator
+
+    spec, arm, cfg = hope_butter.spec, default_arm(), PlannerConfig()
+    T0 = spec.resting_pose(0, yaw=NOMINAL_YAW + 1.2)
+    res = plan_reorientation(arm, spec, T0, jax.random.key(0), cfg, q_start=PANDA_HOME)
+    assert res.plan is not None, res.reason
+    xml, assets = build_scene_xml(hope_butter, CameraConfig(width=64, height=64))
+    m = mujoco.MjModel.from_xml_string(xml, assets)
+    d = mujoco.MjData(m)
+    qadr = np.array([m.jnt_qposadr[m.joint(n).id] for n in arm_mod.joint_names()])
+    fadr = [m.jnt_qposadr[m.joint(n).id] for n in arm_mod.FINGER_JOINTS]
+    pads = [m.geom(n).id for n in ("finger_left_pad", "finger_right_pad")]
+    lowest = []
+    for q in np.asarray(res.plan.q_waypoints, np.float64)[1:-1]:  # grasp to place
+        d.qpos[:] = m.qpos0
+        d.qpos[qadr], d.qpos[fadr] = q, arm_mod.FINGER_OPEN
+        mujoco.mj_forward(m, d)
+        lowest.append(min(mujoco.mj_geomDistance(m, d, g, m.geom("table").id, 1.0, None) for g in pads))
+    assert cfg.grasp_table_margin_m - 2e-4 <= min(lowest) < cfg.collision_margin_m, lowest
+    with SimWorld(hope_butter, camera=CameraConfig(width=64, height=64), seed=0) as world:
+        world.reset(T0)
+        world.settle()
+        ep = run_episode(world, _TruthEstimator(world), arm, spec, EpisodeConfig(max_steps=2), q_home=PANDA_HOME)
+    assert ep.success and ep.final_goal_err_deg < 5.0, ep.reason
+    assert all(not s.execution["unexpected_contacts"] for s in ep.steps if s.execution)

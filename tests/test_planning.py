@@ -204,6 +204,8 @@ def test_turn_axes_must_be_a_rotation(B):
     ("collision_transit_substeps", 2.5, "collision_transit_substeps must be an integer >= 1, got 2.5"),
     ("collision_transit_substeps", True, "collision_transit_substeps must be an integer >= 1, got True"),
     ("collision_substeps", -1, "collision_substeps must be an integer >= 0, got -1"),
+    ("grasp_table_margin_m", -0.001, "PlannerConfig.grasp_table_margin_m must be finite and >= 0, got -0.001"),
+    ("grasp_table_margin_m", float("nan"), "PlannerConfig.grasp_table_margin_m must be finite and >= 0, got nan"),
 ])
 def test_collision_steps_are_validated(field, value, match):
     with pytest.raises(ValueError, match=re.escape(match)):

@@ -67,6 +67,11 @@ class EpisodeConfig:
     executable (a thin box, whose full turn would put the hand on the table): the object is released
     on an edge of its support face and falls onto it, when the tilt is at least 10 degrees inside
     the box's critical angle (its centre over the face). ``()`` turns them off."""
+    topple_depths_mm: tuple[float, ...] = (15.0, 5.0)
+    """How far under the box's top a topple's grasp holds the object, millimetres, tried in turn (a
+    full pivot holds at the first): the shallower grasp keeps the fingertips, which reach past the
+    grasp point, above the table when a thin box is released on its edge (the HOPE butter, 18 mm
+    thick, standing on its side). Each must be >= 0."""
 
     def __post_init__(self) -> None:
         try:
@@ -80,6 +85,9 @@ class EpisodeConfig:
         if any(not (np.isfinite(t) and 0 < t < 90) for t in self.topple_deg):
             raise ValueError(f"topple_deg must lie in (0, 90) degrees, got {self.topple_deg!r}")
         object.__setattr__(self, "topple_deg", tuple(float(t) for t in self.topple_deg))
+        if not self.topple_depths_mm or any(not (np.isfinite(d) and d >= 0) for d in self.topple_depths_mm):
+            raise ValueError(f"topple_depths_mm must be one or more finite depths >= 0 mm, got {self.topple_depths_mm!r}")
+        object.__setattr__(self, "topple_depths_mm", tuple(float(d) for d in self.topple_depths_mm))
         if not (np.isfinite(self.rest_snap_deg) and 0 <= self.rest_snap_deg < 45):
             raise ValueError(f"rest_snap_deg must lie in [0, 45) degrees, got {self.rest_snap_deg!r}")
         if not (np.isfinite(self.reposition_step_deg) and (self.reposition_step_deg == 0

@@ -8,7 +8,10 @@ its axis, a box a grid, any other geom a grid over its bounding box. Each sphere
 part of the geom, so the spheres hold the whole geom (a conservative model); how far they reach
 beyond it is bounded per sphere (``excess_m``: the geom's signed distance at the centre plus the
 radius). Joints off the chain (a gripper's fingers) are swept over their ranges, so the spheres
-cover every finger opening. The spheres of the end-effector site's body and its descendants (the
+cover every finger opening. Against the table a box is checked exactly, by its eight corners
+(points of radius 0, carried like the spheres: a plane meets a box first at a corner), not by its
+spheres, which reach past its faces (by 6 mm at the Franka fingertips': a thin object's grasp, whose
+fingertips come near the table, would otherwise never pass). The spheres of the end-effector site's body and its descendants (the
 gripper) are marked ``gripper``.
 
 *The check* (:func:`path_clearance`): the plan's joint path from ``q_start`` through every waypoint
@@ -40,7 +43,7 @@ __all__ = ["ArmSpheres", "with_spheres", "sphere_centres", "clearances", "cleara
 
 _SPHERE, _CAPSULE, _CYLINDER, _BOX = 2, 3, 5, 6  # mujoco.mjtGeom values (checked in the tests)
 _HINGE_SAMPLE_RAD = 0.2  # largest step between samples of an off-chain hinge's range
-_FAR = 1e3  # metres: the clearance of a sphere-box pair that is not checked
+_FAR = 1e3  # metres: the clearance of a pair (point and table, or point and box) that is not checked
 
 
 @jax.tree_util.register_dataclass
@@ -53,6 +56,7 @@ class ArmSpheres:
       radii: (S,) metres.
       frame: (S,) int32: 0 the base frame, i + 1 joint i's moving frame (as :func:`fk_joint_frames`).
       gripper: (S,) bool: on the end-effector site's body or below it.
+      table: (S,) bool: checked against the table (a box's corners are, its spheres are not).
       excess_m: (S,) how far the sphere reaches beyond its geom at most, metres (host information).
       geom_names: (S,) name (or ``geom<id>``) of the geom each sphere covers (static).
     """
@@ -61,6 +65,7 @@ class ArmSpheres:
     radii: jax.Array
     frame: jax.Array
     gripper: jax.Array
+    table: jax.Array
     excess_m: jax.Array
     geom_names: tuple[str, ...] = dataclasses.field(metadata={"static": True})
 
@@ -115,7 +120,7 @@ class ArmSpheres:
         data = mujoco.MjData(model)
         q_arm = np.array([data.qpos[model.jnt_qposadr[j]] for j in chain])
         T_base_frames = _numpy_frames(arm, q_arm)  # (n + 1, 4, 4), the base first
-        centres, radii, frames, gripper, excess, names = [], [], [], [], [], []
+        centres, radii, frames, gripper, table, excess, names = [], [], [], [], [], [], []
         for b in range(1, model.nbody):
             path = ancestors(b)
             if path is None:
@@ -149,22 +154,26 @@ class ArmSpheres:
                 T_world_base = _T(d.xpos[base], d.xmat[base])
                 T_frame_world = np.linalg.inv(T_base_frames[frame]) @ np.linalg.inv(T_world_base)
                 for g in geoms:
-                    c_geom, r, ex = _cover(model, g, sphere_size_m)
+                    c_geom, r, ex, corners = _cover(model, g, sphere_size_m)
                     T = T_frame_world @ _T(d.geom_xpos[g], d.geom_xmat[g])
-                    centres.append(c_geom @ T[:3, :3].T + T[:3, 3])
-                    radii.append(r)
-                    excess.append(ex)
-                    k = len(r)
-                    frames += [frame] * k
-                    gripper += [is_gripper] * k
-                    names += [model.geom(g).name or f"geom{g}"] * k
+                    # The spheres meet the table unless the geom's corners stand in for them.
+                    for c, rr, ee, on_table in ((c_geom, r, ex, len(corners) == 0),
+                                                (corners, np.zeros(len(corners)), np.zeros(len(corners)), True)):
+                        centres.append(c @ T[:3, :3].T + T[:3, 3])
+                        radii.append(rr)
+                        excess.append(ee)
+                        k = len(rr)
+                        frames += [frame] * k
+                        gripper += [is_gripper] * k
+                        table += [on_table] * k
+                        names += [model.geom(g).name or f"geom{g}"] * k
         if not radii:
             raise ValueError(f"no colliding geom (contype or conaffinity non-zero) below the arm's base "
                              f"{arm.base_body!r}: there is nothing to check")
         dtype = jnp.zeros(()).dtype
         return cls(centres=jnp.asarray(np.concatenate(centres), dtype), radii=jnp.asarray(np.concatenate(radii), dtype),
                    frame=jnp.asarray(frames, jnp.int32), gripper=jnp.asarray(gripper, bool),
-                   excess_m=jnp.asarray(np.concatenate(excess), dtype), geom_names=tuple(names))
+                   table=jnp.asarray(table, bool), excess_m=jnp.asarray(np.concatenate(excess), dtype), geom_names=tuple(names))
 
 
 def _ancestors(model, b: int) -> list[int]:
@@ -234,7 +243,9 @@ def _sdf(kind: int, size, p: np.ndarray) -> np.ndarray:
 
 
 def _cover(model, g: int, cell: float):
-    """Spheres covering geom g in its own frame: centres (k, 3), radii (k,), excess (k,)."""
+    """Spheres covering geom g in its own frame: centres (k, 3), radii (k,), excess (k,), and the
+    corners (8, 3) of a box (of any other geom's bounding box; (0, 3) for spheres, capsules and
+    cylinders, whose spheres are checked against the table themselves)."""
     kind, size = int(model.geom_type[g]), np.asarray(model.geom_size[g], np.float64)
     offset = np.zeros(3)
     if kind == _SPHERE:
@@ -261,8 +272,11 @@ def _cover(model, g: int, cell: float):
         axes = [-size[i] + half[i] * (2 * np.arange(n[i]) + 1) for i in range(3)]
         c = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
         r = np.full(len(c), np.linalg.norm(half))
+        corners = np.stack(np.meshgrid(*[[-size[i], size[i]] for i in range(3)], indexing="ij"), -1).reshape(-1, 3)
+        excess = _sdf(kind, size, c) + r
+        return c + offset, r, np.maximum(excess, 0.0), corners + offset
     excess = _sdf(kind, size, c) + r
-    return c + offset, r, np.maximum(excess, 0.0)
+    return c + offset, r, np.maximum(excess, 0.0), np.zeros((0, 3))
 
 
 # --------------------------------------------------------------------------------------------
@@ -291,12 +305,13 @@ def _box_distance(p_obj, size):
 def clearances(arm: Arm, q, T_world_base, T_world_obj, bbox_size):
     """Each sphere's clearance (S,) to the table plane z = 0 and (S,) to the object's bounding box
     at ``T_world_obj`` (4, 4) (negative: it reaches that far into the table; into the box down to
-    minus its radius), metres, for one configuration q (n,)."""
+    minus its radius; a point not checked against the table, :attr:`ArmSpheres.table`, has 1 km
+    there), metres, for one configuration q (n,)."""
     c_base, _, _ = sphere_centres(arm, q)
     c_world = c_base @ T_world_base[:3, :3].T + T_world_base[:3, 3]
     r = arm.spheres.radii.astype(q.dtype)
     p_obj = (c_world - T_world_obj[:3, 3]) @ T_world_obj[:3, :3]
-    return c_world[:, 2] - r, _box_distance(p_obj, bbox_size) - r
+    return jnp.where(arm.spheres.table, c_world[:, 2] - r, _FAR), _box_distance(p_obj, bbox_size) - r
 
 
 @jax.jit
@@ -319,11 +334,12 @@ def path_configs(num_waypoints: int, substeps: int, transit_substeps: int | None
 
 def path_clearance(arm: Arm, T_world_base, q_start, q, T_world_objs, T_obj_grasp, bbox_size, substeps: int,
                    transit_substeps: int | None = None):
-    """Smallest clearance () of the arm's spheres to the table and () to the object's box along one
-    plan: waypoints q (W, n) (pregrasp, grasp, ..., place, retreat), the object at T_world_objs
-    (W, 4, 4), held from the grasp (waypoint 1) to the place (waypoint W - 2); ``substeps`` and
-    ``transit_substeps`` as in :func:`path_configs`; see the module's docstring for which spheres
-    meet which obstacle where."""
+    """Smallest clearances () along one plan, metres: of the arm's spheres to the table, of the
+    gripper's to the table from the pregrasp to the retreat (where it is at the object, which lies
+    on the table; left out of the first), and of the spheres to the object's box. Waypoints q (W, n)
+    (pregrasp, grasp, ..., place, retreat), the object at T_world_objs (W, 4, 4), held from the grasp
+    (waypoint 1) to the place (waypoint W - 2); ``substeps`` and ``transit_substeps`` as in
+    :func:`path_configs`; see the module's docstring for which spheres meet which obstacle where."""
     W = q.shape[0]
     seg, t = path_configs(W, substeps, transit_substeps)
     nodes = jnp.concatenate([q_start[None].astype(q.dtype), q, q_start[None].astype(q.dtype)])
@@ -341,8 +357,10 @@ def path_clearance(arm: Arm, T_world_base, q_start, q, T_world_objs, T_obj_grasp
                       jnp.where(after[:, None, None], T_world_objs[W - 2], T_world_objs[0]))
     c_world = c_base @ T_world_base[:3, :3].T + T_world_base[:3, 3]
     r = arm.spheres.radii.astype(q.dtype)
-    table = jnp.min(c_world[..., 2] - r)
+    z = jnp.where(arm.spheres.table, c_world[..., 2] - r, _FAR)  # (C, S)
+    at_object = arm.spheres.gripper[None, :] & ~jnp.asarray(gripper_checked)[:, None]
+    table, table_at_object = jnp.min(jnp.where(at_object, _FAR, z)), jnp.min(jnp.where(at_object, z, _FAR))
     p_obj = jnp.einsum("csj,cji->csi", c_world - T_obj[:, None, :3, 3], T_obj[:, :3, :3])
     d_obj = jax.vmap(lambda pp: _box_distance(pp, bbox_size))(p_obj) - r
     checked = (~arm.spheres.gripper)[None, :] | jnp.asarray(gripper_checked)[:, None]
-    return table, jnp.min(jnp.where(checked, d_obj, _FAR))
+    return table, table_at_object, jnp.min(jnp.where(checked, d_obj, _FAR))

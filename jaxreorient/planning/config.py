@@ -263,6 +263,11 @@ class PlannerConfig:
     ``docs/collisions.md``)."""
     collision_margin_m: float = 0.005
     """Clearance the arm's spheres must keep from the table and the object's box, metres."""
+    grasp_table_margin_m: float = 0.002
+    """Clearance the gripper must keep from the table from the pregrasp to the retreat, where it
+    moves slowly at an object that lies on the table, metres: the fingertips of a grasp on a thin
+    object come within a few millimetres of the table (the HOPE butter, 18 mm thick, held at its
+    top: 2.6 mm)."""
     ik_chunk: int = 3
     """Lazy search (static): candidates whose analytic checks pass (stands in S, lift in range) are
     IK-solved this many at a time in the loop's trial order, stopping at the first round with a
@@ -291,7 +296,7 @@ class PlannerConfig:
 
     def __post_init__(self) -> None:
         for name in ("approach_m", "lift_min_m", "air_clearance_m", "place_clearance_m", "max_lift_m",
-                     "max_joint_step", "table_margin_m", "collision_margin_m"):
+                     "max_joint_step", "table_margin_m", "collision_margin_m", "grasp_table_margin_m"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"PlannerConfig.{name} must be finite and >= 0, got {v!r}")
@@ -358,7 +363,8 @@ class PlannerConfig:
     def traced(self) -> dict[str, Any]:
         return {n: float(getattr(self, n)) for n in ("approach_m", "lift_min_m", "air_clearance_m",
                                                       "place_clearance_m", "max_lift_m", "max_joint_step",
-                                                      "table_margin_m", "collision_margin_m")} | {
+                                                      "table_margin_m", "collision_margin_m",
+                                                      "grasp_table_margin_m")} | {
             "eps": float(self.search.eps_rad), "halving": float(self.search.halving), "turn_axes": self.turn_axes}
 
     def static(self) -> tuple:

@@ -164,9 +164,9 @@ def candidate(arm, geom, T_world_base, T_world_obj0, axis, angle, key, q_start, 
     stands = in_standing_set(T_objs[-1, :3, :3], geom)
     collides = jnp.bool_(False)
     if arm.spheres is not None and substeps > 0:
-        table_c, obj_c = path_clearance(arm, T_world_base, q_start, q, T_objs, geom.T_obj_grasp, geom.bbox_size, substeps,
-                                        transit_substeps)
-        collides = jnp.minimum(table_c, obj_c) < p["collision_margin_m"]
+        table_c, table_grasp_c, obj_c = path_clearance(arm, T_world_base, q_start, q, T_objs, geom.T_obj_grasp,
+                                                       geom.bbox_size, substeps, transit_substeps)
+        collides = (jnp.minimum(table_c, obj_c) < p["collision_margin_m"]) | (table_grasp_c < p["grasp_table_margin_m"])
     F = PlanFailure
     failure = (
         jnp.where(jnp.all(ok), 0, int(F.IK_FAILED))
