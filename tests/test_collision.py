@@ -38,13 +38,15 @@ def test_spheres_cover_the_colliding_geoms(arm):
     gripper = np.asarray(s.gripper)
     assert set(names[gripper]) == {"hand_flange", "hand_palm", "finger_left_pad", "finger_right_pad"}
     radii, table = np.asarray(s.radii), np.asarray(s.table)
-    corner = radii == 0
-    assert np.all(radii[~corner] > 0) and np.all(np.asarray(s.excess_m) >= 0)
-    # Boxes meet the table by their corners (points of radius 0), every other geom by its spheres.
-    boxes = {m.geom(g).name for g in range(m.ngeom) if m.geom(g).name in colliding and m.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX}
-    assert boxes == {"hand_palm", "finger_left_pad", "finger_right_pad"}
-    assert set(names[corner]) == boxes and np.all(table[corner]) and not np.any(table[~corner & np.isin(names, list(boxes))])
-    assert np.all(table[~np.isin(names, list(boxes))])
+    point = radii == 0
+    assert np.all(radii[~point] > 0) and np.all(np.asarray(s.excess_m) >= 0)
+    # Boxes meet the table by their corners and cylinders by their rims (points of radius 0),
+    # capsules by their spheres.
+    kinds = {m.geom(g).name: int(m.geom_type[g]) for g in range(m.ngeom) if m.geom(g).name in colliding}
+    by_points = {n for n, k in kinds.items() if k in (mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_CYLINDER)}
+    assert {"hand_palm", "finger_left_pad", "finger_right_pad", "hand_flange"} <= by_points
+    assert set(names[point]) == by_points and np.all(table[point])
+    assert not np.any(table[~point & np.isin(names, list(by_points))]) and np.all(table[~np.isin(names, list(by_points))])
 
 
 @pytest.mark.parametrize("seed", [0, 1])
@@ -105,9 +107,14 @@ def test_clearances_agree_with_mujoco(arm, bbox_scene_model, seed):
     apart = dist >= 0
     assert np.all(ours[apart] <= dist[apart] + TOL_M)
     # The palm, a box, meets the table by its corners: exactly MuJoCo's distance (the fingers' points
-    # cover their whole stroke, so theirs is a bound).
+    # cover their whole stroke, so theirs is a bound); a cylinder by its circumscribed rims, at most
+    # radius * (1 / cos(pi / 12) - 1) below it.
     palm = (np.array(list(geoms)) == "hand_palm")[None, :].repeat(B, 0)
     np.testing.assert_allclose(ours[..., 0][palm], dist[..., 0][palm], atol=TOL_M)
+    for i, n in enumerate(geoms):
+        if m.geom_type[geoms[n]] == mujoco.mjtGeom.mjGEOM_CYLINDER:
+            slack = m.geom_size[geoms[n]][0] * (1 / np.cos(np.pi / 12) - 1)
+            assert np.all(ours[:, i, 0] >= dist[:, i, 0] - slack - TOL_M), n
     assert np.all(ours[apart] >= (dist - ex - TOL_M)[apart])
     assert np.all(ours[~apart] < TOL_M)  # touching in MuJoCo: colliding here
     assert np.all(ours[contacts] < TOL_M)

@@ -9,9 +9,11 @@ part of the geom, so the spheres hold the whole geom (a conservative model); how
 beyond it is bounded per sphere (``excess_m``: the geom's signed distance at the centre plus the
 radius). Joints off the chain (a gripper's fingers) are swept over their ranges, so the spheres
 cover every finger opening. Against the table a box is checked exactly, by its eight corners
-(points of radius 0, carried like the spheres: a plane meets a box first at a corner), not by its
-spheres, which reach past its faces (by 6 mm at the Franka fingertips': a thin object's grasp, whose
-fingertips come near the table, would otherwise never pass). The spheres of the end-effector site's body and its descendants (the
+(points of radius 0, carried like the spheres: a plane meets a convex body first at a vertex or a
+rim), and a cylinder by the vertices of the polygons circumscribing its two rims (within 2 mm), not
+by their spheres, which reach past the faces (6 mm past the Franka fingertips, 38 mm past a wrist
+housing's flat end: a grasp of a thin object, whose fingertips and wrist come near the table,
+would otherwise never pass). The spheres of the end-effector site's body and its descendants (the
 gripper) are marked ``gripper``.
 
 *The check* (:func:`path_clearance`): the plan's joint path from ``q_start`` through every waypoint
@@ -43,6 +45,7 @@ __all__ = ["ArmSpheres", "with_spheres", "sphere_centres", "clearances", "cleara
 
 _SPHERE, _CAPSULE, _CYLINDER, _BOX = 2, 3, 5, 6  # mujoco.mjtGeom values (checked in the tests)
 _HINGE_SAMPLE_RAD = 0.2  # largest step between samples of an off-chain hinge's range
+_RIM_POINTS = 12  # a cylinder meets the table at a rim: points of the polygon circumscribing each rim
 _FAR = 1e3  # metres: the clearance of a pair (point and table, or point and box) that is not checked
 
 
@@ -244,10 +247,13 @@ def _sdf(kind: int, size, p: np.ndarray) -> np.ndarray:
 
 def _cover(model, g: int, cell: float):
     """Spheres covering geom g in its own frame: centres (k, 3), radii (k,), excess (k,), and the
-    corners (8, 3) of a box (of any other geom's bounding box; (0, 3) for spheres, capsules and
-    cylinders, whose spheres are checked against the table themselves)."""
+    points (m, 3) that meet the table in the spheres' stead: a box's 8 corners (also for any other
+    geom, by its bounding box), a cylinder's rims as the vertices of the polygons circumscribing
+    them (``_RIM_POINTS`` each: below the rim by at most ``radius * (1 / cos(pi / _RIM_POINTS) - 1)``,
+    1.9 mm for a 55 mm housing, where a layer's sphere reaches 38 mm past a flat end); (0, 3) for
+    spheres and capsules, whose spheres are tight."""
     kind, size = int(model.geom_type[g]), np.asarray(model.geom_size[g], np.float64)
-    offset = np.zeros(3)
+    offset, rim = np.zeros(3), np.zeros((0, 3))
     if kind == _SPHERE:
         c, r = np.zeros((1, 3)), np.array([size[0]])
     elif kind in (_CAPSULE, _CYLINDER):
@@ -258,6 +264,9 @@ def _cover(model, g: int, cell: float):
             gap = (2 * h / (n - 1)) if n > 1 else 0.0
             r = np.full(n, np.hypot(rad, 0.5 * gap))
         else:  # layers of half-thickness at most half the radius, each held by one sphere
+            a = 2 * np.pi * np.arange(_RIM_POINTS) / _RIM_POINTS
+            ring = (rad / np.cos(np.pi / _RIM_POINTS)) * np.stack([np.cos(a), np.sin(a)], 1)
+            rim = np.concatenate([np.concatenate([ring, np.full((_RIM_POINTS, 1), zz)], 1) for zz in (-h, h)])
             n = int(np.ceil(h / (0.5 * rad)))
             c_half = h / n
             z = -h + c_half * (2 * np.arange(n) + 1)
@@ -276,7 +285,7 @@ def _cover(model, g: int, cell: float):
         excess = _sdf(kind, size, c) + r
         return c + offset, r, np.maximum(excess, 0.0), corners + offset
     excess = _sdf(kind, size, c) + r
-    return c + offset, r, np.maximum(excess, 0.0), np.zeros((0, 3))
+    return c + offset, r, np.maximum(excess, 0.0), rim
 
 
 # --------------------------------------------------------------------------------------------
