@@ -68,10 +68,13 @@ class EpisodeConfig:
     on an edge of its support face and falls onto it, when the tilt is at least 10 degrees inside
     the box's critical angle (its centre over the face). ``()`` turns them off."""
     topple_depths_mm: tuple[float, ...] = (15.0, 5.0)
-    """How far under the box's top a topple's grasp holds the object, millimetres, tried in turn (a
-    full pivot holds at the first): the shallower grasp keeps the fingertips, which reach past the
-    grasp point, above the table when a thin box is released on its edge (the HOPE butter, 18 mm
-    thick, standing on its side). Each must be >= 0."""
+    """How far under the box's top a topple's grasp holds the object, millimetres, tried in turn for
+    each of ``topple_deg`` (a full pivot holds 15 mm under it). The shallow grasp keeps the
+    fingertips, which reach 15 mm past the grasp point on the Franka hand of ``sim/arm.py``, above
+    the table when a thin box is toppled off its side (the HOPE butter, 18 mm thick). Trying it
+    first (the palm then sits 18 mm above the box's top, not 8) removed five of six palm contacts
+    on the HOPE scans but toppled the 144 mm orange juice carton wrongly (Case 2 78 -> 55 %,
+    ``docs/results/objects.md``). Each must be >= 0."""
 
     def __post_init__(self) -> None:
         try:

@@ -392,8 +392,7 @@ def _plan_pivot(arm, spec, T_world_obj, key, config: EpisodeConfig, T_world_base
     """The first executable pivot re-grasp (:func:`pivot_grasps`) that ends on the support face, or
     None; where no full pivot is executable, the first topple (``config.topple_deg``)."""
     tol = config.success_tol_rad
-    depths_m = [1e-3 * d for d in config.topple_depths_mm]
-    grasps = pivot_grasps(spec, T_world_obj[:3, :3], 0, tol, depth_m=depths_m[0])
+    grasps = pivot_grasps(spec, T_world_obj[:3, :3], 0, tol)
     for g in grasps:
         result = _plan_about(arm, spec, T_world_obj, g.T_obj_grasp, g.axis_obj, g.angle, key, config, T_world_base,
                              q_home)
@@ -401,7 +400,8 @@ def _plan_pivot(arm, spec, T_world_obj, key, config: EpisodeConfig, T_world_base
                                                    Goal.SUPPORT_FACE) < np.degrees(tol):
             return result
     a = spec.standing_axes_obj[0]
-    topple_grasps = grasps + [g for d in depths_m[1:] for g in pivot_grasps(spec, T_world_obj[:3, :3], 0, tol, depth_m=d)]
+    topple_grasps = [g for d in config.topple_depths_mm for g in pivot_grasps(spec, T_world_obj[:3, :3], 0, tol,
+                                                                              depth_m=1e-3 * d)]
     for short_deg in config.topple_deg:
         short = np.deg2rad(short_deg)
         for g in topple_grasps:
