@@ -56,10 +56,11 @@ class ArmSpheres:
 
     Attributes:
       centres: (S, 3) centre in its frame, metres.
-      radii: (S,) metres.
+      radii: (S,) metres (0 for the corner and rim points of :attr:`table`).
       frame: (S,) int32: 0 the base frame, i + 1 joint i's moving frame (as :func:`fk_joint_frames`).
       gripper: (S,) bool: on the end-effector site's body or below it.
-      table: (S,) bool: checked against the table (a box's corners are, its spheres are not).
+      table: (S,) bool: checked against the table (a box's corners and a cylinder's rim points are,
+        their spheres are not; the spheres of spheres and capsules are).
       excess_m: (S,) how far the sphere reaches beyond its geom at most, metres (host information).
       geom_names: (S,) name (or ``geom<id>``) of the geom each sphere covers (static).
     """
@@ -157,11 +158,11 @@ class ArmSpheres:
                 T_world_base = _T(d.xpos[base], d.xmat[base])
                 T_frame_world = np.linalg.inv(T_base_frames[frame]) @ np.linalg.inv(T_world_base)
                 for g in geoms:
-                    c_geom, r, ex, corners = _cover(model, g, sphere_size_m)
+                    c_geom, r, ex, points = _cover(model, g, sphere_size_m)
                     T = T_frame_world @ _T(d.geom_xpos[g], d.geom_xmat[g])
-                    # The spheres meet the table unless the geom's corners stand in for them.
-                    for c, rr, ee, on_table in ((c_geom, r, ex, len(corners) == 0),
-                                                (corners, np.zeros(len(corners)), np.zeros(len(corners)), True)):
+                    # The spheres meet the table unless the geom's corners or rim points stand in for them.
+                    for c, rr, ee, on_table in ((c_geom, r, ex, len(points) == 0),
+                                                (points, np.zeros(len(points)), np.zeros(len(points)), True)):
                         centres.append(c @ T[:3, :3].T + T[:3, 3])
                         radii.append(rr)
                         excess.append(ee)
@@ -344,8 +345,8 @@ def path_configs(num_waypoints: int, substeps: int, transit_substeps: int | None
 def path_clearance(arm: Arm, T_world_base, q_start, q, T_world_objs, T_obj_grasp, bbox_size, substeps: int,
                    transit_substeps: int | None = None):
     """Smallest clearances () along one plan, metres: of the arm's spheres to the table, of the
-    gripper's to the table from the pregrasp to the retreat (where it is at the object, which lies
-    on the table; left out of the first), and of the spheres to the object's box. Waypoints q (W, n)
+    gripper's to the table between the pregrasp and the retreat (where it is at the object, which
+    lies on the table; left out of the first), and of the spheres to the object's box. Waypoints q (W, n)
     (pregrasp, grasp, ..., place, retreat), the object at T_world_objs (W, 4, 4), held from the grasp
     (waypoint 1) to the place (waypoint W - 2); ``substeps`` and ``transit_substeps`` as in
     :func:`path_configs`; see the module's docstring for which spheres meet which obstacle where."""

@@ -264,7 +264,7 @@ class PlannerConfig:
     collision_margin_m: float = 0.005
     """Clearance the arm's spheres must keep from the table and the object's box, metres."""
     grasp_table_margin_m: float = 0.002
-    """Clearance the gripper must keep from the table from the pregrasp to the retreat, where it
+    """Clearance the gripper must keep from the table between the pregrasp and the retreat, where it
     moves slowly at an object that lies on the table, metres: the fingertips of a grasp on a thin
     object come within a few millimetres of the table (the HOPE butter, 18 mm thick, held at its
     top: 2.6 mm)."""
