@@ -1,7 +1,7 @@
 """Planner latency and throughput: the vectorised Algorithm 1 beside the sequential reference, in one process.
 
     python scripts/bench_plan.py [--object drill] [--poses 64] [--batch 256] [--repeats 5] [--one-core]
-                                 [--search-poses 0] [--json OUT]
+                                 [--search-poses 0] [--transit-substeps N] [--json OUT]
 
 (a) Latency of one pose (all axes x halving levels at once, after compile) vs the sequential
     reference loop (one jitted candidate at a time, as Algorithm 1 is written): both compiled by one
@@ -15,7 +15,9 @@
 (d) With ``--physics-samples K``: latency of one pose with Evaluate by physics (K rollouts of every
     kinematically feasible candidate, ``PlannerConfig.physics``; MuJoCo C on a CPU, MJX on an
     accelerator) beside the analytic latency of (a), on the same poses, median after compile.
-``--one-core`` restricts XLA and the process to one CPU core (set before JAX starts).
+``--one-core`` restricts XLA and the process to one CPU core (set before JAX starts);
+``--transit-substeps N`` sets ``PlannerConfig.collision_transit_substeps`` (the cost of the
+transits' collision check: ``docs/results/collisions.md``).
 """
 
 from __future__ import annotations
@@ -37,8 +39,12 @@ def main() -> None:
     ap.add_argument("--one-core", action="store_true")
     ap.add_argument("--search-poses", type=int, default=0, help="poses for the grasp-search latency (0: skip)")
     ap.add_argument("--physics-samples", type=int, default=0, help="K for the physics-Evaluate latency (0: skip)")
+    ap.add_argument("--transit-substeps", type=int, default=None,
+                    help="PlannerConfig.collision_transit_substeps (default: the config's)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
+    if args.transit_substeps is not None and args.transit_substeps < 1:
+        ap.error(f"--transit-substeps must be >= 1, got {args.transit_substeps}")
     if args.one_core:
         os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false"
         if hasattr(os, "sched_setaffinity"):
@@ -56,7 +62,8 @@ def main() -> None:
     enable_compilation_cache()
     arm = default_arm()
     spec = make_object(args.object).spec
-    cfg = PlannerConfig()
+    cfg = PlannerConfig() if args.transit_substeps is None else PlannerConfig(
+        collision_transit_substeps=args.transit_substeps)
     rng = np.random.default_rng(0)
 
     def random_pose():
@@ -99,6 +106,8 @@ def main() -> None:
     res = {
         "command": "python scripts/bench_plan.py " + " ".join(sys.argv[1:]),
         **machine_info(), "one_core": bool(args.one_core), "object": args.object, "repeats": args.repeats,
+        "collision_transit_substeps": int(cfg.collision_transit_substeps),
+        "arm_collision_points": int(arm.spheres.num_spheres),
         "timing": "both sides: one warm-up call, then per pose the best of the repeats; median over the poses",
         "latency_ms_median_vectorised": 1e3 * float(np.median(lat_vec)),
         "latency_ms_median_sequential_reference": 1e3 * float(np.median(lat_ref)),

@@ -63,6 +63,8 @@ class ArmSpheres:
         their spheres are not; the spheres of spheres and capsules are).
       excess_m: (S,) how far the sphere reaches beyond its geom at most, metres (host information).
       geom_names: (S,) name (or ``geom<id>``) of the geom each sphere covers (static).
+      num_points: the last ``num_points`` entries are the corner and rim points (static): they
+        meet only the table (the spheres hold the geom they stand for, so they meet the object).
     """
 
     centres: jax.Array
@@ -72,6 +74,7 @@ class ArmSpheres:
     table: jax.Array
     excess_m: jax.Array
     geom_names: tuple[str, ...] = dataclasses.field(metadata={"static": True})
+    num_points: int = dataclasses.field(default=0, metadata={"static": True})
 
     @property
     def num_spheres(self) -> int:
@@ -124,7 +127,7 @@ class ArmSpheres:
         data = mujoco.MjData(model)
         q_arm = np.array([data.qpos[model.jnt_qposadr[j]] for j in chain])
         T_base_frames = _numpy_frames(arm, q_arm)  # (n + 1, 4, 4), the base first
-        centres, radii, frames, gripper, table, excess, names = [], [], [], [], [], [], []
+        rows = ([], [])  # spheres, then points: (centres, radii, excess, frame, gripper, table, name) each
         for b in range(1, model.nbody):
             path = ancestors(b)
             if path is None:
@@ -149,6 +152,8 @@ class ArmSpheres:
                      for j in free]
             n_samples = int(np.ceil(max(steps, default=0.0))) + 1
             is_gripper = b == ee_body or ee_body in _ancestors(model, b)
+            # Over a slide a point's height is linear: its lowest lies at an end of the stroke.
+            slides_only = all(model.jnt_type[j] == 2 for j in free)
             for t in np.linspace(0.0, 1.0, n_samples) if free else [0.0]:
                 d = mujoco.MjData(model)
                 for j in free:
@@ -161,23 +166,24 @@ class ArmSpheres:
                     c_geom, r, ex, points = _cover(model, g, sphere_size_m)
                     T = T_frame_world @ _T(d.geom_xpos[g], d.geom_xmat[g])
                     # The spheres meet the table unless the geom's corners or rim points stand in for them.
-                    for c, rr, ee, on_table in ((c_geom, r, ex, len(points) == 0),
-                                                (points, np.zeros(len(points)), np.zeros(len(points)), True)):
-                        centres.append(c @ T[:3, :3].T + T[:3, 3])
-                        radii.append(rr)
-                        excess.append(ee)
-                        k = len(rr)
-                        frames += [frame] * k
-                        gripper += [is_gripper] * k
-                        table += [on_table] * k
-                        names += [model.geom(g).name or f"geom{g}"] * k
-        if not radii:
+                    spheres_on_table = len(points) == 0
+                    if slides_only and 0.0 < t < 1.0:
+                        points = points[:0]
+                    name = model.geom(g).name or f"geom{g}"
+                    for out, c, rr, ee, on_table in ((rows[0], c_geom, r, ex, spheres_on_table),
+                                                     (rows[1], points, np.zeros(len(points)), np.zeros(len(points)), True)):
+                        out.append((c @ T[:3, :3].T + T[:3, 3], rr, ee, [frame] * len(rr), [is_gripper] * len(rr),
+                                    [on_table] * len(rr), [name] * len(rr)))
+        flat = [row for row in rows[0] + rows[1] if len(row[1])]
+        if not flat:
             raise ValueError(f"no colliding geom (contype or conaffinity non-zero) below the arm's base "
                              f"{arm.base_body!r}: there is nothing to check")
         dtype = jnp.zeros(()).dtype
-        return cls(centres=jnp.asarray(np.concatenate(centres), dtype), radii=jnp.asarray(np.concatenate(radii), dtype),
-                   frame=jnp.asarray(frames, jnp.int32), gripper=jnp.asarray(gripper, bool),
-                   table=jnp.asarray(table, bool), excess_m=jnp.asarray(np.concatenate(excess), dtype), geom_names=tuple(names))
+        col = [np.concatenate([np.asarray(row[i]).reshape(len(row[1]), -1) for row in flat]) for i in range(7)]
+        return cls(centres=jnp.asarray(col[0], dtype), radii=jnp.asarray(col[1][:, 0], dtype),
+                   frame=jnp.asarray(col[3][:, 0], jnp.int32), gripper=jnp.asarray(col[4][:, 0], bool),
+                   table=jnp.asarray(col[5][:, 0], bool), excess_m=jnp.asarray(col[2][:, 0], dtype),
+                   geom_names=tuple(col[6][:, 0].tolist()), num_points=sum(len(row[1]) for row in rows[1]))
 
 
 def _ancestors(model, b: int) -> list[int]:
@@ -321,7 +327,9 @@ def clearances(arm: Arm, q, T_world_base, T_world_obj, bbox_size):
     c_world = c_base @ T_world_base[:3, :3].T + T_world_base[:3, 3]
     r = arm.spheres.radii.astype(q.dtype)
     p_obj = (c_world - T_world_obj[:3, 3]) @ T_world_obj[:3, :3]
-    return jnp.where(arm.spheres.table, c_world[:, 2] - r, _FAR), _box_distance(p_obj, bbox_size) - r
+    is_point = jnp.arange(r.shape[0]) >= r.shape[0] - arm.spheres.num_points
+    return (jnp.where(arm.spheres.table, c_world[:, 2] - r, _FAR),
+            jnp.where(is_point, _FAR, _box_distance(p_obj, bbox_size) - r))
 
 
 @jax.jit
@@ -370,7 +378,9 @@ def path_clearance(arm: Arm, T_world_base, q_start, q, T_world_objs, T_obj_grasp
     z = jnp.where(arm.spheres.table, c_world[..., 2] - r, _FAR)  # (C, S)
     at_object = arm.spheres.gripper[None, :] & ~jnp.asarray(gripper_checked)[:, None]
     table, table_at_object = jnp.min(jnp.where(at_object, _FAR, z)), jnp.min(jnp.where(at_object, z, _FAR))
-    p_obj = jnp.einsum("csj,cji->csi", c_world - T_obj[:, None, :3, 3], T_obj[:, :3, :3])
-    d_obj = jax.vmap(lambda pp: _box_distance(pp, bbox_size))(p_obj) - r
-    checked = (~arm.spheres.gripper)[None, :] | jnp.asarray(gripper_checked)[:, None]
+    # The object meets the spheres only: they hold the whole geom, which the points stand for.
+    n = r.shape[0] - arm.spheres.num_points
+    p_obj = jnp.einsum("csj,cji->csi", c_world[:, :n] - T_obj[:, None, :3, 3], T_obj[:, :3, :3])
+    d_obj = jax.vmap(lambda pp: _box_distance(pp, bbox_size))(p_obj) - r[:n]
+    checked = (~arm.spheres.gripper[:n])[None, :] | jnp.asarray(gripper_checked)[:, None]
     return table, table_at_object, jnp.min(jnp.where(checked, d_obj, _FAR))
