@@ -127,7 +127,8 @@ class ArmSpheres:
         data = mujoco.MjData(model)
         q_arm = np.array([data.qpos[model.jnt_qposadr[j]] for j in chain])
         T_base_frames = _numpy_frames(arm, q_arm)  # (n + 1, 4, 4), the base first
-        rows = ([], [])  # spheres, then points: (centres, radii, excess, frame, gripper, table, name) each
+        fields = ("centres", "radii", "excess", "frame", "gripper", "table", "name")
+        spheres, pts = ({f: [] for f in fields} for _ in range(2))  # the points go last
         for b in range(1, model.nbody):
             path = ancestors(b)
             if path is None:
@@ -170,20 +171,23 @@ class ArmSpheres:
                     if slides_only and 0.0 < t < 1.0:
                         points = points[:0]
                     name = model.geom(g).name or f"geom{g}"
-                    for out, c, rr, ee, on_table in ((rows[0], c_geom, r, ex, spheres_on_table),
-                                                     (rows[1], points, np.zeros(len(points)), np.zeros(len(points)), True)):
-                        out.append((c @ T[:3, :3].T + T[:3, 3], rr, ee, [frame] * len(rr), [is_gripper] * len(rr),
-                                    [on_table] * len(rr), [name] * len(rr)))
-        flat = [row for row in rows[0] + rows[1] if len(row[1])]
-        if not flat:
+                    for out, c, rr, ee, on_table in ((spheres, c_geom, r, ex, spheres_on_table),
+                                                     (pts, points, np.zeros(len(points)), np.zeros(len(points)), True)):
+                        k = len(rr)
+                        if not k:
+                            continue
+                        for f, v in zip(fields, (c @ T[:3, :3].T + T[:3, 3], rr, ee, [frame] * k, [is_gripper] * k,
+                                                 [on_table] * k, [name] * k)):
+                            out[f].append(np.asarray(v))
+        if not spheres["radii"]:
             raise ValueError(f"no colliding geom (contype or conaffinity non-zero) below the arm's base "
                              f"{arm.base_body!r}: there is nothing to check")
+        col = {f: np.concatenate(spheres[f] + pts[f]) for f in fields}
         dtype = jnp.zeros(()).dtype
-        col = [np.concatenate([np.asarray(row[i]).reshape(len(row[1]), -1) for row in flat]) for i in range(7)]
-        return cls(centres=jnp.asarray(col[0], dtype), radii=jnp.asarray(col[1][:, 0], dtype),
-                   frame=jnp.asarray(col[3][:, 0], jnp.int32), gripper=jnp.asarray(col[4][:, 0], bool),
-                   table=jnp.asarray(col[5][:, 0], bool), excess_m=jnp.asarray(col[2][:, 0], dtype),
-                   geom_names=tuple(col[6][:, 0].tolist()), num_points=sum(len(row[1]) for row in rows[1]))
+        return cls(centres=jnp.asarray(col["centres"], dtype), radii=jnp.asarray(col["radii"], dtype),
+                   frame=jnp.asarray(col["frame"], jnp.int32), gripper=jnp.asarray(col["gripper"], bool),
+                   table=jnp.asarray(col["table"], bool), excess_m=jnp.asarray(col["excess"], dtype),
+                   geom_names=tuple(str(n) for n in col["name"]), num_points=sum(len(r) for r in pts["radii"]))
 
 
 def _ancestors(model, b: int) -> list[int]:
@@ -260,7 +264,7 @@ def _cover(model, g: int, cell: float):
     1.9 mm for a 55 mm housing, where a layer's sphere reaches 38 mm past a flat end); (0, 3) for
     spheres and capsules, whose spheres are tight."""
     kind, size = int(model.geom_type[g]), np.asarray(model.geom_size[g], np.float64)
-    offset, rim = np.zeros(3), np.zeros((0, 3))
+    offset, points = np.zeros(3), np.zeros((0, 3))
     if kind == _SPHERE:
         c, r = np.zeros((1, 3)), np.array([size[0]])
     elif kind in (_CAPSULE, _CYLINDER):
@@ -273,7 +277,7 @@ def _cover(model, g: int, cell: float):
         else:  # layers of half-thickness at most half the radius, each held by one sphere
             a = 2 * np.pi * np.arange(_RIM_POINTS) / _RIM_POINTS
             ring = (rad / np.cos(np.pi / _RIM_POINTS)) * np.stack([np.cos(a), np.sin(a)], 1)
-            rim = np.concatenate([np.concatenate([ring, np.full((_RIM_POINTS, 1), zz)], 1) for zz in (-h, h)])
+            points = np.concatenate([np.concatenate([ring, np.full((_RIM_POINTS, 1), zz)], 1) for zz in (-h, h)])
             n = int(np.ceil(h / (0.5 * rad)))
             c_half = h / n
             z = -h + c_half * (2 * np.arange(n) + 1)
@@ -288,11 +292,9 @@ def _cover(model, g: int, cell: float):
         axes = [-size[i] + half[i] * (2 * np.arange(n[i]) + 1) for i in range(3)]
         c = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
         r = np.full(len(c), np.linalg.norm(half))
-        corners = np.stack(np.meshgrid(*[[-size[i], size[i]] for i in range(3)], indexing="ij"), -1).reshape(-1, 3)
-        excess = _sdf(kind, size, c) + r
-        return c + offset, r, np.maximum(excess, 0.0), corners + offset
+        points = np.stack(np.meshgrid(*[[-size[i], size[i]] for i in range(3)], indexing="ij"), -1).reshape(-1, 3)
     excess = _sdf(kind, size, c) + r
-    return c + offset, r, np.maximum(excess, 0.0), rim
+    return c + offset, r, np.maximum(excess, 0.0), points + offset
 
 
 # --------------------------------------------------------------------------------------------
