@@ -84,7 +84,8 @@ def summarise_object(results) -> dict:
     many executed plans were of each kind (:class:`jaxreorient.loop.PlanKind`), and of the executed
     plans how many touched the table or the object with the arm outside the grasp (``arm_contacts``;
     ``arm_contacts_where``: per "phase: arm geom - what it touched", how many plans) and how many
-    grasps missed the handle (``grasps_missed``)."""
+    grasps missed the handle (``grasps_missed``) and how many ended with the object away from the
+    plan's prediction but on the table, imaged again and re-planned (``off_plan``)."""
     results = list(results)
     if not results:
         raise ValueError("summarise_object needs at least one episode result")
@@ -112,7 +113,8 @@ def summarise_object(results) -> dict:
             # Executed plans whose arm touched the table or the object outside the grasp (sim.execution).
             "arm_contacts": sum(bool(e.get("unexpected_contacts")) for e in executed),
             "arm_contacts_where": where,
-            "grasps_missed": sum(e.get("failure") == "grasp_missed" for e in executed)}
+            "grasps_missed": sum(e.get("failure") == "grasp_missed" for e in executed),
+            "off_plan": sum(s.outcome == "off_plan" for r in results for s in r.steps)}
 
 
 def run_table2(objects=OBJECT_NAMES, trials: int = 50, size: int = 640, yaw_step_deg: float = 10.0,

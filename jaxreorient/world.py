@@ -43,7 +43,10 @@ class World(Protocol):
 
     def execute(self, plan, spec) -> dict:
         """Run a :class:`jaxreorient.planning.Plan` (joint waypoints, phases, the grasp frame it uses)
-        and report ``{"ok": bool, "reason": str | None, ...}``; ``ok`` is False when the object was lost."""
+        and report ``{"ok": bool, "reason": str | None, "lost": bool, ...}``: ``ok`` is False when the
+        execution did not go as planned, ``lost`` (read only where ``ok`` is False; taken as True when
+        absent) when the object can no longer be reached, e.g. it left the table: the episode ends.
+        Otherwise the loop takes a new image and re-plans from where the object is."""
         ...
 
     def object_pose(self) -> np.ndarray:

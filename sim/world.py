@@ -215,8 +215,8 @@ class SimWorld:
     # ---- acting ----------------------------------------------------------------------------------
     def execute(self, plan, spec=None, record_phases: tuple[str, ...] | None = None) -> dict:
         """Run a :class:`jaxreorient.planning.Plan` with the arm (grasp slip from ``self.slip``) and
-        report what happened: ``ok`` is False when the object ends off the table or far (over 30
-        degrees) from the plan's predicted orientation, i.e. it slipped and fell, or when
+        report what happened: ``ok`` is False when the object ends off the table (``lost``) or far
+        (over 30 degrees, ``fell``) from the plan's predicted orientation, i.e. it slipped and fell, or when
         ``"failure"`` is ``"collision"`` (an unexpected contact of the arm with the table or the
         object stopped it) or ``"grasp_missed"`` (the fingers did not both close on the handle: the
         arm backed off; the object may have been pushed). ``"contacts"`` lists the arm's contacts
@@ -272,12 +272,14 @@ class SimWorld:
         T_act = res.T_world_obj_final
         dev = float(np.degrees(np.arccos(np.clip((np.trace(T_pred[:3, :3].T @ T_act[:3, :3]) - 1) / 2, -1, 1))))
         on_table = bool(T_act[2, 3] > -0.05)
-        ok = on_table and dev < 30.0 and res.failure is None
+        fell = dev >= 30.0
+        ok = on_table and not fell and res.failure is None
         reason = None if ok else (res.failure_detail if res.failure is not None else
                                   "the object left the table" if not on_table else
                                   f"the object fell: it ended {dev:.0f} degrees from the predicted orientation")
         slip_deg = float(np.degrees(np.arctan2(res.T_grasp_slip[2, 1], res.T_grasp_slip[1, 1])))
-        report = {"ok": ok, "reason": reason, "failure": res.failure, "contacts": list(res.contacts),
+        report = {"ok": ok, "reason": reason, "lost": not on_table, "fell": fell, "failure": res.failure,
+                  "contacts": list(res.contacts),
                   "unexpected_contacts": sum(not c["expected"] for c in res.contacts), "fingers": res.fingers,
                   "deviation_from_prediction_deg": dev, "slip_deg": slip_deg,
                   "slip_mm": float(1000 * res.T_grasp_slip[0, 3]), "max_tracking_err_rad": res.max_tracking_err_rad,

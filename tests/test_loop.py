@@ -327,18 +327,21 @@ def test_demo_command_writes_log_and_pictures(tmp_path):
     assert times == sorted(times)
 
 
-def test_object_that_slips_and_falls_ends_the_episode_cleanly(drill_db, arm):
+@pytest.mark.parametrize("seed", [0, 2])
+def test_object_that_slips_and_falls_is_imaged_again_and_the_next_trial_starts_clean(drill_db, arm, seed):
+    """Turned far in the hand (slips of 2.5 rad std), the drill falls on the table: the step is off
+    the plan, and the loop images it again and plans from where it lies (seeds whose first slip
+    drops it rather than pressing it into the palm)."""
     from sim.execution import SlipModel
 
-    with SimWorld("drill", camera=CAM, seed=5, slip=SlipModel(rot_std_rad=2.5, shift_std_m=0.0)) as world:
+    with SimWorld("drill", camera=CAM, seed=seed, slip=SlipModel(rot_std_rad=2.5, shift_std_m=0.0)) as world:
         world.reset(pose_from_nominal(world.spec, (0, 0, 75)))
         res = run_episode(world, PoseEstimator(drill_db), arm, world.spec, EpisodeConfig(max_steps=2), q_home=PANDA_HOME)
-        # Turned that far in the hand, the object falls, or meets the palm first (a collision).
-        failed = [s for s in res.steps if s.outcome in ("execution_failed", "collision")]
-        assert failed, [s.outcome for s in res.steps]
-        assert ("fell" in failed[0].reason or "touched the object" in failed[0].reason), failed[0].reason
-        assert res.reason == failed[0].reason and not res.success
-        assert abs(failed[0].execution["slip_deg"]) > 30
+        first = res.steps[0]
+        assert first.outcome == StepOutcome.OFF_PLAN and "fell" in first.reason, (first.outcome, first.reason)
+        assert abs(first.execution["slip_deg"]) > 10
+        assert first.execution["fell"] and not first.execution["lost"] and not first.execution["ok"]
+        assert len(res.steps) >= 2 and res.steps[1].step == 1  # looked again
         # The next trial starts clean: no weld, arm at home, object where it is put.
         world.reset(world.spec.T_world_obj_nominal)
         assert not world.data.eq_active.any()
@@ -366,6 +369,44 @@ def test_command_line_refuses_bad_input_with_a_message(argv, message, capsys):
     else:
         err = capsys.readouterr().err
     assert rc != 0 and message in err
+
+
+class _ReportsOnce:
+    """A simulated world whose first execution report says the plan did not go as planned (``ok``
+    False), with ``lost`` as given (None: no ``lost`` key, as a world of the older protocol)."""
+
+    def __init__(self, world, lost):
+        self.world, self.lost, self.calls = world, lost, 0
+
+    def __getattr__(self, name):
+        return getattr(self.world, name)
+
+    def execute(self, plan, spec):
+        report = self.world.execute(plan, spec)
+        self.calls += 1
+        if self.calls == 1:
+            report = {**report, "ok": False, "reason": "the world says no"}
+            report.pop("lost")
+            if self.lost is not None:
+                report["lost"] = self.lost
+        return report
+
+
+@pytest.mark.parametrize("lost", [False, True, None])
+def test_an_object_off_the_plan_is_imaged_again_unless_it_is_lost(lost):
+    """A failed execution ends the episode only when the world says the object is lost (or does not
+    say); otherwise the next image shows where it lies and the loop goes on (here it is done)."""
+    with SimWorld("drill", camera=TINY, seed=0) as sim:
+        world = _ReportsOnce(sim, lost)
+        sim.reset(pose_from_nominal(sim.spec, (0, 0, 60)))
+        res = run_episode(world, _TruthEstimator(sim), default_arm(), sim.spec, EpisodeConfig(max_steps=2),
+                          q_home=PANDA_HOME)
+        outcomes = [s.outcome for s in res.steps]
+        if lost is False:
+            assert outcomes == [StepOutcome.OFF_PLAN, StepOutcome.DONE] and res.success, (outcomes, res.reason)
+            assert res.steps[0].reason == "the world says no"
+        else:
+            assert outcomes == [StepOutcome.EXECUTION_FAILED] and res.reason == "the world says no", outcomes
 
 
 def _result(success: bool, outcome: str, kinds=("stand",)):

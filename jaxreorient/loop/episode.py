@@ -43,7 +43,12 @@ class StepOutcome(enum.StrEnum):
     NO_PLAN = "no_plan"
     """No plan exists (a new grasp frame is needed)."""
     EXECUTION_FAILED = "execution_failed"
-    """The world reported that the plan's execution failed."""
+    """The world reported that the plan's execution failed and the object is lost (its report's
+    ``"ok"`` False and ``"lost"`` True, or no ``"lost"``); the episode ends."""
+    OFF_PLAN = "off_plan"
+    """The plan ran, but the world reported that the object did not end where the plan said (``"ok"``
+    False, ``"lost"`` False: it slipped in the hand or fell over): it is still on the table, so the
+    loop images it again and re-plans from where it lies (the step counts)."""
     COLLISION = "collision"
     """The world stopped the arm on an unexpected contact with the table or the object (its report's
     ``"failure"`` is ``"collision"``); the episode ends."""
@@ -147,8 +152,9 @@ def run_episode(
     on_step=None,
 ) -> EpisodeResult:
     """Run one episode until the goal is reached (by the estimate), no plan exists, the object is lost,
-    an execution fails (a collision ends it; a missed grasp is estimated and planned again), or
-    ``max_steps`` re-grasps are spent.
+    the arm collides, or ``max_steps`` re-grasps are spent. A missed grasp, and an object that ends
+    away from the plan's prediction but on the table (:attr:`StepOutcome.OFF_PLAN`), are imaged
+    again and re-planned: the loop's image, not the plan, says where the object is.
 
     Args:
       world: implements ``render() -> Frame`` and ``execute(plan, spec) -> dict``; ``object_pose()``
@@ -236,12 +242,18 @@ def run_episode(
             reason = rec.reason
             _emit(logger, on_step, rec, frame)
             break
-        rec.outcome = StepOutcome.EXECUTED
-        _emit(logger, on_step, rec, frame)
-        if not report.get("ok", True):
-            rec.outcome, rec.reason = StepOutcome.EXECUTION_FAILED, report.get("reason", "execution failed")
+        if report.get("ok", True):
+            rec.outcome = StepOutcome.EXECUTED
+            _emit(logger, on_step, rec, frame)
+            continue
+        # A world that does not say whether the object is lost: as before, the episode ends.
+        if report.get("lost", True):
+            rec.outcome, rec.reason = StepOutcome.EXECUTION_FAILED, report.get("reason") or "execution failed"
             reason = rec.reason
+            _emit(logger, on_step, rec, frame)
             break
+        rec.outcome, rec.reason = StepOutcome.OFF_PLAN, report.get("reason") or "the object did not end as planned"
+        _emit(logger, on_step, rec, frame)
     final_err = None
     if has_truth:
         T_final = world.object_pose()
