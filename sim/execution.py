@@ -84,7 +84,8 @@ class GraspModel:
     """A finger squeezes where its contact normal lies within arccos(squeeze_cos) of the closing
     direction (G_f's z): a fingertip resting on top of the handle does not hold it."""
     settle_s: float = 0.3
-    """Seconds the arm holds at the grasp before the fingers close (the joints' servo lag dies out)."""
+    """Seconds the arm holds at the grasp before the fingers close, and at the place before they open
+    (the joints' servo lag dies out)."""
     close_s: float = 0.3
     """Seconds the fingers are given to close before the contacts are judged."""
 
@@ -328,6 +329,9 @@ def execute_plan(
                     d.eq_active[eq] = 1
                     _advance(world, int(0.1 / dt), cb, phase)
             elif phase == RELEASE_PHASE:
+                # As at the grasp: the servos' lag dies out first, so the object is let go where the
+                # plan puts it (a few millimetres up), not while the hand still comes down.
+                _advance(world, int(grasp.settle_s / dt), cb, phase)
                 d.eq_active[eq] = 0
                 d.ctrl[7:9] = arm_mod.FINGER_OPEN
                 _advance(world, int(0.1 / dt), cb, phase)

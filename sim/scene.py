@@ -89,7 +89,9 @@ def build_scene_xml(obj: SimObject, camera: CameraConfig, timestep: float = 0.00
     </body>
   </worldbody>
   <equality>
-    <weld name="grasp" body1="hand" body2="{OBJECT_BODY}" active="false" solref="0.004 1"/>
+    <!-- Near-hard (solimp): with MuJoCo's default impedance the fingers' squeeze (about 12 N each)
+         turned a 10 g box up to 20 degrees in the welded hand. -->
+    <weld name="grasp" body1="hand" body2="{OBJECT_BODY}" active="false" solref="0.004 1" solimp="0.999 0.9999 0.001"/>
   </equality>
   <actuator>
     {arm_mod.arm_actuators_xml()}

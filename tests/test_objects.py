@@ -603,3 +603,61 @@ def test_hope_butter_is_grasped_with_its_fingertips_millimetres_above_the_table(
         ep = run_episode(world, _TruthEstimator(world), arm, spec, EpisodeConfig(max_steps=2), q_home=PANDA_HOME)
     assert ep.success and ep.final_goal_err_deg < 5.0, ep.reason
     assert all(not s.execution["unexpected_contacts"] for s in ep.steps if s.execution)
+
+
+@needs_hope
+@pytest.mark.parametrize("yaw_deg", [0.0, 70.0])
+def test_a_welded_hope_butter_stays_put_in_the_hand_and_is_let_go_where_the_plan_puts_it(hope_butter, yaw_deg):
+    """The 10 g butter box stood on its end, turned onto its big face by a pivot. The fingers squeeze
+    it with about 12 N each; under MuJoCo's default impedance the weld gave way to them, turning the
+    box up to 20 degrees in the hand, and the arm let go while still coming down, so that the box
+    fell 9 mm onto its corner and back into the palm (a collision). Now its pose in the hand
+    (MuJoCo's bodies) stays within 2 degrees of where the weld took it, and the arm settles at the
+    place before it lets go: the box's lowest corner within 2 mm of the plan's (the place clearance
+    above the table), and nothing touches it but the fingers."""
+    import jax
+
+    from jaxreorient.loop import EpisodeConfig, Goal
+    from jaxreorient.loop.policy import plan_step
+    from sim.arm import PANDA_HOME, default_arm
+    from sim.execution import SlipModel, execute_plan
+    from sim.scene import CameraConfig
+    from sim.world import SimWorld
+
+    spec, arm = hope_butter.spec, default_arm()
+    T0 = spec.resting_pose(spec.standing_names.index("-x_up"), yaw=np.deg2rad(yaw_deg))
+    with SimWorld(hope_butter, camera=CameraConfig(width=64, height=64), seed=0) as world:
+        world.reset(T0)
+        world.settle()
+        config = EpisodeConfig(goal=Goal.SUPPORT_FACE)
+        result, kind = plan_step(arm, spec, world.object_pose(), np.eye(3), jax.random.key(0), config, np.eye(4),
+                                 PANDA_HOME)
+        plan = result.plan
+        assert plan is not None, result.reason
+        m, d = world.model, world.data
+        eq, hand, obj = m.equality("grasp").id, m.body("hand").id, m.body("object").id
+        held = []  # (phase, T_hand_obj, lowest corner z) at every physics step while welded
+
+        def pose(body):
+            T = np.eye(4)
+            T[:3, :3], T[:3, 3] = d.xmat[body].reshape(3, 3), d.xpos[body]
+            return T
+
+        def on_step(phase):
+            if d.eq_active[eq]:
+                T_obj = pose(obj)
+                corners = spec.bbox_corners_obj() @ T_obj[:3, :3].T + T_obj[:3, 3]
+                held.append((phase, np.linalg.inv(pose(hand)) @ T_obj, float(corners[:, 2].min())))
+
+        res = execute_plan(world, plan.q_waypoints, plan.phases, plan.T_obj_grasp, np.random.default_rng(0),
+                           SlipModel(rot_std_rad=0.0, shift_std_m=0.0), on_control_step=on_step,
+                           handle_depth_m=spec.handle_depth_m)
+    assert res.failure is None, res.failure_detail
+    assert not [c for c in res.contacts if not c["expected"]], res.contacts
+    R0 = held[0][1][:3, :3]
+    turned_deg = [np.degrees(np.arccos(np.clip((np.trace(R0.T @ T[:3, :3]) - 1) / 2, -1, 1))) for _, T, _ in held]
+    assert max(turned_deg) < 2.0, max(turned_deg)
+    T_place = plan.T_world_obj_waypoints[list(plan.phases).index("place")]
+    planned = float((spec.bbox_corners_obj() @ T_place[:3, :3].T + T_place[:3, 3])[:, 2].min())
+    released = [z for phase, _, z in held if phase == "place"][-1]
+    assert abs(released - planned) < 2e-3, (released, planned)
