@@ -293,7 +293,9 @@ def test_single_program_ransac_and_second_attempts(databases):
     staged = ransac_epnp(obj, px, frame.K, key, RansacConfig(), mask=mask)
     single = ransac_epnp(obj, px, frame.K, key, RansacConfig(), mask=mask, single_program=True)
     np.testing.assert_allclose(np.asarray(single.R), np.asarray(staged.R), atol=1e-5)
-    np.testing.assert_allclose(np.asarray(single.t), np.asarray(staged.t), atol=1e-6)
+    # A few float32 ulps of 0.8 m: the refit's sums round in another order on another CPU (3 um with
+    # AVX-512, under 1 um without).
+    np.testing.assert_allclose(np.asarray(single.t), np.asarray(staged.t), atol=1e-5)
     np.testing.assert_array_equal(np.asarray(single.inliers), np.asarray(staged.inliers))
     assert int(single.status) == int(staged.status) == 0
     first = est.estimate(img, frame.K, key=key)

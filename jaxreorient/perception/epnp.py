@@ -466,9 +466,10 @@ def epnp_single(points_obj, points_px, K, weights, both_layouts: bool = True, tw
 
 def is_degenerate(points: jax.Array, w: jax.Array) -> jax.Array:
     """Whether the (N, d) ``points`` with weights ``w`` (N,) (0: unused) are coincident or collinear
-    (a kernel: traceable, vmap it): their second principal spread is below 1e-4 of the first, or
-    at the rounding level of their coordinates (64 eps times their largest magnitude), which
-    catches coincident points whose spreads are rounding noise. No points counts as degenerate."""
+    (a kernel: traceable, vmap it): their second principal spread is below 1e-4 of the first (or
+    below sqrt(8 eps) of it where that is larger: 1e-3 in float32), or at the rounding level of
+    their coordinates (64 eps times their largest magnitude), which catches coincident points whose
+    spreads are rounding noise. No points counts as degenerate."""
     dtype = points.dtype
     used = w > 0
     W = jnp.sum(jnp.where(used, w, 0.0))
@@ -478,7 +479,11 @@ def is_degenerate(points: jax.Array, w: jax.Array) -> jax.Array:
     s = jnp.sqrt(jnp.maximum(jnp.linalg.eigvalsh(cov)[::-1], 0.0))
     scale = jnp.max(jnp.where(used[:, None], jnp.abs(points), 0.0))
     noise = 64.0 * jnp.finfo(dtype).eps * scale + tiny_divisor(dtype)
-    return (s[1] <= 1e-4 * s[0]) | (s[1] <= noise)
+    # The covariance's entries are rounded to eps times its largest eigenvalue, so a spread under
+    # sqrt(eps) of the first is rounding: in float32 collinear points gave 2e-4 on one CPU, and
+    # under 1e-4 on another.
+    relative = max(1e-4, float(np.sqrt(8.0 * jnp.finfo(dtype).eps)))
+    return (s[1] <= relative * s[0]) | (s[1] <= noise)
 
 
 def input_status(points_obj, points_px, K, weights, min_count) -> jax.Array:
