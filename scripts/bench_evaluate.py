@@ -49,7 +49,7 @@ def _split_candidate(arm, spec, config, T, key) -> dict:
 
     inputs = prepare_inputs(arm, spec, T, None, None, PANDA_HOME, config)
     static = config.static()
-    _, _, k, path_seeds, ik, _, _ = static
+    _, _, k, path_seeds, ik = static[:5]
     geom = ObjectGeometry.from_spec(spec, inputs.T_world_obj.dtype)
     p, q0, T_wb = inputs.p, inputs.q_start, inputs.T_world_base
     lanes = min(8, len(T))
