@@ -86,7 +86,9 @@ def main() -> int:
            "max_steps": args.max_steps, **machine_info()}
     runs = {}
     for mode, cfg in (("analytic", analytic_cfg), ("physics", physics_cfg)):
-        evaluate_poses(arm, spec, T[:1], cfg, key, **kw)  # compiles
+        # Compiles every shape the timed run meets: its chunks and the compacted search's rounds (one
+        # pose compiled none of the chunk's programs, whose compile then fell in the timed run).
+        evaluate_poses(arm, spec, T, cfg, key, **kw)
         t0 = time.perf_counter()
         evaluate_poses(arm, spec, T, cfg, key, **kw)  # timed: planning alone
         seconds = time.perf_counter() - t0
