@@ -617,10 +617,11 @@ def test_a_welded_hope_butter_stays_put_in_the_hand_and_is_let_go_where_the_plan
     above the table), and nothing touches it but the fingers."""
     import jax
 
+    from jaxreorient.geometry import geodesic_angle
     from jaxreorient.loop import EpisodeConfig, Goal
     from jaxreorient.loop.policy import plan_step
     from sim.arm import PANDA_HOME, default_arm
-    from sim.execution import SlipModel, execute_plan
+    from sim.execution import SlipModel, _body_pose, execute_plan
     from sim.scene import CameraConfig
     from sim.world import SimWorld
 
@@ -638,26 +639,22 @@ def test_a_welded_hope_butter_stays_put_in_the_hand_and_is_let_go_where_the_plan
         eq, hand, obj = m.equality("grasp").id, m.body("hand").id, m.body("object").id
         held = []  # (phase, T_hand_obj, lowest corner z) at every physics step while welded
 
-        def pose(body):
-            T = np.eye(4)
-            T[:3, :3], T[:3, 3] = d.xmat[body].reshape(3, 3), d.xpos[body]
-            return T
+        def lowest_z(T_world_obj):
+            return float((spec.bbox_corners_obj() @ T_world_obj[:3, :3].T + T_world_obj[:3, 3])[:, 2].min())
 
         def on_step(phase):
             if d.eq_active[eq]:
-                T_obj = pose(obj)
-                corners = spec.bbox_corners_obj() @ T_obj[:3, :3].T + T_obj[:3, 3]
-                held.append((phase, np.linalg.inv(pose(hand)) @ T_obj, float(corners[:, 2].min())))
+                T_obj = _body_pose(world, obj)
+                held.append((phase, np.linalg.inv(_body_pose(world, hand)) @ T_obj, lowest_z(T_obj)))
 
         res = execute_plan(world, plan.q_waypoints, plan.phases, plan.T_obj_grasp, np.random.default_rng(0),
                            SlipModel(rot_std_rad=0.0, shift_std_m=0.0), on_control_step=on_step,
                            handle_depth_m=spec.handle_depth_m)
     assert res.failure is None, res.failure_detail
     assert not [c for c in res.contacts if not c["expected"]], res.contacts
-    R0 = held[0][1][:3, :3]
-    turned_deg = [np.degrees(np.arccos(np.clip((np.trace(R0.T @ T[:3, :3]) - 1) / 2, -1, 1))) for _, T, _ in held]
+    R_hand_obj = np.stack([T[:3, :3] for _, T, _ in held])
+    turned_deg = np.degrees(np.asarray(geodesic_angle(R_hand_obj[:1], R_hand_obj)))
     assert max(turned_deg) < 2.0, max(turned_deg)
-    T_place = plan.T_world_obj_waypoints[list(plan.phases).index("place")]
-    planned = float((spec.bbox_corners_obj() @ T_place[:3, :3].T + T_place[:3, 3])[:, 2].min())
+    planned = lowest_z(plan.T_world_obj_waypoints[list(plan.phases).index("place")])
     released = [z for phase, _, z in held if phase == "place"][-1]
     assert abs(released - planned) < 2e-3, (released, planned)
