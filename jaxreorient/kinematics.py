@@ -38,6 +38,7 @@ class _LazyMujoco:
 mujoco = _LazyMujoco()
 import numpy as np
 
+from jaxreorient import _jax_setup
 from jaxreorient._jax_setup import full_precision
 from jaxreorient.geometry import ROTATION_ATOL, check_rigid, is_traced, log_so3, make_T
 
@@ -665,7 +666,15 @@ def _solve_target(arm: Arm, T_target, seeds, config: IKConfig):
     # Iteration 0 only evaluates the seeds (infinite cost: always accepted).
     state0 = (seeds, jnp.zeros((S, 6), dtype), jnp.zeros((S, 6, n), dtype), jnp.full(S, jnp.inf, dtype), seeds,
               jnp.full(S, config.damping * config.damping_factor, dtype), jnp.zeros(S, bool))
-    _, (q, e, J, cost, _, _, done) = jax.lax.while_loop(cond, body, (jnp.int32(0), state0))
+    if _jax_setup.fixed_trip_loops():
+        def fixed_body(_, state):
+            # Once a seed is polished the state is frozen, as the early stop leaves it.
+            stop = jnp.any(state[-1])
+            return jax.tree.map(lambda old, new: jnp.where(stop, old, new), state, step_all(state))
+
+        q, e, J, cost, _, _, done = jax.lax.fori_loop(0, config.max_iters + 1, fixed_body, state0)
+    else:
+        _, (q, e, J, cost, _, _, done) = jax.lax.while_loop(cond, body, (jnp.int32(0), state0))
     return q, e, J, cost, done
 
 

@@ -401,16 +401,29 @@ def test_chunking_does_not_change_results(arm, spec, poses, result, four_device_
     np.testing.assert_allclose(part.T_world_obj_final[0], T_final, atol=1e-9 if jax.config.jax_enable_x64 else 1e-6)
 
 
-@pytest.mark.parametrize("seed, num_poses, chunk", [(0, 3, 8), (1, 5, 2), (2, 4, 4)])
-def test_the_compacted_batch_equals_the_per_pose_loop(arm, spec, seed, num_poses, chunk):
+@pytest.mark.parametrize("seed, num_poses, chunk, all_rounds",
+                         [(0, 3, 8, False), (1, 5, 2, False), (2, 4, 4, False), (3, 4, 4, True)])
+def test_the_compacted_batch_equals_the_per_pose_loop(arm, spec, seed, num_poses, chunk, all_rounds, monkeypatch):
     """Random start poses (upright yaws and arbitrary rotations) in chunks that are padded, exact
-    and split: every result array equals the loop's, pose by pose, on the same keys."""
+    and split: every result array equals the loop's, pose by pose, on the same keys. With
+    ``all_rounds`` (the accelerators' form, forced on the CPU) every round of a pose is solved in
+    one call and the rounds after its first feasible one forgotten: the failure tables too are the
+    loop's."""
+    from jaxreorient.evaluation import evaluate as evaluate_module
+
+    monkeypatch.setattr(evaluate_module, "ALL_ROUNDS_AT_ONCE", all_rounds)
     rng = np.random.default_rng(seed)
     rpys = [(0.0, 0.0, rng.uniform(-180, 180)) if i % 2 == 0 else tuple(rng.uniform(-180, 180, 3))
             for i in range(num_poses)]
     T = np.stack([pose_from_nominal(spec, rpy) for rpy in rpys])
     key, config = jax.random.key(100 + seed), PlannerConfig()
-    res = evaluate_poses(arm, spec, T, config, key, chunk_size=chunk, max_steps=2, q_start=PANDA_HOME)
+    with evaluate_module.profile_stages() as st:
+        res = evaluate_poses(arm, spec, T, config, key, chunk_size=chunk, max_steps=2, q_start=PANDA_HOME)
+    f = res.failure_table
+    analytic = int(PlanFailure.LIFT_OUT_OF_RANGE) | int(PlanFailure.NOT_STANDING)
+    reported = ((f != int(PlanFailure.SKIPPED)) & (f != int(PlanFailure.NOT_EVALUATED)) & ((f & analytic) == 0)).sum()
+    # All rounds at once solves candidates that the table then forgets (here, in the first step alone).
+    assert (st.lanes["ik_rounds"] > reported) if all_rounds else (st.lanes["ik_rounds"] >= reported)
     for i in range(num_poses):
         first, steps, outcome, T_final = _sequential(arm, spec, T[i], i, key, config, 2)
         msg = f"seed {seed} pose {i} rpy {np.round(rpys[i], 1)}"

@@ -493,3 +493,31 @@ def test_ik_second_arm_reverse_derivative_matches_finite_differences(arm6_ik):
     np.testing.assert_allclose(rhs, lhs, rtol=1e-4, atol=1e-5)
     assert np.all(grad_T[k:] == 0) and np.all(np.isfinite(grad_T))
     assert not result.ok[-1] and np.all(np.isfinite(result.q[-1]))  # the NaN target
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_ik_fixed_trip_loop_gives_the_same_solutions(arms, monkeypatch, seed):
+    """On accelerators the LM loop runs a fixed number of iterations, frozen once a seed is polished
+    (``_jax_setup.fixed_trip_loops``); forced here on the CPU, every field equals the early-stopping
+    loop's, bit for bit, on reachable and unreachable targets, with and without a warm start."""
+    from jaxreorient import _jax_setup
+    from jaxreorient.kinematics import _ik_flat
+
+    arm = arms["panda"]
+    rng = np.random.default_rng(300 + seed)
+    T_reach = np.asarray(arm.fk(random_q(arm, rng, (12,))))
+    dtype = arm.T_joint_ee.dtype  # what Arm.ik casts its targets to
+    T_all = np.concatenate([T_reach, np.stack(list(bad_targets(T_reach).values()))]).astype(dtype)
+    q_init = random_q(arm, rng, (len(T_all),)).astype(dtype)
+    config = IKConfig(num_seeds=4, max_iters=24)
+    out = {}
+    for fixed in (False, True):
+        monkeypatch.setattr(_jax_setup, "FIXED_TRIP_LOOPS", fixed)
+        # A new function object, so its trace does not come from the other form's cache.
+        solve = jax.jit(lambda *args: _ik_flat.__wrapped__(*args))
+        out[fixed] = [jax.tree.map(np.asarray, solve(arm, jnp.asarray(T_all), jax.random.key(seed), qi, config))
+                      for qi in (None, jnp.asarray(q_init))]
+    for a, b in zip(out[False], out[True]):
+        assert a.ok[:12].mean() > 0.5 and not a.ok[12:].any()
+        for name in ("q", "ok", "pos_err", "rot_err", "status"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)

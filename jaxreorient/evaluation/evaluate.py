@@ -371,6 +371,18 @@ ACCELERATOR_MIN_BUCKET = 128
 there, and each size is one more program to compile)."""
 
 
+ALL_ROUNDS_AT_ONCE: bool | None = None
+"""Whether a grasp's lazy search evaluates every round of a pose in one call and then forgets the
+rounds after its first feasible one (their candidates go back to NOT_EVALUATED, as if never
+solved); ``None``: on accelerators only. There a call costs its sequential IK iterations, nearly
+whatever its lanes, so one call of all rounds costs about one round; on a CPU every lane costs its
+own work, so the search goes round by round. The results are the same either way (tested)."""
+
+
+def _all_rounds_at_once(platform: str) -> bool:
+    return platform != "cpu" if ALL_ROUNDS_AT_ONCE is None else bool(ALL_ROUNDS_AT_ONCE)
+
+
 def _bucket(n: int, multiple: int, minimum: int = 1) -> int:
     """The padded batch size for ``n`` lanes over ``multiple`` devices: ``multiple * minimum * 4**k``."""
     per, size = -(-int(n) // multiple), int(minimum)
@@ -453,13 +465,14 @@ def _stage(name: str, lanes: int = 0):
 
 
 def _compact_search(arm, geom, inputs, keys, rows: np.ndarray, put, n_dev: int,
-                    lanes_per_call: int | None) -> dict[str, np.ndarray]:
+                    lanes_per_call: int | None, all_rounds: bool = False) -> dict[str, np.ndarray]:
     """Algorithm 1 with one grasp for the poses ``rows`` of ``inputs`` (stop at the first feasible
     candidate), round by round over dense buckets (``lanes_per_call`` None: one call per round
     padded to a bucket size (:func:`_bucket`); an int: calls of that many lanes, dispatched
-    together). Returns, for those poses, what ``plan_many`` and
-    ``chosen_candidates`` give: found, level, axis, angle, T_final (chosen ``place`` pose),
-    failure (R, L, 3)."""
+    together; ``all_rounds``: every round of a pose in the first call, the rounds after its first
+    feasible one then forgotten, :data:`ALL_ROUNDS_AT_ONCE`). Returns, for those poses, what
+    ``plan_many`` and ``chosen_candidates`` give: found, level, axis, angle, T_final (chosen
+    ``place`` pose), failure (R, L, 3)."""
     config, T0, A, T_wb, q0, p = inputs
     static = config.static()
     axis_order, L, k, chunk = static[0], static[1], static[2], static[5]
@@ -482,13 +495,15 @@ def _compact_search(arm, geom, inputs, keys, rows: np.ndarray, put, n_dev: int,
     keys_rows = keys[jnp.asarray(rows)]
     T0_host = np.asarray(T0)
     searching = n_adm > 0
+    rounds = -(-N // chunk) if all_rounds else 1  # rounds per call
     c = 0
     while searching.any():
         sel = np.flatnonzero(searching)
-        slots = c * chunk + np.arange(chunk)
-        live = slots[None, :] < n_adm[sel, None]  # (S, chunk)
-        pose_of = np.repeat(sel, chunk)[live.reshape(-1)]
+        slots = c * chunk + np.arange(min(rounds * chunk, N - c * chunk))
+        live = slots[None, :] < n_adm[sel, None]  # (S, slots)
+        pose_of = np.repeat(sel, len(slots))[live.reshape(-1)]
         cand = adm[sel][:, slots][live]
+        round_of = np.broadcast_to(slots // chunk, live.shape)[live]
         n = len(pose_of)
         Bp = _bucket(n, n_dev, min_bucket) if lanes_per_call is None else lanes_per_call * -(-n // lanes_per_call)
         pose_p = np.concatenate([pose_of, np.full(Bp - n, pose_of[-1])])
@@ -504,9 +519,14 @@ def _compact_search(arm, geom, inputs, keys, rows: np.ndarray, put, n_dev: int,
                      for s in range(0, Bp, step)]
             f = np.concatenate(jax.device_get(parts))
         failure[pose_of, cand] = f[:n]
-        hit = np.zeros(R, bool)
-        np.logical_or.at(hit, pose_of, f[:n] == 0)
-        c += 1
+        # Each pose's first round with a feasible candidate; the lazy search never solves later ones.
+        hit_round = np.full(R, np.iinfo(np.int64).max)
+        feasible_lane = f[:n] == 0
+        np.minimum.at(hit_round, pose_of[feasible_lane], round_of[feasible_lane])
+        late = round_of > hit_round[pose_of]
+        failure[pose_of[late], cand[late]] = int(PlanFailure.NOT_EVALUATED)
+        hit = hit_round < np.iinfo(np.int64).max
+        c += rounds
         searching &= ~hit & (c * chunk < n_adm)
     failure = np.where(valid, failure, int(PlanFailure.SKIPPED)).astype(np.int32)
     feasible = (failure == 0).reshape(R, L, 3)[:, :, list(axis_order)].reshape(R, N)
@@ -630,7 +650,7 @@ class _Evaluator:
                 break
             geom_g = dataclasses.replace(geom, T_obj_grasp=jnp.asarray(T_obj_grasp, T0.dtype))
             res = _compact_search(self.arm, geom_g, inputs, keys, rows, self._put, len(self.devices),
-                                  self.lanes_per_call)
+                                  self.lanes_per_call, _all_rounds_at_once(self.devices[0].platform))
             hit = rows[res["found"]]
             for name in ("level", "axis", "angle"):
                 out[name][hit] = res[name][res["found"]]
