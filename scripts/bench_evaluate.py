@@ -2,6 +2,7 @@
 
     python scripts/bench_evaluate.py [--object drill] [--poses 24] [--chunk 256] [--max-steps 3]
                                      [--sequential N] [--repeats 1] [--stages] [--x64] [--json OUT]
+                                     [--ik-loop auto|fixed|while] [--rounds auto|all|one] [--host-profile N]
 
 (a) Poses per second through :func:`jaxreorient.evaluation.evaluate_poses`: every start pose
     (half upright, half arbitrary of kind ``--starts``, as ``jaxreorient sweep`` draws them) iterated with Algorithm 1
@@ -91,6 +92,23 @@ def _split_candidate(arm, spec, config, T, key) -> dict:
     return out
 
 
+def _host_profile(run, top: int) -> dict:
+    """One more run of ``run`` under cProfile: its wall time and its ``top`` functions by own time
+    (file names without their folders, so no machine's paths go into the JSON)."""
+    import cProfile
+    import pstats
+
+    prof = cProfile.Profile()
+    t0 = time.perf_counter()
+    prof.runcall(run)
+    wall = time.perf_counter() - t0
+    stats = pstats.Stats(prof).stats
+    rows = sorted(stats.items(), key=lambda kv: kv[1][2], reverse=True)[:top]
+    return {"wall_s": wall, "functions": [
+        {"function": f"{os.path.basename(fn)}:{line}({name})", "calls": int(nc), "own_s": float(tt), "cumulative_s": float(ct)}
+        for (fn, line, name), (_, nc, tt, ct, _) in rows]}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--object", default="drill")
@@ -107,6 +125,12 @@ def main() -> int:
                     help="score each first plan's placement by physics (auto: the platform's default backend)")
     ap.add_argument("--stability-samples", type=int, default=4, help="K release samples per placement")
     ap.add_argument("--stages", action="store_true", help="time the batch per stage (see above)")
+    ap.add_argument("--ik-loop", choices=("auto", "fixed", "while"), default="auto",
+                    help="the IK's LM loop: fixed trip count or early stop (auto: fixed on accelerators)")
+    ap.add_argument("--rounds", choices=("auto", "all", "one"), default="auto",
+                    help="lazy-search rounds per call: all at once or one by one (auto: all on accelerators)")
+    ap.add_argument("--host-profile", type=int, default=0, metavar="N",
+                    help="profile one more batch run with cProfile and keep its N costliest functions")
     ap.add_argument("--json", default=None, help="write the numbers as JSON here")
     args = ap.parse_args()
     args.sequential = args.poses if args.sequential is None else args.sequential
@@ -130,6 +154,11 @@ def main() -> int:
     from sim.arm import PANDA_HOME, default_arm
     from sim.objects import make_object
 
+    from jaxreorient import _jax_setup
+    from jaxreorient.evaluation import evaluate as evaluate_module
+
+    _jax_setup.FIXED_TRIP_LOOPS = {"auto": None, "fixed": True, "while": False}[args.ik_loop]
+    evaluate_module.ALL_ROUNDS_AT_ONCE = {"auto": None, "all": True, "one": False}[args.rounds]
     enable_compilation_cache()
     arm, spec, config = default_arm(), make_object(args.object).spec, PlannerConfig()
     check = None
@@ -208,6 +237,7 @@ def main() -> int:
             seq = [sequential(i) for i in range(n)]
             seq_times.append(time.perf_counter() - t0)
     batch_s = float(np.median(times))
+    host_profile = _host_profile(batch, args.host_profile) if args.host_profile > 0 else None
 
     out = {
         "device": str(jax.devices()[0].device_kind), "platform": jax.devices()[0].platform,
@@ -218,6 +248,7 @@ def main() -> int:
         "success_rate": float(res.success.mean()), "mean_steps": float(res.steps.mean()),
         "stability": args.stability, "stability_samples": args.stability_samples if check else None,
         "mean_stable_fraction": float(res.stable_fraction[res.stable_fraction >= 0].mean()) if check else None,
+        "ik_loop": args.ik_loop, "rounds": args.rounds, "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "load_average_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
         "machine": machine_info(),
     }
@@ -243,6 +274,8 @@ def main() -> int:
             split = out["ik_round_split"]
             for part in ("first_waypoint_ik", "warm_started_path_ik", "checks"):
                 stages[f"ik_rounds.{part}"] = {"s": stages["ik_rounds"]["s"] * split[part + "_fraction"]}
+    if host_profile is not None:
+        out["host_profile"] = host_profile
     print(json.dumps(out, indent=1))
     if args.json:
         from experiments.files import write_json

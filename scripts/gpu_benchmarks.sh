@@ -4,7 +4,9 @@
 #   scripts/gpu_benchmarks.sh OUT_DIR [part ...]
 #
 # Parts: physics_evaluate, ik, stability, evaluate_stability, evaluate (with --stages), evaluate_one_chunk
-# (all 10,000 poses in one compacted chunk), plan, evaluate_stability_big (chunks of 5000),
+# (all 10,000 poses in one compacted chunk), evaluate_all_rounds (one chunk, the accelerator forms, a host
+# profile), evaluate_old_forms (chunks of 2048, the early-stopping IK loop, one round per call),
+# evaluate_command_buffers (one chunk, XLA's command buffers with on-device loops), plan, evaluate_stability_big (chunks of 5000),
 # pose (default: physics_evaluate plan evaluate; pose needs OpenCV). Wheels found in .whl/ (and .cvwhl/) are installed into /tmp/site first, for a
 # machine that has JAX and PyTorch but not MuJoCo or OpenCV (see docs/benchmarks.md).
 set -u
@@ -52,6 +54,13 @@ for p in $parts; do
       --json "$out/bench_evaluate_gpu.json" ;;
     evaluate_one_chunk) run evaluate_one_chunk 400 python3 scripts/bench_evaluate.py --poses 10000 --chunk 10000 \
       --sequential 16 --repeats 3 --stages --json "$out/bench_evaluate_one_chunk_gpu.json" ;;
+    evaluate_all_rounds) run evaluate_all_rounds 220 python3 scripts/bench_evaluate.py --poses 10000 --chunk 10000 \
+      --sequential 16 --repeats 3 --stages --host-profile 25 --json "$out/bench_evaluate_all_rounds_gpu.json" ;;
+    evaluate_old_forms) run evaluate_old_forms 200 python3 scripts/bench_evaluate.py --poses 10000 --chunk 2048 \
+      --sequential 0 --repeats 2 --stages --ik-loop while --rounds one --json "$out/bench_evaluate_old_forms_gpu.json" ;;
+    evaluate_command_buffers) XLA_FLAGS="$XLA_FLAGS --xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL" \
+      run evaluate_command_buffers 200 python3 scripts/bench_evaluate.py --poses 10000 --chunk 10000 \
+      --sequential 0 --repeats 3 --stages --json "$out/bench_evaluate_command_buffers_gpu.json" ;;
     evaluate_stability) run evaluate_stability 170 python3 scripts/bench_evaluate.py --poses 10000 --chunk 2048 \
       --sequential 0 --stability mjx --json "$out/bench_evaluate_stability_gpu.json" ;;
     stability) run stability 150 python3 scripts/bench_stability.py --inputs out/bench_inputs --object juice_box \

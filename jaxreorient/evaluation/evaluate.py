@@ -394,10 +394,12 @@ def _bucket(n: int, multiple: int, minimum: int = 1) -> int:
 @functools.partial(jax.jit, static_argnames=("static",))
 def _analytic_many(geom, T_world_obj0, A, p, static):
     """Per pose (B, ...): the halving ladder's angles (B, L, 3) and validity (B, L, 3), every
-    candidate's object waypoints (B, 3L, W, 4, 4) and analytic flags (B, 3L) (lift range, standing
-    in S), as the kernel's lazy search computes them before any IK."""
+    candidate's object pose at ``place`` (B, 3L, 4, 4) (the one waypoint the host reads: a tenth of
+    the transfer) and analytic flags (B, 3L) (lift range, standing in S), as the kernel's lazy
+    search computes them before any IK."""
     _, L, k = static[:3]
     axes = jnp.tile(jnp.arange(3), L)
+    place = phase_names(k).index("place")
 
     def one(T0, a):
         angles, valid = halving_ladder(a, p["eps"], p["halving"], L)
@@ -405,7 +407,7 @@ def _analytic_many(geom, T_world_obj0, A, p, static):
         stands = jax.vmap(lambda T: in_standing_set(T[-1, :3, :3], geom))(T_objs)
         analytic = (jnp.where(lift_ok, 0, int(PlanFailure.LIFT_OUT_OF_RANGE))
                     | jnp.where(stands, 0, int(PlanFailure.NOT_STANDING))).astype(jnp.int32)
-        return angles, valid, T_objs, analytic
+        return angles, valid, T_objs[:, place], analytic
 
     return jax.vmap(one)(T_world_obj0, A)
 
@@ -475,16 +477,15 @@ def _compact_search(arm, geom, inputs, keys, rows: np.ndarray, put, n_dev: int,
     ``place`` pose), failure (R, L, 3)."""
     config, T0, A, T_wb, q0, p = inputs
     static = config.static()
-    axis_order, L, k, chunk = static[0], static[1], static[2], static[5]
-    place = phase_names(k).index("place")
+    axis_order, L, chunk = static[0], static[1], static[5]
     R, N = len(rows), 3 * L
     min_bucket = 1 if lanes_per_call is not None else ACCELERATOR_MIN_BUCKET
     B = _bucket(R, n_dev, min_bucket)
     pad_rows = np.concatenate([rows, np.full(B - R, rows[-1])])
     with _stage("analytic", B):
-        angles, valid, T_objs, analytic = jax.device_get(
+        angles, valid, T_place, analytic = jax.device_get(
             _analytic_many(geom, put(T0[pad_rows]), put(jnp.asarray(A[pad_rows], T0.dtype)), p, static=static))
-    angles, valid, T_objs, analytic = angles[:R], valid[:R].reshape(R, N), T_objs[:R], analytic[:R]
+    angles, valid, T_place, analytic = angles[:R], valid[:R].reshape(R, N), T_place[:R], analytic[:R]
     trial = np.asarray([lv * 3 + a for lv in range(L) for a in axis_order], np.int64)
     admissible = (valid & (analytic == 0))[:, trial]  # (R, N) in trial order
     n_adm = admissible.sum(axis=1)
@@ -536,7 +537,7 @@ def _compact_search(arm, geom, inputs, keys, rows: np.ndarray, put, n_dev: int,
     axis = np.where(found, np.asarray(axis_order)[first % len(axis_order)], -1).astype(np.int32)
     flat = np.maximum(level, 0) * 3 + np.maximum(axis, 0)
     idx = np.arange(R)
-    T_final = np.where(found[:, None, None], T_objs[idx, flat, place], np.asarray(T0)[rows])
+    T_final = np.where(found[:, None, None], T_place[idx, flat], np.asarray(T0)[rows])
     return {"found": found, "level": level, "axis": axis,
             "angle": np.where(found, angles.reshape(R, N)[idx, flat], 0.0), "T_final": T_final,
             "failure": failure.reshape(R, L, 3)}
