@@ -129,6 +129,8 @@ def main() -> int:
                     help="the IK's LM loop: fixed trip count or early stop (auto: fixed on accelerators)")
     ap.add_argument("--rounds", choices=("auto", "all", "one"), default="auto",
                     help="lazy-search rounds per call: all at once or one by one (auto: all on accelerators)")
+    ap.add_argument("--max-lanes", type=int, default=None,
+                    help="largest IK call on an accelerator, per device (default: evaluate.ACCELERATOR_MAX_LANES)")
     ap.add_argument("--host-profile", type=int, default=0, metavar="N",
                     help="profile one more batch run with cProfile and keep its N costliest functions")
     ap.add_argument("--json", default=None, help="write the numbers as JSON here")
@@ -138,6 +140,9 @@ def main() -> int:
         ap.error("--poses, --chunk, --max-steps and --repeats must be >= 1, --sequential >= 0")
     if sys.platform.startswith("linux"):
         os.environ.setdefault("MUJOCO_GL", "egl")
+    import faulthandler
+
+    faulthandler.enable()  # a crash in a compiled program still says where the Python side was
     import jax
 
     if args.x64:
@@ -159,6 +164,8 @@ def main() -> int:
 
     _jax_setup.FIXED_TRIP_LOOPS = {"auto": None, "fixed": True, "while": False}[args.ik_loop]
     evaluate_module.ALL_ROUNDS_AT_ONCE = {"auto": None, "all": True, "one": False}[args.rounds]
+    if args.max_lanes is not None:
+        evaluate_module.ACCELERATOR_MAX_LANES = args.max_lanes
     enable_compilation_cache()
     arm, spec, config = default_arm(), make_object(args.object).spec, PlannerConfig()
     check = None
@@ -219,8 +226,10 @@ def main() -> int:
 
     jax.monitoring.register_event_duration_secs_listener(on_event)
     t0 = time.perf_counter()
+    print("first run (compiles)...", file=sys.stderr, flush=True)
     res = batch()  # compiles
     first_s = time.perf_counter() - t0
+    print(f"first run {first_s:.1f} s", file=sys.stderr, flush=True)
     first_compile_s = compile_s["s"]
     n = min(args.sequential, args.poses)
     if n:
@@ -231,6 +240,7 @@ def main() -> int:
             t0 = time.perf_counter()
             res = batch()
             times.append(time.perf_counter() - t0)
+        print(f"batch {times[-1]:.2f} s", file=sys.stderr, flush=True)
         stage_runs.append((st, times[-1]))
         if n:
             t0 = time.perf_counter()

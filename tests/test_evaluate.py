@@ -412,6 +412,10 @@ def test_the_compacted_batch_equals_the_per_pose_loop(arm, spec, seed, num_poses
     from jaxreorient.evaluation import evaluate as evaluate_module
 
     monkeypatch.setattr(evaluate_module, "ALL_ROUNDS_AT_ONCE", all_rounds)
+    if all_rounds:  # and the accelerators' batching: buckets, split into calls of at most 8 lanes
+        monkeypatch.setattr(evaluate_module, "ONE_LANE_PER_CALL", False)
+        monkeypatch.setattr(evaluate_module, "ACCELERATOR_MIN_BUCKET", 2)
+        monkeypatch.setattr(evaluate_module, "ACCELERATOR_MAX_LANES", 8)
     rng = np.random.default_rng(seed)
     rpys = [(0.0, 0.0, rng.uniform(-180, 180)) if i % 2 == 0 else tuple(rng.uniform(-180, 180, 3))
             for i in range(num_poses)]
@@ -422,7 +426,7 @@ def test_the_compacted_batch_equals_the_per_pose_loop(arm, spec, seed, num_poses
     f = res.failure_table
     analytic = int(PlanFailure.LIFT_OUT_OF_RANGE) | int(PlanFailure.NOT_STANDING)
     reported = ((f != int(PlanFailure.SKIPPED)) & (f != int(PlanFailure.NOT_EVALUATED)) & ((f & analytic) == 0)).sum()
-    # All rounds at once solves candidates that the table then forgets (here, in the first step alone).
+    # All rounds at once solves candidates that the table then forgets (and pads its buckets).
     assert (st.lanes["ik_rounds"] > reported) if all_rounds else (st.lanes["ik_rounds"] >= reported)
     for i in range(num_poses):
         first, steps, outcome, T_final = _sequential(arm, spec, T[i], i, key, config, 2)

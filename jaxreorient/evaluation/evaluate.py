@@ -371,6 +371,10 @@ ACCELERATOR_MIN_BUCKET = 128
 there, and each size is one more program to compile)."""
 
 
+ONE_LANE_PER_CALL: bool | None = None
+"""Whether every (pose, candidate) lane of the compacted search is its own call (one per device,
+dispatched together); ``None``: on CPUs only (see ``_Evaluator``). Read when an evaluation starts."""
+
 ALL_ROUNDS_AT_ONCE: bool | None = None
 """Whether a grasp's lazy search evaluates every round of a pose in one call and then forgets the
 rounds after its first feasible one (their candidates go back to NOT_EVALUATED, as if never
@@ -381,6 +385,12 @@ own work, so the search goes round by round. The results are the same either way
 
 def _all_rounds_at_once(platform: str) -> bool:
     return platform != "cpu" if ALL_ROUNDS_AT_ONCE is None else bool(ALL_ROUNDS_AT_ONCE)
+
+
+ACCELERATOR_MAX_LANES = 32768
+"""Largest batch of one call on an accelerator, per device (a bucket size: ``128 * 4**k``); more
+lanes go as several calls of this size, dispatched together. It bounds the memory of a call
+(the collision check holds every sphere at every substep of every lane)."""
 
 
 def _bucket(n: int, multiple: int, minimum: int = 1) -> int:
@@ -506,18 +516,23 @@ def _compact_search(arm, geom, inputs, keys, rows: np.ndarray, put, n_dev: int,
         cand = adm[sel][:, slots][live]
         round_of = np.broadcast_to(slots // chunk, live.shape)[live]
         n = len(pose_of)
-        Bp = _bucket(n, n_dev, min_bucket) if lanes_per_call is None else lanes_per_call * -(-n // lanes_per_call)
+        if lanes_per_call is None:  # calls of at most the largest size, the last one a bucket
+            cap = ACCELERATOR_MAX_LANES * n_dev
+            full, rest = divmod(n, cap)
+            sizes = [cap] * full + ([_bucket(rest, n_dev, min_bucket)] if rest else [])
+        else:
+            sizes = [lanes_per_call] * -(-n // lanes_per_call)
+        Bp, starts = sum(sizes), np.cumsum([0] + sizes[:-1])
         pose_p = np.concatenate([pose_of, np.full(Bp - n, pose_of[-1])])
         cand_p = np.concatenate([cand, np.full(Bp - n, cand[-1])])
         lv, ax = (cand_p // 3).astype(np.int32), (cand_p % 3).astype(np.int32)
         th = angles.reshape(R, N)[pose_p, cand_p]
         T_p, keys_p = T0_host[rows[pose_p]], keys_rows[jnp.asarray(pose_p)]
-        step = Bp if lanes_per_call is None else lanes_per_call
         with _stage("ik_rounds", Bp):
             # Every call is dispatched before the first result is read (asynchronous dispatch).
-            parts = [_candidates_many(arm, geom, T_wb, put(T_p[s:s + step]), put(lv[s:s + step]), put(ax[s:s + step]),
-                                      put(th[s:s + step]), put(keys_p[s:s + step]), q0, p, static=static)
-                     for s in range(0, Bp, step)]
+            parts = [_candidates_many(arm, geom, T_wb, put(T_p[s:s + m]), put(lv[s:s + m]), put(ax[s:s + m]),
+                                      put(th[s:s + m]), put(keys_p[s:s + m]), q0, p, static=static)
+                     for s, m in zip(starts, sizes)]
             f = np.concatenate(jax.device_get(parts))
         failure[pose_of, cand] = f[:n]
         # Each pose's first round with a feasible candidate; the lazy search never solves later ones.
@@ -598,7 +613,8 @@ class _Evaluator:
         # A CPU runs the lanes of a vmapped call one after the other, and every lane of a while_loop
         # (the IK's iterations) as long as the slowest: there one candidate per device and call costs
         # each its own iterations (measured in docs/benchmarks.md); accelerators take a round in one call.
-        self.lanes_per_call = n_dev if devices[0].platform == "cpu" else None
+        one_lane = devices[0].platform == "cpu" if ONE_LANE_PER_CALL is None else ONE_LANE_PER_CALL
+        self.lanes_per_call = n_dev if one_lane else None
         # Checks T_world_base and q_start once, before anything compiles.
         self._delta(T[:1])
 
