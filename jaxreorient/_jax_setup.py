@@ -68,22 +68,19 @@ def fused_small_products() -> bool:
     return jax.default_backend() != "cpu"
 
 
-FIXED_TRIP_LOOPS: bool | None = None
+FIXED_TRIP_LOOPS: bool = False
 """Whether iterative solvers that stop early (the IK's Levenberg–Marquardt) run a fixed number of
-iterations instead, each a no-op once the problem is solved; ``None``: on accelerators only. There a
-loop whose trip count depends on the data reads its predicate back to the host every iteration,
-and a batch of many problems nearly always holds one that runs to the limit anyway; on a CPU,
-where a call often holds one problem, stopping early is the saving. The results are the same
-either way. Read at trace time: set it before the first call."""
+iterations instead, each a no-op once the problem is solved (off by default). On an accelerator a
+loop whose trip count depends on the data reads its predicate back to the host every iteration;
+a fixed trip count saves that, but a call then always pays every iteration, even one pose's. On an
+H200 it made 10,000 poses through ``evaluate_poses`` 4% faster (``docs/benchmarks.md``), too little
+to make it the default. The results are the same either way (tested). Read at trace time: set it
+before the first call."""
 
 
 def fixed_trip_loops() -> bool:
-    """:data:`FIXED_TRIP_LOOPS`, or whether JAX's default backend is not the CPU."""
-    if FIXED_TRIP_LOOPS is not None:
-        return FIXED_TRIP_LOOPS
-    import jax
-
-    return jax.default_backend() != "cpu"
+    """:data:`FIXED_TRIP_LOOPS`."""
+    return bool(FIXED_TRIP_LOOPS)
 
 
 def enable_compilation_cache() -> None:

@@ -2,7 +2,7 @@
 
     python scripts/bench_evaluate.py [--object drill] [--poses 24] [--chunk 256] [--max-steps 3]
                                      [--sequential N] [--repeats 1] [--stages] [--x64] [--json OUT]
-                                     [--ik-loop auto|fixed|while] [--rounds auto|all|one] [--host-profile N]
+                                     [--ik-loop while|fixed] [--rounds auto|all|one] [--host-profile N]
 
 (a) Poses per second through :func:`jaxreorient.evaluation.evaluate_poses`: every start pose
     (half upright, half arbitrary of kind ``--starts``, as ``jaxreorient sweep`` draws them) iterated with Algorithm 1
@@ -125,8 +125,8 @@ def main() -> int:
                     help="score each first plan's placement by physics (auto: the platform's default backend)")
     ap.add_argument("--stability-samples", type=int, default=4, help="K release samples per placement")
     ap.add_argument("--stages", action="store_true", help="time the batch per stage (see above)")
-    ap.add_argument("--ik-loop", choices=("auto", "fixed", "while"), default="auto",
-                    help="the IK's LM loop: fixed trip count or early stop (auto: fixed on accelerators)")
+    ap.add_argument("--ik-loop", choices=("fixed", "while"), default="while",
+                    help="the IK's LM loop: early stop (the default) or a fixed trip count (_jax_setup.FIXED_TRIP_LOOPS)")
     ap.add_argument("--rounds", choices=("auto", "all", "one"), default="auto",
                     help="lazy-search rounds per call: all at once or one by one (auto: all on accelerators)")
     ap.add_argument("--max-lanes", type=int, default=None,
@@ -162,7 +162,7 @@ def main() -> int:
     from jaxreorient import _jax_setup
     from jaxreorient.evaluation import evaluate as evaluate_module
 
-    _jax_setup.FIXED_TRIP_LOOPS = {"auto": None, "fixed": True, "while": False}[args.ik_loop]
+    _jax_setup.FIXED_TRIP_LOOPS = args.ik_loop == "fixed"
     evaluate_module.ALL_ROUNDS_AT_ONCE = {"auto": None, "all": True, "one": False}[args.rounds]
     if args.max_lanes is not None:
         evaluate_module.ACCELERATOR_MAX_LANES = args.max_lanes

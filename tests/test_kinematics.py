@@ -497,9 +497,9 @@ def test_ik_second_arm_reverse_derivative_matches_finite_differences(arm6_ik):
 
 @pytest.mark.parametrize("seed", [0, 1])
 def test_ik_fixed_trip_loop_gives_the_same_solutions(arms, monkeypatch, seed):
-    """On accelerators the LM loop runs a fixed number of iterations, frozen once a seed is polished
-    (``_jax_setup.fixed_trip_loops``); forced here on the CPU, every field equals the early-stopping
-    loop's, bit for bit, on reachable and unreachable targets, with and without a warm start."""
+    """With ``_jax_setup.FIXED_TRIP_LOOPS`` the LM loop runs a fixed number of iterations, frozen once
+    a seed is polished: every field equals the early-stopping loop's, bit for bit, on reachable and
+    unreachable targets, with and without a warm start."""
     from jaxreorient import _jax_setup
     from jaxreorient.kinematics import _ik_flat
 

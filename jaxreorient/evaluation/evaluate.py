@@ -17,7 +17,8 @@ and success is judged on the true pose (the loop stops when the seen pose is wit
 
 Scaling:
 
-* Poses go through chunks (:data:`CHUNK_PER_DEVICE` per device by default), so any number of
+* Poses go through chunks (:data:`CHUNK_PER_DEVICE` per CPU device by default,
+  :data:`ACCELERATOR_CHUNK_PER_DEVICE` per accelerator), so any number of
   poses runs in bounded memory.
 * Within a chunk no pose waits for the slowest (the compacted search, :func:`_compact_search`):
   Algorithm 1's lazy search runs round by round from the host, each round over the (pose,
@@ -25,7 +26,9 @@ Scaling:
   each compiles once); poses with a plan, without candidates left or already within eps leave
   between rounds, grasps and steps. On a CPU, which runs a call's lanes one after the other and
   every lane of the IK's ``while_loop`` as long as its slowest, each candidate is its own call
-  (one lane per device), so it costs its own IK iterations only. Physics Evaluate and the
+  (one lane per device), so it costs its own IK iterations only. On accelerators a call costs
+  its sequential IK iterations more than its lanes, so all the rounds of a pose go in one call and
+  those after its first feasible one are forgotten (:data:`ALL_ROUNDS_AT_ONCE`). Physics Evaluate and the
   continuous grasp search go through :func:`~jaxreorient.planning.cascade.run_cascade` instead.
   ``profile_stages`` times the stages (``scripts/bench_evaluate.py --stages``).
 * The pose axis of every chunk is sharded over all local devices (``jax.sharding.Mesh`` with one
@@ -83,15 +86,22 @@ __all__ = [
 ]
 
 CHUNK_PER_DEVICE = 256
-"""Default poses per device and chunk. Poses that are done leave a chunk between the search's
+"""Default poses per CPU device and chunk. Poses that are done leave a chunk between the search's
 rounds (the compacted search), so a large chunk costs no waiting for its slowest pose; it
 amortises the host's bookkeeping per round over more poses."""
 
+ACCELERATOR_CHUNK_PER_DEVICE = 16384
+"""Default poses per accelerator and chunk: there a call costs its sequential IK iterations more
+than its lanes, so the fewer chunks (and calls) the better; 10,000 poses in one chunk took a
+third of the time of five chunks of 2,048 on an H200 (``docs/benchmarks.md``)."""
+
 
 def default_chunk_size(devices: Sequence[jax.Device] | None = None) -> int:
-    """Poses per chunk when none is given: :data:`CHUNK_PER_DEVICE` per device."""
+    """Poses per chunk when none is given: :data:`CHUNK_PER_DEVICE` per CPU device,
+    :data:`ACCELERATOR_CHUNK_PER_DEVICE` per accelerator."""
     devices = list(jax.local_devices() if devices is None else devices)
-    return CHUNK_PER_DEVICE * len(devices)
+    per = CHUNK_PER_DEVICE if devices[0].platform == "cpu" else ACCELERATOR_CHUNK_PER_DEVICE
+    return per * len(devices)
 
 # Streams of ``key``: each kind of randomness draws from its own branch (observation noise: 1,
 # error_model.NOISE_STREAM).
@@ -811,7 +821,7 @@ def evaluate_poses(
       error_model: optional :class:`ErrorModel` perturbing the pose the planner sees each step.
       max_steps: most re-grasps per pose (>= 1).
       chunk_size: poses per chunk (done poses leave it between rounds), a multiple of the number
-        of devices (default :func:`default_chunk_size`: :data:`CHUNK_PER_DEVICE` per device).
+        of devices (default :func:`default_chunk_size`).
       T_world_base: (4, 4) arm base in the world (identity when None).
       q_start: (n,) joint configuration every first IK is warm-started from.
       devices: devices the pose axis is sharded over (default: all local devices).
