@@ -55,7 +55,7 @@ for p in $parts; do
     evaluate_one_chunk) run evaluate_one_chunk 400 python3 scripts/bench_evaluate.py --poses 10000 --chunk 10000 \
       --sequential 16 --repeats 3 --stages --json "$out/bench_evaluate_one_chunk_gpu.json" ;;
     evaluate_all_rounds) run evaluate_all_rounds 220 python3 scripts/bench_evaluate.py --poses 10000 --chunk 10000 \
-      --sequential 16 --repeats 3 --stages --host-profile 25 --json "$out/bench_evaluate_all_rounds_gpu.json" ;;
+      --sequential 16 --repeats 3 --stages --json "$out/bench_evaluate_all_rounds_gpu.json" ;;
     evaluate_all_rounds_fixed) run evaluate_all_rounds_fixed 200 python3 scripts/bench_evaluate.py --poses 10000 --chunk 10000 \
       --sequential 0 --repeats 3 --ik-loop fixed --json "$out/bench_evaluate_all_rounds_fixed_gpu.json" ;;
     evaluate_old_forms) run evaluate_old_forms 200 python3 scripts/bench_evaluate.py --poses 10000 --chunk 2048 \
