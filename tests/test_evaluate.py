@@ -462,3 +462,50 @@ def test_done_poses_cost_no_ik(arm, spec, poses):
     assert st.lanes["ik_rounds"] == evaluated.sum() > 0  # one lane per call on a CPU: no padding either
     # The search stops at the first round with a feasible candidate: a full table would cost more.
     assert evaluated.sum() < ((f & analytic) == 0).sum()
+
+
+@pytest.mark.parametrize("all_rounds", [False, True])
+def test_physics_evaluate_in_the_batch_chooses_as_the_per_pose_loop(arm, spec, all_rounds, monkeypatch):
+    """Evaluate by physics in the compacted search rolls out a pose's feasible candidates in trial
+    order until one passes; the per-pose loop (plan_reorientation) rolls out every feasible one.
+    Same choices, steps, outcomes and final poses; the batch's table is the loop's up to the choice
+    (later candidates it never solved or rolled out). 15 deg of slip and a threshold of 1 make
+    physics reject candidates here (it must, or the test would not test the order)."""
+    from experiments.sweep import start_poses
+    from jaxreorient.evaluation import evaluate as evaluate_module
+    from jaxreorient.planning import PhysicsEvaluate
+    from jaxreorient.stability import ReleaseNoise, StabilityConfig
+    from sim.stability_model import stability_mjcf
+
+    monkeypatch.setattr(evaluate_module, "ALL_ROUNDS_AT_ONCE", all_rounds)
+    if all_rounds:
+        monkeypatch.setattr(evaluate_module, "ONE_LANE_PER_CALL", False)
+        monkeypatch.setattr(evaluate_module, "ACCELERATOR_MIN_BUCKET", 2)
+    _, _, T = start_poses("drill", 8, 0, "drops")
+    T = T[[1, 3, 4, 5]]
+    noise = ReleaseNoise(slip_std_rad=float(np.deg2rad(15.0)))
+    config = PlannerConfig(physics=PhysicsEvaluate(stability_mjcf("drill"), samples=4, threshold=1.0,
+                                                   stability=StabilityConfig(noise=noise)))
+    key = jax.random.key(5)
+    with evaluate_module.profile_stages() as st:
+        res = evaluate_poses(arm, spec, T, config, key, chunk_size=4, max_steps=2, q_start=PANDA_HOME)
+    unstable = int(PlanFailure.UNSTABLE)
+    assert ((res.failure_table & unstable) != 0).any() and st.calls["physics"] > 0
+    for i in range(len(T)):
+        first, steps, outcome, T_final = _sequential(arm, spec, T[i], i, key, config, 2)
+        msg = f"pose {i}"
+        assert (res.steps[i], res.outcome[i]) == (steps, outcome), msg
+        np.testing.assert_allclose(res.T_world_obj_final[i], T_final, atol=1e-9 if jax.config.jax_enable_x64 else 1e-6,
+                                   err_msg=msg)
+        plan = first.plan
+        assert res.found[i] == (plan is not None), msg
+        if plan is not None:
+            assert (res.axis[i], res.level[i], res.grasp_index[i]) == (plan.axis, plan.level, plan.grasp_index), msg
+        f_batch, f_loop = res.failure_table[i], np.asarray(first.table.failure)
+        solved = f_batch != int(PlanFailure.NOT_EVALUATED)
+        # Where the batch solved and found a flag, the loop has the same; its unrolled feasible ones
+        # (after a pass) the loop may have rolled out and found unstable.
+        np.testing.assert_array_equal(f_batch[solved & (f_batch != 0)], f_loop[solved & (f_batch != 0)], err_msg=msg)
+        assert np.all((f_loop[solved & (f_batch == 0)] & ~unstable) == 0), msg
+        if plan is not None and plan.grasp_index == 0:
+            assert f_batch[plan.level, plan.axis] == f_loop[plan.level, plan.axis] == 0, msg

@@ -65,6 +65,7 @@ from jaxreorient.kinematics import Arm
 from jaxreorient.planning import PlanFailure, PlannerConfig, failure_names
 from jaxreorient.planning.cascade import run_cascade
 from jaxreorient.planning.inputs import prepare_inputs
+from jaxreorient.planning.physics import NOT_ROLLED, candidate_keys, score_placements
 from jaxreorient.planning.kernel import ObjectGeometry, candidate, candidate_key, in_standing_set, object_waypoints, \
     phase_names
 from jaxreorient.evaluation.error_model import ErrorModel
@@ -487,17 +488,28 @@ def _stage(name: str, lanes: int = 0):
 
 
 def _compact_search(arm, geom, inputs, keys, rows: np.ndarray, put, n_dev: int,
-                    lanes_per_call: int | None, all_rounds: bool = False) -> dict[str, np.ndarray]:
+                    lanes_per_call: int | None, all_rounds: bool = False, roll=None) -> dict[str, np.ndarray]:
     """Algorithm 1 with one grasp for the poses ``rows`` of ``inputs`` (stop at the first feasible
     candidate), round by round over dense buckets (``lanes_per_call`` None: one call per round
     padded to a bucket size (:func:`_bucket`); an int: calls of that many lanes, dispatched
     together; ``all_rounds``: every round of a pose in the first call, the rounds after its first
-    feasible one then forgotten, :data:`ALL_ROUNDS_AT_ONCE`). Returns, for those poses, what
-    ``plan_many`` and ``chosen_candidates`` give: found, level, axis, angle, T_final (chosen
-    ``place`` pose), failure (R, L, 3)."""
+    feasible one then forgotten, :data:`ALL_ROUNDS_AT_ONCE`).
+
+    With ``roll`` (Evaluate by physics: ``roll(i, level, axis, T_place)`` gives the pass rates
+    (m,) of the placements (m, 4, 4) of candidates (level, axis) (m,) of the poses ``rows[i]``) a
+    candidate is chosen when it is feasible and passes: a pose's feasible candidates are rolled
+    out in trial order, one per pose and call of ``roll``, until one passes (those that do not get
+    :attr:`PlanFailure.UNSTABLE`); the choice is the one of the cascade's full table, which rolls
+    out every feasible candidate (``planning.physics.physics_evaluate``).
+
+    Returns, for those poses, what ``plan_many`` and ``chosen_candidates`` give: found, level,
+    axis, angle, T_final (chosen ``place`` pose), failure (R, L, 3); with ``roll`` also rates
+    (R, L, 3) (``planning.physics.NOT_ROLLED`` where none was rolled out)."""
     config, T0, A, T_wb, q0, p = inputs
     static = config.static()
     axis_order, L, chunk = static[0], static[1], static[5]
+    # Generate + Evaluate of one candidate does not read the search's stop rule: one program for both.
+    static_ik = static[:6] + (True,) + static[7:]
     R, N = len(rows), 3 * L
     min_bucket = 1 if lanes_per_call is not None else ACCELERATOR_MIN_BUCKET
     B = _bucket(R, n_dev, min_bucket)
@@ -513,6 +525,7 @@ def _compact_search(arm, geom, inputs, keys, rows: np.ndarray, put, n_dev: int,
     order = np.argsort(~admissible, axis=1, kind="stable")
     adm = np.where(np.arange(N)[None] < n_adm[:, None], trial[order], -1)
     failure = np.where(analytic == 0, int(PlanFailure.NOT_EVALUATED), analytic).astype(np.int32)
+    rates = np.full((R, N), NOT_ROLLED) if roll is not None else None
     keys_rows = keys[jnp.asarray(rows)]
     T0_host = np.asarray(T0)
     searching = n_adm > 0
@@ -541,16 +554,21 @@ def _compact_search(arm, geom, inputs, keys, rows: np.ndarray, put, n_dev: int,
         with _stage("ik_rounds", Bp):
             # Every call is dispatched before the first result is read (asynchronous dispatch).
             parts = [_candidates_many(arm, geom, T_wb, put(T_p[s:s + m]), put(lv[s:s + m]), put(ax[s:s + m]),
-                                      put(th[s:s + m]), put(keys_p[s:s + m]), q0, p, static=static)
+                                      put(th[s:s + m]), put(keys_p[s:s + m]), q0, p, static=static_ik)
                      for s, m in zip(starts, sizes)]
-            f = np.concatenate(jax.device_get(parts))
-        failure[pose_of, cand] = f[:n]
+            f = np.concatenate(jax.device_get(parts))[:n].copy()
+        if roll is not None:
+            with _stage("physics", n):
+                _roll_in_order(roll, f, pose_of, cand, T_place, rates, R, config.physics.threshold)
+        failure[pose_of, cand] = f
         # Each pose's first round with a feasible candidate; the lazy search never solves later ones.
         hit_round = np.full(R, np.iinfo(np.int64).max)
-        feasible_lane = f[:n] == 0
+        feasible_lane = f == 0
         np.minimum.at(hit_round, pose_of[feasible_lane], round_of[feasible_lane])
         late = round_of > hit_round[pose_of]
         failure[pose_of[late], cand[late]] = int(PlanFailure.NOT_EVALUATED)
+        if roll is not None:
+            rates[pose_of[late], cand[late]] = NOT_ROLLED
         hit = hit_round < np.iinfo(np.int64).max
         c += rounds
         searching &= ~hit & (c * chunk < n_adm)
@@ -563,9 +581,30 @@ def _compact_search(arm, geom, inputs, keys, rows: np.ndarray, put, n_dev: int,
     flat = np.maximum(level, 0) * 3 + np.maximum(axis, 0)
     idx = np.arange(R)
     T_final = np.where(found[:, None, None], T_place[idx, flat], np.asarray(T0)[rows])
-    return {"found": found, "level": level, "axis": axis,
-            "angle": np.where(found, angles.reshape(R, N)[idx, flat], 0.0), "T_final": T_final,
-            "failure": failure.reshape(R, L, 3)}
+    out = {"found": found, "level": level, "axis": axis,
+           "angle": np.where(found, angles.reshape(R, N)[idx, flat], 0.0), "T_final": T_final,
+           "failure": failure.reshape(R, L, 3)}
+    if rates is not None:
+        out["rates"] = rates.reshape(R, L, 3)
+    return out
+
+
+def _roll_in_order(roll, f: np.ndarray, pose_of: np.ndarray, cand: np.ndarray, T_place: np.ndarray,
+                   rates: np.ndarray, R: int, threshold: float) -> None:
+    """Physics for one call's lanes (in trial order per pose): roll out each pose's first feasible
+    lane, and its next while the last one failed, until one passes or none is left. Writes the
+    rates (R, N) and ORs UNSTABLE into the failure flags ``f`` (n,) of those that fail."""
+    todo = f == 0
+    while todo.any():
+        lanes = np.flatnonzero(todo)
+        first = lanes[np.unique(pose_of[lanes], return_index=True)[1]]  # the earliest lane per pose
+        r = np.asarray(roll(pose_of[first], (cand[first] // 3).astype(np.int32), (cand[first] % 3).astype(np.int32),
+                            T_place[pose_of[first], cand[first]]), np.float64)
+        rates[pose_of[first], cand[first]] = r
+        failed = r < threshold
+        f[first[failed]] |= int(PlanFailure.UNSTABLE)
+        todo[first] = False
+        todo &= ~np.isin(pose_of, pose_of[first[~failed]])  # a pose with a pass is done
 
 
 class _Evaluator:
@@ -616,10 +655,10 @@ class _Evaluator:
         self.devices = devices
         self.mesh = Mesh(np.array(devices), ("poses",))
         self.sharding = NamedSharding(self.mesh, PartitionSpec("poses")) if n_dev > 1 else None
-        # The compacted search serves Algorithm 1 with the discrete grasps and the analytic Evaluate;
-        # physics Evaluate (which rolls out every admissible candidate), the continuous grasp search
-        # and a full table (ik_chunk 0) go through the cascade as one batch.
-        self.compact = not config.uses_physics and config.grasp_search is None and int(config.ik_chunk) > 0
+        # The compacted search serves Algorithm 1 with the discrete grasps, by either Evaluate
+        # (physics rolls out a pose's feasible candidates in trial order until one passes); the
+        # continuous grasp search and a full table (ik_chunk 0) go through the cascade as one batch.
+        self.compact = config.grasp_search is None and int(config.ik_chunk) > 0
         # A CPU runs the lanes of a vmapped call one after the other, and every lane of a while_loop
         # (the IK's iterations) as long as the slowest: there one candidate per device and call costs
         # each its own iterations (measured in docs/benchmarks.md); accelerators take a round in one call.
@@ -676,8 +715,9 @@ class _Evaluator:
             if rows.size == 0:
                 break
             geom_g = dataclasses.replace(geom, T_obj_grasp=jnp.asarray(T_obj_grasp, T0.dtype))
+            roll = self._roller(keys[jnp.asarray(rows)], g, T_obj_grasp) if self.config.uses_physics else None
             res = _compact_search(self.arm, geom_g, inputs, keys, rows, self._put, len(self.devices),
-                                  self.lanes_per_call, _all_rounds_at_once(self.devices[0].platform))
+                                  self.lanes_per_call, _all_rounds_at_once(self.devices[0].platform), roll)
             hit = rows[res["found"]]
             for name in ("level", "axis", "angle"):
                 out[name][hit] = res[name][res["found"]]
@@ -686,6 +726,18 @@ class _Evaluator:
             if g == 0:
                 out["failure"][rows] = res["failure"]
         return out
+
+    def _roller(self, keys_rows, grasp: int, T_obj_grasp: np.ndarray):
+        """Physics Evaluate of one grasp's candidates for :func:`_compact_search`: each candidate's
+        release samples from its own key (``planning.physics.candidate_keys``), as the cascade draws them."""
+
+        def roll(i, level, axis, T_place):
+            cand_keys = candidate_keys(keys_rows[jnp.asarray(i)], jnp.full(len(i), grasp, jnp.int32),
+                                       jnp.asarray(level), jnp.asarray(axis))
+            return score_placements(self.config, self.spec, np.asarray(T_place, np.float64),
+                                    np.broadcast_to(np.asarray(T_obj_grasp), (len(i), 4, 4)), cand_keys)
+
+        return roll
 
     def _observe(self, T_true: np.ndarray, pose_ids: np.ndarray, step: int) -> np.ndarray:
         if self.error_model is None:
