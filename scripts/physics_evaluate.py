@@ -13,8 +13,9 @@ own predicted outcome, max ``--max-steps`` re-grasps), in one process:
 (a) analytic Evaluate (the paper's check of S); each first plan's placement is then scored by the
     same physics (K rollouts with the same release noise, fresh samples), which says how often
     the analytic S accepts a placement that physics rejects;
-(b) Evaluate by physics (``PlannerConfig(physics=PhysicsEvaluate(...))``), every kinematically
-    feasible candidate rolled out.
+(b) Evaluate by physics (``PlannerConfig(physics=PhysicsEvaluate(...))``): each pose's kinematically
+    feasible candidates rolled out in trial order until one passes (the compacted search of
+    ``evaluate_poses``; the same choice as rolling out all of them).
 
 It prints, per mode, the first-plan rate, the success rate (the predicted outcome chain reaching
 the nominal), the success rate with the first placement confirmed by physics, poses per second
@@ -26,7 +27,6 @@ platform, the device and the CPU model and flags.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -88,10 +88,13 @@ def main() -> int:
     for mode, cfg in (("analytic", analytic_cfg), ("physics", physics_cfg)):
         # Compiles every shape the timed run meets: its chunks and the compacted search's rounds (one
         # pose compiled none of the chunk's programs, whose compile then fell in the timed run).
+        t0 = time.perf_counter()
         evaluate_poses(arm, spec, T, cfg, key, **kw)
+        print(f"{mode}: warm-up (compiles) {time.perf_counter() - t0:.1f} s", flush=True)
         t0 = time.perf_counter()
         evaluate_poses(arm, spec, T, cfg, key, **kw)  # timed: planning alone
         seconds = time.perf_counter() - t0
+        print(f"{mode}: timed run {seconds:.2f} s", flush=True)
         # Again with each first placement scored by physics (fresh samples): what physics says of it.
         res = evaluate_poses(arm, spec, T, cfg, key, stability=check, **kw)
         found = res.found
@@ -112,12 +115,16 @@ def main() -> int:
     print(f"physics / analytic time: {out['physics_over_analytic_time']:.2f}x on {out['device']} "
           f"({out['cpu_model']}, AVX-512: {out['avx512f']})")
     if args.json:
-        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-        with open(args.json, "w") as f:
-            json.dump(out, f, indent=1)
+        from experiments.files import write_json
+
+        write_json(args.json, out)
         print(f"wrote {args.json}")
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    rc = main()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    # Skip interpreter teardown, as bench_evaluate.py does (with MJX programs loaded it hung on the H100).
+    os._exit(rc)
