@@ -49,7 +49,7 @@ for p in $parts; do
     plan) run plan 150 python3 scripts/bench_plan.py --poses 8 --batch 1024 --repeats 2 --physics-samples 8 \
       --json "$out/bench_plan_gpu.json" ;;
     physics_evaluate) run physics_evaluate 400 python3 scripts/physics_evaluate.py --poses 10000 --chunk 10000 \
-      --samples 8 --backend mjx --json "$out/physics_evaluate_gpu.json" ;;
+      --samples 8 --backend mjx --no-score --json "$out/physics_evaluate_gpu.json" ;;
     evaluate) run evaluate 400 python3 scripts/bench_evaluate.py --poses 10000 --chunk 2048 --sequential 16 --repeats 3 --stages \
       --json "$out/bench_evaluate_gpu.json" ;;
     evaluate_one_chunk) run evaluate_one_chunk 400 python3 scripts/bench_evaluate.py --poses 10000 --chunk 10000 \

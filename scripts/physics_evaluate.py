@@ -1,7 +1,7 @@
 """What Evaluate by physics buys over the analytic standing set, over many random start poses.
 
     python scripts/physics_evaluate.py [--object drill] [--poses 2000] [--samples 8] [--threshold 0.9]
-                                       [--slip-deg 5] [--chunk 1] [--max-steps 3] [--json OUT]
+                                       [--slip-deg 5] [--chunk 1] [--max-steps 3] [--no-score] [--json OUT]
 
 Start poses are physical (``--starts``): resting poses of S at random yaws (``rest``, the default)
 or drops settled by MuJoCo (``drops``), at random positions in the arm's workspace; ``uniform``
@@ -45,6 +45,8 @@ def main() -> int:
     ap.add_argument("--starts", choices=("rest", "drops", "uniform"), default="rest",
                     help="start poses: resting poses of S at random yaws, settled drops, or the uniform stress test")
     ap.add_argument("--backend", choices=["auto", "mjx", "mujoco"], default="auto")
+    ap.add_argument("--no-score", action="store_true",
+                    help="skip the run that scores each first placement by physics (timing only)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     if args.poses < 1 or args.samples < 1 or not 0 <= args.threshold <= 1 or args.max_steps < 1:
@@ -95,6 +97,9 @@ def main() -> int:
         evaluate_poses(arm, spec, T, cfg, key, **kw)  # timed: planning alone
         seconds = time.perf_counter() - t0
         print(f"{mode}: timed run {seconds:.2f} s", flush=True)
+        if args.no_score:
+            runs[mode] = {"seconds": seconds, "poses_per_second": args.poses / seconds}
+            continue
         # Again with each first placement scored by physics (fresh samples): what physics says of it.
         res = evaluate_poses(arm, spec, T, cfg, key, stability=check, **kw)
         found = res.found
