@@ -28,8 +28,10 @@ Scaling:
   every lane of the IK's ``while_loop`` as long as its slowest, each candidate is its own call
   (one lane per device), so it costs its own IK iterations only. On accelerators a call costs
   its sequential IK iterations more than its lanes, so all the rounds of a pose go in one call and
-  those after its first feasible one are forgotten (:data:`ALL_ROUNDS_AT_ONCE`). Physics Evaluate and the
-  continuous grasp search go through :func:`~jaxreorient.planning.cascade.run_cascade` instead.
+  those after its first feasible one are forgotten (:data:`ALL_ROUNDS_AT_ONCE`). With physics
+  Evaluate a pose's feasible candidates of a round are rolled out in trial order until one passes
+  (only those, where the single-pose planner rolls out every feasible one; the same choice). The
+  continuous grasp search goes through :func:`~jaxreorient.planning.cascade.run_cascade` instead.
   ``profile_stages`` times the stages (``scripts/bench_evaluate.py --stages``).
 * The pose axis of every chunk is sharded over all local devices (``jax.sharding.Mesh`` with one
   axis ``"poses"`` and ``NamedSharding``); results do not depend on the device count.

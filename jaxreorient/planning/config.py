@@ -281,9 +281,11 @@ class PlannerConfig:
     continuous grasps along and around the handle by gradients through the IK and accept one only
     after the exact planner verified it (:mod:`jaxreorient.planning.grasp_search`). None (the default): off."""
     physics: PhysicsEvaluate | None = None
-    """Evaluate by physics (beyond the paper): every kinematically feasible candidate's placement is
+    """Evaluate by physics (beyond the paper): a kinematically feasible candidate's placement is
     rolled out with release noise and must come to rest in its predicted condition of S often
-    enough (:class:`PhysicsEvaluate`). None (the default): the paper's analytic check of S alone."""
+    enough (:class:`PhysicsEvaluate`; the single-pose planner rolls out every feasible candidate,
+    batch evaluation those up to the first that passes). None (the default): the paper's analytic
+    check of S alone."""
     turn_axes_obj: tuple[tuple[float, float, float], ...] | None = None
     """The axes Algorithm 1 turns about, as rows in the object frame (orthonormal, right-handed):
     roll, pitch and yaw are turns about rows 0, 1 and 2 through the grasp point. None: the object's
