@@ -135,7 +135,10 @@ def main() -> None:
     argv = [os.path.basename(a) if a == args.json else a for a in sys.argv[1:]]
     out = {"argv": argv, "device": str(jax.devices()[0]), "cv2_threads_default": cv2.getNumThreads(), "one_core": args.one_core,
            "cpu_affinity": sorted(os.sched_getaffinity(0)), "load_average_start": os.getloadavg(),
-           "machine": machine_info(), "poselib_options": POSELIB_RANSAC}
+           "machine": machine_info(), "poselib_options": POSELIB_RANSAC,
+           # Instruction sets the libraries were told to leave out (emulating a CPU without them):
+           # XLA's --xla_cpu_max_isa and OpenCV's OPENCV_CPU_DISABLE; empty when none.
+           "isa_limits": {k: os.environ.get(k, "") for k in ("XLA_FLAGS", "OPENCV_CPU_DISABLE")}}
     pl_solve = poselib_solver()
     if pl_solve is None:
         print("poselib is not installed (pip install poselib): PoseLib is skipped")
