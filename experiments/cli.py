@@ -458,7 +458,7 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--out", required=True, help="output folder (resumable: run again with the same arguments)")
     sw.add_argument("--seed", type=int, default=0, help="seed of the start poses and of the planner")
     sw.add_argument("--chunk", type=int, default=None,
-                    help="poses per chunk, a multiple of the device count (default: 256 per device)")
+                    help="poses per chunk, a multiple of the device count (default: 256 per CPU device, 16,384 per accelerator)")
     sw.add_argument("--max-steps", type=int, default=6, help="re-grasps per pose before giving up")
     sw.add_argument("--error-model", default="none",
                     help="pose-estimation error the planner sees: none, paper (the paper's Table I) or a JSON "
