@@ -67,7 +67,7 @@ from jaxreorient.kinematics import Arm
 from jaxreorient.planning import PlanFailure, PlannerConfig, failure_names
 from jaxreorient.planning.cascade import run_cascade
 from jaxreorient.planning.inputs import prepare_inputs
-from jaxreorient.planning.physics import NOT_ROLLED, candidate_keys, score_placements
+from jaxreorient.planning.physics import candidate_keys, score_placements
 from jaxreorient.planning.kernel import ObjectGeometry, candidate, candidate_key, in_standing_set, object_waypoints, \
     phase_names
 from jaxreorient.evaluation.error_model import ErrorModel
@@ -505,13 +505,13 @@ def _compact_search(arm, geom, inputs, keys, rows: np.ndarray, put, n_dev: int,
     out every feasible candidate (``planning.physics.physics_evaluate``).
 
     Returns, for those poses, what ``plan_many`` and ``chosen_candidates`` give: found, level,
-    axis, angle, T_final (chosen ``place`` pose), failure (R, L, 3); with ``roll`` also rates
-    (R, L, 3) (``planning.physics.NOT_ROLLED`` where none was rolled out)."""
+    axis, angle, T_final (chosen ``place`` pose), failure (R, L, 3)."""
     config, T0, A, T_wb, q0, p = inputs
     static = config.static()
     axis_order, L, chunk = static[0], static[1], static[5]
-    # Generate + Evaluate of one candidate does not read the search's stop rule: one program for both.
-    static_ik = static[:6] + (True,) + static[7:]
+    # Neither the analytic pass nor Generate + Evaluate of a candidate reads the search's stop rule
+    # (it differs between the two Evaluates): one program for both.
+    static = static[:6] + (True,) + static[7:]
     R, N = len(rows), 3 * L
     min_bucket = 1 if lanes_per_call is not None else ACCELERATOR_MIN_BUCKET
     B = _bucket(R, n_dev, min_bucket)
@@ -527,7 +527,6 @@ def _compact_search(arm, geom, inputs, keys, rows: np.ndarray, put, n_dev: int,
     order = np.argsort(~admissible, axis=1, kind="stable")
     adm = np.where(np.arange(N)[None] < n_adm[:, None], trial[order], -1)
     failure = np.where(analytic == 0, int(PlanFailure.NOT_EVALUATED), analytic).astype(np.int32)
-    rates = np.full((R, N), NOT_ROLLED) if roll is not None else None
     keys_rows = keys[jnp.asarray(rows)]
     T0_host = np.asarray(T0)
     searching = n_adm > 0
@@ -556,12 +555,12 @@ def _compact_search(arm, geom, inputs, keys, rows: np.ndarray, put, n_dev: int,
         with _stage("ik_rounds", Bp):
             # Every call is dispatched before the first result is read (asynchronous dispatch).
             parts = [_candidates_many(arm, geom, T_wb, put(T_p[s:s + m]), put(lv[s:s + m]), put(ax[s:s + m]),
-                                      put(th[s:s + m]), put(keys_p[s:s + m]), q0, p, static=static_ik)
+                                      put(th[s:s + m]), put(keys_p[s:s + m]), q0, p, static=static)
                      for s, m in zip(starts, sizes)]
             f = np.concatenate(jax.device_get(parts))[:n].copy()
         if roll is not None:
             with _stage("physics", n):
-                _roll_in_order(roll, f, pose_of, cand, T_place, rates, R, config.physics.threshold)
+                _roll_in_order(roll, f, pose_of, cand, T_place, config.physics.threshold)
         failure[pose_of, cand] = f
         # Each pose's first round with a feasible candidate; the lazy search never solves later ones.
         hit_round = np.full(R, np.iinfo(np.int64).max)
@@ -569,8 +568,6 @@ def _compact_search(arm, geom, inputs, keys, rows: np.ndarray, put, n_dev: int,
         np.minimum.at(hit_round, pose_of[feasible_lane], round_of[feasible_lane])
         late = round_of > hit_round[pose_of]
         failure[pose_of[late], cand[late]] = int(PlanFailure.NOT_EVALUATED)
-        if roll is not None:
-            rates[pose_of[late], cand[late]] = NOT_ROLLED
         hit = hit_round < np.iinfo(np.int64).max
         c += rounds
         searching &= ~hit & (c * chunk < n_adm)
@@ -583,26 +580,22 @@ def _compact_search(arm, geom, inputs, keys, rows: np.ndarray, put, n_dev: int,
     flat = np.maximum(level, 0) * 3 + np.maximum(axis, 0)
     idx = np.arange(R)
     T_final = np.where(found[:, None, None], T_place[idx, flat], np.asarray(T0)[rows])
-    out = {"found": found, "level": level, "axis": axis,
-           "angle": np.where(found, angles.reshape(R, N)[idx, flat], 0.0), "T_final": T_final,
-           "failure": failure.reshape(R, L, 3)}
-    if rates is not None:
-        out["rates"] = rates.reshape(R, L, 3)
-    return out
+    return {"found": found, "level": level, "axis": axis,
+            "angle": np.where(found, angles.reshape(R, N)[idx, flat], 0.0), "T_final": T_final,
+            "failure": failure.reshape(R, L, 3)}
 
 
 def _roll_in_order(roll, f: np.ndarray, pose_of: np.ndarray, cand: np.ndarray, T_place: np.ndarray,
-                   rates: np.ndarray, R: int, threshold: float) -> None:
+                   threshold: float) -> None:
     """Physics for one call's lanes (in trial order per pose): roll out each pose's first feasible
-    lane, and its next while the last one failed, until one passes or none is left. Writes the
-    rates (R, N) and ORs UNSTABLE into the failure flags ``f`` (n,) of those that fail."""
+    lane, and its next while the last one failed, until one passes or none is left. ORs UNSTABLE
+    into the failure flags ``f`` (n,) of those that fail."""
     todo = f == 0
     while todo.any():
         lanes = np.flatnonzero(todo)
         first = lanes[np.unique(pose_of[lanes], return_index=True)[1]]  # the earliest lane per pose
         r = np.asarray(roll(pose_of[first], (cand[first] // 3).astype(np.int32), (cand[first] % 3).astype(np.int32),
                             T_place[pose_of[first], cand[first]]), np.float64)
-        rates[pose_of[first], cand[first]] = r
         failed = r < threshold
         f[first[failed]] |= int(PlanFailure.UNSTABLE)
         todo[first] = False
@@ -663,7 +656,8 @@ class _Evaluator:
         self.compact = config.grasp_search is None and int(config.ik_chunk) > 0
         # A CPU runs the lanes of a vmapped call one after the other, and every lane of a while_loop
         # (the IK's iterations) as long as the slowest: there one candidate per device and call costs
-        # each its own iterations (measured in docs/benchmarks.md); accelerators take a round in one call.
+        # each its own iterations (measured in docs/benchmarks.md); accelerators take all of a pose's
+        # rounds in one call (ALL_ROUNDS_AT_ONCE).
         one_lane = devices[0].platform == "cpu" if ONE_LANE_PER_CALL is None else ONE_LANE_PER_CALL
         self.lanes_per_call = n_dev if one_lane else None
         # Checks T_world_base and q_start once, before anything compiles.
