@@ -2,7 +2,8 @@
 
     python scripts/bench_evaluate.py [--object drill] [--poses 24] [--chunk 256] [--max-steps 3]
                                      [--sequential N] [--repeats 1] [--stages] [--x64] [--json OUT]
-                                     [--ik-loop while|fixed] [--rounds auto|all|one] [--host-profile N]
+                                     [--ik-loop while|fixed] [--rounds auto|all|one] [--max-lanes N]
+                                     [--host-profile N]
 
 (a) Poses per second through :func:`jaxreorient.evaluation.evaluate_poses`: every start pose
     (half upright, half arbitrary of kind ``--starts``, as ``jaxreorient sweep`` draws them) iterated with Algorithm 1

@@ -4,9 +4,10 @@
 #   scripts/gpu_benchmarks.sh OUT_DIR [part ...]
 #
 # Parts: physics_evaluate, ik, stability, evaluate_stability, evaluate (with --stages), evaluate_one_chunk
-# (all 10,000 poses in one compacted chunk), evaluate_all_rounds (one chunk, the accelerator forms, a host
-# profile), evaluate_old_forms (chunks of 2048, the early-stopping IK loop, one round per call),
-# evaluate_command_buffers (one chunk, XLA's command buffers with on-device loops), plan, evaluate_stability_big (chunks of 5000),
+# (all 10,000 poses in one compacted chunk), evaluate_all_rounds (one chunk, the accelerators' defaults),
+# evaluate_all_rounds_fixed (the same with the fixed-trip IK loop), evaluate_old_forms (chunks of 2048, one
+# round per call: the code before session 11), evaluate_command_buffers (one chunk, XLA's command buffers
+# with on-device loops; never completed a run), plan, evaluate_stability_big (chunks of 5000),
 # pose (default: physics_evaluate plan evaluate; pose needs OpenCV). Wheels found in .whl/ (and .cvwhl/) are installed into /tmp/site first, for a
 # machine that has JAX and PyTorch but not MuJoCo or OpenCV (see docs/benchmarks.md).
 set -u

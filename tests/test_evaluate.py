@@ -426,7 +426,9 @@ def test_the_compacted_batch_equals_the_per_pose_loop(arm, spec, seed, num_poses
     f = res.failure_table
     analytic = int(PlanFailure.LIFT_OUT_OF_RANGE) | int(PlanFailure.NOT_STANDING)
     reported = ((f != int(PlanFailure.SKIPPED)) & (f != int(PlanFailure.NOT_EVALUATED)) & ((f & analytic) == 0)).sum()
-    # All rounds at once solves candidates that the table then forgets (and pads its buckets).
+    # The lanes computed cover at least what the first step's G_f table reports as solved (more:
+    # later steps, other grasps, the accelerators' padding and forgotten rounds). That the forgotten
+    # rounds are forgotten is the table's equality with the loop's, below.
     assert (st.lanes["ik_rounds"] > reported) if all_rounds else (st.lanes["ik_rounds"] >= reported)
     for i in range(num_poses):
         first, steps, outcome, T_final = _sequential(arm, spec, T[i], i, key, config, 2)

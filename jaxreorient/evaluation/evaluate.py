@@ -497,8 +497,8 @@ def _compact_search(arm, geom, inputs, keys, rows: np.ndarray, put, n_dev: int,
     together; ``all_rounds``: every round of a pose in the first call, the rounds after its first
     feasible one then forgotten, :data:`ALL_ROUNDS_AT_ONCE`).
 
-    With ``roll`` (Evaluate by physics: ``roll(i, level, axis, T_place)`` gives the pass rates
-    (m,) of the placements (m, 4, 4) of candidates (level, axis) (m,) of the poses ``rows[i]``) a
+    With ``roll`` (Evaluate by physics: ``roll(keys, level, axis, T_place)`` gives the pass rates
+    (m,) of the placements (m, 4, 4) of candidates (level, axis) (m,) of poses with IK keys (m,)) a
     candidate is chosen when it is feasible and passes: a pose's feasible candidates are rolled
     out in trial order, one per pose and call of ``roll``, until one passes (those that do not get
     :attr:`PlanFailure.UNSTABLE`); the choice is the one of the cascade's full table, which rolls
@@ -507,11 +507,10 @@ def _compact_search(arm, geom, inputs, keys, rows: np.ndarray, put, n_dev: int,
     Returns, for those poses, what ``plan_many`` and ``chosen_candidates`` give: found, level,
     axis, angle, T_final (chosen ``place`` pose), failure (R, L, 3)."""
     config, T0, A, T_wb, q0, p = inputs
-    static = config.static()
+    # Neither the analytic pass nor Generate + Evaluate of a candidate reads the search's stop rule,
+    # the one static setting physics changes: the analytic Evaluate's programs serve both.
+    static = dataclasses.replace(config, physics=None).static()
     axis_order, L, chunk = static[0], static[1], static[5]
-    # Neither the analytic pass nor Generate + Evaluate of a candidate reads the search's stop rule
-    # (it differs between the two Evaluates): one program for both.
-    static = static[:6] + (True,) + static[7:]
     R, N = len(rows), 3 * L
     min_bucket = 1 if lanes_per_call is not None else ACCELERATOR_MIN_BUCKET
     B = _bucket(R, n_dev, min_bucket)
@@ -560,7 +559,7 @@ def _compact_search(arm, geom, inputs, keys, rows: np.ndarray, put, n_dev: int,
             f = np.concatenate(jax.device_get(parts))[:n].copy()
         if roll is not None:
             with _stage("physics", n):
-                _roll_in_order(roll, f, pose_of, cand, T_place, config.physics.threshold)
+                _roll_in_order(roll, f, pose_of, cand, T_place, keys_rows, config.physics.threshold)
         failure[pose_of, cand] = f
         # Each pose's first round with a feasible candidate; the lazy search never solves later ones.
         hit_round = np.full(R, np.iinfo(np.int64).max)
@@ -585,17 +584,17 @@ def _compact_search(arm, geom, inputs, keys, rows: np.ndarray, put, n_dev: int,
             "failure": failure.reshape(R, L, 3)}
 
 
-def _roll_in_order(roll, f: np.ndarray, pose_of: np.ndarray, cand: np.ndarray, T_place: np.ndarray,
+def _roll_in_order(roll, f: np.ndarray, pose_of: np.ndarray, cand: np.ndarray, T_place: np.ndarray, keys_rows,
                    threshold: float) -> None:
     """Physics for one call's lanes (in trial order per pose): roll out each pose's first feasible
-    lane, and its next while the last one failed, until one passes or none is left. ORs UNSTABLE
-    into the failure flags ``f`` (n,) of those that fail."""
+    lane, and its next while the last one failed, until one passes or none is left (``keys_rows``
+    (R,): the poses' IK keys). ORs UNSTABLE into the failure flags ``f`` (n,) of those that fail."""
     todo = f == 0
     while todo.any():
         lanes = np.flatnonzero(todo)
         first = lanes[np.unique(pose_of[lanes], return_index=True)[1]]  # the earliest lane per pose
-        r = np.asarray(roll(pose_of[first], (cand[first] // 3).astype(np.int32), (cand[first] % 3).astype(np.int32),
-                            T_place[pose_of[first], cand[first]]), np.float64)
+        r = np.asarray(roll(keys_rows[jnp.asarray(pose_of[first])], (cand[first] // 3).astype(np.int32),
+                            (cand[first] % 3).astype(np.int32), T_place[pose_of[first], cand[first]]), np.float64)
         failed = r < threshold
         f[first[failed]] |= int(PlanFailure.UNSTABLE)
         todo[first] = False
@@ -711,7 +710,7 @@ class _Evaluator:
             if rows.size == 0:
                 break
             geom_g = dataclasses.replace(geom, T_obj_grasp=jnp.asarray(T_obj_grasp, T0.dtype))
-            roll = self._roller(keys[jnp.asarray(rows)], g, T_obj_grasp) if self.config.uses_physics else None
+            roll = self._roller(g, T_obj_grasp) if self.config.uses_physics else None
             res = _compact_search(self.arm, geom_g, inputs, keys, rows, self._put, len(self.devices),
                                   self.lanes_per_call, _all_rounds_at_once(self.devices[0].platform), roll)
             hit = rows[res["found"]]
@@ -723,15 +722,15 @@ class _Evaluator:
                 out["failure"][rows] = res["failure"]
         return out
 
-    def _roller(self, keys_rows, grasp: int, T_obj_grasp: np.ndarray):
+    def _roller(self, grasp: int, T_obj_grasp: np.ndarray):
         """Physics Evaluate of one grasp's candidates for :func:`_compact_search`: each candidate's
         release samples from its own key (``planning.physics.candidate_keys``), as the cascade draws them."""
 
-        def roll(i, level, axis, T_place):
-            cand_keys = candidate_keys(keys_rows[jnp.asarray(i)], jnp.full(len(i), grasp, jnp.int32),
-                                       jnp.asarray(level), jnp.asarray(axis))
+        def roll(pose_keys, level, axis, T_place):
+            m = len(level)
+            cand_keys = candidate_keys(pose_keys, jnp.full(m, grasp, jnp.int32), jnp.asarray(level), jnp.asarray(axis))
             return score_placements(self.config, self.spec, np.asarray(T_place, np.float64),
-                                    np.broadcast_to(np.asarray(T_obj_grasp), (len(i), 4, 4)), cand_keys)
+                                    np.broadcast_to(np.asarray(T_obj_grasp), (m, 4, 4)), cand_keys)
 
         return roll
 
