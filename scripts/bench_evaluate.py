@@ -139,6 +139,8 @@ def main() -> int:
     args.sequential = args.poses if args.sequential is None else args.sequential
     if args.poses < 1 or args.chunk < 1 or args.max_steps < 1 or args.repeats < 1 or args.sequential < 0:
         ap.error("--poses, --chunk, --max-steps and --repeats must be >= 1, --sequential >= 0")
+    if args.max_lanes is not None and args.max_lanes < 1:
+        ap.error(f"--max-lanes must be >= 1, got {args.max_lanes}")
     if sys.platform.startswith("linux"):
         os.environ.setdefault("MUJOCO_GL", "egl")
     import faulthandler
