@@ -124,7 +124,8 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     json_out = check_output_file(args.json, "--json")
     cfg = PlannerConfig(search=_search_config(args.eps_deg, args.halving),
                         grasp_search=GraspSearchConfig() if args.grasp_search else None)
-    cfg = planner_config(args.object, args.evaluate, args.physics_samples, args.physics_threshold, base=cfg)
+    cfg = planner_config(args.object, args.evaluate, args.physics_samples, args.physics_threshold, base=cfg,
+                         physics_per_call=args.physics_per_call)
     res = plan_reorientation(default_arm(), spec, T_world_obj, jax.random.key(args.seed), cfg, q_start=PANDA_HOME)
     d = {"object": args.object, "rpy_deg": rpy, **res.to_dict()}
     if d["chosen"] is not None:
@@ -132,10 +133,11 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     print(f"{args.object} at (roll, pitch, yaw) = {tuple(rpy)} deg from nominal; "
           f"R_EN gives A = ({', '.join(f'{a:.1f}' for a in d['A_deg'])}) deg")
     physics = args.evaluate == "physics"
-    print(f"{'level':>5} {'axis':>6} {'angle_deg':>10}  feasible" + ("  physics" if physics else "") + "  reason")
+    print(f"{'level':>5} {'axis':>6} {'angle_deg':>10}  feasible" + (f"  {'physics':>10}" if physics else "") + "  reason")
     for c in d["candidates"]:
         rate = c.get("physics_pass_rate")
-        col = (f"  {'' if rate is None else f'{100 * rate:.0f}%':>7}" if physics else "")
+        shown = ("not rolled" if c["feasible"] else "") if rate is None else f"{100 * rate:.0f}%"
+        col = f"  {shown:>10}" if physics else ""
         print(f"{c['level']:>5} {c['axis']:>6} {c['angle_deg']:>10.2f}  {c['feasible']!s:>8}{col}  {c['reason'] or ''}")
     if d["chosen"]:
         c = d["chosen"]
@@ -442,7 +444,7 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--grasp-search", action="store_true",
                       help="where G_f and its alternatives have no plan, search grasps along and around the handle")
     plan.add_argument("--json", default=None, help="write the result as JSON here")
-    add_evaluate_flags(plan)
+    add_evaluate_flags(plan, per_call=True)
     plan.set_defaults(func=_cmd_plan)
 
     sw = parser.add_command(sub, "sweep",

@@ -14,11 +14,12 @@ EVALUATE_MODES = ("analytic", "physics")
 
 
 def planner_config(object_name: str, evaluate: str = "analytic", physics_samples: int = 8,
-                   physics_threshold: float = 0.9, slip_deg: float | None = None, base=None):
+                   physics_threshold: float = 0.9, slip_deg: float | None = None, base=None,
+                   physics_per_call: int | None = None):
     """The :class:`jaxreorient.planning.PlannerConfig` of an experiment: ``base`` (the default one
     when None) with Evaluate by physics when ``evaluate`` is ``"physics"`` (the object's stability
-    model, ``physics_samples`` rollouts, ``physics_threshold``; the release slip ``slip_deg``, the
-    execution model's, when given)."""
+    model, ``physics_samples`` rollouts, ``physics_threshold``, ``physics_per_call`` candidates per
+    call of the backend; the release slip ``slip_deg``, the execution model's, when given)."""
     import numpy as np
 
     from jaxreorient.planning import PhysicsEvaluate, PlannerConfig
@@ -38,12 +39,13 @@ def planner_config(object_name: str, evaluate: str = "analytic", physics_samples
     from experiments.objects import resolve_object
 
     physics = PhysicsEvaluate(stability_mjcf(resolve_object(object_name)), samples=physics_samples, threshold=physics_threshold,
-                              stability=stab, body=STABILITY_BODY)
+                              stability=stab, body=STABILITY_BODY, candidates_per_call=physics_per_call)
     return dataclasses.replace(base, physics=physics)
 
 
-def add_evaluate_flags(parser) -> None:
-    """``--evaluate``, ``--physics-samples`` and ``--physics-threshold`` on a sub-command."""
+def add_evaluate_flags(parser, per_call: bool = False) -> None:
+    """``--evaluate``, ``--physics-samples`` and ``--physics-threshold`` on a sub-command (and
+    ``--physics-per-call`` with ``per_call``)."""
     parser.add_argument("--evaluate", choices=EVALUATE_MODES, default="analytic",
                         help="Algorithm 1's Evaluate: the analytic standing-set check (the paper's), or physics: "
                              "every kinematically feasible candidate rolled out with release noise")
@@ -51,3 +53,8 @@ def add_evaluate_flags(parser) -> None:
                         help="rollouts per candidate with --evaluate physics (0: the analytic check)")
     parser.add_argument("--physics-threshold", type=float, default=0.9,
                         help="share of the rollouts that must end standing as predicted, in [0, 1]")
+    if per_call:
+        parser.add_argument("--physics-per-call", type=int, default=None,
+                            help="feasible candidates rolled out per call of the physics, in trial order, until "
+                                 "one passes (0: every feasible one, the whole table of pass rates; default: 1 "
+                                 "with MuJoCo C, 0 with MJX); the choice is the same for every value")

@@ -108,12 +108,23 @@ def test_plan_with_physics_evaluate_reports_pass_rates(tmp_path, capsys):
     chosen = next(c for c in d["candidates"] if c["feasible"])
     assert d["chosen"]["axis"] == chosen["axis"] == "yaw" and chosen["physics_pass_rate"] >= 0.9
     assert all("physics_pass_rate" in c for c in d["candidates"])
-    assert "physics" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "physics" in printed
+    # One candidate per call (MuJoCo C's default): none after the chosen one is rolled out, and the
+    # table says so; with 0 per call every feasible one has its pass rate.
+    later = [c for c in d["candidates"] if c["feasible"] and c is not chosen]
+    assert later and all(c["physics_pass_rate"] is None for c in later) and "not rolled" in printed
+    assert main(["plan", "juice_box", "--rpy-deg", "0,0,60", "--evaluate", "physics", "--physics-samples", "4",
+                 "--physics-per-call", "0", "--json", str(out)]) == 0
+    full = json.loads(out.read_text())
+    assert full["chosen"] == d["chosen"]
+    assert all(c["physics_pass_rate"] is not None for c in full["candidates"] if c["feasible"])
 
 
 @pytest.mark.parametrize("argv, match", [
     (["--physics-samples", "-1"], "samples must be an integer >= 0"),
     (["--physics-threshold", "2"], r"threshold must lie in \[0, 1\]"),
+    (["--physics-per-call", "-1"], "candidates_per_call must be an integer >= 0"),
 ])
 def test_bad_physics_flags_give_one_line(argv, match, capsys):
     assert main(["plan", "drill", "--rpy-deg", "0,0,60", "--evaluate", "physics", *argv]) == 2

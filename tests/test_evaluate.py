@@ -469,7 +469,8 @@ def test_done_poses_cost_no_ik(arm, spec, poses):
 @pytest.mark.parametrize("all_rounds", [False, True])
 def test_physics_evaluate_in_the_batch_chooses_as_the_per_pose_loop(arm, spec, all_rounds, monkeypatch):
     """Evaluate by physics in the compacted search rolls out a pose's feasible candidates in trial
-    order until one passes; the per-pose loop (plan_reorientation) rolls out every feasible one.
+    order until one passes; the per-pose loop (plan_reorientation) here rolls out every feasible
+    one (0 candidates per call: the whole table, then the first that passes).
     Same choices, steps, outcomes and final poses; the batch's table is the loop's up to the choice
     (later candidates it never solved or rolled out). 15 deg of slip and a threshold of 1 make
     physics reject candidates here (it must, or the test would not test the order)."""
@@ -493,8 +494,9 @@ def test_physics_evaluate_in_the_batch_chooses_as_the_per_pose_loop(arm, spec, a
         res = evaluate_poses(arm, spec, T, config, key, chunk_size=4, max_steps=2, q_start=PANDA_HOME)
     unstable = int(PlanFailure.UNSTABLE)
     assert ((res.failure_table & unstable) != 0).any() and st.calls["physics"] > 0
+    full_table = dataclasses.replace(config, physics=dataclasses.replace(config.physics, candidates_per_call=0))
     for i in range(len(T)):
-        first, steps, outcome, T_final = _sequential(arm, spec, T[i], i, key, config, 2)
+        first, steps, outcome, T_final = _sequential(arm, spec, T[i], i, key, full_table, 2)
         msg = f"pose {i}"
         assert (res.steps[i], res.outcome[i]) == (steps, outcome), msg
         np.testing.assert_allclose(res.T_world_obj_final[i], T_final, atol=1e-9 if jax.config.jax_enable_x64 else 1e-6,

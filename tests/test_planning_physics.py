@@ -93,8 +93,9 @@ def test_mjx_and_c_backends_agree_on_the_pass_decisions(arm):
     R_goal = T[:3, :3] @ Rotation.from_euler("x", 45, degrees=True).as_matrix()
     rates = {}
     for backend in ("mujoco", "mjx"):
-        cfg = PlannerConfig(physics=PhysicsEvaluate(stability_mjcf("juice_box"), samples=8, backend=backend),
-                            alternative_grasps_deg=())
+        # every feasible candidate on both (the backends' defaults per call differ)
+        cfg = PlannerConfig(physics=PhysicsEvaluate(stability_mjcf("juice_box"), samples=8, backend=backend,
+                                                    candidates_per_call=0), alternative_grasps_deg=())
         res = plan_reorientation(arm, spec, T, jax.random.key(0), cfg, R_world_obj_goal=R_goal, q_start=PANDA_HOME)
         rates[backend] = res.physics
     rolled = rates["mujoco"] >= 0
@@ -104,7 +105,52 @@ def test_mjx_and_c_backends_agree_on_the_pass_decisions(arm):
     np.testing.assert_array_equal(rates["mujoco"][rolled] >= 0.9, rates["mjx"][rolled] >= 0.9)
 
 
+@pytest.mark.parametrize("seed", [0, 3])
+@pytest.mark.parametrize("per_call", [1, 2])
+def test_rolling_out_in_trial_order_chooses_as_the_full_table(arm, seed, per_call):
+    # The reference: every feasible candidate rolled out (0 per call), then the first in trial
+    # order that passes, found by walking the table as Algorithm 1 does. Drill drops, 15 deg of
+    # slip and a threshold of 1 make physics reject some candidates (checked: else the order
+    # would not be tested).
+    from experiments.sweep import start_poses
+    from jaxreorient.stability import ReleaseNoise, StabilityConfig
+
+    spec = make_object("drill").spec
+    _, _, T = start_poses("drill", 8, 0, "drops")
+    stab = StabilityConfig(noise=ReleaseNoise(slip_std_rad=float(np.deg2rad(15.0))))
+
+    def plan(T_world_obj, k):
+        cfg = PlannerConfig(physics=PhysicsEvaluate(stability_mjcf("drill"), samples=4, threshold=1.0, stability=stab,
+                                                    candidates_per_call=k), alternative_grasps_deg=())
+        return plan_reorientation(arm, spec, T_world_obj, jax.random.key(seed), cfg, q_start=PANDA_HOME)
+
+    rejected_first = skipped_after = 0
+    for i in [1, 3, 4, 5]:
+        full, lazy = plan(T[i], 0), plan(T[i], per_call)
+        order = [(lv, ax) for lv in range(full.table.failure.shape[0]) for ax in PlannerConfig().search.axis_order]
+        passing = [c for c in order if full.table.failure[c] == 0]
+        if not passing:
+            assert full.plan is None and lazy.plan is None, i
+        else:
+            assert (lazy.plan.level, lazy.plan.axis) == (full.plan.level, full.plan.axis) == passing[0], i
+            np.testing.assert_array_equal(lazy.plan.q_waypoints, full.plan.q_waypoints)
+        rolled = lazy.physics >= 0
+        np.testing.assert_array_equal(lazy.physics[rolled], full.physics[rolled])  # a candidate's samples are its own
+        stop = order.index(passing[0]) if passing else len(order)
+        feasible = [c for c in order if full.physics[c] >= 0]
+        before = [c for c in feasible if order.index(c) <= stop]
+        after = [c for c in feasible if order.index(c) > stop]
+        assert all(rolled[c] for c in before), i  # every one up to the chosen one is rolled out
+        assert sum(rolled[c] for c in after) <= per_call - 1, i  # at most per_call - 1 beyond it
+        rejected_first += len(before) > 1
+        skipped_after += sum(not rolled[c] for c in after)
+    assert rejected_first and skipped_after  # physics chose a later candidate, and rollouts were saved
+
+
 @pytest.mark.parametrize("kwargs, match", [
+    ({"candidates_per_call": -1}, "candidates_per_call must be an integer >= 0 or None"),
+    ({"candidates_per_call": 1.5}, "candidates_per_call must be an integer >= 0 or None"),
+    ({"candidates_per_call": True}, "candidates_per_call must be an integer >= 0 or None"),
     ({"samples": -1}, "samples must be an integer >= 0"),
     ({"samples": 2.5}, "samples must be an integer >= 0"),
     ({"threshold": 1.5}, r"threshold must lie in \[0, 1\]"),

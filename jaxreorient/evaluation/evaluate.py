@@ -67,7 +67,7 @@ from jaxreorient.kinematics import Arm
 from jaxreorient.planning import PlanFailure, PlannerConfig, failure_names
 from jaxreorient.planning.cascade import run_cascade
 from jaxreorient.planning.inputs import prepare_inputs
-from jaxreorient.planning.physics import candidate_keys, score_placements
+from jaxreorient.planning.physics import candidate_keys, roll_in_trial_order, score_placements
 from jaxreorient.planning.kernel import ObjectGeometry, candidate, candidate_key, in_standing_set, object_waypoints, \
     phase_names
 from jaxreorient.evaluation.error_model import ErrorModel
@@ -500,9 +500,9 @@ def _compact_search(arm, geom, inputs, keys, rows: np.ndarray, put, n_dev: int,
     With ``roll`` (Evaluate by physics: ``roll(keys, level, axis, T_place)`` gives the pass rates
     (m,) of the placements (m, 4, 4) of candidates (level, axis) (m,) of poses with IK keys (m,)) a
     candidate is chosen when it is feasible and passes: a pose's feasible candidates are rolled
-    out in trial order, one per pose and call of ``roll``, until one passes (those that do not get
-    :attr:`PlanFailure.UNSTABLE`); the choice is the one of the cascade's full table, which rolls
-    out every feasible candidate (``planning.physics.physics_evaluate``).
+    out in trial order, ``PhysicsEvaluate.candidates_per_call`` per pose and call of ``roll``,
+    until one passes (those that do not get
+    :attr:`PlanFailure.UNSTABLE`), as the cascade does (``planning.physics.physics_evaluate``).
 
     Returns, for those poses, what ``plan_many`` and ``chosen_candidates`` give: found, level,
     axis, angle, T_final (chosen ``place`` pose), failure (R, L, 3)."""
@@ -559,7 +559,7 @@ def _compact_search(arm, geom, inputs, keys, rows: np.ndarray, put, n_dev: int,
             f = np.concatenate(jax.device_get(parts))[:n].copy()
         if roll is not None:
             with _stage("physics", n):
-                _roll_in_order(roll, f, pose_of, cand, T_place, keys_rows, config.physics.threshold)
+                _roll_in_order(roll, f, pose_of, cand, T_place, keys_rows, config.physics)
         failure[pose_of, cand] = f
         # Each pose's first round with a feasible candidate; the lazy search never solves later ones.
         hit_round = np.full(R, np.iinfo(np.int64).max)
@@ -585,20 +585,17 @@ def _compact_search(arm, geom, inputs, keys, rows: np.ndarray, put, n_dev: int,
 
 
 def _roll_in_order(roll, f: np.ndarray, pose_of: np.ndarray, cand: np.ndarray, T_place: np.ndarray, keys_rows,
-                   threshold: float) -> None:
-    """Physics for one call's lanes (in trial order per pose): roll out each pose's first feasible
-    lane, and its next while the last one failed, until one passes or none is left (``keys_rows``
-    (R,): the poses' IK keys). ORs UNSTABLE into the failure flags ``f`` (n,) of those that fail."""
-    todo = f == 0
-    while todo.any():
-        lanes = np.flatnonzero(todo)
-        first = lanes[np.unique(pose_of[lanes], return_index=True)[1]]  # the earliest lane per pose
-        r = np.asarray(roll(keys_rows[jnp.asarray(pose_of[first])], (cand[first] // 3).astype(np.int32),
-                            (cand[first] % 3).astype(np.int32), T_place[pose_of[first], cand[first]]), np.float64)
-        failed = r < threshold
-        f[first[failed]] |= int(PlanFailure.UNSTABLE)
-        todo[first] = False
-        todo &= ~np.isin(pose_of, pose_of[first[~failed]])  # a pose with a pass is done
+                   physics) -> None:
+    """Physics for one call's lanes (in trial order per pose), through
+    ``planning.physics.roll_in_trial_order`` with ``physics`` (:class:`PhysicsEvaluate`)'s
+    candidates per call; ``keys_rows`` (R,): the poses' IK keys. ORs UNSTABLE into the failure
+    flags ``f`` (n,) of those that fail."""
+    def roll_lanes(lanes):
+        r, c = pose_of[lanes], cand[lanes]
+        return roll(keys_rows[jnp.asarray(r)], (c // 3).astype(np.int32), (c % 3).astype(np.int32), T_place[r, c])
+
+    _, failed = roll_in_trial_order(roll_lanes, f == 0, pose_of, physics.threshold, physics.per_call())
+    f[failed] |= int(PlanFailure.UNSTABLE)
 
 
 class _Evaluator:

@@ -103,7 +103,7 @@ def run_cascade(arm, spec: ObjectSpec, inputs: PlanInputs, keys: jax.Array, *, a
         geom_g = dataclasses.replace(geom, T_obj_grasp=jnp.asarray(T_obj_grasp, dtype))
         found, level, axis, table = plan_many(arm, geom_g, T_wb, T0_dev, A_dev, keys_dev, q0, p, static=kernel_static)
         rates = None
-        if physics:  # Evaluate by physics: every feasible candidate of the poses still without a plan
+        if physics:  # Evaluate by physics: the feasible candidates of the poses still without a plan, in trial order
             need = active if out is None else active & ~out.found
             found, level, axis, failure, rates = physics_evaluate(config, spec, table, keys, need, g,
                                                                   np.asarray(T_obj_grasp), place)

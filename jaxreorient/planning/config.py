@@ -163,9 +163,10 @@ class PhysicsEvaluate:
     """Evaluate by physics: a kinematically feasible candidate passes when at least ``threshold`` of
     its ``samples`` release rollouts (grasp slip and release noise, :class:`jaxreorient.stability.ReleaseNoise`)
     come to rest in the condition of S its placement predicts, within the spec's tolerance
-    (:func:`jaxreorient.stability.score`: MJX on an accelerator, MuJoCo C on a CPU). Candidates of
-    one pose, and of all the poses of a batch, are rolled out as one batch; Algorithm 1's order is
-    unchanged (the first candidate in trial order that passes wins)."""
+    (:func:`jaxreorient.stability.score`: MJX on an accelerator, MuJoCo C on a CPU). Algorithm 1's
+    order is unchanged (the first candidate in trial order that passes wins); candidates are
+    rolled out in that order, ``candidates_per_call`` of each pose per call of the backend with the
+    poses of a batch together, until one passes."""
 
     model_xml: str
     """MJCF of the object alone as a free body above the table plane z = 0
@@ -181,6 +182,12 @@ class PhysicsEvaluate:
     """``"mjx"``, ``"mujoco"`` or None (the platform's default)."""
     body: str = "object"
     """Name of the object's free body in ``model_xml``."""
+    candidates_per_call: int | None = None
+    """A pose's feasible candidates per call of the backend, in trial order, until one passes: k
+    >= 1 rolls out at most k - 1 candidates after the first that passes; 0 all of them in one call
+    (every feasible candidate's pass rate in the table); None 1 with MuJoCo C (a rollout costs
+    CPU time) and 0 with MJX (a call costs more than its rollouts). The choice is the same for
+    every value; only the pass rates of candidates after the chosen one differ."""
 
     def __post_init__(self) -> None:
         from jaxreorient.stability import BACKENDS, StabilityConfig
@@ -199,6 +206,17 @@ class PhysicsEvaluate:
         if not isinstance(self.model_xml, str) or "<mujoco" not in self.model_xml:
             raise ValueError("PhysicsEvaluate.model_xml must be MJCF text of the object above the table plane")
         _check_body(self.model_xml, self.body)
+        k = self.candidates_per_call
+        if k is not None and (isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 0):
+            raise ValueError(f"PhysicsEvaluate.candidates_per_call must be an integer >= 0 or None, got {k!r}")
+
+    def per_call(self) -> int:
+        """``candidates_per_call`` resolved for the backend the rollouts run on (0: all)."""
+        from jaxreorient.stability import default_backend
+
+        if self.candidates_per_call is not None:
+            return int(self.candidates_per_call)
+        return 0 if (self.backend or default_backend()) == "mjx" else 1
 
     def stability_config(self, standing_tol_rad: float):
         """The :class:`jaxreorient.stability.StabilityConfig` the rollouts use."""
@@ -283,8 +301,8 @@ class PlannerConfig:
     physics: PhysicsEvaluate | None = None
     """Evaluate by physics (beyond the paper): a kinematically feasible candidate's placement is
     rolled out with release noise and must come to rest in its predicted condition of S often
-    enough (:class:`PhysicsEvaluate`; the single-pose planner rolls out every feasible candidate,
-    batch evaluation those up to the first that passes). None (the default): the paper's analytic
+    enough (:class:`PhysicsEvaluate`; candidates in trial order up to the first that passes, or
+    every feasible one with ``candidates_per_call=0``). None (the default): the paper's analytic
     check of S alone."""
     turn_axes_obj: tuple[tuple[float, float, float], ...] | None = None
     """The axes Algorithm 1 turns about, as rows in the object frame (orthonormal, right-handed):

@@ -1,6 +1,10 @@
 """Evaluate by physics (:class:`~jaxreorient.planning.config.PhysicsEvaluate`): the placements of
-every kinematically feasible candidate of a batch of candidate tables, rolled out as one batch by
-:func:`jaxreorient.stability.score`, and the tables' choices made again on what physics says.
+the kinematically feasible candidates of a batch of candidate tables, rolled out by
+:func:`jaxreorient.stability.score` in trial order (each pose's next
+``PhysicsEvaluate.candidates_per_call`` candidates per call, every pose of the batch in one call;
+all of them at once with 0) until one passes, and the tables' choices made again on what physics
+says. The choice does not depend on how many go per call: candidates after the first that passes
+are never chosen.
 
 Each candidate's release samples are drawn from its own key, folded from its pose's IK key with a
 stream of its own, the grasp and the candidate's (level, axis), so a candidate's pass rate does not
@@ -18,13 +22,48 @@ from jaxreorient.planning.config import PlanFailure, PlannerConfig
 from jaxreorient.planning.kernel import PlanTable
 from jaxreorient.spec import ObjectSpec
 
-__all__ = ["PHYSICS_STREAM", "NOT_ROLLED", "candidate_keys", "expected_conditions", "physics_evaluate", "score_placements"]
+__all__ = ["PHYSICS_STREAM", "NOT_ROLLED", "candidate_keys", "expected_conditions", "physics_evaluate", "roll_in_trial_order",
+           "score_placements"]
 
 PHYSICS_STREAM = 0x5057
 """The branch of a pose's IK key that its candidates' release samples draw from."""
 
 NOT_ROLLED = -1.0
-"""Pass rate of a candidate that was not rolled out (not kinematically feasible, or not asked for)."""
+"""Pass rate of a candidate that was not rolled out (not kinematically feasible, after one of its
+pose that passed, or not asked for)."""
+
+
+def roll_in_trial_order(roll, todo: np.ndarray, pose_of: np.ndarray, threshold: float,
+                        per_call: int) -> tuple[np.ndarray, np.ndarray]:
+    """Roll out lanes (candidates) in trial order until each pose has one that passes.
+
+    Args:
+      roll: ``roll(lanes)`` gives the pass rates (m,) of the lanes (m,) int64 it is given.
+      todo: (n,) bool, the lanes to consider (the kinematically feasible ones).
+      pose_of: (n,) the pose of each lane; a pose's lanes are in trial order by index.
+      per_call: each pose's next ``per_call`` lanes go to one call of ``roll``, all poses together
+        (0: all of them in one call).
+
+    Returns ``rates`` (n,) (:data:`NOT_ROLLED` where not rolled out) and ``failed`` (n,) bool
+    (rolled out and below ``threshold``).
+    """
+    n = todo.shape[0]
+    rates = np.full(n, NOT_ROLLED)
+    failed = np.zeros(n, bool)
+    todo = np.array(todo, bool)
+    while todo.any():
+        lanes = np.flatnonzero(todo)
+        if per_call > 0:  # each pose's first per_call remaining lanes
+            by_pose = lanes[np.argsort(pose_of[lanes], kind="stable")]
+            poses, start = np.unique(pose_of[by_pose], return_index=True)
+            rank = np.arange(by_pose.size) - np.repeat(start, np.diff(np.append(start, by_pose.size)))
+            lanes = np.sort(by_pose[rank < per_call])
+        r = np.asarray(roll(lanes), np.float64)
+        rates[lanes] = r
+        failed[lanes] = r < threshold
+        todo[lanes] = False
+        todo &= ~np.isin(pose_of, pose_of[lanes[~failed[lanes]]])  # a pose with a pass is done
+    return rates, failed
 
 
 def expected_conditions(spec: ObjectSpec, R_world_obj: np.ndarray) -> np.ndarray:
@@ -72,7 +111,9 @@ def score_placements(config: PlannerConfig, spec: ObjectSpec, T_world_obj: np.nd
 def physics_evaluate(config: PlannerConfig, spec: ObjectSpec, table: PlanTable, keys: jax.Array, need: np.ndarray,
                      grasp: int, T_obj_grasp: np.ndarray, place: int):
     """Roll out the feasible candidates of the poses ``need`` (P,) of ``table`` (P, L, 3, ...) made
-    with grasp number ``grasp`` (frame ``T_obj_grasp`` (4, 4)); IK keys ``keys`` (P,).
+    with grasp number ``grasp`` (frame ``T_obj_grasp`` (4, 4)), in trial order until one passes
+    (:func:`roll_in_trial_order`, ``PhysicsEvaluate.candidates_per_call`` per pose and call); IK
+    keys ``keys`` (P,).
 
     Returns ``found``, ``level``, ``axis`` (P,) of the first candidate in trial order that is
     feasible and passes (poses not in ``need`` keep the kinematic choice), the failure flags
@@ -81,17 +122,26 @@ def physics_evaluate(config: PlannerConfig, spec: ObjectSpec, table: PlanTable, 
     """
     phys = config.physics
     failure = np.array(table.failure, np.int32)
-    todo = (failure == 0) & np.asarray(need, bool)[:, None, None]
-    p, lv, ax = np.nonzero(todo)
+    P, L, _ = failure.shape
+    order = list(config.search.axis_order)
+    # lanes in trial order within each pose: pose-major, then level, then the axis order
+    lane_p, lane_lv, lane_ax = (a.reshape(-1) for a in np.meshgrid(np.arange(P), np.arange(L), order, indexing="ij"))
+    todo = (failure[lane_p, lane_lv, lane_ax] == 0) & np.asarray(need, bool)[lane_p]
     rates = np.full(failure.shape, NOT_ROLLED)
-    if p.size:
-        T_place = np.asarray(jnp.asarray(table.T_world_obj)[p, lv, ax, place], np.float64)
-        cand_keys = candidate_keys(keys[p], jnp.full(p.size, grasp, jnp.int32), jnp.asarray(lv, jnp.int32),
-                                    jnp.asarray(ax, jnp.int32))
-        frac = score_placements(config, spec, T_place, np.broadcast_to(T_obj_grasp, (p.size, 4, 4)), cand_keys)
-        rates[p, lv, ax] = frac
-        failed = frac < phys.threshold
-        failure[p[failed], lv[failed], ax[failed]] |= int(PlanFailure.UNSTABLE)
+    if todo.any():
+        T_world_obj = jnp.asarray(table.T_world_obj)
+
+        def roll(lanes):
+            p, lv, ax = lane_p[lanes], lane_lv[lanes], lane_ax[lanes]
+            T_place = np.asarray(T_world_obj[p, lv, ax, place], np.float64)
+            cand_keys = candidate_keys(keys[p], jnp.full(p.size, grasp, jnp.int32), jnp.asarray(lv, jnp.int32),
+                                       jnp.asarray(ax, jnp.int32))
+            return score_placements(config, spec, T_place, np.broadcast_to(T_obj_grasp, (p.size, 4, 4)), cand_keys)
+
+        lane_rates, failed = roll_in_trial_order(roll, todo, lane_p, phys.threshold, phys.per_call())
+        rolled = lane_rates != NOT_ROLLED
+        rates[lane_p[rolled], lane_lv[rolled], lane_ax[rolled]] = lane_rates[rolled]
+        failure[lane_p[failed], lane_lv[failed], lane_ax[failed]] |= int(PlanFailure.UNSTABLE)
     valid = failure != int(PlanFailure.SKIPPED)
     found, level, axis = jax.vmap(lambda f, v: select_plan(f, v, config.search.axis_order))(
         jnp.asarray(failure == 0), jnp.asarray(valid))
