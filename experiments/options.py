@@ -15,7 +15,7 @@ EVALUATE_MODES = ("analytic", "physics")
 
 def planner_config(object_name: str, evaluate: str = "analytic", physics_samples: int = 8,
                    physics_threshold: float = 0.9, slip_deg: float | None = None, base=None,
-                   physics_per_call: int | None = None):
+                   physics_per_call: int = 1):
     """The :class:`jaxreorient.planning.PlannerConfig` of an experiment: ``base`` (the default one
     when None) with Evaluate by physics when ``evaluate`` is ``"physics"`` (the object's stability
     model, ``physics_samples`` rollouts, ``physics_threshold``, ``physics_per_call`` candidates per
@@ -54,7 +54,7 @@ def add_evaluate_flags(parser, per_call: bool = False) -> None:
     parser.add_argument("--physics-threshold", type=float, default=0.9,
                         help="share of the rollouts that must end standing as predicted, in [0, 1]")
     if per_call:
-        parser.add_argument("--physics-per-call", type=int, default=None,
+        parser.add_argument("--physics-per-call", type=int, default=1,
                             help="feasible candidates rolled out per call of the physics, in trial order, until "
-                                 "one passes (0: every feasible one, the whole table of pass rates; default: 1 "
-                                 "with MuJoCo C, 0 with MJX); the choice is the same for every value")
+                                 "one passes (0: every feasible one, the whole table of pass rates); the choice is "
+                                 "the same for every value")

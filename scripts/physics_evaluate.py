@@ -1,7 +1,8 @@
 """What Evaluate by physics buys over the analytic standing set, over many random start poses.
 
     python scripts/physics_evaluate.py [--object drill] [--poses 2000] [--samples 8] [--threshold 0.9]
-                                       [--slip-deg 5] [--chunk 1] [--max-steps 3] [--no-score] [--json OUT]
+                                       [--slip-deg 5] [--chunk 1] [--max-steps 3] [--per-call 1,2,0]
+                                       [--no-score] [--json OUT]
 
 Start poses are physical (``--starts``): resting poses of S at random yaws (``rest``, the default)
 or drops settled by MuJoCo (``drops``), at random positions in the arm's workspace; ``uniform``
@@ -15,12 +16,15 @@ own predicted outcome, max ``--max-steps`` re-grasps), in one process:
     the analytic S accepts a placement that physics rejects;
 (b) Evaluate by physics (``PlannerConfig(physics=PhysicsEvaluate(...))``): each pose's kinematically
     feasible candidates rolled out in trial order until one passes (the compacted search of
-    ``evaluate_poses``; the same choice as rolling out all of them).
+    ``evaluate_poses``; the same choice as rolling out all of them), once per value of
+    ``--per-call`` (``PhysicsEvaluate.candidates_per_call``: a pose's candidates per call of the
+    backend; 0 all feasible ones at once; 1 the default).
 
 It prints, per mode, the first-plan rate, the success rate (the predicted outcome chain reaching
 the nominal), the success rate with the first placement confirmed by physics, poses per second
 (planning alone, after a compile; the scoring of first placements runs apart) and the ratio of the
-two runs' times; with ``--json`` it writes them with the command, the
+two runs' times, and per run the time and calls of the rollouts (``physics``) and of the IK rounds
+(``jaxreorient.evaluation.evaluate.profile_stages``); with ``--json`` it writes them with the command, the
 platform, the device and the CPU model and flags.
 """
 
@@ -45,12 +49,21 @@ def main() -> int:
     ap.add_argument("--starts", choices=("rest", "drops", "uniform"), default="rest",
                     help="start poses: resting poses of S at random yaws, settled drops, or the uniform stress test")
     ap.add_argument("--backend", choices=["auto", "mjx", "mujoco"], default="auto")
+    ap.add_argument("--per-call", default="1",
+                    help="comma-separated candidates per call of the physics to time, e.g. 1,2,0 (0: all feasible "
+                         "at once; 1: PhysicsEvaluate's default)")
     ap.add_argument("--no-score", action="store_true",
                     help="skip the run that scores each first placement by physics (timing only)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     if args.poses < 1 or args.samples < 1 or not 0 <= args.threshold <= 1 or args.max_steps < 1:
         ap.error("--poses, --samples and --max-steps must be >= 1, --threshold in [0, 1]")
+    try:
+        per_calls = [int(v) for v in args.per_call.split(",")]
+    except ValueError:
+        ap.error(f"--per-call must be comma-separated integers >= 0, got {args.per_call!r}")
+    if min(per_calls) < 0 or len(set(per_calls)) != len(per_calls):
+        ap.error(f"--per-call must be distinct integers >= 0, got {args.per_call!r}")
     if sys.platform.startswith("linux"):
         os.environ.setdefault("MUJOCO_GL", "egl")
     import dataclasses
@@ -63,6 +76,7 @@ def main() -> int:
     from experiments.machine import machine_info
     from jaxreorient import enable_compilation_cache
     from jaxreorient.evaluation import StabilityCheck, evaluate_poses
+    from jaxreorient.evaluation.evaluate import profile_stages
     from sim.arm import PANDA_HOME, default_arm
     from sim.objects import make_object
     from sim.stability_model import STABILITY_BODY, stability_mjcf
@@ -87,25 +101,32 @@ def main() -> int:
            "starts": args.starts, "poses": args.poses, "samples": args.samples, "threshold": args.threshold, "slip_deg": args.slip_deg,
            "max_steps": args.max_steps, **machine_info()}
     runs = {}
-    for mode, cfg in (("analytic", analytic_cfg), ("physics", physics_cfg)):
+    modes = [("analytic", analytic_cfg)] + [
+        ("physics" if k == 1 else f"physics_per_call_{k}",
+         dataclasses.replace(physics_cfg, physics=dataclasses.replace(physics_cfg.physics, candidates_per_call=k)))
+        for k in per_calls]
+    for mode, cfg in modes:
         # Compiles every shape the timed run meets: its chunks and the compacted search's rounds (one
         # pose compiled none of the chunk's programs, whose compile then fell in the timed run).
         t0 = time.perf_counter()
         evaluate_poses(arm, spec, T, cfg, key, **kw)
         print(f"{mode}: warm-up (compiles) {time.perf_counter() - t0:.1f} s", flush=True)
-        t0 = time.perf_counter()
-        evaluate_poses(arm, spec, T, cfg, key, **kw)  # timed: planning alone
-        seconds = time.perf_counter() - t0
-        print(f"{mode}: timed run {seconds:.2f} s", flush=True)
+        with profile_stages() as st:
+            t0 = time.perf_counter()
+            evaluate_poses(arm, spec, T, cfg, key, **kw)  # timed: planning alone
+            seconds = time.perf_counter() - t0
+        stages = {name: {"s": st.seconds[name], "calls": st.calls[name], "lanes": st.lanes[name]} for name in st.seconds}
+        print(f"{mode}: timed run {seconds:.2f} s; " + ", ".join(
+            f"{name} {v['s']:.2f} s in {v['calls']} calls ({v['lanes']} lanes)" for name, v in stages.items()), flush=True)
         if args.no_score:
-            runs[mode] = {"seconds": seconds, "poses_per_second": args.poses / seconds}
+            runs[mode] = {"seconds": seconds, "poses_per_second": args.poses / seconds, "stages": stages}
             continue
         # Again with each first placement scored by physics (fresh samples): what physics says of it.
         res = evaluate_poses(arm, spec, T, cfg, key, stability=check, **kw)
         found = res.found
         stood = found & (res.stable_fraction >= args.threshold)
         runs[mode] = {
-            "seconds": seconds, "poses_per_second": args.poses / seconds,
+            "seconds": seconds, "poses_per_second": args.poses / seconds, "stages": stages,
             "first_plan_rate": float(found.mean()), "success_rate": float(res.success.mean()),
             "first_placement_rejected_by_physics": float((found & ~stood).sum() / max(found.sum(), 1)),
             "success_rate_first_placement_confirmed": float((res.success & (stood | ~found)).mean()),
@@ -116,9 +137,13 @@ def main() -> int:
               f"physics {100 * runs[mode]['first_placement_rejected_by_physics']:.1f}% of the plans; success with "
               f"it confirmed {100 * runs[mode]['success_rate_first_placement_confirmed']:.1f}%")
     out["runs"] = runs
-    out["physics_over_analytic_time"] = runs["physics"]["seconds"] / runs["analytic"]["seconds"]
-    print(f"physics / analytic time: {out['physics_over_analytic_time']:.2f}x on {out['device']} "
-          f"({out['cpu_model']}, AVX-512: {out['avx512f']})")
+    physics_modes = [m for m, _ in modes[1:]]
+    # The first physics run's ratio under the key earlier JSONs have; every run's in the other.
+    out["physics_over_analytic_time"] = runs[physics_modes[0]]["seconds"] / runs["analytic"]["seconds"]
+    out["physics_over_analytic_time_by_run"] = {m: runs[m]["seconds"] / runs["analytic"]["seconds"] for m in physics_modes}
+    for m, ratio in out["physics_over_analytic_time_by_run"].items():
+        print(f"{m} / analytic time: {ratio:.2f}x on {out['device']} "
+              f"({out['cpu_model']}, AVX-512: {out['avx512f']})")
     if args.json:
         from experiments.files import write_json
 

@@ -110,7 +110,7 @@ def test_plan_with_physics_evaluate_reports_pass_rates(tmp_path, capsys):
     assert all("physics_pass_rate" in c for c in d["candidates"])
     printed = capsys.readouterr().out
     assert "physics" in printed
-    # One candidate per call (MuJoCo C's default): none after the chosen one is rolled out, and the
+    # One candidate per call (the default): none after the chosen one is rolled out, and the
     # table says so; with 0 per call every feasible one has its pass rate.
     later = [c for c in d["candidates"] if c["feasible"] and c is not chosen]
     assert later and all(c["physics_pass_rate"] is None for c in later) and "not rolled" in printed

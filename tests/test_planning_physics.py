@@ -93,7 +93,7 @@ def test_mjx_and_c_backends_agree_on_the_pass_decisions(arm):
     R_goal = T[:3, :3] @ Rotation.from_euler("x", 45, degrees=True).as_matrix()
     rates = {}
     for backend in ("mujoco", "mjx"):
-        # every feasible candidate on both (the backends' defaults per call differ)
+        # every feasible candidate on both: the whole table to compare
         cfg = PlannerConfig(physics=PhysicsEvaluate(stability_mjcf("juice_box"), samples=8, backend=backend,
                                                     candidates_per_call=0), alternative_grasps_deg=())
         res = plan_reorientation(arm, spec, T, jax.random.key(0), cfg, R_world_obj_goal=R_goal, q_start=PANDA_HOME)
@@ -148,9 +148,9 @@ def test_rolling_out_in_trial_order_chooses_as_the_full_table(arm, seed, per_cal
 
 
 @pytest.mark.parametrize("kwargs, match", [
-    ({"candidates_per_call": -1}, "candidates_per_call must be an integer >= 0 or None"),
-    ({"candidates_per_call": 1.5}, "candidates_per_call must be an integer >= 0 or None"),
-    ({"candidates_per_call": True}, "candidates_per_call must be an integer >= 0 or None"),
+    ({"candidates_per_call": -1}, "candidates_per_call must be an integer >= 0"),
+    ({"candidates_per_call": 1.5}, "candidates_per_call must be an integer >= 0"),
+    ({"candidates_per_call": True}, "candidates_per_call must be an integer >= 0"),
     ({"samples": -1}, "samples must be an integer >= 0"),
     ({"samples": 2.5}, "samples must be an integer >= 0"),
     ({"threshold": 1.5}, r"threshold must lie in \[0, 1\]"),

@@ -558,8 +558,7 @@ def _compact_search(arm, geom, inputs, keys, rows: np.ndarray, put, n_dev: int,
                      for s, m in zip(starts, sizes)]
             f = np.concatenate(jax.device_get(parts))[:n].copy()
         if roll is not None:
-            with _stage("physics", n):
-                _roll_in_order(roll, f, pose_of, cand, T_place, keys_rows, config.physics)
+            _roll_in_order(roll, f, pose_of, cand, T_place, keys_rows, config.physics)
         failure[pose_of, cand] = f
         # Each pose's first round with a feasible candidate; the lazy search never solves later ones.
         hit_round = np.full(R, np.iinfo(np.int64).max)
@@ -592,9 +591,11 @@ def _roll_in_order(roll, f: np.ndarray, pose_of: np.ndarray, cand: np.ndarray, T
     flags ``f`` (n,) of those that fail."""
     def roll_lanes(lanes):
         r, c = pose_of[lanes], cand[lanes]
-        return roll(keys_rows[jnp.asarray(r)], (c // 3).astype(np.int32), (c % 3).astype(np.int32), T_place[r, c])
+        with _stage("physics", len(lanes)):  # one call per wave: calls and placements rolled out
+            return roll(keys_rows[jnp.asarray(r)], (c // 3).astype(np.int32), (c % 3).astype(np.int32),
+                        T_place[r, c])
 
-    _, failed = roll_in_trial_order(roll_lanes, f == 0, pose_of, physics.threshold, physics.per_call())
+    _, failed = roll_in_trial_order(roll_lanes, f == 0, pose_of, physics.threshold, physics.candidates_per_call)
     f[failed] |= int(PlanFailure.UNSTABLE)
 
 

@@ -182,12 +182,12 @@ class PhysicsEvaluate:
     """``"mjx"``, ``"mujoco"`` or None (the platform's default)."""
     body: str = "object"
     """Name of the object's free body in ``model_xml``."""
-    candidates_per_call: int | None = None
+    candidates_per_call: int = 1
     """A pose's feasible candidates per call of the backend, in trial order, until one passes: k
-    >= 1 rolls out at most k - 1 candidates after the first that passes; 0 all of them in one call
-    (every feasible candidate's pass rate in the table); None 1 with MuJoCo C (a rollout costs
-    CPU time) and 0 with MJX (a call costs more than its rollouts). The choice is the same for
-    every value; only the pass rates of candidates after the chosen one differ."""
+    >= 1 rolls out at most k - 1 candidates after the first that passes (with 1, the default, a
+    pose whose first feasible candidate passes costs one candidate's rollouts and one call); 0 all
+    of them in one call (every feasible candidate's pass rate in the table). The choice is the
+    same for every value; only the pass rates of candidates after the chosen one differ."""
 
     def __post_init__(self) -> None:
         from jaxreorient.stability import BACKENDS, StabilityConfig
@@ -207,16 +207,9 @@ class PhysicsEvaluate:
             raise ValueError("PhysicsEvaluate.model_xml must be MJCF text of the object above the table plane")
         _check_body(self.model_xml, self.body)
         k = self.candidates_per_call
-        if k is not None and (isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 0):
-            raise ValueError(f"PhysicsEvaluate.candidates_per_call must be an integer >= 0 or None, got {k!r}")
-
-    def per_call(self) -> int:
-        """``candidates_per_call`` resolved for the backend the rollouts run on (0: all)."""
-        from jaxreorient.stability import default_backend
-
-        if self.candidates_per_call is not None:
-            return int(self.candidates_per_call)
-        return 0 if (self.backend or default_backend()) == "mjx" else 1
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 0:
+            raise ValueError(f"PhysicsEvaluate.candidates_per_call must be an integer >= 0, got {k!r}")
+        object.__setattr__(self, "candidates_per_call", int(k))
 
     def stability_config(self, standing_tol_rad: float):
         """The :class:`jaxreorient.stability.StabilityConfig` the rollouts use."""

@@ -138,7 +138,7 @@ def physics_evaluate(config: PlannerConfig, spec: ObjectSpec, table: PlanTable, 
                                        jnp.asarray(ax, jnp.int32))
             return score_placements(config, spec, T_place, np.broadcast_to(T_obj_grasp, (p.size, 4, 4)), cand_keys)
 
-        lane_rates, failed = roll_in_trial_order(roll, todo, lane_p, phys.threshold, phys.per_call())
+        lane_rates, failed = roll_in_trial_order(roll, todo, lane_p, phys.threshold, phys.candidates_per_call)
         rolled = lane_rates != NOT_ROLLED
         rates[lane_p[rolled], lane_lv[rolled], lane_ax[rolled]] = lane_rates[rolled]
         failure[lane_p[failed], lane_lv[failed], lane_ax[failed]] |= int(PlanFailure.UNSTABLE)
