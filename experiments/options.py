@@ -48,7 +48,8 @@ def add_evaluate_flags(parser, per_call: bool = False) -> None:
     ``--physics-per-call`` with ``per_call``)."""
     parser.add_argument("--evaluate", choices=EVALUATE_MODES, default="analytic",
                         help="Algorithm 1's Evaluate: the analytic standing-set check (the paper's), or physics: "
-                             "every kinematically feasible candidate rolled out with release noise")
+                             "kinematically feasible candidates rolled out with release noise, in trial order until one "
+                             "passes")
     parser.add_argument("--physics-samples", type=int, default=8,
                         help="rollouts per candidate with --evaluate physics (0: the analytic check)")
     parser.add_argument("--physics-threshold", type=float, default=0.9,
