@@ -9,10 +9,13 @@ import dataclasses
 import jax
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from jaxreorient.planning import PhysicsEvaluate, PlanFailure, PlannerConfig, plan_reorientation, \
     plan_reorientation_batch
+from jaxreorient.planning.physics import NOT_ROLLED, roll_in_trial_order
 from sim.arm import PANDA_HOME, default_arm
 from sim.objects import make_object, pose_from_nominal
 from sim.stability_model import stability_mjcf
@@ -103,6 +106,39 @@ def test_mjx_and_c_backends_agree_on_the_pass_decisions(arm):
     # Same release samples on both; the physics differ a little: within sampling noise of K = 8.
     assert np.abs(rates["mujoco"][rolled] - rates["mjx"][rolled]).max() <= 0.25
     np.testing.assert_array_equal(rates["mujoco"][rolled] >= 0.9, rates["mjx"][rolled] >= 0.9)
+
+
+@settings(max_examples=60, deadline=None)
+@given(data=st.data(), per_call=st.integers(0, 4))
+def test_roll_in_trial_order_is_the_walk_down_each_poses_candidates(data, per_call):
+    # The reference: per pose, its candidates one by one in order until one passes.
+    n = data.draw(st.integers(1, 40))
+    pose_of = np.sort(np.array(data.draw(st.lists(st.integers(0, 5), min_size=n, max_size=n))))
+    todo = np.array(data.draw(st.lists(st.booleans(), min_size=n, max_size=n)))
+    table = np.array(data.draw(st.lists(st.sampled_from([0.0, 0.5, 0.875, 1.0]), min_size=n, max_size=n)))
+    calls = []
+
+    def roll(lanes):
+        assert todo[lanes].all() and len(set(lanes.tolist())) == len(lanes)
+        calls.append(lanes)
+        return table[lanes]
+
+    rates, failed = roll_in_trial_order(roll, todo, pose_of, 0.9, per_call)
+    rolled = rates != NOT_ROLLED
+    np.testing.assert_array_equal(rates[rolled], table[rolled])
+    np.testing.assert_array_equal(failed, rolled & (table < 0.9))
+    for pose in np.unique(pose_of):
+        lanes = np.flatnonzero((pose_of == pose) & todo)
+        passes = [i for i in lanes if table[i] >= 0.9]
+        stop = passes[0] if passes else np.inf
+        assert all(rolled[i] for i in lanes if i <= stop)  # up to the first pass: all rolled out
+        beyond = [i for i in lanes if i > stop and rolled[i]]
+        assert len(beyond) <= (len(lanes) if per_call == 0 else per_call - 1)
+        # the first lane that passes among those rolled out is the walk's choice
+        assert next((i for i in lanes if rolled[i] and not failed[i]), None) == (passes[0] if passes else None)
+        if per_call:  # never more than per_call of a pose in one call
+            assert all(np.sum(pose_of[c] == pose) <= per_call for c in calls)
+    assert not calls or per_call != 0 or len(calls) == 1
 
 
 @pytest.mark.parametrize("seed", [0, 3])

@@ -55,7 +55,7 @@ def roll_in_trial_order(roll, todo: np.ndarray, pose_of: np.ndarray, threshold: 
         lanes = np.flatnonzero(todo)
         if per_call > 0:  # each pose's first per_call remaining lanes
             by_pose = lanes[np.argsort(pose_of[lanes], kind="stable")]
-            poses, start = np.unique(pose_of[by_pose], return_index=True)
+            _, start = np.unique(pose_of[by_pose], return_index=True)
             rank = np.arange(by_pose.size) - np.repeat(start, np.diff(np.append(start, by_pose.size)))
             lanes = np.sort(by_pose[rank < per_call])
         r = np.asarray(roll(lanes), np.float64)
