@@ -501,8 +501,8 @@ def _compact_search(arm, geom, inputs, keys, rows: np.ndarray, put, n_dev: int,
     (m,) of the placements (m, 4, 4) of candidates (level, axis) (m,) of poses with IK keys (m,)) a
     candidate is chosen when it is feasible and passes: a pose's feasible candidates are rolled
     out in trial order, ``PhysicsEvaluate.candidates_per_call`` per pose and call of ``roll``,
-    until one passes (those that do not get
-    :attr:`PlanFailure.UNSTABLE`), as the cascade does (``planning.physics.physics_evaluate``).
+    until one passes (those that do not get :attr:`PlanFailure.UNSTABLE`), as the cascade does
+    (``planning.physics.physics_evaluate``).
 
     Returns, for those poses, what ``plan_many`` and ``chosen_candidates`` give: found, level,
     axis, angle, T_final (chosen ``place`` pose), failure (R, L, 3)."""

@@ -29,8 +29,8 @@ PHYSICS_STREAM = 0x5057
 """The branch of a pose's IK key that its candidates' release samples draw from."""
 
 NOT_ROLLED = -1.0
-"""Pass rate of a candidate that was not rolled out (not kinematically feasible, after one of its
-pose that passed, or not asked for)."""
+"""Pass rate of a candidate that was not rolled out (not kinematically feasible, after a candidate
+of its pose that passed, or not asked for)."""
 
 
 def roll_in_trial_order(roll, todo: np.ndarray, pose_of: np.ndarray, threshold: float,
