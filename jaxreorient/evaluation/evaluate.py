@@ -67,7 +67,7 @@ from jaxreorient.kinematics import Arm
 from jaxreorient.planning import PlanFailure, PlannerConfig, failure_names
 from jaxreorient.planning.cascade import run_cascade
 from jaxreorient.planning.inputs import prepare_inputs
-from jaxreorient.planning.physics import candidate_keys, roll_in_trial_order, score_placements
+from jaxreorient.planning.physics import roll_in_trial_order, score_candidates
 from jaxreorient.planning.kernel import ObjectGeometry, candidate, candidate_key, in_standing_set, object_waypoints, \
     phase_names
 from jaxreorient.evaluation.error_model import ErrorModel
@@ -725,10 +725,7 @@ class _Evaluator:
         release samples from its own key (``planning.physics.candidate_keys``), as the cascade draws them."""
 
         def roll(pose_keys, level, axis, T_place):
-            m = len(level)
-            cand_keys = candidate_keys(pose_keys, jnp.full(m, grasp, jnp.int32), jnp.asarray(level), jnp.asarray(axis))
-            return score_placements(self.config, self.spec, np.asarray(T_place, np.float64),
-                                    np.broadcast_to(np.asarray(T_obj_grasp), (m, 4, 4)), cand_keys)
+            return score_candidates(self.config, self.spec, pose_keys, grasp, level, axis, T_place, T_obj_grasp)
 
         return roll
 

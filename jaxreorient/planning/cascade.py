@@ -23,7 +23,7 @@ from jaxreorient.planning.grasp_search import run_search, search_outcome, search
 from jaxreorient.planning.inputs import PlanInputs
 from jaxreorient.planning.kernel import ObjectGeometry, PlanTable, chosen_candidates, phase_names, plan_many, \
     some_candidate_stands
-from jaxreorient.planning.physics import candidate_keys, physics_evaluate, score_placements
+from jaxreorient.planning.physics import physics_evaluate, score_candidates
 from jaxreorient.planning.results import discrete_grasp_params
 from jaxreorient.spec import ObjectSpec
 
@@ -157,10 +157,8 @@ def _search(out: CascadeResult, arm, spec, geom, inputs: PlanInputs, keys, activ
             continue
         if config.uses_physics:  # the searched grasp's plan must pass physics too
             j = int(np.flatnonzero(todo == i)[0])
-            key = candidate_keys(keys_h[j:j + 1], jnp.full(1, G, jnp.int32), jnp.full(1, found["level"], jnp.int32),
-                                 jnp.full(1, found["axis"], jnp.int32))
-            rate = float(score_placements(config, spec, found["T_world_obj"][place][None], found["T_obj_grasp"][None],
-                                          key)[0])
+            rate = float(score_candidates(config, spec, keys_h[j:j + 1], G, [found["level"]], [found["axis"]],
+                                          found["T_world_obj"][place][None], found["T_obj_grasp"])[0])
             if rate < config.physics.threshold:
                 out.search_reasons[int(i)] = (f"the grasp it found plans, but its placement fails the physics Evaluate "
                                               f"(pass rate {rate:.2f} < {config.physics.threshold:.2f})")

@@ -23,7 +23,7 @@ from jaxreorient.planning.kernel import PlanTable
 from jaxreorient.spec import ObjectSpec
 
 __all__ = ["PHYSICS_STREAM", "NOT_ROLLED", "candidate_keys", "expected_conditions", "physics_evaluate", "roll_in_trial_order",
-           "score_placements"]
+           "score_candidates", "score_placements"]
 
 PHYSICS_STREAM = 0x5057
 """The branch of a pose's IK key that its candidates' release samples draw from."""
@@ -108,6 +108,20 @@ def score_placements(config: PlannerConfig, spec: ObjectSpec, T_world_obj: np.nd
     return fractions
 
 
+def score_candidates(config: PlannerConfig, spec: ObjectSpec, pose_keys: jax.Array, grasp: int, level, axis,
+                     T_place: np.ndarray, T_obj_grasp: np.ndarray) -> np.ndarray:
+    """(m,) pass rates of candidates (``level``, ``axis``) (m,) of grasp number ``grasp`` (frame
+    ``T_obj_grasp`` (4, 4), or (m, 4, 4) one per candidate) whose placements are ``T_place``
+    (m, 4, 4), their poses' IK keys ``pose_keys`` (m,): each from its :func:`candidate_keys` key."""
+    m = len(level)
+    cand_keys = candidate_keys(pose_keys, jnp.full(m, grasp, jnp.int32), jnp.asarray(level, jnp.int32),
+                               jnp.asarray(axis, jnp.int32))
+    T_obj_grasp = np.asarray(T_obj_grasp, np.float64)
+    return score_placements(config, spec, np.asarray(T_place, np.float64),
+                            np.broadcast_to(T_obj_grasp, (m, 4, 4)) if T_obj_grasp.ndim == 2 else T_obj_grasp,
+                            cand_keys)
+
+
 def physics_evaluate(config: PlannerConfig, spec: ObjectSpec, table: PlanTable, keys: jax.Array, need: np.ndarray,
                      grasp: int, T_obj_grasp: np.ndarray, place: int):
     """Roll out the feasible candidates of the poses ``need`` (P,) of ``table`` (P, L, 3, ...) made
@@ -133,10 +147,7 @@ def physics_evaluate(config: PlannerConfig, spec: ObjectSpec, table: PlanTable, 
 
         def roll(lanes):
             p, lv, ax = lane_p[lanes], lane_lv[lanes], lane_ax[lanes]
-            T_place = np.asarray(T_world_obj[p, lv, ax, place], np.float64)
-            cand_keys = candidate_keys(keys[p], jnp.full(p.size, grasp, jnp.int32), jnp.asarray(lv, jnp.int32),
-                                       jnp.asarray(ax, jnp.int32))
-            return score_placements(config, spec, T_place, np.broadcast_to(T_obj_grasp, (p.size, 4, 4)), cand_keys)
+            return score_candidates(config, spec, keys[p], grasp, lv, ax, T_world_obj[p, lv, ax, place], T_obj_grasp)
 
         lane_rates, failed = roll_in_trial_order(roll, todo, lane_p, phys.threshold, phys.candidates_per_call)
         rolled = lane_rates != NOT_ROLLED
