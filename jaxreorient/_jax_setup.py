@@ -83,6 +83,18 @@ def fixed_trip_loops() -> bool:
     return bool(FIXED_TRIP_LOOPS)
 
 
+def x64(enabled: bool):
+    """Context manager pinning JAX's x64 flag (``jax.enable_x64``; older JAX: ``jax.experimental``)
+    for what is traced and put on the device inside it; the caller's flag is restored after."""
+    import jax
+
+    if hasattr(jax, "enable_x64"):
+        return jax.enable_x64(enabled)
+    from jax import experimental
+
+    return experimental.enable_x64() if enabled else experimental.disable_x64()
+
+
 def enable_compilation_cache() -> None:
     """Cache compiled programs on disk so a second run skips the compile (override the folder with
     ``JAXREORIENT_JAX_CACHE``)."""

@@ -15,7 +15,9 @@
     with its P3P and a final bundle adjustment; ``poselib_options``), each with its median
     rotation error against the true pose, and the hypotheses ours drew per frame; each is called
     ``--ransac-repeats`` times per frame in turns and the frame's time is the median of those.
-    ``--matchers`` times the two coarse-to-fine matchers alone. ``--baseline`` also times, in
+    ``--matchers`` times the coarse-to-fine matchers alone: the JAX one with 32- and with 64-bit
+    popcount words (``EstimatorConfig.match_word_bits``; whether their matches are the same, and
+    which width the CPU gets by default) and OpenCV's. ``--baseline`` also times, in
     the same process on the same frames, the estimator as it was before the ROI crop, the JAX
     matcher, the second attempt and the LM refinement (``EstimatorConfig(matcher="opencv",
     roi="none", retry_min_inliers=0, ransac=RansacConfig())``). ``--one-core`` pins the process to one CPU core and every library to
@@ -256,24 +258,34 @@ def main() -> None:
                 es.append(np.degrees(float(geodesic_angle(R_est, T_true[:3, :3]))) if (R_est := solvers[name]()) is not None
                           else np.nan)
 
+        est = PoseEstimator(db, est_config)
         out["per_frame"] = {"object": args.object, "size_px": args.size, "frames": args.frames,
                             "database_entries": len(db), "orb_features": est_config.orb.num_features,
-                            **run(PoseEstimator(db, est_config), True)}
+                            "match_word_bits": est._word_bits, **run(est, True)}
         print("per frame:", out["per_frame"])
         if args.matchers:
-            ests = {"jax": PoseEstimator(db), "opencv": PoseEstimator(db, EstimatorConfig(matcher="opencv"))}
-            times, agree = {k: [] for k in ests}, []
+            # The JAX matcher with each word width of its popcounts, and OpenCV's.
+            ests = {"jax32": PoseEstimator(db, EstimatorConfig(match_word_bits=32)),
+                    "jax64": PoseEstimator(db, EstimatorConfig(match_word_bits=64)),
+                    "opencv": PoseEstimator(db, EstimatorConfig(matcher="opencv"))}
+            times, agree, same_words = {k: [] for k in ests}, [], []
             for j, (f, _) in enumerate(frames):
-                _, desc, _, _ = ests["jax"]._detect(f.rgb)
+                _, desc, _, _ = ests["jax32"]._detect(f.rgb)
                 got = {}
                 names = list(ests)
-                for name in names[j % 2:] + names[:j % 2]:
+                for name in names[j % 3:] + names[:j % 3]:
                     ests[name]._match(desc)  # warm (compiles the JAX program once)
                     t0 = time.perf_counter()
                     got[name] = ests[name]._match(desc)
                     times[name].append(time.perf_counter() - t0)
-                agree.append(len(np.intersect1d(got["jax"][0], got["opencv"][0])) / max(1, len(got["jax"][0])))
+                agree.append(len(np.intersect1d(got["jax32"][0], got["opencv"][0])) / max(1, len(got["jax32"][0])))
+                same_words.append(all(np.array_equal(a, b) for a, b in zip(got["jax32"], got["jax64"])))
+            auto = est._word_bits
             out["matchers"] = {**{f"{k}_ms_median": 1e3 * float(np.median(v)) for k, v in times.items()},
+                               "jax_ms_median": 1e3 * float(np.median(times[f"jax{auto}"])),
+                               "word_bits_chosen": auto,
+                               "jax32_over_jax64": float(np.median(times["jax32"]) / np.median(times["jax64"])),
+                               "words_same_matches": bool(all(same_words)),
                                "query_overlap_median": float(np.median(agree))}
             print("matchers:", out["matchers"])
         if args.baseline:

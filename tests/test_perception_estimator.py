@@ -180,30 +180,61 @@ def test_full_database_matching_agrees_with_coarse_to_fine(databases):
         assert np.degrees(float(geodesic_angle(est.R, T_cam_obj[:3, :3]))) < 3.0
 
 
+@pytest.mark.parametrize("bits", [32, 64])
 @pytest.mark.parametrize("seed", [0, 1])
-def test_hamming_kernel_matches_opencv(seed):
+def test_hamming_kernel_matches_opencv(seed, bits):
     import jax
 
+    from jaxreorient._jax_setup import x64
     from jaxreorient.perception.features import descriptor_words, hamming_distances
 
     rng = np.random.default_rng(seed)
     a = rng.integers(0, 256, (37, 32), np.uint8)
     b = rng.integers(0, 256, (53, 32), np.uint8)
     b[:5] = a[:5]  # some identical descriptors (distance 0)
-    d = np.asarray(jax.jit(hamming_distances)(descriptor_words(a), descriptor_words(b).T.copy()))
+    b[5] = ~a[5]  # and one at the largest distance, 256
+    with x64(bits == 64):  # uint64 words need JAX's x64 flag
+        d = jax.jit(hamming_distances)(descriptor_words(a, bits), descriptor_words(b, bits).T.copy())
+    assert d.dtype == np.int32
     ref = np.array([[cv2.norm(x, y, cv2.NORM_HAMMING) for y in b] for x in a])
-    np.testing.assert_array_equal(d, ref)
+    assert ref[5, 5] == 256
+    np.testing.assert_array_equal(np.asarray(d), ref)
     with pytest.raises(ValueError, match=r"\(N, 32\) uint8"):
         descriptor_words(np.zeros((3, 16), np.uint8))
+    with pytest.raises(ValueError, match="bits must be 32 or 64"):
+        descriptor_words(a, 16)
+
+
+@pytest.mark.parametrize("flags,xla_flags,machine,expected", [
+    ("fpu avx2 avx512f avx512_vpopcntdq", "", "x86_64", 32),
+    ("fpu avx2 avx512f avx512_vpopcntdq", "--xla_cpu_max_isa=AVX2", "x86_64", 64),
+    ("fpu avx2 avx512f avx512_vpopcntdq", "--xla_cpu_max_isa=avx512", "x86_64", 32),
+    ("fpu avx2", "", "x86_64", 64),
+    ("fpu avx2", "", "aarch64", 32),
+    (None, "", "x86_64", 32),  # flags unknown: the width measured with the instruction
+])
+def test_popcount_word_width_follows_the_cpu(monkeypatch, flags, xla_flags, machine, expected):
+    from jaxreorient.perception import features
+
+    monkeypatch.setattr(features, "_cpu_flags", lambda: set((flags or "").split()))
+    monkeypatch.setattr(features.platform, "machine", lambda: machine)
+    monkeypatch.setenv("XLA_FLAGS", xla_flags)
+    features.popcount_word_bits.cache_clear()
+    try:
+        assert features.popcount_word_bits() == expected
+    finally:
+        features.popcount_word_bits.cache_clear()
 
 
 
+@pytest.mark.parametrize("bits", [32, 64])
 @pytest.mark.parametrize("seed,entries,queries", [(0, 64, 40), (1, 96, 7), (2, 32, 1)])
-def test_running_two_minimum_matches_opencv_knn(seed, entries, queries):
+def test_running_two_minimum_matches_opencv_knn(seed, entries, queries, bits):
     """The matcher's blocked running minimum (first and second nearest, padding and ties) against
-    OpenCV's brute-force 2-NN on the valid entries."""
+    OpenCV's brute-force 2-NN on the valid entries, with either word width."""
     import jax
 
+    from jaxreorient._jax_setup import x64
     from jaxreorient.perception.estimator import _ROWS, _nearest
     from jaxreorient.perception.features import descriptor_words
 
@@ -215,8 +246,10 @@ def test_running_two_minimum_matches_opencv_knn(seed, entries, queries):
     q = db[rng.integers(0, entries, queries)] ^ (rng.random((queries, 32)) < 0.05).astype(np.uint8)
     assert entries % _ROWS == 0
     stride, big = 1 << 7, np.int32(2**31 - 1)
-    k1, k2 = jax.jit(lambda w, v, qt: _nearest(w, v, qt, stride, big, second=True))(
-        descriptor_words(db), valid, descriptor_words(q).T.copy())
+    with x64(bits == 64):
+        k1, k2 = jax.jit(lambda w, v, qt: _nearest(w, v, qt, stride, big, second=True))(
+            descriptor_words(db, bits), valid, descriptor_words(q, bits).T.copy())
+    assert k1.dtype == k2.dtype == np.int32
     k1, k2 = np.asarray(k1), np.asarray(k2)
     idx = np.flatnonzero(valid)
     for i, row in enumerate(cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(q, db[idx], k=2)):
@@ -271,6 +304,14 @@ def test_jax_matcher_finds_the_opencv_matches(databases):
         ours, theirs = sets["jax", method], sets["opencv", method]
         assert len(ours) >= 20 and len(theirs) >= 20, (method, len(ours), len(theirs))
         assert len(ours & theirs) >= 0.95 * max(len(ours), len(theirs)), method
+    # Both word widths of the JAX matcher's popcounts give the very same matches.
+    q32, d32 = PoseEstimator(db, EstimatorConfig(roi="none", match_word_bits=32))._match(desc)
+    q64, d64 = PoseEstimator(db, EstimatorConfig(roi="none", match_word_bits=64))._match(desc)
+    assert len(q32) >= 20
+    np.testing.assert_array_equal(q32, q64)
+    np.testing.assert_array_equal(d32, d64)
+    with pytest.raises(ValueError, match="match_word_bits must be 0"):
+        EstimatorConfig(match_word_bits=16)
     with pytest.raises(ValueError, match="matcher"):
         EstimatorConfig(matcher="faiss")
     with pytest.raises(ValueError, match="roi must be"):

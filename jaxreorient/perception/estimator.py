@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxreorient._jax_setup import full_precision
+from jaxreorient._jax_setup import full_precision, x64
 from jaxreorient.perception.database import Database
 from jaxreorient.perception.features import (
     DescriptorIndex,
@@ -22,6 +22,7 @@ from jaxreorient.perception.features import (
     detect_orb,
     hamming_distances,
     match_descriptors,
+    popcount_word_bits,
     texture_roi,
 )
 from jaxreorient.perception.epnp import check_intrinsic_values
@@ -95,6 +96,10 @@ class EstimatorConfig:
     matcher) and per-view matching with OpenCV's brute-force matcher, which is slower
     (``docs/benchmarks.md``, pose estimation). Both apply the same ratio test per view; with
     ``coarse_views=0`` matching is always the paper's (``match.method`` against the whole database)."""
+    match_word_bits: int = 0
+    """``matcher="jax"``: the width (32 or 64 bits) of the descriptor words whose popcounts give
+    the Hamming distances; 0: :func:`jaxreorient.perception.features.popcount_word_bits` chooses
+    by the CPU (64 where it has no vector popcount instruction). The matches are the same."""
     roi: str = "texture"
     """``"texture"``: ORB on the box around the image's textured region only
     (:func:`jaxreorient.perception.features.texture_roi`; the object on an untextured table), and
@@ -123,6 +128,8 @@ class EstimatorConfig:
             raise ValueError(f"roi must be 'texture' or 'none', got {self.roi!r}")
         if int(self.roi_margin_px) < 0:
             raise ValueError(f"roi_margin_px must be >= 0, got {self.roi_margin_px!r}")
+        if self.match_word_bits not in (0, 32, 64):
+            raise ValueError(f"match_word_bits must be 0 (by the CPU), 32 or 64, got {self.match_word_bits!r}")
         if int(self.vote_stride) < 1:
             raise ValueError(f"vote_stride must be >= 1, got {self.vote_stride!r}")
         if int(self.retry_min_inliers) < 0 or int(self.retry_coarse_views) < 1:
@@ -174,8 +181,9 @@ def _nearest(words: jax.Array, valid: jax.Array, query_words_t: jax.Array, strid
     key of each query over a set of database entries.
 
     Args:
-      words: (M, 8) uint32 entry words, M a multiple of ``_ROWS``; valid: (M,) bool.
-      query_words_t: (8, Q) uint32 query words, transposed and contiguous.
+      words: (M, W) uint32 or uint64 entry words (W = 8 or 4), M a multiple of ``_ROWS``;
+        valid: (M,) bool.
+      query_words_t: (W, Q) the query words, transposed and contiguous.
 
     Returns:
       k1, k2: (Q,) int32 (``big`` where there are fewer valid entries; k2 None without ``second``).
@@ -191,8 +199,10 @@ def _nearest(words: jax.Array, valid: jax.Array, query_words_t: jax.Array, strid
     # all rows is slower than this loop too (docs/benchmarks.md, single frame).
     def block(i, carry):
         k1, k2 = carry
+        # int32 whatever JAX's x64 flag (64-bit words trace under it; the loop index is int64 then).
+        first = i.astype(jnp.int32) * _ROWS
         key = jnp.where(blocks_v[i][:, None], hamming_distances(blocks_w[i], query_words_t) * stride
-                        + (i * _ROWS + rows)[:, None], big)
+                        + (first + rows)[:, None], big)
         for r in range(_ROWS):
             if second:
                 k2 = jnp.minimum(k2, jnp.maximum(k1, key[r]))
@@ -214,11 +224,12 @@ def _coarse_to_fine(query_words_t, query_valid, vote_words_t, vote_valid, coarse
     """Coarse-to-fine matching of one image's descriptors against the database, in one program.
 
     Args:
-      query_words_t: (8, Q) uint32 query descriptor words, transposed; query_valid: (Q,) bool.
-      vote_words_t: (8, P) uint32 the queries that vote (a contiguous subset); vote_valid: (P,) bool.
-      coarse_words: (C, 8) words of the voting subsample, padded to a multiple of ``_ROWS``;
+      query_words_t: (W, Q) query descriptor words (uint32, W = 8, or uint64, W = 4, traced with
+        JAX's x64 flag), transposed; query_valid: (Q,) bool.
+      vote_words_t: (W, P) the queries that vote (a contiguous subset); vote_valid: (P,) bool.
+      coarse_words: (C, W) words of the voting subsample, padded to a multiple of ``_ROWS``;
         coarse_valid: (C,) bool; coarse_view: (C,) int32 their views.
-      view_words: (V, M, 8) every view's words, padded to M (a multiple of ``_ROWS``);
+      view_words: (V, M, W) every view's words, padded to M (a multiple of ``_ROWS``);
         view_valid: (V, M) bool.
       ratio, max_distance: the ratio test and the largest Hamming distance (traced).
 
@@ -237,7 +248,7 @@ def _coarse_to_fine(query_words_t, query_valid, vote_words_t, vote_valid, coarse
     good = vote_valid & (k < big) & ((k // stride_c) <= max_distance)
     votes = jax.ops.segment_sum(good.astype(jnp.int32), coarse_view[jnp.where(good, k % stride_c, 0)], num_segments=V)
     # The most-voted views, ties to the lower index (as a stable sort would); none without votes.
-    _, top = jax.lax.top_k(votes * V + (V - 1 - jnp.arange(V)), top_views)
+    _, top = jax.lax.top_k(votes * V + (V - 1 - jnp.arange(V, dtype=jnp.int32)), top_views)
     top_ok = votes[top] > 0
     # Fine: each top view's two nearest entries per query, the ratio test per view.
     k1, k2 = jax.vmap(functools.partial(_nearest, stride=stride_m, big=big, second=True), in_axes=(0, 0, None))(
@@ -247,7 +258,7 @@ def _coarse_to_fine(query_words_t, query_valid, vote_words_t, vote_valid, coarse
           & query_valid[None, :] & top_ok[:, None])
     d1 = jnp.where(ok, d1, 1 << 20)
     t = jnp.argmin(d1, axis=0)  # the view with the closest accepted match; ties: the better-voted
-    q = jnp.arange(d1.shape[1])
+    q = jnp.arange(d1.shape[1], dtype=jnp.int32)
     found = d1[t, q] < (1 << 20)
     return jnp.where(found, top[t], -1).astype(jnp.int32), (k1[t, q] % stride_m).astype(jnp.int32)
 
@@ -288,22 +299,25 @@ class PoseEstimator:
             self._bf = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=False)
             return
         # The database on the device once: coarse words, every view's words padded to M.
+        self._word_bits = int(cfg.match_word_bits) or popcount_word_bits()
+        bits = self._word_bits
         M = _pad_rows(max((len(e) for e in self._view_entries), default=1))
-        words = np.zeros((V, M, 8), np.uint32)
+        words = np.zeros((V, M, 256 // bits), np.uint32 if bits == 32 else np.uint64)
         valid = np.zeros((V, M), bool)
         self._slot_entry = np.zeros((V, M), np.int64)
         for v, e in enumerate(self._view_entries):
-            words[v, : len(e)] = descriptor_words(database.descriptors[e])
+            words[v, : len(e)] = descriptor_words(database.descriptors[e], bits)
             valid[v, : len(e)] = True
             self._slot_entry[v, : len(e)] = e
-        self._view_words, self._view_valid = jnp.asarray(words), jnp.asarray(valid)
         C = len(self._coarse_entries)
-        coarse_words = np.zeros((_pad_rows(C), 8), np.uint32)
-        coarse_words[:C] = descriptor_words(database.descriptors[self._coarse_entries])
+        coarse_words = np.zeros((_pad_rows(C), words.shape[2]), words.dtype)
+        coarse_words[:C] = descriptor_words(database.descriptors[self._coarse_entries], bits)
         coarse_view = np.zeros(len(coarse_words), np.int32)
         coarse_view[:C] = database.view_index[self._coarse_entries]
-        self._coarse_words, self._coarse_view = jnp.asarray(coarse_words), jnp.asarray(coarse_view)
-        self._coarse_valid = jnp.asarray(np.arange(len(coarse_words)) < C)
+        with x64(bits == 64):  # without the flag JAX would cut uint64 words to 32 bits
+            self._view_words, self._view_valid = jnp.asarray(words), jnp.asarray(valid)
+            self._coarse_words, self._coarse_view = jnp.asarray(coarse_words), jnp.asarray(coarse_view)
+            self._coarse_valid = jnp.asarray(np.arange(len(coarse_words)) < C)
         self._top_views = min(int(cfg.coarse_views), V)
         # Queries padded to one count so a single program serves every frame.
         self._q_pad = max(1, int(cfg.orb.num_features))
@@ -347,16 +361,19 @@ class PoseEstimator:
         cfg = self.config
         Q = len(desc)
         q_pad = max(self._q_pad, Q)
-        words_t = np.zeros((8, q_pad), np.uint32)
-        words_t[:, :Q] = descriptor_words(desc).T
+        bits = self._word_bits
+        words_t = np.zeros((256 // bits, q_pad), np.uint32 if bits == 32 else np.uint64)
+        words_t[:, :Q] = descriptor_words(desc, bits).T
         valid = np.zeros(q_pad, bool)
         valid[:Q] = True
         # Voters as their own contiguous array: a strided slice inside the program keeps XLA from
         # vectorising the vote's popcounts (1.5x slower).
         vote_t, vote_valid = np.ascontiguousarray(words_t[:, ::vote_stride]), np.ascontiguousarray(valid[::vote_stride])
-        view, slot = _coarse_to_fine(words_t, valid, vote_t, vote_valid, self._coarse_words, self._coarse_valid,
-                                     self._coarse_view, self._view_words, self._view_valid,
-                                     np.float32(cfg.match.ratio), np.int32(cfg.match.max_distance), top_views=top_views)
+        with x64(bits == 64):
+            view, slot = _coarse_to_fine(words_t, valid, vote_t, vote_valid, self._coarse_words, self._coarse_valid,
+                                         self._coarse_view, self._view_words, self._view_valid,
+                                         np.float32(cfg.match.ratio), np.int32(cfg.match.max_distance),
+                                         top_views=top_views)
         view, slot = np.asarray(view)[:Q], np.asarray(slot)[:Q]
         q_idx = np.flatnonzero(view >= 0)
         return q_idx, self._slot_entry[view[q_idx], slot[q_idx]]

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import os
+import platform
 
 import cv2
 import jax
@@ -19,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 __all__ = ["OrbConfig", "MatchConfig", "detect_orb", "texture_roi", "DescriptorIndex", "match_descriptors",
-           "descriptor_words", "hamming_distances"]
+           "descriptor_words", "hamming_distances", "popcount_word_bits"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -179,21 +181,60 @@ def texture_roi(gray: np.ndarray, margin_px: int = 40, scale: int = 4, rel_thres
     return max(0, x0), max(0, y0), min(W, x1), min(H, y1)
 
 
-def descriptor_words(descriptors: np.ndarray) -> np.ndarray:
-    """(N, 32) uint8 ORB descriptors -> (N, 8) uint32, the same 256 bits as words for the
-    popcount kernels (:func:`hamming_distances`)."""
+def descriptor_words(descriptors: np.ndarray, bits: int = 32) -> np.ndarray:
+    """(N, 32) uint8 ORB descriptors -> (N, 256 // bits) uint32 (``bits=32``) or uint64 (``bits=64``)
+    words, the same 256 bits for the popcount kernels (:func:`hamming_distances`)."""
     d = np.ascontiguousarray(descriptors)
     if d.dtype != np.uint8 or d.ndim != 2 or d.shape[1] != 32:
         raise ValueError(f"descriptors must be (N, 32) uint8 ORB descriptors, got {d.shape} {d.dtype}")
-    return d.view(np.uint32).reshape(len(d), 8)
+    if bits not in (32, 64):
+        raise ValueError(f"bits must be 32 or 64, got {bits!r}")
+    return d.view(np.uint32 if bits == 32 else np.uint64).reshape(len(d), 256 // bits)
+
+
+def _cpu_flags() -> set[str]:
+    """The CPU's feature flags as Linux lists them (empty where /proc/cpuinfo is not readable)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
+@functools.cache
+def popcount_word_bits() -> int:
+    """The word width (32 or 64 bits) of the Hamming kernels' popcounts on JAX's default backend.
+
+    64 on an x86-64 CPU without a vector popcount instruction (``avx512_vpopcntdq``), or with
+    XLA told to leave AVX-512 out (``--xla_cpu_max_isa`` below it in ``XLA_FLAGS``): XLA then
+    counts bits with byte lookups, and summing the bytes of a 64-bit word costs one instruction
+    (four words per descriptor instead of eight). 32 elsewhere: with the instruction, on
+    accelerators, and on CPUs it was not measured on (``docs/benchmarks.md``, single frame).
+    """
+    if jax.default_backend() != "cpu" or platform.machine().lower() not in ("x86_64", "amd64"):
+        return 32
+    flags = _cpu_flags()
+    if not flags:
+        return 32
+    isa = ""
+    for part in os.environ.get("XLA_FLAGS", "").split():
+        if part.startswith("--xla_cpu_max_isa="):
+            isa = part.split("=", 1)[1].upper()
+    capped = bool(isa) and not isa.startswith(("AVX512", "AMX"))
+    return 64 if capped or "avx512_vpopcntdq" not in flags else 32
 
 
 def hamming_distances(words_a: jax.Array, words_b_t: jax.Array) -> jax.Array:
     """Hamming distances between two sets of 256-bit descriptors (a JAX kernel, traceable).
 
     Args:
-      words_a: (A, W) uint32 descriptor words (:func:`descriptor_words`).
-      words_b_t: (W, B) uint32, the other set's words *transposed* (each word's row contiguous).
+      words_a: (A, W) uint32 or uint64 descriptor words (:func:`descriptor_words`; uint64 needs
+        JAX's x64 flag where it is traced).
+      words_b_t: (W, B) the other set's words of the same width, *transposed* (each word's row
+        contiguous).
 
     Returns:
       (A, B) int32 distances (bits). Written as a sum of W elementwise popcounts over rows of
@@ -202,10 +243,12 @@ def hamming_distances(words_a: jax.Array, words_b_t: jax.Array) -> jax.Array:
       the kernel instead is several times slower (both in ``docs/benchmarks.md``, pose
       estimation).
     """
-    acc = jax.lax.population_count(words_a[:, 0, None] ^ words_b_t[0][None, :]).astype(jnp.int32)
+    # Summed in the words' own type (at most 256: no overflow), converted once: for 64-bit words
+    # a conversion per word cost more than the popcounts it follows.
+    acc = jax.lax.population_count(words_a[:, 0, None] ^ words_b_t[0][None, :])
     for w in range(1, words_a.shape[1]):
-        acc = acc + jax.lax.population_count(words_a[:, w, None] ^ words_b_t[w][None, :]).astype(jnp.int32)
-    return acc
+        acc = acc + jax.lax.population_count(words_a[:, w, None] ^ words_b_t[w][None, :])
+    return acc.astype(jnp.int32)
 
 
 class DescriptorIndex:

@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxreorient._jax_setup import x64
 from jaxreorient.stability.batching import bucket
 from jaxreorient.stability.bounds import DecisionInputs, decide
 from jaxreorient.stability.types import StabilityConfig, StabilityStatus
@@ -88,15 +89,6 @@ def _mjx_gather(d, rows, *, size: int):
     return jax.tree_util.tree_map(lambda x: x[rows], d)
 
 
-def _x64(enabled: bool):
-    """Context manager pinning JAX's x64 flag (``jax.enable_x64``; older JAX: ``jax.experimental``)."""
-    if hasattr(jax, "enable_x64"):
-        return jax.enable_x64(enabled)
-    from jax import experimental
-
-    return experimental.enable_x64() if enabled else experimental.disable_x64()
-
-
 def run_mjx(m, qpos: np.ndarray, qvel: np.ndarray, dec: DecisionInputs, config: StabilityConfig):
     """All N samples (``qpos`` (N, 7), ``qvel`` (N, 6), decision inputs ``dec``) of the model ``m``
     (a ``mujoco.MjModel``) in MJX batches padded to buckets; once at most a quarter of a batch is
@@ -116,7 +108,7 @@ def run_mjx(m, qpos: np.ndarray, qvel: np.ndarray, dec: DecisionInputs, config: 
     sizes = []
     dec = dataclasses.replace(dec, **{f.name: np.asarray(getattr(dec, f.name), dtype) for f in dataclasses.fields(dec)})
     # MJX must trace with one float width throughout: pin x64 to the requested width.
-    with _x64(config.mjx_float64):
+    with x64(config.mjx_float64):
         mx = mjx.put_model(m, impl="jax")
         size = bucket(n, config.mjx_min_batch)
         # rows: which sample each batch row holds; padding rows repeat sample 0 and start decided.
