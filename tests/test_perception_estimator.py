@@ -285,6 +285,29 @@ def test_texture_roi_holds_the_object_and_the_estimate_agrees_with_the_whole_ima
         texture_roi(np.zeros((64, 64), np.float32))
     with pytest.raises(ValueError, match="roi"):
         detect_orb(gray, roi=(10, 10, 5, 20))
+    with pytest.raises(ValueError, match="scale must be an integer"):
+        texture_roi(gray, scale=0)
+
+
+@pytest.mark.parametrize("scale,shape", [(4, (448, 448)), (4, (333, 517)), (2, (200, 301)), (6, (480, 640))])
+def test_texture_roi_on_block_means(scale, shape):
+    """A textured rectangle on a plain image: the box holds it and lies within one block of its
+    grid cells grown by the dilation's two, for scales shrunk by halvings, partly (6) and on odd sizes."""
+    from jaxreorient.perception.features import texture_roi
+
+    rng = np.random.default_rng(scale)
+    H, W = shape
+    img = np.full(shape, 120, np.uint8)
+    y0, x0 = H // 4, W // 3
+    img[y0:y0 + H // 3, x0:x0 + W // 4] = rng.integers(0, 256, (H // 3, W // 4), dtype=np.uint8)
+    box = texture_roi(img, margin_px=0, scale=scale)
+    b = 2 * scale
+    assert box is not None
+    # The textured rectangle, on the grid of 2 x scale blocks, grown by the dilation's 2 blocks.
+    lo = np.array([x0 // b - 2, y0 // b - 2]).clip(0) * b
+    hi = np.minimum(np.array([-(-(x0 + W // 4) // b) + 2, -(-(y0 + H // 3) // b) + 2]) * b, [W, H])
+    assert np.all(np.abs(np.array(box[:2]) - lo) <= b) and np.all(np.abs(np.array(box[2:]) - hi) <= b), (box, lo, hi)
+    assert box[0] <= x0 and box[1] <= y0 and box[2] >= x0 + W // 4 and box[3] >= y0 + H // 3
 
 
 def test_jax_matcher_finds_the_opencv_matches(databases):

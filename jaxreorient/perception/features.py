@@ -156,11 +156,20 @@ def texture_roi(gray: np.ndarray, margin_px: int = 40, scale: int = 4, rel_thres
     g = np.asarray(gray)
     if g.dtype != np.uint8 or g.ndim != 2:
         raise ValueError(f"gray must be an (H, W) uint8 image, got {g.shape} {g.dtype}")
+    if int(scale) != scale or scale < 1:
+        raise ValueError(f"scale must be an integer >= 1, got {scale!r}")
     H, W = g.shape
     b = 2 * scale
     if H < 4 * b or W < 4 * b:
         return None
-    small = cv2.resize(g, (W // scale, H // scale), interpolation=cv2.INTER_AREA)
+    # Halvings first: OpenCV's area resize by exactly 2 takes a fast path, and two of them cost a
+    # seventh of one resize by 4 (the same block means up to rounding; docs/benchmarks.md).
+    small, s = g, int(scale)
+    while s % 2 == 0:
+        small = cv2.resize(small, (small.shape[1] // 2, small.shape[0] // 2), interpolation=cv2.INTER_AREA)
+        s //= 2
+    if s > 1:
+        small = cv2.resize(small, (W // scale, H // scale), interpolation=cv2.INTER_AREA)
     energy = cv2.absdiff(small, cv2.blur(small, (5, 5)))
     energy = cv2.resize(energy, (W // b, H // b), interpolation=cv2.INTER_AREA)
     # The median of uint8 energies from their histogram (np.median sorts, which is slower).
