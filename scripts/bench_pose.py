@@ -140,7 +140,10 @@ def main() -> None:
            "machine": machine_info(), "poselib_options": POSELIB_RANSAC,
            # Instruction sets the libraries were told to leave out (emulating a CPU without them):
            # XLA's --xla_cpu_max_isa and OpenCV's OPENCV_CPU_DISABLE; empty when none.
-           "isa_limits": {k: os.environ.get(k, "") for k in ("XLA_FLAGS", "OPENCV_CPU_DISABLE")}}
+           "isa_limits": {k: os.environ.get(k, "") for k in ("XLA_FLAGS", "OPENCV_CPU_DISABLE")},
+           # What OpenCV dispatches to: "?" marks a feature it was told to leave out (it warns of a
+           # name it does not know, e.g. AVX512_SKX for AVX512-SKX, and ignores it).
+           "opencv_cpu_features": cv2.getCPUFeaturesLine()}
     pl_solve = poselib_solver()
     if pl_solve is None:
         print("poselib is not installed (pip install poselib): PoseLib is skipped")
