@@ -218,10 +218,11 @@ def popcount_word_bits() -> int:
     """The word width (32 or 64 bits) of the Hamming kernels' popcounts on JAX's default backend.
 
     64 on an x86-64 CPU without a vector popcount instruction (``avx512_vpopcntdq``), or with
-    XLA told to leave AVX-512 out (``--xla_cpu_max_isa`` below it in ``XLA_FLAGS``): XLA then
-    counts bits with byte lookups, and summing the bytes of a 64-bit word costs one instruction
-    (four words per descriptor instead of eight). 32 elsewhere: with the instruction, on
-    accelerators, and on CPUs it was not measured on (``docs/benchmarks.md``, single frame).
+    XLA told to leave AVX-512 out (``--xla_cpu_max_isa`` below it in ``XLA_FLAGS``): four words
+    per descriptor instead of eight, and (as we read it) one instruction to sum a 64-bit word's
+    byte counts. 32 elsewhere: with the instruction, on accelerators, and on CPUs it was not
+    measured on or whose flags are unknown (``docs/benchmarks.md``, single frame). Read once per
+    process.
     """
     if jax.default_backend() != "cpu" or platform.machine().lower() not in ("x86_64", "amd64"):
         return 32
