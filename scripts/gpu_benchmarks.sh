@@ -7,7 +7,7 @@
 # (all 10,000 poses in one compacted chunk), evaluate_all_rounds (one chunk, the accelerators' defaults),
 # evaluate_all_rounds_fixed (the same with the fixed-trip IK loop), evaluate_old_forms (chunks of 2048, one
 # round per call: the code before session 11), evaluate_command_buffers (one chunk, XLA's command buffers
-# with on-device loops; never completed a run), plan, evaluate_stability_big (chunks of 5000),
+# with on-device loops), physics_evaluate_command_buffers (physics_evaluate with them), plan, evaluate_stability_big (chunks of 5000),
 # pose (default: physics_evaluate plan evaluate; pose needs OpenCV). Wheels found in .whl/ (and .cvwhl/) are installed into /tmp/site first, for a
 # machine that has JAX and PyTorch but not MuJoCo or OpenCV (see docs/benchmarks.md).
 set -u
@@ -35,6 +35,10 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader 2>
 echo "cpus: $(nproc)"
 python3 -c "import jax; print('jax', jax.__version__, jax.devices())"
 
+# XLA's command buffers (CUDA graphs) with on-device while loops and conditionals: a loop's
+# predicate is then not read back by the host every iteration (the MJX solver's and the IK's loops).
+command_buffers="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
+
 run() {  # run NAME LIMIT_S CMD...  (PART_LIMIT_S overrides every part's limit)
   local name=$1 limit=${PART_LIMIT_S:-$2}
   shift 2
@@ -61,9 +65,12 @@ for p in $parts; do
       --sequential 0 --repeats 3 --ik-loop fixed --json "$out/bench_evaluate_all_rounds_fixed_gpu.json" ;;
     evaluate_old_forms) run evaluate_old_forms 200 python3 scripts/bench_evaluate.py --poses 10000 --chunk 2048 \
       --sequential 0 --repeats 2 --stages --ik-loop while --rounds one --json "$out/bench_evaluate_old_forms_gpu.json" ;;
-    evaluate_command_buffers) XLA_FLAGS="$XLA_FLAGS --xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL" \
+    evaluate_command_buffers) XLA_FLAGS="$XLA_FLAGS $command_buffers" \
       run evaluate_command_buffers 200 python3 scripts/bench_evaluate.py --poses 10000 --chunk 10000 \
-      --sequential 0 --repeats 3 --stages --json "$out/bench_evaluate_command_buffers_gpu.json" ;;
+      --sequential 16 --repeats 3 --stages --json "$out/bench_evaluate_command_buffers_gpu.json" ;;
+    physics_evaluate_command_buffers) XLA_FLAGS="$XLA_FLAGS $command_buffers" \
+      run physics_evaluate_command_buffers 400 python3 scripts/physics_evaluate.py --poses 10000 --chunk 10000 \
+      --samples 8 --backend mjx --no-score --json "$out/physics_evaluate_command_buffers_gpu.json" ;;
     evaluate_stability) run evaluate_stability 170 python3 scripts/bench_evaluate.py --poses 10000 --chunk 2048 \
       --sequential 0 --stability mjx --json "$out/bench_evaluate_stability_gpu.json" ;;
     stability) run stability 150 python3 scripts/bench_stability.py --inputs out/bench_inputs --object juice_box \
