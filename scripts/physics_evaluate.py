@@ -24,7 +24,9 @@ It prints, per mode, the first-plan rate, the success rate (the predicted outcom
 the nominal), the success rate with the first placement confirmed by physics, poses per second
 (planning alone, after a compile; the scoring of first placements runs apart) and the ratio of the
 two runs' times, and per run the time and calls of the rollouts (``physics``) and of the IK rounds
-(``jaxreorient.evaluation.evaluate.profile_stages``); with ``--json`` it writes them with the command, the
+(``jaxreorient.evaluation.evaluate.profile_stages``), and per rollout call (``rollout_calls`` in the
+JSON) the placements, the samples simulated, the steps its last moving sample ran, the backend's
+batch sizes, the samples MJX handed to MuJoCo C and the wall time; with ``--json`` it writes them with the command, the
 platform, the device and the CPU model and flags.
 """
 
@@ -105,17 +107,45 @@ def main() -> int:
         ("physics" if k == 1 else f"physics_per_call_{k}",
          dataclasses.replace(physics_cfg, physics=dataclasses.replace(physics_cfg.physics, candidates_per_call=k)))
         for k in per_calls]
+    # Every stability.score call of the timed runs, wrapped where the planner looks it up: its
+    # placements, the samples it simulated, the steps its last moving sample ran (the steps in
+    # sequence that a batched backend pays for), its batch sizes, the samples MJX handed to C
+    # (StabilityConfig.mjx_tail_to_c) and its wall time.
+    from jaxreorient import stability as stability_module
+
+    score = stability_module.score
+    trace: list[dict] | None = None
+
+    def traced_score(*a, **k):
+        t0 = time.perf_counter()
+        res = score(*a, **k)
+        if trace is not None:
+            trace.append({"placements": int(res.fraction.shape[0]), "samples_simulated": res.n_samples_simulated,
+                          "steps_run": res.steps_run, "batch_sizes": list(res.batch_sizes),
+                          "samples_finished_on_c": res.n_samples_finished_on_c,
+                          "s": time.perf_counter() - t0})
+        return res
+
+    stability_module.score = traced_score
     for mode, cfg in modes:
         # Compiles every shape the timed run meets: its chunks and the compacted search's rounds (one
         # pose compiled none of the chunk's programs, whose compile then fell in the timed run).
         t0 = time.perf_counter()
         evaluate_poses(arm, spec, T, cfg, key, **kw)
         print(f"{mode}: warm-up (compiles) {time.perf_counter() - t0:.1f} s", flush=True)
+        trace = []
         with profile_stages() as st:
             t0 = time.perf_counter()
             evaluate_poses(arm, spec, T, cfg, key, **kw)  # timed: planning alone
             seconds = time.perf_counter() - t0
+        rollouts, trace = trace, None
         stages = {name: {"s": st.seconds[name], "calls": st.calls[name], "lanes": st.lanes[name]} for name in st.seconds}
+        if rollouts:
+            stages["physics"]["rollout_calls"] = rollouts
+            steps = [c["steps_run"] for c in rollouts]
+            print(f"{mode}: {len(rollouts)} rollout calls, {sum(c['samples_simulated'] for c in rollouts)} samples "
+                  f"simulated, steps of the last sample per call: median {np.median(steps):.0f}, max {max(steps)} "
+                  f"(of {stab.steps}), {sum(steps)} in sequence", flush=True)
         print(f"{mode}: timed run {seconds:.2f} s; " + ", ".join(
             f"{name} {v['s']:.2f} s in {v['calls']} calls ({v['lanes']} lanes)" for name, v in stages.items()), flush=True)
         if args.no_score:

@@ -408,7 +408,7 @@ def _stability(obj, backend):
     spec = obj.spec
     M = len(spec.standing_names)
     T = np.stack([spec.resting_pose(m, yaw=0.3 * m) for m in range(M)])
-    cfg = st.StabilityConfig(samples=4, steps=300, prefilter=False, mjx_min_batch=8)
+    cfg = st.StabilityConfig(samples=4, steps=300, prefilter=False, mjx_min_batch=8, mjx_tail_to_c=0)
     res = st.score(stability_mjcf(obj), st.Placements.from_spec(spec, T, np.arange(M)), 0, cfg, backend,
                    body=STABILITY_BODY)
     assert res.backend == backend and np.all(np.isfinite(res.fraction))

@@ -16,6 +16,7 @@ from scipy.spatial.transform import Rotation
 from jaxreorient.planning import PhysicsEvaluate, PlanFailure, PlannerConfig, plan_reorientation, \
     plan_reorientation_batch
 from jaxreorient.planning.physics import NOT_ROLLED, roll_in_trial_order
+from jaxreorient.stability import StabilityConfig
 from sim.arm import PANDA_HOME, default_arm
 from sim.objects import make_object, pose_from_nominal
 from sim.stability_model import stability_mjcf
@@ -97,8 +98,11 @@ def test_mjx_and_c_backends_agree_on_the_pass_decisions(arm):
     rates = {}
     for backend in ("mujoco", "mjx"):
         # every feasible candidate on both: the whole table to compare
+        # MJX to the end (no C tail): the backends compared, not one of them twice.
         cfg = PlannerConfig(physics=PhysicsEvaluate(stability_mjcf("juice_box"), samples=8, backend=backend,
-                                                    candidates_per_call=0), alternative_grasps_deg=())
+                                                    candidates_per_call=0,
+                                                    stability=StabilityConfig(mjx_tail_to_c=0)),
+                            alternative_grasps_deg=())
         res = plan_reorientation(arm, spec, T, jax.random.key(0), cfg, R_world_obj_goal=R_goal, q_start=PANDA_HOME)
         rates[backend] = res.physics
     rolled = rates["mujoco"] >= 0

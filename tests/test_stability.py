@@ -295,7 +295,7 @@ def _mixed_set(name: str, rng: np.random.Generator, n: int = 16):
 
 # One object in MJX: each model is its own compile (10-50 s on this CPU), and compaction adds a
 # second batch size (128 samples, then 32); the other objects are covered by the C tests above.
-MJX_CFG = st.StabilityConfig(samples=4, steps=400, prefilter=False, mjx_min_batch=32)
+MJX_CFG = st.StabilityConfig(samples=4, steps=400, prefilter=False, mjx_min_batch=32, mjx_tail_to_c=0)
 MJX_OBJECT, MJX_PLACEMENTS = "drill", 32
 
 
@@ -323,6 +323,35 @@ def test_backends_agree_on_labels(seed):
     assert c.batch_sizes[0] == 128 and list(c.batch_sizes) == sorted(c.batch_sizes, reverse=True)
     assert j.batch_sizes[:2] == (128, 32), j.batch_sizes
     assert c.steps_run <= MJX_CFG.steps and j.steps_run <= MJX_CFG.steps
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_mjx_hands_its_last_moving_samples_to_c(seed):
+    """With ``mjx_tail_to_c``, MJX runs the bulk and MuJoCo C finishes the last moving samples from
+    MJX's state; with no more samples than that, the call is C's own, result for result."""
+    T, cond = _mixed_set(MJX_OBJECT, np.random.default_rng(seed), MJX_PLACEMENTS)
+    c = _score(MJX_OBJECT, T, cond, seed, MJX_CFG, "mujoco")
+    j = _score(MJX_OBJECT, T, cond, seed, MJX_CFG, "mjx")
+    n = c.n_samples_simulated
+    hybrid = _score(MJX_OBJECT, T, cond, seed, dataclasses.replace(MJX_CFG, mjx_tail_to_c=32), "mjx")
+    _check_finite(hybrid, len(cond), MJX_CFG.samples)
+    assert 0 < hybrid.n_samples_finished_on_c <= 32 and j.n_samples_finished_on_c == 0
+    assert hybrid.batch_sizes[0] == 128 and hybrid.batch_sizes[1] <= 32, hybrid.batch_sizes  # MJX's stage, then C
+    for ref in (c, j):  # as MJX and C agree with each other (test_backends_agree_on_labels)
+        assert (hybrid.stable == ref.stable).mean() >= 0.99
+    settled = hybrid.settle_step >= 0
+    assert np.all(hybrid.settle_step[settled] % MJX_CFG.chunk_steps == 0)
+    assert hybrid.settle_step.max() <= hybrid.steps_run <= MJX_CFG.steps
+    # The samples MJX decided before the hand-off are MJX's own.
+    early = (j.settle_step >= 0) & (j.settle_step <= MJX_CFG.chunk_steps)
+    np.testing.assert_array_equal(hybrid.status[early], j.status[early])
+    # No more samples than the threshold: all on C, exactly the C backend's result.
+    all_c = _score(MJX_OBJECT, T, cond, seed, dataclasses.replace(MJX_CFG, mjx_tail_to_c=n), "mjx")
+    assert all_c.n_samples_finished_on_c == n
+    for field in ("stable", "status", "settle_step", "T_world_obj_final"):
+        np.testing.assert_array_equal(getattr(all_c, field), getattr(c, field), err_msg=field)
+    with pytest.raises(ValueError, match="mjx_tail_to_c must be an integer >= 0"):
+        _score(MJX_OBJECT, T, cond, seed, dataclasses.replace(MJX_CFG, mjx_tail_to_c=-1), "mjx")
 
 
 def test_mjx_early_termination_and_divergence():

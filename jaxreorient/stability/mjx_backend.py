@@ -1,6 +1,7 @@
 """The MJX backend: MuJoCo XLA, all samples in one ``lax.while_loop`` over chunks of steps that
 stops once every sample has been decided (:func:`jaxreorient.stability.bounds.decide`); once at
-most a quarter of a batch is still moving, the moving samples continue in a smaller batch."""
+most a quarter of a batch is still moving, the moving samples continue in a smaller batch, and once
+at most ``StabilityConfig.mjx_tail_to_c`` are, they finish on MuJoCo C (:mod:`.c_backend`)."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ import numpy as np
 
 from jaxreorient._jax_setup import x64
 from jaxreorient.stability.batching import bucket
+from jaxreorient.stability.c_backend import run_mujoco
 from jaxreorient.stability.bounds import DecisionInputs, decide
 from jaxreorient.stability.types import StabilityConfig, StabilityStatus
 
@@ -93,19 +95,28 @@ def run_mjx(m, qpos: np.ndarray, qvel: np.ndarray, dec: DecisionInputs, config: 
     """All N samples (``qpos`` (N, 7), ``qvel`` (N, 6), decision inputs ``dec``) of the model ``m``
     (a ``mujoco.MjModel``) in MJX batches padded to buckets; once at most a quarter of a batch is
     still moving, the moving samples continue in a smaller batch, so decided samples stop costing
-    steps (as in the C backend) at the price of one compile per size.
+    steps (as in the C backend) at the price of one compile per size. Once at most
+    ``config.mjx_tail_to_c`` samples are moving (from the start, if there are no more than that),
+    they continue in MuJoCo C from their state at that chunk end: a few samples in MJX still pay
+    the latency of every step in sequence, hundreds of them after the rest have settled
+    (``docs/benchmarks.md``, physics Evaluate on the GPU), and C rolls each only while it moves.
 
     Returns final ``qpos`` (N, 7), ``outcome`` (N,) int8 (:class:`StabilityStatus`),
-    ``settle_step`` (N,) int32, the steps run and the batch sizes."""
+    ``settle_step`` (N,) int32, the steps run, the batch sizes (MJX's stages, then C's samples per
+    chunk) and the number of samples that finished on C."""
     from mujoco import mjx
 
     n = qpos.shape[0]
     n_chunks = config.steps // config.chunk_steps
+    tail = int(config.mjx_tail_to_c)
+    if n <= tail:
+        return (*run_mujoco(m, qpos, qvel, dec, config), n)
     dtype = np.float64 if config.mjx_float64 else np.float32
     qpos_f = qpos.astype(np.float64).copy()
     outcome_out = np.full(n, _NOT_SETTLED, np.int8)
     settle_out = np.full(n, -1, np.int32)
     sizes = []
+    dec_c = dec  # float64, for the C tail
     dec = dataclasses.replace(dec, **{f.name: np.asarray(getattr(dec, f.name), dtype) for f in dataclasses.fields(dec)})
     # MJX must trace with one float width throughout: pin x64 to the requested width.
     with x64(config.mjx_float64):
@@ -124,7 +135,8 @@ def run_mjx(m, qpos: np.ndarray, qvel: np.ndarray, dec: DecisionInputs, config: 
             can_shrink = config.mjx_compact and size > config.mjx_min_batch
             d, outcome, settle_step, chunk = _mjx_stage(
                 mx, d, outcome, settle_step, chunk, lin, ang, dec.rows(rows, jnp),
-                np.int32(size // 4 if can_shrink else 0), chunk_steps=config.chunk_steps, n_chunks=n_chunks)
+                np.int32(max(size // 4 if can_shrink else 0, tail)), chunk_steps=config.chunk_steps,
+                n_chunks=n_chunks)
             q_h, out_h, settle_h = (np.asarray(a) for a in jax.device_get((d.qpos, outcome, settle_step)))
             # Record the real rows (decided rows are frozen, so rewriting them later is harmless).
             qpos_f[rows[real]] = q_h[real]
@@ -133,6 +145,9 @@ def run_mjx(m, qpos: np.ndarray, qvel: np.ndarray, dec: DecisionInputs, config: 
             active = np.flatnonzero(real & (out_h == _NOT_SETTLED))
             if active.size == 0 or int(chunk) >= n_chunks:
                 break
+            if active.size <= tail:
+                return _finish_on_c(m, d, rows[active], int(chunk), dec_c, config, qpos_f, outcome_out,
+                                    settle_out, tuple(sizes), active)
             size = bucket(active.size, config.mjx_min_batch)
             sel = np.concatenate([active, np.repeat(active[:1], size - active.size)])
             d = _mjx_gather(d, jnp.asarray(sel), size=size)
@@ -140,4 +155,19 @@ def run_mjx(m, qpos: np.ndarray, qvel: np.ndarray, dec: DecisionInputs, config: 
             real = np.arange(size) < active.size  # repeated rows start decided: out of the loop
             outcome = jnp.asarray(np.where(real, _NOT_SETTLED, _SETTLED).astype(np.int8))
             settle_step = jnp.full(size, -1, jnp.int32)
-    return qpos_f, outcome_out, settle_out, int(chunk) * config.chunk_steps, tuple(sizes)
+    return qpos_f, outcome_out, settle_out, int(chunk) * config.chunk_steps, tuple(sizes), 0
+
+
+def _finish_on_c(m, d, samples: np.ndarray, chunk: int, dec: DecisionInputs, config: StabilityConfig, qpos_f,
+                 outcome_out, settle_out, sizes: tuple, batch_rows: np.ndarray):
+    """The moving ``samples`` (their rows ``batch_rows`` of the MJX batch ``d``, ``chunk`` chunks
+    run) rolled on to the end in MuJoCo C (:func:`run_mujoco`), which counts steps from 0: its
+    settle steps are shifted by the steps already run. Fills and returns ``run_mjx``'s results."""
+    q, v = (np.asarray(a, np.float64)[batch_rows] for a in jax.device_get((d.qpos, d.qvel)))
+    done = chunk * config.chunk_steps
+    rest = dataclasses.replace(config, steps=config.steps - done)
+    q_c, out_c, settle_c, steps_c, sizes_c = run_mujoco(m, q, v, dec.rows(samples), rest)
+    qpos_f[samples] = q_c
+    outcome_out[samples] = out_c
+    settle_out[samples] = np.where(settle_c >= 0, settle_c + done, -1)
+    return qpos_f, outcome_out, settle_out, done + steps_c, sizes + tuple(sizes_c), int(samples.size)

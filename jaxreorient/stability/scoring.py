@@ -77,7 +77,7 @@ def score(model_xml_or_mjmodel: Any, placements: Placements, key_or_seed: Any,
     qpos_final = np.asarray(qpos, np.float64).reshape(B * K, 7).copy()
     outcome = np.full(B * K, S.NOT_SETTLED, np.int8)
     settle_step = np.full(B * K, -1, np.int32)
-    steps_run, sizes = 0, ()
+    steps_run, sizes, on_c = 0, (), 0
     if sim.size:
         if config.energy_stop:
             h_rim = np.array([min_com_height_on_rim(a, config.standing_tol_rad, geo, reach) for a in axes])
@@ -87,10 +87,12 @@ def score(model_xml_or_mjmodel: Any, placements: Placements, key_or_seed: Any,
         dec = DecisionInputs(h_out=h_out, axes_obj=axes, h_keep=h_keep,
                              cos_tol=np.float64(np.cos(config.standing_tol_rad)), com_obj=geo_np.com_obj,
                              I_obj=geo_np.I_obj, mass=geo_np.mass, gravity=geo_np.gravity)
-        run = run_mjx if backend == "mjx" else run_mujoco
-        q_s, out_s, step_s, steps_run, sizes = run(
-            m, qpos.reshape(B * K, 7)[sim].astype(np.float64), qvel.reshape(B * K, 6)[sim].astype(np.float64),
-            dec, config)
+        args = (m, qpos.reshape(B * K, 7)[sim].astype(np.float64), qvel.reshape(B * K, 6)[sim].astype(np.float64),
+                dec, config)
+        if backend == "mjx":
+            q_s, out_s, step_s, steps_run, sizes, on_c = run_mjx(*args)
+        else:
+            q_s, out_s, step_s, steps_run, sizes = run_mujoco(*args)
         qpos_final[sim] = np.where((out_s == S.DIVERGED)[:, None], qpos_final[sim], q_s)
         outcome[sim], settle_step[sim] = out_s, step_s
     at_rest = (outcome == S.SETTLED) | (outcome == S.ENERGY_IN)
@@ -114,4 +116,5 @@ def score(model_xml_or_mjmodel: Any, placements: Placements, key_or_seed: Any,
         steps_run=int(steps_run),
         backend=backend,
         batch_sizes=sizes,
+        n_samples_finished_on_c=int(on_c),
     )

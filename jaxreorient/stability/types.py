@@ -100,6 +100,12 @@ class StabilityConfig:
     mjx_compact: bool = _static(True)
     """MJX: once at most a quarter of a batch is still moving, continue with only those in a
     smaller bucket (settled samples stop costing steps; one compile per bucket size)."""
+    mjx_tail_to_c: int = _static(256)
+    """MJX: once at most this many samples are still moving at a chunk end, they finish on MuJoCo C
+    (host threads) from their state there; a call with no more samples than this runs on C
+    throughout; 0: MJX to the end. MJX pays the latency of every step in sequence however few
+    samples move, and the last few samples of a call move for hundreds of steps
+    (``docs/benchmarks.md``, physics Evaluate on the GPU)."""
     threads: int | None = _static(None)
     """Threads of the C rollout pool (None: all CPU cores)."""
     seat_tol_m: float = _static(0.02)
@@ -134,6 +140,9 @@ class StabilityConfig:
             raise ValueError(
                 f"StabilityConfig.steps ({self.steps}) must be a multiple of chunk_steps ({self.chunk_steps})"
             )
+        if isinstance(self.mjx_tail_to_c, bool) or not isinstance(self.mjx_tail_to_c, (int, np.integer)) \
+                or self.mjx_tail_to_c < 0:
+            raise ValueError(f"StabilityConfig.mjx_tail_to_c must be an integer >= 0, got {self.mjx_tail_to_c!r}")
         if self.threads is not None and (not isinstance(self.threads, (int, np.integer)) or self.threads < 1):
             raise ValueError(f"StabilityConfig.threads must be None or an integer >= 1, got {self.threads!r}")
         for name in ("timestep", "rest_lin_vel_mps", "rest_ang_vel_radps", "seat_tol_m"):
@@ -210,4 +219,7 @@ class StabilityResult:
     backend: str = _static()
     """The backend that ran: ``"mjx"`` or ``"mujoco"``."""
     batch_sizes: tuple[int, ...] = _static()
-    """Samples stepped together: MJX, the padded batch of each stage; C, the samples rolled per chunk."""
+    """Samples stepped together: MJX, the padded batch of each stage; C, the samples rolled per
+    chunk (MJX's stages, then C's, where MJX handed its last samples to C)."""
+    n_samples_finished_on_c: int = _static(0)
+    """MJX: samples that finished on MuJoCo C (``StabilityConfig.mjx_tail_to_c``); 0 on C."""
