@@ -8,7 +8,9 @@ pre-filter can decide), half tilted at random by up to 60 degrees from a resting
 
     python scripts/bench_stability.py --placements 32768 --samples 4 --json out/bench_stability.json
 
-Prints placements/s of each backend, their ratio (MJX / C) and the label agreement. With
+Prints placements/s of each backend, their ratio (MJX / C) and the label agreement; with
+``--mjx-tail 0,256`` MJX runs once per ``StabilityConfig.mjx_tail_to_c`` value (0: MJX to the end),
+each with its ratio to C and the samples it handed to C. With
 ``--plain`` it also times the plain peer the issue names: MuJoCo C ``rollout`` of every sample for
 all T steps in one call (no pre-filter, no early stop), on all cores, and prints MJX's ratio to it. On a machine
 without OpenCV (which ``sim`` needs for textures), export the model and spec first with
@@ -18,6 +20,7 @@ without OpenCV (which ``sim`` needs for textures), export the model and spec fir
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -132,6 +135,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--no-prefilter", action="store_true")
     ap.add_argument("--no-energy-stop", action="store_true", help="roll samples until at rest (or T)")
     ap.add_argument("--plain", action="store_true", help="also time the plain C rollout of every sample for T steps")
+    ap.add_argument("--mjx-tail", default=None,
+                    help="comma-separated StabilityConfig.mjx_tail_to_c values to time MJX with, e.g. 0,256 (rows "
+                         "mjx_tail0, mjx_tail256; default: only the config's default, row mjx)")
     ap.add_argument("--json", default=None, help="write the results here")
     ap.add_argument("--inputs", default=None, help="read <object>.xml and <object>.spec.json from here, not sim")
     ap.add_argument("--export-inputs", default=None, help="write those two files here and exit")
@@ -149,30 +155,49 @@ def main(argv=None) -> dict:
     placements = mixed_placements(spec, args.placements, seed=0)
     config = stability.StabilityConfig(samples=args.samples, steps=args.steps, threads=args.threads,
                                        prefilter=not args.no_prefilter, energy_stop=not args.no_energy_stop)
+    tails = None
+    if args.mjx_tail is not None:
+        try:
+            tails = [int(v) for v in args.mjx_tail.split(",")]
+        except ValueError:
+            ap.error(f"--mjx-tail must be comma-separated integers >= 0, got {args.mjx_tail!r}")
+        if min(tails) < 0:
+            ap.error(f"--mjx-tail must be comma-separated integers >= 0, got {args.mjx_tail!r}")
+    runs = [("mujoco", "mujoco", config)] + (
+        [("mjx", "mjx", config)] if tails is None else
+        [(f"mjx_tail{t}", "mjx", dataclasses.replace(config, mjx_tail_to_c=t)) for t in tails])
     rows = {}
-    for backend in ("mujoco", "mjx"):
-        res, first, best = time_backend(xml, placements, config, backend, args.repeats)
-        rows[backend] = dict(
+    for row, backend, cfg in runs:
+        res, first, best = time_backend(xml, placements, cfg, backend, args.repeats)
+        rows[row] = dict(
             seconds=best, first_call_seconds=first, placements_per_s=args.placements / best,
             steps_run=res.steps_run, samples_simulated=res.n_samples_simulated,
             placements_decided_analytically=res.n_decided_analytically, mean_fraction=float(res.fraction.mean()),
+            mjx_tail_to_c=cfg.mjx_tail_to_c if backend == "mjx" else None,
+            samples_finished_on_c=res.n_samples_finished_on_c, batch_sizes=list(res.batch_sizes),
             device=str(jax.devices()[0]) if backend == "mjx" else f"{platform.processor() or 'cpu'} x "
                                                                    f"{args.threads or os.cpu_count()} threads",
         )
-        rows[backend]["_stable"] = res.stable
-        print(f"{backend:7s} {rows[backend]['placements_per_s']:12.1f} placements/s  ({best:.3f} s best of "
+        rows[row]["_stable"] = res.stable
+        print(f"{row:12s} {rows[row]['placements_per_s']:12.1f} placements/s  ({best:.3f} s best of "
               f"{args.repeats}; first call {first:.2f} s; {res.n_samples_simulated} samples simulated, "
-              f"{res.n_decided_analytically} placements decided analytically, steps run {res.steps_run})")
+              f"{res.n_decided_analytically} placements decided analytically, steps run {res.steps_run}, "
+              f"{res.n_samples_finished_on_c} samples finished on C)", flush=True)
     stable = {k: v.pop("_stable") for k, v in rows.items()}
-    agree = float((stable["mujoco"] == stable["mjx"]).mean())
-    ratio = rows["mjx"]["placements_per_s"] / rows["mujoco"]["placements_per_s"]
-    print(f"ratio MJX / C: {ratio:.2f}x   label agreement: {100 * agree:.2f}%   "
-          f"(jax {jax.__version__} on {jax.default_backend()}, {os.cpu_count()} CPU cores)")
+    mjx_rows = [r for r, b, _ in runs if b == "mjx"]
+    agree = float((stable["mujoco"] == stable[mjx_rows[0]]).mean())
+    ratio = rows[mjx_rows[0]]["placements_per_s"] / rows["mujoco"]["placements_per_s"]
+    for r in mjx_rows:
+        print(f"ratio {r} / C: {rows[r]['placements_per_s'] / rows['mujoco']['placements_per_s']:.2f}x   "
+              f"label agreement: {100 * float((stable['mujoco'] == stable[r]).mean()):.2f}%   "
+              f"(jax {jax.__version__} on {jax.default_backend()}, {os.cpu_count()} CPU cores)")
     out = dict(
         object=args.object, placements=args.placements, samples=args.samples, steps=args.steps,
         prefilter=not args.no_prefilter, energy_stop=not args.no_energy_stop, cpu_count=os.cpu_count(),
         jax_backend=jax.default_backend(), jax_version=jax.__version__, ratio_mjx_over_c=ratio,
         label_agreement=agree, backends=rows,
+        ratio_over_c_by_row={r: rows[r]["placements_per_s"] / rows["mujoco"]["placements_per_s"] for r in mjx_rows},
+        label_agreement_by_row={r: float((stable["mujoco"] == stable[r]).mean()) for r in mjx_rows},
     )
     if args.plain:
         stable["mujoco_plain"], sec = plain_rollout(xml, placements, config)
@@ -181,8 +206,8 @@ def main(argv=None) -> dict:
                                     device=rows["mujoco"]["device"])
         print(f"plain C {rows['mujoco_plain']['placements_per_s']:12.1f} placements/s  ({sec:.3f} s, every sample "
               f"{args.steps} steps)")
-        ratio_plain = rows["mjx"]["placements_per_s"] / rows["mujoco_plain"]["placements_per_s"]
-        agree_plain = float((stable["mujoco_plain"] == stable["mjx"]).mean())
+        ratio_plain = rows[mjx_rows[0]]["placements_per_s"] / rows["mujoco_plain"]["placements_per_s"]
+        agree_plain = float((stable["mujoco_plain"] == stable[mjx_rows[0]]).mean())
         print(f"ratio MJX / plain C rollout: {ratio_plain:.2f}x   label agreement with it: {100 * agree_plain:.2f}% "
               f"(it labels samples still moving at T unstable)")
         out |= dict(ratio_mjx_over_plain_c=ratio_plain, label_agreement_plain=agree_plain)

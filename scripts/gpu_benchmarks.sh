@@ -7,7 +7,8 @@
 # (all 10,000 poses in one compacted chunk), evaluate_all_rounds (one chunk, the accelerators' defaults),
 # evaluate_all_rounds_fixed (the same with the fixed-trip IK loop), evaluate_old_forms (chunks of 2048, one
 # round per call: the code before session 11), evaluate_command_buffers (one chunk, XLA's command buffers
-# with on-device loops), physics_evaluate_command_buffers (physics_evaluate with them), plan, evaluate_stability_big (chunks of 5000),
+# with on-device loops), physics_evaluate_command_buffers (physics_evaluate with them), stability_tail (one
+# planner-sized rollout call, MJX with its tail on C at 0, 256 and 2048; needs out/bench_inputs), plan, evaluate_stability_big (chunks of 5000),
 # pose (default: physics_evaluate plan evaluate; pose needs OpenCV). Wheels found in .whl/ (and .cvwhl/) are installed into /tmp/site first, for a
 # machine that has JAX and PyTorch but not MuJoCo or OpenCV (see docs/benchmarks.md).
 set -u
@@ -75,6 +76,8 @@ for p in $parts; do
       --sequential 0 --stability mjx --json "$out/bench_evaluate_stability_gpu.json" ;;
     stability) run stability 150 python3 scripts/bench_stability.py --inputs out/bench_inputs --object juice_box \
       --placements 32768 --samples 4 --repeats 2 --plain --json "$out/bench_stability_gpu.json" ;;
+    stability_tail) run stability_tail 200 python3 scripts/bench_stability.py --inputs out/bench_inputs --object drill \
+      --placements 1024 --samples 8 --repeats 3 --mjx-tail 0,256,2048 --json "$out/bench_stability_tail_gpu.json" ;;
     evaluate_stability_big) run evaluate_stability_big 170 python3 scripts/bench_evaluate.py --poses 10000 --chunk 5000 \
       --sequential 0 --stability mjx --json "$out/bench_evaluate_stability_big_gpu.json" ;;
     ik) run ik 100 python3 scripts/bench_ik.py --device gpu --batches 1,100,1000,10000 --repeats 5 --budget-s 8 \
