@@ -158,13 +158,14 @@ def texture_roi(gray: np.ndarray, margin_px: int = 40, scale: int = 4, rel_thres
         raise ValueError(f"gray must be an (H, W) uint8 image, got {g.shape} {g.dtype}")
     if int(scale) != scale or scale < 1:
         raise ValueError(f"scale must be an integer >= 1, got {scale!r}")
+    scale = int(scale)
     H, W = g.shape
     b = 2 * scale
     if H < 4 * b or W < 4 * b:
         return None
     # Halvings first: OpenCV's area resize by exactly 2 takes a fast path, and two of them cost a
     # seventh of one resize by 4 (the same block means up to rounding; docs/benchmarks.md).
-    small, s = g, int(scale)
+    small, s = g, scale
     while s % 2 == 0:
         small = cv2.resize(small, (small.shape[1] // 2, small.shape[0] // 2), interpolation=cv2.INTER_AREA)
         s //= 2
