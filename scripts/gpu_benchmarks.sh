@@ -76,7 +76,8 @@ for p in $parts; do
       --sequential 0 --stability mjx --json "$out/bench_evaluate_stability_gpu.json" ;;
     stability) run stability 150 python3 scripts/bench_stability.py --inputs out/bench_inputs --object juice_box \
       --placements 32768 --samples 4 --repeats 2 --plain --json "$out/bench_stability_gpu.json" ;;
-    stability_tail) run stability_tail 200 python3 scripts/bench_stability.py --inputs out/bench_inputs --object drill \
+    stability_tail) [ -f out/bench_inputs/drill.xml ] || { echo "stability_tail: out/bench_inputs/drill.xml is missing: run python scripts/bench_stability.py --object drill --export-inputs out/bench_inputs here and carry out/bench_inputs"; continue; }
+      run stability_tail 200 python3 scripts/bench_stability.py --inputs out/bench_inputs --object drill \
       --placements 1024 --samples 8 --repeats 3 --mjx-tail 0,256,2048 --json "$out/bench_stability_tail_gpu.json" ;;
     evaluate_stability_big) run evaluate_stability_big 170 python3 scripts/bench_evaluate.py --poses 10000 --chunk 5000 \
       --sequential 0 --stability mjx --json "$out/bench_evaluate_stability_big_gpu.json" ;;
