@@ -185,19 +185,17 @@ def main(argv=None) -> dict:
               f"{res.n_samples_finished_on_c} samples finished on C)", flush=True)
     stable = {k: v.pop("_stable") for k, v in rows.items()}
     mjx_rows = [r for r, b, _ in runs if b == "mjx"]
-    agree = float((stable["mujoco"] == stable[mjx_rows[0]]).mean())
-    ratio = rows[mjx_rows[0]]["placements_per_s"] / rows["mujoco"]["placements_per_s"]
+    ratio_by_row = {r: rows[r]["placements_per_s"] / rows["mujoco"]["placements_per_s"] for r in mjx_rows}
+    agree_by_row = {r: float((stable["mujoco"] == stable[r]).mean()) for r in mjx_rows}
     for r in mjx_rows:
-        print(f"ratio {r} / C: {rows[r]['placements_per_s'] / rows['mujoco']['placements_per_s']:.2f}x   "
-              f"label agreement: {100 * float((stable['mujoco'] == stable[r]).mean()):.2f}%   "
+        print(f"ratio {r} / C: {ratio_by_row[r]:.2f}x   label agreement: {100 * agree_by_row[r]:.2f}%   "
               f"(jax {jax.__version__} on {jax.default_backend()}, {os.cpu_count()} CPU cores)")
     out = dict(
         object=args.object, placements=args.placements, samples=args.samples, steps=args.steps,
         prefilter=not args.no_prefilter, energy_stop=not args.no_energy_stop, cpu_count=os.cpu_count(),
-        jax_backend=jax.default_backend(), jax_version=jax.__version__, ratio_mjx_over_c=ratio,
-        label_agreement=agree, backends=rows,
-        ratio_over_c_by_row={r: rows[r]["placements_per_s"] / rows["mujoco"]["placements_per_s"] for r in mjx_rows},
-        label_agreement_by_row={r: float((stable["mujoco"] == stable[r]).mean()) for r in mjx_rows},
+        jax_backend=jax.default_backend(), jax_version=jax.__version__, ratio_mjx_over_c=ratio_by_row[mjx_rows[0]],
+        label_agreement=agree_by_row[mjx_rows[0]], backends=rows,
+        ratio_over_c_by_row=ratio_by_row, label_agreement_by_row=agree_by_row,
     )
     if args.plain:
         stable["mujoco_plain"], sec = plain_rollout(xml, placements, config)
