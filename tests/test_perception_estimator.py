@@ -290,7 +290,7 @@ def test_texture_roi_holds_the_object_and_the_estimate_agrees_with_the_whole_ima
 
 
 @pytest.mark.parametrize("scale,shape", [(4, (448, 448)), (4, (333, 517)), (2, (200, 301)), (6, (480, 640))])
-def test_texture_roi_on_block_means(scale, shape):
+def test_texture_roi_boxes_a_textured_rectangle(scale, shape):
     """A textured rectangle on a plain image: the box holds it and lies within one block of its
     grid cells grown by the dilation's two, for scales shrunk by halvings, partly (6) and on odd sizes."""
     from jaxreorient.perception.features import texture_roi
