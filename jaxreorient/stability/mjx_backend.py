@@ -146,8 +146,8 @@ def run_mjx(m, qpos: np.ndarray, qvel: np.ndarray, dec: DecisionInputs, config: 
             if active.size == 0 or int(chunk) >= n_chunks:
                 break
             if active.size <= tail:
-                return _finish_on_c(m, d, rows[active], int(chunk), dec_c, config, qpos_f, outcome_out,
-                                    settle_out, tuple(sizes), active)
+                return _finish_on_c(m, q_h[active], d.qvel, rows[active], int(chunk), dec_c, config, qpos_f,
+                                    outcome_out, settle_out, tuple(sizes), active)
             size = bucket(active.size, config.mjx_min_batch)
             sel = np.concatenate([active, np.repeat(active[:1], size - active.size)])
             d = _mjx_gather(d, jnp.asarray(sel), size=size)
@@ -158,12 +158,14 @@ def run_mjx(m, qpos: np.ndarray, qvel: np.ndarray, dec: DecisionInputs, config: 
     return qpos_f, outcome_out, settle_out, int(chunk) * config.chunk_steps, tuple(sizes), 0
 
 
-def _finish_on_c(m, d, samples: np.ndarray, chunk: int, dec: DecisionInputs, config: StabilityConfig, qpos_f,
-                 outcome_out, settle_out, sizes: tuple, batch_rows: np.ndarray):
-    """The moving ``samples`` (their rows ``batch_rows`` of the MJX batch ``d``, ``chunk`` chunks
-    run) rolled on to the end in MuJoCo C (:func:`run_mujoco`), which counts steps from 0: its
-    settle steps are shifted by the steps already run. Fills and returns ``run_mjx``'s results."""
-    q, v = (np.asarray(a, np.float64)[batch_rows] for a in jax.device_get((d.qpos, d.qvel)))
+def _finish_on_c(m, qpos: np.ndarray, qvel_batch, samples: np.ndarray, chunk: int, dec: DecisionInputs,
+                 config: StabilityConfig, qpos_f, outcome_out, settle_out, sizes: tuple, batch_rows: np.ndarray):
+    """The moving ``samples`` (positions ``qpos`` (n, 7) on the host; their rows ``batch_rows`` of
+    the MJX batch's velocities ``qvel_batch``; ``chunk`` chunks run) rolled on to the end in MuJoCo
+    C (:func:`run_mujoco`), which counts steps from 0: its settle steps are shifted by the steps
+    already run. Fills and returns ``run_mjx``'s results."""
+    q = np.asarray(qpos, np.float64)
+    v = np.asarray(jax.device_get(qvel_batch), np.float64)[batch_rows]
     done = chunk * config.chunk_steps
     rest = dataclasses.replace(config, steps=config.steps - done)
     q_c, out_c, settle_c, steps_c, sizes_c = run_mujoco(m, q, v, dec.rows(samples), rest)
