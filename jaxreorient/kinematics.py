@@ -42,7 +42,8 @@ from jaxreorient import _jax_setup
 from jaxreorient._jax_setup import full_precision
 from jaxreorient.geometry import ROTATION_ATOL, check_rigid, is_traced, log_so3, make_T
 
-__all__ = ["Arm", "IKConfig", "IKResult", "IKStatus", "fk_frames", "fk_joint_frames", "ik_sensitivity"]
+__all__ = ["Arm", "IKConfig", "IKResult", "IKStatus", "fk_frames", "fk_joint_frames", "ik_along_path",
+           "ik_sensitivity"]
 
 _HINGE, _SLIDE = 3, 2  # mujoco.mjtJoint.mjJNT_HINGE, mjJNT_SLIDE (checked in the tests)
 # Seed range (per side) for joints without limits: a full turn for hinges, metres for slides.
@@ -609,18 +610,21 @@ def _project_limits(q, lo, hi, is_slide):
     return q_proj, clamped
 
 
-def _solve_target(arm: Arm, T_target, seeds, config: IKConfig):
-    """Levenberg-Marquardt from each of the seeds (S, n) for one finite target (4, 4), in lock step.
+def _lm_init(seeds, config: IKConfig):
+    """The Levenberg-Marquardt state of seeds (S, n) before their first iteration, which only
+    evaluates them (infinite cost: always accepted): (q, e, J, cost, q_try, lam, polished)."""
+    S, n = seeds.shape
+    dtype = seeds.dtype
+    return (seeds, jnp.zeros((S, 6), dtype), jnp.zeros((S, 6, n), dtype), jnp.full(S, jnp.inf, dtype), seeds,
+            jnp.full(S, config.damping * config.damping_factor, dtype), jnp.zeros(S, bool))
 
-    Returns, per seed, the best point found: q (S, n), its pose error e (S, 6) (see
-    :func:`_residual`), its Jacobian J (S, 6, n), its weighted squared error (S,) and whether it
-    is polished (S,) (errors far below the tolerances).
-    """
-    R_t, p_t = T_target[:3, :3], T_target[:3, 3]
+
+def _lm_iteration(arm: Arm, state, R_t, p_t, config: IKConfig):
+    """One Levenberg-Marquardt iteration of every seed of ``state`` (:func:`_lm_init`) towards the
+    finite target (R_t (3, 3), p_t (3,)), in lock step; the state after it."""
     lo, hi = arm.q_limits[:, 0], arm.q_limits[:, 1]
-    dtype = T_target.dtype
+    dtype = p_t.dtype
     w = jnp.concatenate([jnp.ones(3, dtype), jnp.full(3, config.rot_weight, dtype) ** 2])
-
     # Keeps the damped normal equations positive definite in the working precision.
     damping_floor = max(1e-12, 100 * float(jnp.finfo(dtype).eps))
     polish = _POLISH * float(np.sqrt(jnp.finfo(dtype).eps))
@@ -652,7 +656,19 @@ def _solve_target(arm: Arm, T_target, seeds, config: IKConfig):
         q_try, _ = _project_limits(q + _lm_step(J * ~held, e, w, mu, config.max_step), lo, hi, arm.is_slide)
         return q, e, J, cost, q_try, lam, done
 
-    step_all = jax.vmap(seed_step)
+    return jax.vmap(seed_step)(state)
+
+
+def _solve_target(arm: Arm, T_target, seeds, config: IKConfig):
+    """Levenberg-Marquardt from each of the seeds (S, n) for one finite target (4, 4), in lock step,
+    until one seed is polished (errors far below the tolerances) or ``max_iters`` iterations.
+
+    Returns, per seed, the best point found: q (S, n), its pose error e (S, 6) (see
+    :func:`_residual`), its Jacobian J (S, 6, n), its weighted squared error (S,) and whether it
+    is polished (S,).
+    """
+    R_t, p_t = T_target[:3, :3], T_target[:3, 3]
+    step_all = lambda state: _lm_iteration(arm, state, R_t, p_t, config)
 
     def cond(carry):
         it, state = carry
@@ -662,10 +678,7 @@ def _solve_target(arm: Arm, T_target, seeds, config: IKConfig):
         it, state = carry
         return it + 1, step_all(state)
 
-    S, n = seeds.shape
-    # Iteration 0 only evaluates the seeds (infinite cost: always accepted).
-    state0 = (seeds, jnp.zeros((S, 6), dtype), jnp.zeros((S, 6, n), dtype), jnp.full(S, jnp.inf, dtype), seeds,
-              jnp.full(S, config.damping * config.damping_factor, dtype), jnp.zeros(S, bool))
+    state0 = _lm_init(seeds, config)
     if _jax_setup.fixed_trip_loops():
         def fixed_body(_, state):
             # Once a seed is polished the state is frozen, as the early stop leaves it.
@@ -676,6 +689,18 @@ def _solve_target(arm: Arm, T_target, seeds, config: IKConfig):
     else:
         _, (q, e, J, cost, _, _, done) = jax.lax.while_loop(cond, body, (jnp.int32(0), state0))
     return q, e, J, cost, done
+
+
+def _choose_seed(e_all, cost, polished, config: IKConfig):
+    """The result among the seeds' best points (S, ...): the first polished seed that meets the
+    tolerances, else the first that meets them (``q_init`` is seed 0), else the lowest cost.
+    Returns its index (), whether it meets the tolerances (), its position (m) and rotation (rad) errors."""
+    pos_err = _norm(e_all[:, :3])
+    rot_err = _norm(e_all[:, 3:])  # |log(R_target R_ee^T)| is the geodesic angle
+    ok_all = (pos_err <= config.pos_tol) & (rot_err <= config.rot_tol)
+    rank = jnp.where(polished & ok_all, 0, jnp.where(ok_all, 1, 2))
+    best = jnp.where(jnp.any(ok_all), jnp.argmin(rank), jnp.argmin(cost))
+    return best, ok_all[best], pos_err[best], rot_err[best]
 
 
 def _target_status(T_target, atol: float = _TRACED_RIGID_ATOL) -> jax.Array:
@@ -705,17 +730,11 @@ def _ik_one_primal(arm: Arm, T_target, seeds, config: IKConfig):
     pose = target_status == IKStatus.OK
     T_safe = jnp.where(pose, T_target, jnp.eye(4, dtype=T_target.dtype))  # flagged by the status
     q_all, e_all, J_all, cost, polished = _solve_target(arm, T_safe, seeds, config)
-    pos_err = _norm(e_all[:, :3])
-    rot_err = _norm(e_all[:, 3:])  # |log(R_target R_ee^T)| is the geodesic angle
-    ok_all = (pos_err <= config.pos_tol) & (rot_err <= config.rot_tol)
-    # The first polished seed, else the first successful one (q_init is seed 0), else the lowest cost.
-    rank = jnp.where(polished & ok_all, 0, jnp.where(ok_all, 1, 2))
-    best = jnp.where(jnp.any(ok_all), jnp.argmin(rank), jnp.argmin(cost))
-    ok = ok_all[best] & pose
+    best, ok, pos_err, rot_err = _choose_seed(e_all, cost, polished, config)
+    ok = ok & pose
     status = jnp.where(pose, jnp.where(ok, jnp.int32(IKStatus.OK), jnp.int32(IKStatus.NOT_REACHED)), target_status)
     inf = jnp.asarray(jnp.inf, pos_err.dtype)
-    return (q_all[best], ok, jnp.where(pose, pos_err[best], inf), jnp.where(pose, rot_err[best], inf), status,
-            J_all[best])
+    return q_all[best], ok, jnp.where(pose, pos_err, inf), jnp.where(pose, rot_err, inf), status, J_all[best]
 
 
 def _norm(v):
@@ -774,20 +793,99 @@ def ik_sensitivity(arm: Arm, q: jax.Array, rot_weight) -> jax.Array:
     return free[:, None] * jnp.linalg.pinv(wr[:, None] * J * free[None, :]) * wr[None, :]
 
 
+def _seed_box(arm: Arm):
+    """Per joint, the range (lo (n,), hi (n,)) random seeds are drawn from: the limits, or for
+    joints without them a full turn (hinges) or +-``_UNLIMITED_SLIDE_SEED`` m (slides)."""
+    lo, hi = arm.q_limits[:, 0], arm.q_limits[:, 1]
+    default = jnp.where(arm.is_slide, _UNLIMITED_SLIDE_SEED, jnp.pi).astype(lo.dtype)
+    return jnp.where(jnp.isfinite(lo), lo, -default), jnp.where(jnp.isfinite(hi), hi, default)
+
+
+def _random_seeds(arm: Arm, key, num: int):
+    """(num, n) seeds drawn uniformly from :func:`_seed_box` with ``key``."""
+    seed_lo, seed_hi = _seed_box(arm)
+    u = jax.random.uniform(key, (num, arm.num_joints), dtype=seed_lo.dtype)
+    return seed_lo + u * (seed_hi - seed_lo)
+
+
+def _warm_seed(arm: Arm, q_init):
+    """The warm-start seed (n,) from ``q_init`` (n,): inside the limits, NaN entries at mid-range."""
+    seed_lo, seed_hi = _seed_box(arm)
+    mid = 0.5 * (seed_lo + seed_hi)
+    return jnp.clip(jnp.where(jnp.isfinite(q_init), q_init, mid), arm.q_limits[:, 0], arm.q_limits[:, 1])
+
+
 @jax.jit
 def _ik_flat(arm: Arm, T_target, key, q_init, config: IKConfig):
     """(B, 4, 4) targets, optional (B, n) q_init -> IKResult with leading axis B."""
-    B, n = T_target.shape[0], arm.num_joints
-    lo, hi = arm.q_limits[:, 0], arm.q_limits[:, 1]
-    default = jnp.where(arm.is_slide, _UNLIMITED_SLIDE_SEED, jnp.pi).astype(lo.dtype)
-    seed_lo = jnp.where(jnp.isfinite(lo), lo, -default)
-    seed_hi = jnp.where(jnp.isfinite(hi), hi, default)
+    B = T_target.shape[0]
     # The same seeds for every target: a target's result does not depend on the rest of the batch.
-    u = jax.random.uniform(key, (config.num_seeds, n), dtype=lo.dtype)
-    seeds = jnp.broadcast_to(seed_lo + u * (seed_hi - seed_lo), (B, config.num_seeds, n))
+    seeds = jnp.broadcast_to(_random_seeds(arm, key, config.num_seeds), (B, config.num_seeds, arm.num_joints))
     if q_init is not None:
-        mid = 0.5 * (seed_lo + seed_hi)
-        q0 = jnp.clip(jnp.where(jnp.isfinite(q_init), q_init, mid), lo, hi)
-        seeds = jnp.concatenate([q0[:, None, :], seeds], axis=1)
+        seeds = jnp.concatenate([jax.vmap(lambda q: _warm_seed(arm, q))(q_init)[:, None, :], seeds], axis=1)
     q, ok, pos_err, rot_err, status = jax.vmap(_ik_one, in_axes=(None, 0, 0, None))(arm, T_target, seeds, config)
     return IKResult(q=q, ok=ok, pos_err=pos_err, rot_err=rot_err, status=status)
+
+
+def ik_along_path(arm: Arm, T_base_targets, keys, q_first, config: IKConfig, stop_at_failure: bool = True,
+                  active=True):
+    """IK of one path's waypoints 1..W-1 (a kernel for one path: ``vmap`` it), each warm-started
+    from the one before, in ONE loop of Levenberg-Marquardt iterations that moves on to the next
+    waypoint as soon as one is done: under ``vmap`` a path costs its own iterations, not the sum
+    over waypoints of the slowest path's.
+
+    Each waypoint ``w`` is solved exactly as ``arm.ik(T_base_targets[w], keys[w], config,
+    q_init=q[w - 1])`` solves it (the same seeds, iterations, stop rule and choice among seeds);
+    waypoint 0 is given (``q_first`` (n,), its solution). With ``stop_at_failure`` the path is not
+    solved past its first waypoint that misses: those after it keep its q and are not ok. With
+    ``active`` (traced bool) False nothing is solved (every q is ``q_first``, nothing ok). The
+    result carries no derivative (its inputs are held constant).
+
+    Args:
+      T_base_targets: (W, 4, 4) site targets in the base frame (W >= 2).
+      keys: (W,) ``jax.random`` keys, one per waypoint (key 0 unused).
+      q_first: (n,) the solution at waypoint 0.
+
+    Returns:
+      q (W, n) (``q_first`` first) and ok (W-1,) of waypoints 1..W-1.
+    """
+    W, n = T_base_targets.shape[0], arm.num_joints
+    # A while loop has no reverse-mode derivative; callers take theirs elsewhere (ik_sensitivity).
+    T_base_targets, q_first = jax.lax.stop_gradient(T_base_targets), jax.lax.stop_gradient(q_first)
+    status = jax.vmap(_target_status)(T_base_targets[1:])
+    pose = status == IKStatus.OK
+    T_safe = jnp.where(pose[:, None, None], T_base_targets[1:], jnp.eye(4, dtype=T_base_targets.dtype))
+    seeds_rand = jax.vmap(lambda k: _random_seeds(arm, k, config.num_seeds))(keys[1:])  # (W-1, S-1, n)
+
+    def seeds_for(j, q_prev):
+        return jnp.concatenate([_warm_seed(arm, q_prev)[None], seeds_rand[j]])
+
+    def body(state):
+        j, it, lm, q_path, ok_path, _ = state
+        lm = _lm_iteration(arm, lm, T_safe[j, :3, :3], T_safe[j, :3, 3], config)
+        it = it + 1
+        finished = jnp.any(lm[-1]) | (it > config.max_iters)
+        best, ok, _, _ = _choose_seed(lm[1], lm[3], lm[-1], config)
+        q_best, ok = lm[0][best], ok & pose[j]
+        q_path = jnp.where(finished, q_path.at[j + 1].set(q_best), q_path)
+        ok_path = jnp.where(finished, ok_path.at[j].set(ok), ok_path)
+        stop = finished & ((j == W - 2) | (stop_at_failure & ~ok))
+        advance = finished & ~stop
+        j_next = jnp.minimum(j + 1, W - 2)
+        lm_next = _lm_init(seeds_for(j_next, q_best), config)
+        lm = jax.tree.map(lambda new, old: jnp.where(advance, new, old), lm_next, lm)
+        return jnp.where(advance, j_next, j), jnp.where(advance, 0, it), lm, q_path, ok_path, stop
+
+    q_path0 = jnp.broadcast_to(q_first, (W, n)).astype(q_first.dtype)
+    state0 = (jnp.int32(0), jnp.int32(0), _lm_init(seeds_for(0, q_first), config), q_path0,
+              jnp.zeros(W - 1, bool), ~jnp.asarray(active, bool))
+    if _jax_setup.fixed_trip_loops():
+        def fixed_body(_, state):
+            return jax.tree.map(lambda old, new: jnp.where(state[-1], old, new), state, body(state))
+
+        j, _, _, q_path, ok_path, _ = jax.lax.fori_loop(0, (W - 1) * (config.max_iters + 1), fixed_body, state0)
+    else:
+        j, _, _, q_path, ok_path, _ = jax.lax.while_loop(lambda s: ~s[-1], body, state0)
+    # Waypoints past the one the path stopped at keep its q.
+    q_path = jnp.where((jnp.arange(W) > j + 1)[:, None], q_path[j + 1], q_path)
+    return q_path, ok_path

@@ -85,8 +85,12 @@ def test_feasibility_decisions_agree_with_mujoco(arm, bbox_scene_model, seed, pr
     joints = [m.joint(n).id for n in arm_mod.joint_names()]
     W = cfg.num_waypoints
     S, S_transit = cfg.collision_substeps, cfg.collision_transit_substeps
-    checked = {f: 0 for f in ("ik", "collision", "standing", "flagged")}
-    for trial in range(2):
+    checked = {f: 0 for f in ("ik", "ik_failed", "collision", "standing", "flagged")}
+    # Two problems, and more (up to six) until some path has been solved and checked as a whole:
+    # a path that misses a waypoint gets no path checks to compare.
+    for trial in range(6):
+        if trial >= 2 and checked["collision"] > 0:
+            break
         if problem == "handle":
             cond = int(rng.integers(len(spec.standing_axes_obj)))
             T0 = spec.resting_pose(cond, yaw=rng.uniform(-np.pi, np.pi), xy=(rng.uniform(0.42, 0.62), rng.uniform(-0.15, 0.15)))
@@ -128,6 +132,11 @@ def test_feasibility_decisions_agree_with_mujoco(arm, bbox_scene_model, seed, pr
             if not near:  # float32 IK against float64 FK: a waypoint on the tolerance may go either way
                 assert ik_ok == (not f & F.IK_FAILED), (lv, ax, f, pos_err.max(), rot_err.max())
                 checked["ik"] += 1
+            if f & F.IK_FAILED:
+                # A path that misses a waypoint is not solved past it, nor checked as a whole path.
+                assert not f & (F.JOINT_JUMP | F.ARM_BELOW_TABLE | F.COLLISION), (lv, ax, f)
+                checked["ik_failed"] += 1
+                continue
             assert (np.max(np.abs(np.diff(q, axis=0))) > cfg.max_joint_step) == bool(f & F.JOINT_JUMP)
             if abs(min(low) - cfg.table_margin_m) > 1e-4:
                 assert (min(low) < cfg.table_margin_m) == bool(f & F.ARM_BELOW_TABLE)

@@ -23,7 +23,9 @@ class PlanFailure(enum.IntFlag):
     SKIPPED = 1
     """Not a candidate of the loop: the level is never reached or the axis is already within eps."""
     IK_FAILED = 2
-    """Some waypoint has no IK solution within tolerance (unreachable, or outside the joint limits)."""
+    """Some waypoint has no IK solution within tolerance (unreachable, or outside the joint limits).
+    The path is not solved past it, so the checks of a whole path (JOINT_JUMP, ARM_BELOW_TABLE,
+    COLLISION) are never set with it."""
     JOINT_JUMP = 4
     """A joint moves more than ``max_joint_step`` between waypoints (a configuration flip)."""
     ARM_BELOW_TABLE = 8

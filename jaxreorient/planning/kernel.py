@@ -32,7 +32,7 @@ import numpy as np
 
 from jaxreorient.algorithm1 import halving_ladder, select_plan
 from jaxreorient.geometry import exp_so3, make_T
-from jaxreorient.kinematics import Arm, IKConfig, fk_frames
+from jaxreorient.kinematics import Arm, IKConfig, fk_frames, ik_along_path
 from jaxreorient.planning.collision import path_clearance
 from jaxreorient.planning.config import PlanFailure
 from jaxreorient.spec import ObjectSpec
@@ -132,20 +132,21 @@ def in_standing_set(R_world_obj, geom: ObjectGeometry):
 
 
 
-def solve_path(arm: Arm, T_base_targets, key, q_start, ik: IKConfig, path_seeds: int):
-    """IK along one path (W, 4, 4), each waypoint warm-started from the one before -> q (W, n), ok (W,)."""
+def solve_path(arm: Arm, T_base_targets, key, q_start, ik: IKConfig, path_seeds: int, stop_at_failure: bool = False):
+    """IK along one path (W, 4, 4), each waypoint warm-started from the one before -> q (W, n), ok (W,).
+
+    Waypoint 0 is ``arm.ik`` from ``q_start`` with ``ik``; the rest go through
+    :func:`~jaxreorient.kinematics.ik_along_path` with ``path_seeds`` random seeds each, every
+    waypoint with its own key of ``jax.random.split(key, W)``. With ``stop_at_failure`` nothing
+    is solved past the first waypoint that misses (those after it keep its q). q carries no
+    derivative."""
     W = T_base_targets.shape[0]
     keys = jax.random.split(key, W)
     first = arm.ik(T_base_targets[0], keys[0], ik, q_init=q_start)
     ik_path = dataclasses.replace(ik, num_seeds=path_seeds)
-
-    def step(q_prev, inputs):
-        T_w, k_w = inputs
-        res = arm.ik(T_w, k_w, ik_path, q_init=q_prev)
-        return res.q, (res.q, res.ok)
-
-    _, (qs, oks) = jax.lax.scan(step, first.q, (T_base_targets[1:], keys[1:]))
-    return jnp.concatenate([first.q[None], qs]), jnp.concatenate([first.ok[None], oks])
+    q, ok_rest = ik_along_path(arm, T_base_targets, keys, first.q, ik_path, stop_at_failure,
+                               active=first.ok | (not stop_at_failure))
+    return q, jnp.concatenate([first.ok[None], ok_rest])
 
 
 
@@ -154,19 +155,24 @@ def candidate(arm, geom, T_world_base, T_world_obj0, axis, angle, key, q_start, 
     _, _, k, path_seeds, ik, _, _, (substeps, transit_substeps) = static
     T_objs, lift, lift_ok = object_waypoints(T_world_obj0, geom, axis, angle, p, k)
     T_base_ee = jnp.linalg.inv(T_world_base) @ ee_waypoints(T_objs, geom, p["approach_m"])
-    q, ok = solve_path(arm, T_base_ee, key, q_start, ik, path_seeds)
-    jumps = jnp.max(jnp.abs(jnp.diff(q, axis=0))) > p["max_joint_step"]
+    # A path that misses a waypoint is not solved past it, and the checks of a whole path (joint
+    # jumps, table, collisions) are not run on it: on a GPU's lanes in lock step, and for the
+    # (about half of all) candidates whose pregrasp is out of reach, most of the IK went there.
+    q, ok = solve_path(arm, T_base_ee, key, q_start, ik, path_seeds, stop_at_failure=True)
+    solved = jnp.all(ok)
+    jumps = solved & (jnp.max(jnp.abs(jnp.diff(q, axis=0))) > p["max_joint_step"])
     # Joint anchors and the hand in the world must stay above the table (joint 1 sits on the base).
     _, p_ee, _, p_joint = jax.vmap(lambda qq: fk_frames(arm, qq))(q)
     pts_base = jnp.concatenate([p_joint[:, 1:], p_ee[:, None]], axis=1)
     z_world = pts_base @ T_world_base[2, :3] + T_world_base[2, 3]
-    below = jnp.min(z_world) < p["table_margin_m"]
+    below = solved & (jnp.min(z_world) < p["table_margin_m"])
     stands = in_standing_set(T_objs[-1, :3, :3], geom)
     collides = jnp.bool_(False)
     if arm.spheres is not None and substeps > 0:
         table_c, table_grasp_c, obj_c = path_clearance(arm, T_world_base, q_start, q, T_objs, geom.T_obj_grasp,
                                                        geom.bbox_size, substeps, transit_substeps)
-        collides = (jnp.minimum(table_c, obj_c) < p["collision_margin_m"]) | (table_grasp_c < p["grasp_table_margin_m"])
+        collides = solved & ((jnp.minimum(table_c, obj_c) < p["collision_margin_m"])
+                             | (table_grasp_c < p["grasp_table_margin_m"]))
     F = PlanFailure
     failure = (
         jnp.where(jnp.all(ok), 0, int(F.IK_FAILED))
