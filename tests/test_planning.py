@@ -212,43 +212,50 @@ def test_collision_steps_are_validated(field, value, match):
         PlannerConfig(**{field: value})
 
 
-def _joint_paths(arm, rng, n_paths: int, W: int, far: int | None):
-    """Site targets (P, W, 4, 4) along smooth random joint paths inside the limits, and, with
-    ``far``, that waypoint of every second path moved 2 m away (out of reach)."""
+def _joint_paths(arm, rng, n_paths: int, W: int, far: dict[int, int]):
+    """Site targets (P, W, 4, 4) along smooth random joint paths inside the limits, with the
+    waypoint ``far[i]`` of path ``i`` moved 2 m away (out of reach); and each path's first q."""
     lo, hi = np.asarray(arm.q_limits).T
     q_a = rng.uniform(lo + 0.3 * (hi - lo), hi - 0.3 * (hi - lo), (n_paths, arm.num_joints))
     q_b = np.clip(q_a + rng.normal(0.0, 0.25, q_a.shape), lo, hi)
     t = np.linspace(0.0, 1.0, W)[None, :, None]
     q = q_a[:, None] + t * (q_b - q_a)[:, None]
     T = np.asarray(arm.fk(np.asarray(q, np.float32)), np.float64)
-    if far is not None:
-        T[::2, far, :3, 3] += [2.0, 0.0, 0.0]
+    for i, w in far.items():
+        T[i, w, :3, 3] += [2.0, 0.0, 0.0]
     return T, q[:, 0]
 
 
+@jax.jit
+def _both_paths(arm, T, keys, q_start, ik):
+    """``solve_path`` without and with ``stop_at_failure`` for paths T (P, W, 4, 4), one compile per P."""
+    from jaxreorient.planning.kernel import solve_path
+
+    return jax.vmap(lambda Tp, k: [solve_path(arm, Tp, k, q_start, ik, 1, stop) for stop in (False, True)])(T, keys)
+
+
 @pytest.mark.parametrize("seed", [0, 1])
-@pytest.mark.parametrize("n_paths, far", [(1, None), (4, 2), (5, 0)])
+@pytest.mark.parametrize("n_paths, far", [(1, {}), (5, {0: 0, 2: 3})])
 def test_path_ik_equals_arm_ik_waypoint_by_waypoint(arm, seed, n_paths, far):
     """``solve_path`` (waypoint 0 by ``arm.ik``, the rest in one loop that moves each path on as
     soon as its waypoint is done) gives what ``arm.ik`` gives called waypoint by waypoint with the
     same keys, warm-started from the waypoint before; with ``stop_at_failure`` the same up to the
-    first waypoint that misses, and that waypoint's q after it."""
+    first waypoint that misses, and that waypoint's q after it (``far``: path -> a waypoint out of
+    reach; a miss at waypoint 0 leaves the path unsolved)."""
     import dataclasses
 
     import jax.numpy as jnp
 
     from jaxreorient.kinematics import IKConfig
-    from jaxreorient.planning.kernel import solve_path
 
     rng = np.random.default_rng(seed)
-    W, ik, path_seeds = 6, IKConfig(num_seeds=4, max_iters=30), 1
-    T, q_near = _joint_paths(arm, rng, n_paths, W, far)
-    q_start = jnp.asarray(q_near[0] + 0.05, jnp.float32)
+    W, ik = 6, IKConfig(num_seeds=4, max_iters=30)
+    T, q_first = _joint_paths(arm, rng, n_paths, W, far)
+    q_start = jnp.asarray(q_first[-1] + 0.05, jnp.float32)  # near the last path's start (reachable)
     keys = jax.random.split(jax.random.key(seed), n_paths)
     T32 = jnp.asarray(T, jnp.float32)
-    runs = {stop: jax.jit(jax.vmap(lambda Tp, k, stop=stop: solve_path(arm, Tp, k, q_start, ik, path_seeds, stop)))(T32, keys)
-            for stop in (False, True)}
-    ik_path = dataclasses.replace(ik, num_seeds=path_seeds)
+    (q_full_all, ok_full_all), (q_stop_all, ok_stop_all) = jax.device_get(_both_paths(arm, T32, keys, q_start, ik))
+    ik_path = dataclasses.replace(ik, num_seeds=1)  # _both_paths' one random seed a waypoint
     for i in range(n_paths):
         wkeys = jax.random.split(keys[i], W)
         q_ref, ok_ref, q_prev = [], [], q_start
@@ -258,16 +265,14 @@ def test_path_ik_equals_arm_ik_waypoint_by_waypoint(arm, seed, n_paths, far):
             q_ref.append(np.asarray(res.q))
             ok_ref.append(bool(res.ok))
         q_ref, ok_ref = np.stack(q_ref), np.array(ok_ref)
-        q_full, ok_full = (np.asarray(x[i]) for x in runs[False])
-        np.testing.assert_allclose(q_full, q_ref, atol=1e-5)
-        np.testing.assert_array_equal(ok_full, ok_ref)
-        q_stop, ok_stop = (np.asarray(x[i]) for x in runs[True])
+        np.testing.assert_allclose(q_full_all[i], q_ref, atol=1e-5)
+        np.testing.assert_array_equal(ok_full_all[i], ok_ref)
+        q_stop, ok_stop = q_stop_all[i], ok_stop_all[i]
         miss = int(np.argmin(ok_ref)) if not ok_ref.all() else W - 1
         np.testing.assert_allclose(q_stop[:miss + 1], q_ref[:miss + 1], atol=1e-5)
         np.testing.assert_array_equal(ok_stop[:miss + 1], ok_ref[:miss + 1])
         np.testing.assert_array_equal(q_stop[miss + 1:], np.broadcast_to(q_stop[miss], q_stop[miss + 1:].shape))
         assert not ok_stop[miss + 1:].any()
-        if far is not None and i % 2 == 0:
-            assert not ok_ref[far] and not ok_stop.all()
-    # Which waypoints stop the paths: every second one of the far cases, none otherwise.
-    assert np.asarray(runs[False][1]).all() == (far is None)
+        if i in far:
+            assert not ok_ref[far[i]] and miss <= far[i]
+    assert ok_full_all[n_paths - 1].all()  # the last path is reachable throughout: something was solved
