@@ -5,7 +5,7 @@
 #
 # Parts: physics_evaluate, ik, stability, evaluate_stability, evaluate (with --stages), evaluate_one_chunk
 # (all 10,000 poses in one compacted chunk), evaluate_all_rounds (one chunk, the accelerators' defaults),
-# evaluate_all_rounds_fixed (the same with the fixed-trip IK loop), evaluate_old_forms (chunks of 2048, one
+# evaluate_batch (the same, the batch alone: no per-pose loop, no stages), evaluate_all_rounds_fixed (the same with the fixed-trip IK loop), evaluate_old_forms (chunks of 2048, one
 # round per call: the code before session 11), evaluate_command_buffers (one chunk, XLA's command buffers
 # with on-device loops), physics_evaluate_command_buffers (physics_evaluate with them), stability_tail (one
 # planner-sized rollout call, MJX with its tail on C at 0, 256 and 2048; needs out/bench_inputs), plan, evaluate_stability_big (chunks of 5000),
@@ -62,6 +62,8 @@ for p in $parts; do
       --sequential 16 --repeats 3 --stages --json "$out/bench_evaluate_one_chunk_gpu.json" ;;
     evaluate_all_rounds) run evaluate_all_rounds 220 python3 scripts/bench_evaluate.py --poses 10000 --chunk 10000 \
       --sequential 16 --repeats 3 --stages --json "$out/bench_evaluate_all_rounds_gpu.json" ;;
+    evaluate_batch) run evaluate_batch 200 python3 scripts/bench_evaluate.py --poses 10000 --chunk 10000 \
+      --sequential 0 --repeats 3 --json "$out/bench_evaluate_batch_gpu.json" ;;
     evaluate_all_rounds_fixed) run evaluate_all_rounds_fixed 200 python3 scripts/bench_evaluate.py --poses 10000 --chunk 10000 \
       --sequential 0 --repeats 3 --ik-loop fixed --json "$out/bench_evaluate_all_rounds_fixed_gpu.json" ;;
     evaluate_old_forms) run evaluate_old_forms 200 python3 scripts/bench_evaluate.py --poses 10000 --chunk 2048 \
