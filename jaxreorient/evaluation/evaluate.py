@@ -442,6 +442,8 @@ def _candidates_many(arm, geom, T_world_base, T_world_obj0, level, axis, angle, 
     def one(T0, lv, ax, th, k):
         return candidate(arm, geom, T_world_base, T0, ax, th, candidate_key(k, lv, ax), q_start, p, static)[0]
 
+    if T_world_obj0.shape[0] == 1:  # one lane (the CPU's calls): unbatched, so its branches really branch
+        return one(T_world_obj0[0], level[0], axis[0], angle[0], key[0])[None]
     return jax.vmap(one)(T_world_obj0, level, axis, angle, key)
 
 

@@ -160,19 +160,26 @@ def candidate(arm, geom, T_world_base, T_world_obj0, axis, angle, key, q_start, 
     # (about half of all) candidates whose pregrasp is out of reach, most of the IK went there.
     q, ok = solve_path(arm, T_base_ee, key, q_start, ik, path_seeds, stop_at_failure=True)
     solved = jnp.all(ok)
-    jumps = solved & (jnp.max(jnp.abs(jnp.diff(q, axis=0))) > p["max_joint_step"])
-    # Joint anchors and the hand in the world must stay above the table (joint 1 sits on the base).
-    _, p_ee, _, p_joint = jax.vmap(lambda qq: fk_frames(arm, qq))(q)
-    pts_base = jnp.concatenate([p_joint[:, 1:], p_ee[:, None]], axis=1)
-    z_world = pts_base @ T_world_base[2, :3] + T_world_base[2, 3]
-    below = solved & (jnp.min(z_world) < p["table_margin_m"])
+
+    def path_checks(q):
+        jumps = jnp.max(jnp.abs(jnp.diff(q, axis=0))) > p["max_joint_step"]
+        # Joint anchors and the hand in the world must stay above the table (joint 1 sits on the base).
+        _, p_ee, _, p_joint = jax.vmap(lambda qq: fk_frames(arm, qq))(q)
+        pts_base = jnp.concatenate([p_joint[:, 1:], p_ee[:, None]], axis=1)
+        z_world = pts_base @ T_world_base[2, :3] + T_world_base[2, 3]
+        below = jnp.min(z_world) < p["table_margin_m"]
+        collides = jnp.bool_(False)
+        if arm.spheres is not None and substeps > 0:
+            table_c, table_grasp_c, obj_c = path_clearance(arm, T_world_base, q_start, q, T_objs, geom.T_obj_grasp,
+                                                           geom.bbox_size, substeps, transit_substeps)
+            collides = (jnp.minimum(table_c, obj_c) < p["collision_margin_m"]) | (table_grasp_c < p["grasp_table_margin_m"])
+        return jumps, below, collides
+
+    # A real branch where the candidate is not batched (the CPU's one-lane calls): the collision
+    # check is about half of a candidate's time there. Under vmap it becomes a select.
+    unsolved = lambda q: (jnp.bool_(False),) * 3
+    jumps, below, collides = jax.lax.cond(solved, path_checks, unsolved, q)
     stands = in_standing_set(T_objs[-1, :3, :3], geom)
-    collides = jnp.bool_(False)
-    if arm.spheres is not None and substeps > 0:
-        table_c, table_grasp_c, obj_c = path_clearance(arm, T_world_base, q_start, q, T_objs, geom.T_obj_grasp,
-                                                       geom.bbox_size, substeps, transit_substeps)
-        collides = solved & ((jnp.minimum(table_c, obj_c) < p["collision_margin_m"])
-                             | (table_grasp_c < p["grasp_table_margin_m"]))
     F = PlanFailure
     failure = (
         jnp.where(jnp.all(ok), 0, int(F.IK_FAILED))
