@@ -834,7 +834,7 @@ def ik_along_path(arm: Arm, T_base_targets, keys, q_first, config: IKConfig, sto
     waypoint as soon as one is done: under ``vmap`` a path costs its own iterations, not the sum
     over waypoints of the slowest path's.
 
-    Each waypoint ``w`` is solved exactly as ``arm.ik(T_base_targets[w], keys[w], config,
+    Each waypoint ``w`` is solved as ``arm.ik(T_base_targets[w], keys[w], config,
     q_init=q[w - 1])`` solves it (the same seeds, iterations, stop rule and choice among seeds);
     waypoint 0 is given (``q_first`` (n,), its solution). With ``stop_at_failure`` the path is not
     solved past its first waypoint that misses: those after it keep its q and are not ok. With

@@ -156,8 +156,9 @@ def candidate(arm, geom, T_world_base, T_world_obj0, axis, angle, key, q_start, 
     T_objs, lift, lift_ok = object_waypoints(T_world_obj0, geom, axis, angle, p, k)
     T_base_ee = jnp.linalg.inv(T_world_base) @ ee_waypoints(T_objs, geom, p["approach_m"])
     # A path that misses a waypoint is not solved past it, and the checks of a whole path (joint
-    # jumps, table, collisions) are not run on it: on a GPU's lanes in lock step, and for the
-    # (about half of all) candidates whose pregrasp is out of reach, most of the IK went there.
+    # jumps, table, collisions) are not run on it: more than half of all candidates miss their
+    # pregrasp, and solving the rest of their paths from a miss was most of the IK work
+    # (scripts/ik_iterations.py).
     q, ok = solve_path(arm, T_base_ee, key, q_start, ik, path_seeds, stop_at_failure=True)
     solved = jnp.all(ok)
 
@@ -175,8 +176,9 @@ def candidate(arm, geom, T_world_base, T_world_obj0, axis, angle, key, q_start, 
             collides = (jnp.minimum(table_c, obj_c) < p["collision_margin_m"]) | (table_grasp_c < p["grasp_table_margin_m"])
         return jumps, below, collides
 
-    # A real branch where the candidate is not batched (the CPU's one-lane calls): the collision
-    # check is about half of a candidate's time there. Under vmap it becomes a select.
+    # A real branch where the candidate is not batched (the CPU's one-lane calls), where these
+    # checks (the collision check above all) are a quarter of a candidate's time or more. Under
+    # vmap it becomes a select.
     unsolved = lambda q: (jnp.bool_(False),) * 3
     jumps, below, collides = jax.lax.cond(solved, path_checks, unsolved, q)
     stands = in_standing_set(T_objs[-1, :3, :3], geom)
