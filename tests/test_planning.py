@@ -276,3 +276,26 @@ def test_path_ik_equals_arm_ik_waypoint_by_waypoint(arm, seed, n_paths, far):
         if i in far:
             assert not ok_ref[far[i]] and miss <= far[i]
     assert ok_full_all[n_paths - 1].all()  # the last path is reachable throughout: something was solved
+
+
+def test_path_ik_fixed_trip_loop_gives_the_same_paths(arm, monkeypatch):
+    """With ``_jax_setup.FIXED_TRIP_LOOPS`` the path loop runs (W - 1) x (max_iters + 1) iterations,
+    frozen once the path is done: q and ok equal the early-stopping loop's bit for bit, with and
+    without the stop at the first miss."""
+    import jax.numpy as jnp
+
+    from jaxreorient import _jax_setup
+    from jaxreorient.kinematics import IKConfig
+
+    rng = np.random.default_rng(7)
+    T, q_first = _joint_paths(arm, rng, 5, 6, {0: 0, 2: 3})
+    args = (arm, jnp.asarray(T, jnp.float32), jax.random.split(jax.random.key(7), 5),
+            jnp.asarray(q_first[-1] + 0.05, jnp.float32), IKConfig(num_seeds=4, max_iters=30))
+    expected = jax.device_get(_both_paths(*args))
+    monkeypatch.setattr(_jax_setup, "FIXED_TRIP_LOOPS", True)
+    # A new function object, so its trace does not come from the early-stopping form's cache.
+    got = jax.device_get(jax.jit(lambda *a: _both_paths.__wrapped__(*a))(*args))
+    for (q_a, ok_a), (q_b, ok_b) in zip(expected, got):
+        np.testing.assert_array_equal(q_a, q_b)
+        np.testing.assert_array_equal(ok_a, ok_b)
+    assert not expected[1][1][0].any() and expected[1][1][4].all()  # path 0 misses at once, path 4 is whole
