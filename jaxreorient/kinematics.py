@@ -665,7 +665,7 @@ def _solve_target(arm: Arm, T_target, seeds, config: IKConfig):
 
     Returns, per seed, the best point found: q (S, n), its pose error e (S, 6) (see
     :func:`_residual`), its Jacobian J (S, 6, n), its weighted squared error (S,) and whether it
-    is polished (S,).
+    is polished (S,); and the iterations run () (``scripts/ik_iterations.py`` counts them).
     """
     R_t, p_t = T_target[:3, :3], T_target[:3, 3]
     step_all = lambda state: _lm_iteration(arm, state, R_t, p_t, config)
@@ -680,15 +680,17 @@ def _solve_target(arm: Arm, T_target, seeds, config: IKConfig):
 
     state0 = _lm_init(seeds, config)
     if _jax_setup.fixed_trip_loops():
-        def fixed_body(_, state):
+        def fixed_body(_, carry):
             # Once a seed is polished the state is frozen, as the early stop leaves it.
+            it, state = carry
             stop = jnp.any(state[-1])
-            return jax.tree.map(lambda old, new: jnp.where(stop, old, new), state, step_all(state))
+            return jnp.where(stop, it, it + 1), jax.tree.map(lambda old, new: jnp.where(stop, old, new), state,
+                                                             step_all(state))
 
-        q, e, J, cost, _, _, done = jax.lax.fori_loop(0, config.max_iters + 1, fixed_body, state0)
+        it, (q, e, J, cost, _, _, done) = jax.lax.fori_loop(0, config.max_iters + 1, fixed_body, (jnp.int32(0), state0))
     else:
-        _, (q, e, J, cost, _, _, done) = jax.lax.while_loop(cond, body, (jnp.int32(0), state0))
-    return q, e, J, cost, done
+        it, (q, e, J, cost, _, _, done) = jax.lax.while_loop(cond, body, (jnp.int32(0), state0))
+    return q, e, J, cost, done, it
 
 
 def _choose_seed(e_all, cost, polished, config: IKConfig):
@@ -729,7 +731,7 @@ def _ik_one_primal(arm: Arm, T_target, seeds, config: IKConfig):
     target_status = _target_status(T_target)
     pose = target_status == IKStatus.OK
     T_safe = jnp.where(pose, T_target, jnp.eye(4, dtype=T_target.dtype))  # flagged by the status
-    q_all, e_all, J_all, cost, polished = _solve_target(arm, T_safe, seeds, config)
+    q_all, e_all, J_all, cost, polished, _ = _solve_target(arm, T_safe, seeds, config)
     best, ok, pos_err, rot_err = _choose_seed(e_all, cost, polished, config)
     ok = ok & pose
     status = jnp.where(pose, jnp.where(ok, jnp.int32(IKStatus.OK), jnp.int32(IKStatus.NOT_REACHED)), target_status)

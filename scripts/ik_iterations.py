@@ -5,7 +5,7 @@ and what that means for lanes that run in lock step (a GPU's, or a vmapped call'
 
 Runs :func:`jaxreorient.evaluation.evaluate_poses` (max 3 steps, starts as ``jaxreorient sweep``
 draws them), keeps the (pose, candidate) lanes its compacted search solved, and re-solves every
-lane's path waypoint by waypoint with the IK's own iteration (``kinematics._lm_iteration``, its
+lane's path waypoint by waypoint with the IK's own loop (``kinematics._solve_target``, its
 seeds and stop rule: polished or ``max_iters``), counting iterations. It prints, over all lanes:
 
 * iterations per waypoint (mean, max) and where paths first miss a waypoint;
@@ -73,20 +73,10 @@ def main() -> int:
         E._candidates_many = solve
 
     def count(T_target, seeds, cfg):
-        """Iterations until a seed is polished or max_iters (as kinematics._solve_target), and ok."""
-        R_t, p_t = T_target[:3, :3], T_target[:3, 3]
-
-        def cond(c):
-            it, st = c
-            return (it <= cfg.max_iters) & ~jnp.any(st[-1])
-
-        def body(c):
-            it, st = c
-            return it + 1, K._lm_iteration(arm, st, R_t, p_t, cfg)
-
-        it, st = jax.lax.while_loop(cond, body, (jnp.int32(0), K._lm_init(seeds, cfg)))
-        best, ok, _, _ = K._choose_seed(st[1], st[3], st[-1], cfg)
-        return it, st[0][best], ok
+        """The IK's own loop on one target: its iterations, the chosen q and whether it is ok."""
+        q_all, e, _, cost, polished, it = K._solve_target(arm, T_target, seeds, cfg)
+        best, ok, _, _ = K._choose_seed(e, cost, polished, cfg)
+        return it, q_all[best], ok
 
     def lane(T0, lv, ax, th, kd, geom, T_wb, q0, p, static):
         _, _, k, path_seeds, ik = static[:5]

@@ -184,7 +184,7 @@ def candidate(arm, geom, T_world_base, T_world_obj0, axis, angle, key, q_start, 
     stands = in_standing_set(T_objs[-1, :3, :3], geom)
     F = PlanFailure
     failure = (
-        jnp.where(jnp.all(ok), 0, int(F.IK_FAILED))
+        jnp.where(solved, 0, int(F.IK_FAILED))
         | jnp.where(jumps, int(F.JOINT_JUMP), 0)
         | jnp.where(below, int(F.ARM_BELOW_TABLE), 0)
         | jnp.where(lift_ok, 0, int(F.LIFT_OUT_OF_RANGE))
