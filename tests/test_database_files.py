@@ -216,3 +216,28 @@ def test_estimate_refuses_bad_K(estimator):
 def test_the_smallest_image_is_a_status_not_an_error(estimator):
     r = estimator.estimate(np.full((64, 64, 3), 128, np.uint8), estimator.database.K)
     assert not r.ok and r.status.name == "TOO_FEW_CORRESPONDENCES" and np.all(np.isfinite(r.T_cam_obj))
+
+
+def test_a_failed_save_leaves_the_earlier_file_and_no_temporary(cache, tmp_path, monkeypatch):
+    """A save that dies mid-write keeps the earlier database whole and leaves no temporary; a
+    save does not write into another process's temporary (two processes, e.g. a sweep split
+    over processes, may build the same cached database at once)."""
+    _, db = cache
+    path = db.save(tmp_path / "db.npz")
+    before = path.read_bytes()
+    other = tmp_path / ".db.npz.partial-1"  # what another process (pid 1) would be writing
+    other.write_bytes(b"another process's bytes")
+
+    def dies(fh, **arrays):
+        fh.write(b"half a database")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(np, "savez_compressed", dies)
+    with pytest.raises(OSError, match="disk full"):
+        db.save(path)
+    assert path.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".db.npz.partial-1", "db.npz"]
+    assert other.read_bytes() == b"another process's bytes"
+    monkeypatch.undo()
+    db.save(path)
+    np.testing.assert_array_equal(Database.load(path).descriptors, db.descriptors)

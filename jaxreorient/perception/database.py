@@ -174,10 +174,15 @@ class Database:
             "params": self.params,
         }
         arrays = {name: getattr(self, name) for name in (*_ARRAYS, *_VIEW_ARRAYS)}
-        tmp = path.with_name(path.name + ".partial")
-        with open(tmp, "wb") as fh:
-            np.savez_compressed(fh, meta=np.array(json.dumps(meta)), **arrays)
-        os.replace(tmp, path)  # never leave a half-written database under the final name
+        # One temporary name per process: two processes (a sweep split over processes, parallel
+        # tests) building the same database would otherwise write into one file.
+        tmp = path.with_name(f".{path.name}.partial-{os.getpid()}")
+        try:
+            with open(tmp, "wb") as fh:
+                np.savez_compressed(fh, meta=np.array(json.dumps(meta)), **arrays)
+            os.replace(tmp, path)  # never leave a half-written database under the final name
+        finally:
+            tmp.unlink(missing_ok=True)
         return path
 
     @classmethod
