@@ -19,7 +19,7 @@ def test_single_frame_ransac_checks_pass_in_their_own_process():
     checks = Path(__file__).with_name("ransac_single_frame_checks.py")
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(checks.parent.parent), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
-    proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", str(checks)],
+    proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-n", "0", str(checks)],
                           cwd=checks.parent.parent, env=env, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stdout[-6000:] + proc.stderr[-3000:]
     assert " passed" in proc.stdout and " failed" not in proc.stdout, proc.stdout[-2000:]
