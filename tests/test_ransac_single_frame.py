@@ -19,6 +19,7 @@ def test_single_frame_ransac_checks_pass_in_their_own_process():
     checks = Path(__file__).with_name("ransac_single_frame_checks.py")
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(checks.parent.parent), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+    # "-n 0": the checks in that one process (the suite's addopts ask for two worker processes).
     proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-n", "0", str(checks)],
                           cwd=checks.parent.parent, env=env, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stdout[-6000:] + proc.stderr[-3000:]
