@@ -11,6 +11,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from jaxreorient._files import replace_atomically
+
 __all__ = [
     "RunFolder",
     "cache_dir",
@@ -55,18 +57,9 @@ def write_json(path: str | os.PathLike, payload: Any, **dump_kw) -> Path:
 
 def write_text(path: str | os.PathLike, text: str | bytes) -> Path:
     """Write ``text`` (or bytes) to ``path`` through a temporary file renamed into place."""
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(f".{p.name}.tmp-{os.getpid()}")
-    try:
-        if isinstance(text, bytes):
-            tmp.write_bytes(text)
-        else:
-            tmp.write_text(text)
-        os.replace(tmp, p)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return p
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    data = text if isinstance(text, bytes) else text.encode()
+    return replace_atomically(path, lambda fh: fh.write(data))
 
 
 def write_image(path: str | os.PathLike, rgb) -> Path:

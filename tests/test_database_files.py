@@ -225,7 +225,7 @@ def test_a_failed_save_leaves_the_earlier_file_and_no_temporary(cache, tmp_path,
     _, db = cache
     path = db.save(tmp_path / "db.npz")
     before = path.read_bytes()
-    other = tmp_path / ".db.npz.partial-1"  # what another process (pid 1) would be writing
+    other = tmp_path / ".db.npz.tmp-1"  # what another process (pid 1) would be writing
     other.write_bytes(b"another process's bytes")
 
     def dies(fh, **arrays):
@@ -236,7 +236,7 @@ def test_a_failed_save_leaves_the_earlier_file_and_no_temporary(cache, tmp_path,
     with pytest.raises(OSError, match="disk full"):
         db.save(path)
     assert path.read_bytes() == before
-    assert sorted(p.name for p in tmp_path.iterdir()) == [".db.npz.partial-1", "db.npz"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".db.npz.tmp-1", "db.npz"]
     assert other.read_bytes() == b"another process's bytes"
     monkeypatch.undo()
     db.save(path)

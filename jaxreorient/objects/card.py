@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from jaxreorient._files import replace_atomically
 from jaxreorient.geometry import check_rigid
 from jaxreorient.objects.derive import (Confirm, Gripper, grasp_handle_depth, grasp_width, object_frame,
                                         stable_poses, top_down_grasp)
@@ -259,15 +260,9 @@ class ObjectCard:
 
     def save(self, path: str | os.PathLike) -> Path:
         """Write the card (JSON) to ``path``; returns the path."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.partial-{os.getpid()}")  # per process: see Database.save
-        try:
-            tmp.write_text(json.dumps(self.to_dict(), indent=1) + "\n")
-            os.replace(tmp, path)
-        finally:
-            tmp.unlink(missing_ok=True)
-        return path
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        text = json.dumps(self.to_dict(), indent=1) + "\n"
+        return replace_atomically(path, lambda fh: fh.write(text.encode()))
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "ObjectCard":

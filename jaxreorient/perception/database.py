@@ -21,6 +21,7 @@ import cv2
 import jax.numpy as jnp
 import numpy as np
 
+from jaxreorient._files import replace_atomically
 from jaxreorient.perception.features import OrbConfig, detect_orb
 from jaxreorient.perception.raycast import (
     MESH_CHUNK_TRIANGLES,
@@ -174,16 +175,8 @@ class Database:
             "params": self.params,
         }
         arrays = {name: getattr(self, name) for name in (*_ARRAYS, *_VIEW_ARRAYS)}
-        # One temporary name per process: two processes (a sweep split over processes, parallel
-        # tests) building the same database would otherwise write into one file.
-        tmp = path.with_name(f".{path.name}.partial-{os.getpid()}")
-        try:
-            with open(tmp, "wb") as fh:
-                np.savez_compressed(fh, meta=np.array(json.dumps(meta)), **arrays)
-            os.replace(tmp, path)  # never leave a half-written database under the final name
-        finally:
-            tmp.unlink(missing_ok=True)
-        return path
+        # Never a half-written database under the final name, nor two processes in one file.
+        return replace_atomically(path, lambda fh: np.savez_compressed(fh, meta=np.array(json.dumps(meta)), **arrays))
 
     @classmethod
     def load(cls, path: str | os.PathLike, expected_object: str | None = None) -> Database:
